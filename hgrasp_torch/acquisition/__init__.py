@@ -1,0 +1,1 @@
+"""hgrasp_torch.acquisition (see README's architecture section)."""

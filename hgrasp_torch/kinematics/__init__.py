@@ -1,0 +1,1 @@
+"""hgrasp_torch.kinematics (see README's architecture section)."""

@@ -1,0 +1,1 @@
+"""hgrasp_torch.learning (see README's architecture section)."""

@@ -1,0 +1,1 @@
+"""hgrasp_torch.models (see README's architecture section)."""

@@ -1,0 +1,1 @@
+"""hgrasp_torch.perception (see README's architecture section)."""

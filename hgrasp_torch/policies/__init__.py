@@ -1,0 +1,1 @@
+"""hgrasp_torch.policies (see README's architecture section)."""

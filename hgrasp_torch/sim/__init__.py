@@ -1,0 +1,1 @@
+"""hgrasp_torch.sim (see README's architecture section)."""

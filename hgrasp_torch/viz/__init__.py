@@ -1,0 +1,1 @@
+"""hgrasp_torch.viz (see README's architecture section)."""
