@@ -1,0 +1,504 @@
+r"""Episodic contextual policy search: REPS (paper eq. 20-21) and reward-weighted regression.
+
+Both follow MushroomRL's split: an algorithm only computes one weight per rollout; the common
+base class :class:`EpisodicPolicySearch` validates the inputs, normalises the returns,
+and does the weighted maximum-likelihood update of the contextual Gaussian policy
+(ridge regression of ``w``, weighted residual covariance blended with the old one).
+
+Paper-faithful defaults (Osa's MATLAB code, ``TakaOsa/HPSDE``: ``ContextualREPS.m``,
+``ContextualRWR.m``):
+
+====================  ============  ======================================================
+setting               default       meaning
+====================  ============  ======================================================
+``epsilon``           0.3           KL bound of eq. 21 (REPS)
+``ridge``             1e-3          ridge on ``w``, with sample weights scaled to mean 1
+``min_eta``           1e-8          lower bound of the REPS temperature (normalised units)
+``covariance_blend``  0.5           ``Sigma_new = 0.5 Sigma_old + 0.5 Sigma_ML``
+``beta``              10            RWR: ``d_i = exp(10 (R_i - R_max) / (R_max - R_min))``
+====================  ============  ======================================================
+
+Differences from Osa's code, on purpose: the weighted covariance is
+``sum_i d_i e_i e_i^T / Z`` (his code multiplies the residuals by ``d`` before the outer
+product, i.e. weights them by ``d^2``); the value function's constant feature is dropped
+from the dual (it cannot change the weights); returns are normalised first, so ``eta``'s
+lower bound and starting point do not depend on the returns' units.
+
+Returns are normalised as ``r = (R - R_max) / (R_max - R_min)`` (computed after an exact
+power-of-two rescaling, so returns from 1e-8 to 1e300 neither overflow nor lose digits to
+the scaling). REPS's and RWR's weights are invariant to ``R -> a R + b`` for ``a > 0``
+in exact arithmetic; the reported ``eta`` is in the units of the returns.
+
+Which KL is reported: :attr:`PolicyUpdate.kl` is the KL the REPS dual bounds, between the
+weighted sample distribution and the sampling distribution,
+``KL(p || u) = sum_i p_i log(n p_i)`` with ``p`` the normalised weights and ``u`` uniform
+over the rollouts. :attr:`PolicyUpdate.gaussian_kl` is the realised
+``mean_s KL(pi_new(.|s) || pi_old(.|s))`` over the update's contexts after the weighted ML
+fit and the covariance blend; it is reported, not bounded.
+
+Sample reuse: the update is fed a window of the last ``K`` rollouts of one grasp type
+(:class:`hgrasp_torch.policies.RolloutWindow`), not only those drawn from the current policy,
+as in Osa's code; no importance weights are applied.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from scipy.optimize import minimize
+from torch import Tensor
+
+from hgrasp_torch.exceptions import InputError, NotPSDError
+from hgrasp_torch.policies._validation import (
+    as_float64,
+    check_fraction,
+    check_positive,
+    variance_vector,
+)
+from hgrasp_torch.policies.features import ContextFeatures
+from hgrasp_torch.policies.gaussian import (
+    ContextualGaussianPolicy,
+    floor_covariance,
+    weighted_ridge_regression,
+)
+
+__all__ = [
+    "PolicyUpdate",
+    "SampleWeights",
+    "EpisodicPolicySearch",
+    "REPS",
+    "RWR",
+    "reps_dual",
+    "normalise_returns",
+    "sample_kl",
+]
+
+
+class PolicyUpdate(NamedTuple):
+    """The typed result of one policy-search update.
+
+    Attributes:
+        policy: the new policy (the old one, unchanged, when ``converged`` is False).
+        kl: ``KL(p || u) = sum_i p_i log(n p_i)`` of the sample weights (what REPS bounds by
+            epsilon); for a failed update, that of the last iterate.
+        eta: the temperature in the units of the returns (weights ``exp((R - V(s)) / eta)``);
+            RWR reports ``(R_max - R_min) / beta``; ``inf`` when all returns were equal.
+        converged: whether the weights were computed successfully and the policy updated.
+        effective_sample_size: ``1 / sum_i p_i^2`` (between 1 and n).
+        weights: ``n`` normalised sample weights ``p`` (sum 1).
+        message: what happened, in words (the optimiser's message on failure).
+        gaussian_kl: ``mean_s KL(pi_new(.|s) || pi_old(.|s))`` over the update's contexts.
+    """
+
+    policy: ContextualGaussianPolicy
+    kl: float
+    eta: float
+    converged: bool
+    effective_sample_size: float
+    weights: Tensor
+    message: str
+    gaussian_kl: float
+
+
+class SampleWeights(NamedTuple):
+    """What an algorithm returns to the base class.
+
+    Attributes:
+        log_weights: ``n`` unnormalised log weights.
+        eta: temperature in normalised-return units.
+        converged: whether the weights are usable.
+        message: what happened.
+    """
+
+    log_weights: np.ndarray
+    eta: float
+    converged: bool
+    message: str
+
+
+def normalise_returns(returns: np.ndarray) -> tuple[np.ndarray, float]:
+    """``r = (R - R_max) / (R_max - R_min)`` in ``[-1, 0]`` and the spread ``R_max - R_min``.
+
+    The returns are first multiplied by an exact power of two so that ``max |R|`` lies in
+    ``[0.5, 1)``; nothing overflows however large they are.
+
+    Args:
+        returns: ``n`` finite returns (not modified).
+
+    Returns:
+        ``(r, spread)``; ``r`` is all zeros and ``spread`` 0 when all returns are equal.
+    """
+    big = float(np.max(np.abs(returns)))
+    if big == 0.0:
+        return np.zeros_like(returns, dtype=np.float64), 0.0
+    exponent = math.frexp(big)[1]
+    scaled = np.ldexp(np.asarray(returns, dtype=np.float64), -exponent)
+    top = float(scaled.max())
+    spread = top - float(scaled.min())
+    if spread == 0.0:
+        return np.zeros_like(scaled), 0.0
+    return (scaled - top) / spread, math.ldexp(spread, exponent)
+
+
+def _softmax(log_w: np.ndarray) -> np.ndarray:
+    e = np.exp(log_w - np.max(log_w))
+    return e / e.sum()
+
+
+def sample_kl(p: np.ndarray) -> float:
+    """``KL(p || uniform) = sum_i p_i log(n p_i)`` for normalised weights ``p`` (``n``)."""
+    n = p.shape[0]
+    nz = p[p > 0]
+    return float(max(0.0, np.sum(nz * np.log(n * nz))))
+
+
+def reps_dual(
+    params: np.ndarray, returns: np.ndarray, features: np.ndarray, epsilon: float
+) -> tuple[float, np.ndarray]:
+    r"""The episodic contextual REPS dual and its analytic gradient.
+
+    With ``delta_i = R_i - phi_V(s_i)^T v`` and ``m = max_i delta_i`` (log-sum-exp),
+
+    .. math::
+
+        g(\eta, v) = \eta\epsilon + \eta \log \tfrac1n \sum_i e^{(\delta_i - m)/\eta} + m
+                     + \bar\phi_V^\top v,
+
+        \partial_\eta g = \epsilon + \log \tfrac1n \sum_i e^{(\delta_i - m)/\eta}
+                          - \sum_i p_i (\delta_i - m) / \eta,
+        \qquad \nabla_v g = \bar\phi_V - \sum_i p_i \phi_V(s_i),
+
+    with ``p = softmax(delta / eta)`` and ``bar phi_V`` the mean feature vector. At the
+    optimum ``partial_eta g = epsilon - KL(p || u)``, so the KL bound binds (eq. 21), and
+    ``nabla_v g = 0`` matches the features' means under ``p`` and under the data.
+
+    Args:
+        params: ``1 + F`` vector ``[eta, v]`` with ``eta > 0``.
+        returns: ``n`` returns.
+        features: ``n x F`` value-function features ``phi_V(s_i)``.
+        epsilon: the KL bound.
+
+    Returns:
+        ``(g, grad)`` with ``grad`` of shape ``1 + F``.
+    """
+    eta = float(params[0])
+    v = params[1:]
+    n = returns.shape[0]
+    delta = returns - features @ v
+    m = float(delta.max())
+    shifted = delta - m
+    e = np.exp(shifted / eta)
+    z = float(e.sum())
+    logmean = math.log(z / n)
+    fbar = features.mean(axis=0)
+    p = e / z
+    value = eta * epsilon + eta * logmean + m + float(fbar @ v)
+    grad = np.empty(params.shape[0], dtype=np.float64)
+    grad[0] = epsilon + logmean - float(p @ shifted) / eta
+    grad[1:] = fbar - p @ features
+    return value, grad
+
+
+class EpisodicPolicySearch(abc.ABC):
+    """Common machinery of episodic (contextual) policy search on a Gaussian policy.
+
+    Subclasses implement :meth:`sample_weights`; :meth:`update` does the rest: validation,
+    return normalisation, weights -> weighted ML (ridge ``w``, blended covariance, optional
+    covariance floor) -> :class:`PolicyUpdate`.
+
+    Args:
+        ridge: ridge on ``w`` with sample weights scaled to mean 1 (Osa: 1e-3).
+        covariance_blend: weight of the new ML covariance, ``Sigma = (1 - b) Sigma_old +
+            b Sigma_ML``; 1 is plain weighted ML (MushroomRL), Osa uses 0.5.
+        min_variance: scalar or ``dtheta`` floor on the updated covariance (Loewner order,
+            see :func:`floor_covariance`); 0 (default) is no floor, as in the paper.
+    """
+
+    def __init__(
+        self,
+        *,
+        ridge: float = 1e-3,
+        covariance_blend: float = 0.5,
+        min_variance: float | Tensor | Any = 0.0,
+    ) -> None:
+        self.ridge = check_positive(ridge, "ridge", strict=False)
+        self.covariance_blend = check_fraction(covariance_blend, "covariance_blend")
+        if isinstance(min_variance, (int, float)) and not isinstance(min_variance, bool):
+            check_positive(min_variance, "min_variance", strict=False)
+            self._min_variance: Any = float(min_variance)
+        else:
+            self._min_variance = as_float64(min_variance, "min_variance", ndim=1)
+
+    # ------------------------------------------------------------------ interface
+    @abc.abstractmethod
+    def sample_weights(
+        self, policy: ContextualGaussianPolicy, contexts: Tensor, normalised_returns: np.ndarray
+    ) -> SampleWeights:
+        """Log weights of the rollouts.
+
+        Args:
+            policy: the current policy.
+            contexts: ``n x ds`` validated float64 contexts.
+            normalised_returns: ``n`` returns ``(R - R_max) / (R_max - R_min)`` in ``[-1, 0]``.
+
+        Returns:
+            The weights with their temperature in normalised units.
+        """
+
+    def update(
+        self,
+        policy: ContextualGaussianPolicy,
+        contexts: Tensor | Any,
+        thetas: Tensor | Any,
+        returns: Tensor | Any,
+    ) -> PolicyUpdate:
+        """One policy update from ``n`` rollouts ``(s_i, theta_i, R_i)``.
+
+        Args:
+            policy: the current policy (not modified).
+            contexts: ``n x ds`` contexts (torch or numpy; ``ds = 1`` zeros for plain
+                episodic search).
+            thetas: ``n x dtheta`` executed parameters.
+            returns: ``n`` returns.
+
+        Returns:
+            A :class:`PolicyUpdate`; on a failed weight computation the old policy with
+            ``converged=False``.
+
+        Raises:
+            InputError, ShapeError, NonFiniteError: bad inputs (nothing is modified).
+        """
+        if not isinstance(policy, ContextualGaussianPolicy):
+            raise InputError(f"policy must be a ContextualGaussianPolicy; got "
+                             f"{type(policy).__name__}.")
+        s = as_float64(contexts, "contexts", ndim=2, shape=(None, policy.context_dim),
+                       hint=f"Contexts are n x {policy.context_dim}; for plain episodic "
+                            "search pass torch.zeros(n, 1) with a 1-D-context policy.")
+        n = s.shape[0]
+        th = as_float64(thetas, "thetas", ndim=2, shape=(n, policy.theta_dim),
+                        hint=f"thetas are n x {policy.theta_dim}, one row per context.")
+        ret = as_float64(returns, "returns", ndim=1, shape=(n,),
+                         hint="returns are a length-n vector; use .reshape(-1) on n x 1.")
+        if n < 2:
+            raise InputError(f"an update needs at least 2 rollouts; got {n}.")
+        r, spread = normalise_returns(ret.numpy())
+        if spread == 0.0:
+            sw = SampleWeights(np.zeros(n), math.inf, True,
+                               "all returns are equal: uniform weights")
+        else:
+            sw = self.sample_weights(policy, s, r)
+        p = _softmax(sw.log_weights)
+        kl = sample_kl(p)
+        ess = float(1.0 / np.sum(p * p))
+        eta = sw.eta * spread if math.isfinite(sw.eta) else math.inf
+        weights = torch.from_numpy(p.copy())
+        if not sw.converged:
+            return PolicyUpdate(policy, kl, eta, False, ess, weights,
+                                sw.message + "; the old policy is kept", 0.0)
+        new, note = self._weighted_ml(policy, s, th, weights)
+        if new is None:
+            return PolicyUpdate(policy, kl, eta, False, ess, weights,
+                                f"{sw.message}; {note}; the old policy is kept", 0.0)
+        message = sw.message if not note else f"{sw.message}; {note}"
+        return PolicyUpdate(new, kl, eta, True, ess, weights, message,
+                            new.expected_kl(policy, s))
+
+    # ------------------------------------------------------------------ weighted ML
+    def _weighted_ml(
+        self, policy: ContextualGaussianPolicy, s: Tensor, th: Tensor, p: Tensor
+    ) -> tuple[ContextualGaussianPolicy | None, str]:
+        n = s.shape[0]
+        d = p * n  # mean 1, as in Osa's code (sets the ridge's scale)
+        phi = policy.features(s)
+        w = weighted_ridge_regression(phi, th, d, self.ridge)
+        old = policy.covariance
+        z = float(n - d.square().sum() / n)  # sum d - sum d^2 / sum d
+        note = ""
+        if z > 1e-9 * n:
+            e = th - phi @ w
+            ml = (e * d.unsqueeze(1)).T @ e / z
+            b = self.covariance_blend
+            cov = (1.0 - b) * old + b * ml if b < 1.0 else ml
+        else:
+            cov = old
+            note = "one rollout carries all the weight: covariance kept"
+        floor = variance_vector(self._min_variance, "min_variance", policy.theta_dim)
+        cov = floor_covariance(0.5 * (cov + cov.T), floor)
+        jitter = 0.0
+        scale = float(torch.diagonal(cov).mean())
+        for k in range(8):
+            try:
+                new = policy.with_parameters(w, cov + jitter * torch.eye(policy.theta_dim,
+                                                                         dtype=torch.float64))
+                if jitter:
+                    note = (note + "; " if note else "") + (
+                        f"covariance was singular: added {jitter:.1e} I")
+                return new, note
+            except NotPSDError:
+                jitter = scale * 1e-12 * 10.0 ** (2 * k) if scale > 0 else 1e-300 * 10.0 ** k
+        return None, "the weighted ML covariance is not positive definite"
+
+
+class REPS(EpisodicPolicySearch):
+    r"""Episodic contextual relative entropy policy search (paper eq. 20-21).
+
+    Maximises the expected return subject to ``E_s KL(pi || q) <= epsilon`` and the context
+    marginal being kept, in the sample-based form: weights ``p_i ∝ exp((R_i - V(s_i)) /
+    eta)`` with ``V(s) = phi_V(s)^T v`` linear in value features, ``(eta, v)`` minimising
+    :func:`reps_dual`. The dual is solved by L-BFGS-B with ``eta >= min_eta``; a failed
+    solve (optimiser's flag false, after one restart, and no KKT point reached) keeps the old
+    policy with ``converged=False``. If the solver stops with a sample KL above epsilon,
+    ``eta`` is raised (with ``v`` fixed, by bisection on ``log eta``) until ``KL <= epsilon``.
+
+    With a constant context (``ds = 1``, all zeros) every value feature is constant, ``V``
+    drops out, and this is plain episodic REPS.
+
+    Example:
+        >>> reps = REPS(epsilon=0.3)
+        >>> result = reps.update(policy, contexts, thetas, returns)
+        >>> result.kl <= 0.3 + 1e-6, result.converged
+        (True, True)
+
+    Args:
+        epsilon: KL bound (Osa: 0.3).
+        value_features: features ``phi_V`` of the value function (default: the policy's
+            features; a constant column is implied in any case).
+        min_eta: lower bound on ``eta`` for normalised returns in ``[-1, 0]`` (Osa: 1e-8).
+        max_iterations: L-BFGS-B iteration limit.
+        ridge, covariance_blend, min_variance: see :class:`EpisodicPolicySearch`.
+    """
+
+    def __init__(
+        self,
+        epsilon: float = 0.3,
+        *,
+        value_features: ContextFeatures | None = None,
+        min_eta: float = 1e-8,
+        max_iterations: int = 500,
+        ridge: float = 1e-3,
+        covariance_blend: float = 0.5,
+        min_variance: float | Tensor | Any = 0.0,
+    ) -> None:
+        super().__init__(ridge=ridge, covariance_blend=covariance_blend,
+                         min_variance=min_variance)
+        self.epsilon = check_positive(epsilon, "epsilon")
+        self.min_eta = check_positive(min_eta, "min_eta")
+        if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) or \
+                max_iterations < 1:
+            raise InputError(f"max_iterations must be an int >= 1; got {max_iterations!r}.")
+        self.max_iterations = max_iterations
+        if value_features is not None and not isinstance(value_features, ContextFeatures):
+            raise InputError("value_features must provide context_dim, dim, __call__ and "
+                             f"to_dict; got {type(value_features).__name__}.")
+        self.value_features = value_features
+
+    def _value_design(self, policy: ContextualGaussianPolicy, s: Tensor) -> np.ndarray:
+        feats = self.value_features if self.value_features is not None else policy.features
+        if feats.context_dim != policy.context_dim:
+            raise InputError(f"value_features take contexts of length {feats.context_dim} "
+                             f"but the policy's are {policy.context_dim}.")
+        phi = feats(s).numpy()
+        centred = phi - phi.mean(axis=0)
+        # Whiten: V(s) only matters through the span of the centred features, so solve the
+        # dual on an orthonormal basis of it (constant and collinear columns dropped). The
+        # v-block of the dual's Hessian, Cov_p(phi) / eta, is then close to I / eta, which
+        # L-BFGS-B handles in a few dozen iterations instead of hundreds.
+        u, sv, _ = np.linalg.svd(centred, full_matrices=False)
+        keep = sv > 1e-8 * max(1.0, float(sv[0]) if sv.size else 1.0)
+        return u[:, keep] * math.sqrt(s.shape[0])
+
+    def sample_weights(
+        self, policy: ContextualGaussianPolicy, contexts: Tensor, normalised_returns: np.ndarray
+    ) -> SampleWeights:
+        """REPS weights ``(r_i - V(s_i)) / eta`` from the solved dual (see the class doc)."""
+        r = normalised_returns
+        phi = self._value_design(policy, contexts)
+        f = phi.shape[1]
+        eps = self.epsilon
+        bounds = [(self.min_eta, None)] + [(None, None)] * f
+
+        def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
+            return reps_dual(x, r, phi, eps)
+
+        starts = (np.concatenate([[1.0], np.zeros(f)]), np.concatenate([[0.05], np.zeros(f)]))
+        res = None
+        for x0 in starts:
+            res = minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=bounds,
+                           options={"maxiter": self.max_iterations, "gtol": 1e-9,
+                                    "ftol": 1e-13})
+            if res.success:
+                break
+        assert res is not None  # internal invariant: the loop above ran
+        x = np.asarray(res.x, dtype=np.float64)
+        eta, v = max(float(x[0]), self.min_eta), x[1:]
+        delta = r - phi @ v
+        message = f"dual solved in {res.nit} iterations"
+        if not res.success:
+            _, g = fun(np.concatenate([[eta], v]))
+            g_eta = 0.0 if (eta <= self.min_eta * (1 + 1e-9) and g[0] > 0) else g[0]
+            kkt = math.sqrt(g_eta ** 2 + float(g[1:] @ g[1:]))
+            if not kkt < 1e-6:
+                return SampleWeights(delta / eta, eta, False,
+                                     f"REPS dual not solved: {res.message} "
+                                     f"(projected gradient {kkt:.2e})")
+            message = f"dual at a KKT point (scipy: {res.message})"
+        kl = sample_kl(_softmax(delta / eta))
+        if kl > eps:
+            lo, hi = math.log(eta), math.log(eta) + 1.0
+            while sample_kl(_softmax(delta / math.exp(hi))) > eps:
+                hi += 1.0
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                if sample_kl(_softmax(delta / math.exp(mid))) > eps:
+                    lo = mid
+                else:
+                    hi = mid
+            if math.exp(hi) > eta * (1.0 + 1e-6):
+                message += (f"; eta raised from {eta:.3e} to {math.exp(hi):.3e} to meet the "
+                            "KL bound")
+            eta = math.exp(hi)
+        return SampleWeights(delta / eta, eta, True, message)
+
+    def __repr__(self) -> str:
+        return (f"REPS(epsilon={self.epsilon}, ridge={self.ridge}, "
+                f"covariance_blend={self.covariance_blend}, min_eta={self.min_eta})")
+
+
+class RWR(EpisodicPolicySearch):
+    r"""Reward-weighted regression with the scale-free weights of Osa's ``ContextualRWR.m``.
+
+    ``d_i = exp(beta (R_i - R_max) / (R_max - R_min))`` (beta = 10 by default). There is no KL
+    bound: the reported :attr:`PolicyUpdate.kl` may exceed any epsilon.
+
+    Args:
+        beta: sharpness of the weights (> 0); the equivalent temperature is
+            ``eta = (R_max - R_min) / beta`` in return units.
+        ridge, covariance_blend, min_variance: see :class:`EpisodicPolicySearch`.
+    """
+
+    def __init__(
+        self,
+        beta: float = 10.0,
+        *,
+        ridge: float = 1e-3,
+        covariance_blend: float = 0.5,
+        min_variance: float | Tensor | Any = 0.0,
+    ) -> None:
+        super().__init__(ridge=ridge, covariance_blend=covariance_blend,
+                         min_variance=min_variance)
+        self.beta = check_positive(beta, "beta")
+
+    def sample_weights(
+        self, policy: ContextualGaussianPolicy, contexts: Tensor, normalised_returns: np.ndarray
+    ) -> SampleWeights:
+        """``beta * r_i`` with ``r`` the normalised returns."""
+        return SampleWeights(self.beta * normalised_returns, 1.0 / self.beta, True,
+                             f"RWR weights with beta={self.beta:g}")
+
+    def __repr__(self) -> str:
+        return (f"RWR(beta={self.beta}, ridge={self.ridge}, "
+                f"covariance_blend={self.covariance_blend})")
