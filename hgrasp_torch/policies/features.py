@@ -123,7 +123,7 @@ def bandwidth_heuristic(
         iu = torch.triu_indices(z.shape[0], z.shape[0], offset=1)
         pair = d[iu[0], iu[1]]
         pair = pair[pair > 0]
-        m = float(pair.median()) if pair.numel() else 1.0
+        m = float(torch.quantile(pair, 0.5)) if pair.numel() else 1.0  # as numpy.median
         h[varying] = std[varying] * m
     return h * scale
 
