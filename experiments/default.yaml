@@ -1,0 +1,48 @@
+# The main job: `hgrasp learn` with no --config runs exactly this (REPS + UCB, the six
+# training objects of Fig. 3, 400 trials). Every key is listed with its default; see
+# hgrasp_torch/learning/config.py for what each means.
+name: default
+seed: 0
+trials: 400
+threads: 1
+policy:
+  method: reps          # reps | rwr
+  kl_bound: 0.3         # REPS epsilon (Osa's code)
+  window: 40            # K: last rollouts per grasp type in each update
+  rwr_temperature: 10.0
+  ridge: 0.001
+  covariance_blend: 0.5
+  num_features: 12
+  feature_bandwidth: 1.0
+  init_std: 0.01        # initial exploration (m) on x_grasp, x_via
+  init_std_rotation: 0.02
+  min_std: 0.001
+acquisition:
+  name: ucb             # ucb | epsilon_greedy | ei | logei | pi | a BoTorch analytic class
+  beta: 1.0
+  epsilon: 0.05         # epsilon-greedy (the paper's value)
+collision:
+  enabled: false
+  weight: 1.0
+  margin: 0.02
+perception:
+  num_candidates: 10    # per grasp type
+  fingers: [thumb, index]
+gp:
+  ard: false
+env:
+  objects: training     # training | unseen | [list of URDF or mesh paths]
+  obstacles: false
+  robot: ""
+  gui: false
+  time_step: 0.0
+demos:
+  per_type: 12
+  successful_only: true
+record:
+  rerun: true
+  trace: true
+  trace_stride: 8
+eval:
+  objects: unseen
+  poses: 5

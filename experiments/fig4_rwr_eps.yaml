@@ -1,0 +1,15 @@
+# Fig. 4: RWR+EPS on the six training objects, 400 trials, no collision cost.
+# Run over seeds: for s in 0 1 2 3 4; do hgrasp learn --config experiments/fig4_rwr_eps.yaml --seed $s --out runs/fig4_rwr_eps_s$s; done
+# then: hgrasp report runs/fig4_*_s0 --out runs/fig4_report
+name: RWR+EPS
+trials: 400
+policy:
+  method: rwr
+acquisition:
+  name: epsilon_greedy
+  beta: 1.0
+  epsilon: 0.05
+collision:
+  enabled: false
+env:
+  objects: training

@@ -1,0 +1,492 @@
+"""Configuration of a learning run: a frozen dataclass tree, loaded from YAML, validated.
+
+A run is described by one :class:`LearnConfig`. It is read from a YAML file whose nesting
+mirrors the dataclass tree (``policy.method``, ``acquisition.beta``, ...), then command-line
+overrides of the form ``key.path=value`` are applied (values are parsed as YAML scalars,
+so ``trials=40``, ``collision.enabled=true``, ``env.objects=[a.urdf, b.urdf]`` work).
+Everything is validated on load: an unknown key, a value of the wrong type or a value out
+of range raises :class:`~hgrasp_torch.exceptions.ConfigError` naming the key, what was
+expected and what came.
+
+Example::
+
+    cfg = load_config("experiments/fig4_reps_ucb.yaml", ["trials=40", "seed=3"])
+    cfg.policy.method        # "reps"
+    dump_config(cfg)         # YAML text that load_config() reads back to an equal config
+
+The tree (defaults are the paper's where it gives them, Section 4.1):
+
+- ``seed``, ``trials`` (400), ``name``
+- ``policy``: lower-level policy search (``method``: reps | rwr, ``kl_bound`` 0.3,
+  ``window`` K of last rollouts per grasp type, RWR temperature, ridge, blending, features)
+- ``acquisition``: upper-level objective (``name``: ucb | epsilon_greedy | ei | logei | pi |
+  any BoTorch analytic class name; ``beta`` for UCB; ``epsilon`` 0.05 for epsilon-greedy)
+- ``collision``: CHOMP collision cost in the acquisition (eq. 23): ``enabled``, ``weight``,
+  ``margin``
+- ``perception``: Algorithm 1 (``num_candidates`` per grasp type, ``fingers``)
+- ``gp``: return model options (``ard``)
+- ``env``: simulator (``objects``: training | unseen | list of URDF/mesh paths;
+  ``obstacles``; ``robot``; ``gui``; ``time_step``)
+- ``demos``: demonstrations per grasp type (12)
+- ``record``: Rerun recording and traces
+- ``eval``: evaluation of a learned policy (object set, poses per object)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import yaml
+
+from hgrasp_torch.exceptions import ConfigError
+
+__all__ = [
+    "PolicyConfig",
+    "AcquisitionConfig",
+    "CollisionConfig",
+    "PerceptionConfig",
+    "GPConfig",
+    "EnvConfig",
+    "DemoConfig",
+    "RecordConfig",
+    "EvalConfig",
+    "LearnConfig",
+    "load_config",
+    "config_from_dict",
+    "config_to_dict",
+    "dump_config",
+    "apply_overrides",
+    "ACQUISITION_ALIASES",
+]
+
+#: Short acquisition names accepted besides BoTorch analytic class names.
+ACQUISITION_ALIASES: tuple[str, ...] = ("ucb", "epsilon_greedy", "ei", "logei", "pi")
+
+
+def _range(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
+           hi_open: bool = False) -> dict[str, Any]:
+    return {"range": (lo, hi, lo_open, hi_open)}
+
+
+def _choices(*values: str) -> dict[str, Any]:
+    return {"choices": values}
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Lower-level policy search (Section 3.4).
+
+    Attributes:
+        method: ``"reps"`` (episodic contextual REPS, KL-bounded) or ``"rwr"``.
+        kl_bound: REPS KL bound epsilon (0.3 in Osa's code).
+        window: K, the number of most recent rollouts of a grasp type each update sees.
+        rwr_temperature: RWR weight scale: ``exp(t (R - R_max) / (R_max - R_min))``.
+        ridge: ridge of the weighted maximum-likelihood mean update.
+        covariance_blend: share of the old covariance kept in each update (0.5 in Osa's
+            code).
+        num_features: M, the number of squared-exponential feature centres (eq. 22);
+            capped by the number of demonstrations.
+        feature_bandwidth: bandwidth scale of the SE features relative to the contexts'
+            spread per dimension.
+        init_std: floor on the standard deviation of the demonstration-initialised policy
+            on the six position dimensions of theta (m): its initial exploration noise
+            (12 demonstrations nearly determine the mean, so the floor *is* the noise).
+        init_std_rotation: the same for the four quaternion components (unitless; 0.02 is
+            about 2.3 degrees).
+        min_std: floor on the standard deviation kept by every policy update (all theta
+            dimensions), so that exploration never collapses to zero.
+    """
+
+    method: str = field(default="reps", metadata=_choices("reps", "rwr"))
+    kl_bound: float = field(default=0.3, metadata=_range(0.0, None, lo_open=True))
+    window: int = field(default=40, metadata=_range(2, None))
+    rwr_temperature: float = field(default=10.0, metadata=_range(0.0, None, lo_open=True))
+    ridge: float = field(default=1e-3, metadata=_range(0.0, None))
+    covariance_blend: float = field(default=0.5, metadata=_range(0.0, 1.0))
+    num_features: int = field(default=12, metadata=_range(1, None))
+    feature_bandwidth: float = field(default=1.0, metadata=_range(0.0, None, lo_open=True))
+    init_std: float = field(default=0.01, metadata=_range(0.0, None, lo_open=True))
+    init_std_rotation: float = field(default=0.02, metadata=_range(0.0, None, lo_open=True))
+    min_std: float = field(default=0.001, metadata=_range(0.0, None))
+
+
+@dataclass(frozen=True)
+class AcquisitionConfig:
+    """Upper-level objective (eq. 10, 23).
+
+    Attributes:
+        name: ``ucb`` | ``epsilon_greedy`` | ``ei`` | ``logei`` | ``pi`` | the name of any
+            BoTorch analytic acquisition class (e.g. ``ProbabilityOfImprovement``).
+        beta: UCB exploration weight (U = mean + beta * std).
+        epsilon: exploration probability of epsilon-greedy (0.05 in the paper).
+    """
+
+    name: str = "ucb"
+    beta: float = field(default=1.0, metadata=_range(0.0, None))
+    epsilon: float = field(default=0.05, metadata=_range(0.0, 1.0))
+
+
+@dataclass(frozen=True)
+class CollisionConfig:
+    """CHOMP collision cost subtracted from the acquisition (eq. 23-25).
+
+    Attributes:
+        enabled: use the cost in selection.
+        weight: multiplier of c_obs in U_col = U - weight * c_obs.
+        margin: epsilon of eq. 25 (m).
+    """
+
+    enabled: bool = False
+    weight: float = field(default=1.0, metadata=_range(0.0, None))
+    margin: float = field(default=0.02, metadata=_range(0.0, None, lo_open=True))
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """Grasp-location search (Algorithm 1).
+
+    Attributes:
+        num_candidates: N, candidates searched per grasp type each trial.
+        fingers: fingers whose contact centre and normal make the context s (eq. 9).
+    """
+
+    num_candidates: int = field(default=10, metadata=_range(1, None))
+    fingers: tuple[str, ...] = ("thumb", "index")
+
+
+@dataclass(frozen=True)
+class GPConfig:
+    """Return model per grasp type (eq. 11-13).
+
+    Attributes:
+        ard: one lengthscale per input dimension instead of the paper's single bandwidth.
+    """
+
+    ard: bool = False
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The simulated environment.
+
+    Attributes:
+        objects: ``"training"`` (the six objects of Fig. 3), ``"unseen"`` (the ten of
+            Table 1), or a list of URDF / mesh paths.
+        obstacles: place obstacles near the object (the Fig. 5 experiment).
+        robot: robot description name or path (empty: the simulator's default).
+        gui: open PyBullet's GUI instead of DIRECT mode.
+        time_step: physics step (s); 0 uses the simulator's default.
+    """
+
+    objects: str | tuple[str, ...] = "training"
+    obstacles: bool = False
+    robot: str = ""
+    gui: bool = False
+    time_step: float = field(default=0.0, metadata=_range(0.0, None))
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Demonstrations that initialise policies, GPs and the contact database.
+
+    Attributes:
+        per_type: demonstrations per grasp type (12 in the paper).
+        successful_only: use only demonstrations that succeeded for the policies.
+    """
+
+    per_type: int = field(default=12, metadata=_range(2, None))
+    successful_only: bool = True
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """What a run records besides the trial database.
+
+    Attributes:
+        rerun: write the Rerun recording ``RUN/run.rrd``.
+        trace: ask the environment for link traces (robot animation in Rerun).
+        trace_stride: keep every n-th trace sample in the recording.
+    """
+
+    rerun: bool = True
+    trace: bool = True
+    trace_stride: int = field(default=8, metadata=_range(1, None))
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation of a learned policy (Table 1).
+
+    Attributes:
+        objects: object set or paths, as :attr:`EnvConfig.objects`.
+        poses: poses (position, yaw) per object.
+    """
+
+    objects: str | tuple[str, ...] = "unseen"
+    poses: int = field(default=5, metadata=_range(1, None))
+
+
+@dataclass(frozen=True)
+class LearnConfig:
+    """The whole configuration of a learning run.
+
+    Attributes:
+        name: a label for reports.
+        seed: the one seed of the run (torch, numpy, PyBullet; each trial derives its own
+            generators from ``(seed, trial)``).
+        trials: number of learning trials.
+        threads: torch intra-op threads in the learner's process (1 is fastest on small
+            batched kernels).
+    """
+
+    name: str = "run"
+    seed: int = field(default=0, metadata=_range(0, 2**63 - 1))
+    trials: int = field(default=400, metadata=_range(0, None))
+    threads: int = field(default=1, metadata=_range(1, None))
+    policy: PolicyConfig = PolicyConfig()
+    acquisition: AcquisitionConfig = AcquisitionConfig()
+    collision: CollisionConfig = CollisionConfig()
+    perception: PerceptionConfig = PerceptionConfig()
+    gp: GPConfig = GPConfig()
+    env: EnvConfig = EnvConfig()
+    demos: DemoConfig = DemoConfig()
+    record: RecordConfig = RecordConfig()
+    eval: EvalConfig = EvalConfig()
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _type_name(tp: Any) -> str:
+    if tp is type(None):
+        return "null"
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in typing.get_args(tp))
+    if origin is tuple:
+        return f"a list of {_type_name(typing.get_args(tp)[0])}"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(key: str, value: Any, tp: Any) -> Any:
+    """Checks ``value`` against the annotation ``tp``; returns it in canonical form."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        errors = []
+        # Try the scalar options before the sequence ones so "training" stays a string.
+        for option in typing.get_args(tp):
+            try:
+                return _coerce(key, value, option)
+            except ConfigError as exc:
+                errors.append(exc)
+        raise ConfigError(
+            f"{key}: expected {_type_name(tp)}, got {value!r} ({type(value).__name__})"
+        )
+    if origin is tuple:
+        (inner, *_rest) = typing.get_args(tp)
+        if isinstance(value, str | bytes) or not isinstance(value, Sequence):
+            raise ConfigError(
+                f"{key}: expected {_type_name(tp)}, got {value!r} ({type(value).__name__})"
+            )
+        return tuple(_coerce(f"{key}[{i}]", v, inner) for i, v in enumerate(value))
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif tp is float:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            out = float(value)
+            if not math.isfinite(out):
+                raise ConfigError(f"{key}: expected a finite number, got {value!r}")
+            return out
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+    elif dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if isinstance(value, Mapping):
+            return _from_mapping(tp, value, prefix=key + ".")
+    else:  # pragma: no cover - only the types above are used in the tree
+        raise ConfigError(f"{key}: unsupported annotation {tp!r}")
+    raise ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r} ({type(value).__name__})")
+
+
+def _check_metadata(key: str, value: Any, metadata: Mapping[str, Any]) -> None:
+    if "choices" in metadata and value not in metadata["choices"]:
+        raise ConfigError(
+            f"{key}: expected one of {list(metadata['choices'])}, got {value!r}"
+        )
+    if "range" in metadata:
+        lo, hi, lo_open, hi_open = metadata["range"]
+        bad = (
+            (lo is not None and (value < lo or (lo_open and value == lo)))
+            or (hi is not None and (value > hi or (hi_open and value == hi)))
+        )
+        if bad:
+            left = "(" if lo_open else "["
+            right = ")" if hi_open else "]"
+            lo_s = "-inf" if lo is None else f"{lo:g}"
+            hi_s = "inf" if hi is None else f"{hi:g}"
+            raise ConfigError(f"{key}: expected a value in {left}{lo_s}, {hi_s}{right}, got {value!r}")
+
+
+def _from_mapping(cls: type, data: Mapping[str, Any], prefix: str = "") -> Any:
+    if not isinstance(data, Mapping):
+        raise ConfigError(
+            f"{prefix.rstrip('.') or 'config'}: expected a mapping, got {type(data).__name__}"
+        )
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = [k for k in data if k not in fields]
+    if unknown:
+        raise ConfigError(
+            f"unknown configuration key {prefix}{unknown[0]!s}; expected one of "
+            f"{sorted(prefix + k for k in fields)}"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        key = prefix + name
+        coerced = _coerce(key, value, hints[name])
+        _check_metadata(key, coerced, fields[name].metadata)
+        kwargs[name] = coerced
+    return cls(**kwargs)
+
+
+def _check_acquisition(cfg: LearnConfig) -> None:
+    name = cfg.acquisition.name
+    if name.lower() in ACQUISITION_ALIASES:
+        return
+    try:
+        import botorch.acquisition.analytic as analytic
+        from botorch.acquisition.analytic import AnalyticAcquisitionFunction
+    except ImportError:  # pragma: no cover - botorch is a hard dependency
+        return
+    obj = getattr(analytic, name, None)
+    if not (isinstance(obj, type) and issubclass(obj, AnalyticAcquisitionFunction)):
+        raise ConfigError(
+            f"acquisition.name: expected one of {list(ACQUISITION_ALIASES)} or a BoTorch "
+            f"analytic acquisition class name (e.g. ExpectedImprovement), got {name!r}"
+        )
+
+
+def _check_fingers(cfg: LearnConfig) -> None:
+    from hgrasp_torch.environment import FINGERS
+
+    fingers = cfg.perception.fingers
+    if len(fingers) < 1:
+        raise ConfigError("perception.fingers: expected at least one finger name, got []")
+    for f in fingers:
+        if f not in FINGERS:
+            raise ConfigError(f"perception.fingers: expected names from {list(FINGERS)}, got {f!r}")
+    if len(set(fingers)) != len(fingers):
+        raise ConfigError(f"perception.fingers: finger names must be distinct, got {list(fingers)}")
+
+
+def config_from_dict(data: Mapping[str, Any] | None) -> LearnConfig:
+    """Builds and validates a :class:`LearnConfig` from a nested mapping.
+
+    Raises:
+        ConfigError: an unknown key, a wrong type or an out-of-range value (the message
+            names the key).
+    """
+    cfg = _from_mapping(LearnConfig, data or {})
+    _check_acquisition(cfg)
+    _check_fingers(cfg)
+    return cfg
+
+
+def config_to_dict(cfg: LearnConfig) -> dict[str, Any]:
+    """The nested plain-Python form of ``cfg`` (tuples become lists), YAML-ready."""
+
+    def conv(x: Any) -> Any:
+        if dataclasses.is_dataclass(x):
+            return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
+        if isinstance(x, tuple):
+            return [conv(v) for v in x]
+        return x
+
+    return conv(cfg)
+
+
+def dump_config(cfg: LearnConfig) -> str:
+    """YAML text of ``cfg`` that :func:`load_config` reads back to an equal config."""
+    return yaml.safe_dump(config_to_dict(cfg), sort_keys=False)
+
+
+def _parse_override(text: str) -> tuple[list[str], Any]:
+    if "=" not in text:
+        raise ConfigError(f"override {text!r}: expected key.path=value (e.g. policy.method=rwr)")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"override {text!r}: expected key.path=value (e.g. policy.method=rwr)")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"override {text!r}: value is not valid YAML ({exc.problem})") from None
+    return key.split("."), value
+
+
+def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+    """Applies ``key.path=value`` overrides to a nested mapping (a copy is returned)."""
+    out: dict[str, Any] = _deepcopy(data)
+    for text in overrides:
+        parts, value = _parse_override(text)
+        node = out
+        for part in parts[:-1]:
+            child = node.get(part)
+            if child is None:
+                child = {}
+                node[part] = child
+            if not isinstance(child, dict):
+                raise ConfigError(f"override {text!r}: {part} is not a section")
+            node = child
+        node[parts[-1]] = value
+    return out
+
+
+def _deepcopy(data: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: _deepcopy(v) if isinstance(v, Mapping) else v for k, v in data.items()}
+
+
+def load_config(
+    path: str | pathlib.Path | None = None, overrides: Sequence[str] = ()
+) -> LearnConfig:
+    """Reads a YAML configuration (or the defaults when ``path`` is None) and overrides.
+
+    Args:
+        path: YAML file whose nesting mirrors :class:`LearnConfig`; ``None``: defaults.
+        overrides: ``key.path=value`` strings applied after the file.
+
+    Raises:
+        ConfigError: unreadable file, invalid YAML, unknown keys, wrong types or ranges.
+    """
+    data: Any = {}
+    if path is not None:
+        p = pathlib.Path(path)
+        if not p.is_file():
+            raise ConfigError(f"configuration file {str(p)!r} does not exist or is not a file")
+        try:
+            data = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, "problem_mark", None)
+            where = f" at line {mark.line + 1}" if mark is not None else ""
+            raise ConfigError(f"configuration file {str(p)!r} is not valid YAML{where}") from None
+        except OSError as exc:
+            raise ConfigError(f"configuration file {str(p)!r} cannot be read: {exc.strerror}") from None
+        if not isinstance(data, Mapping):
+            raise ConfigError(
+                f"configuration file {str(p)!r}: expected a mapping at the top level, got "
+                f"{type(data).__name__}"
+            )
+    return config_from_dict(apply_overrides(data, overrides))

@@ -1,0 +1,566 @@
+"""The run store: one directory per run, a SQLite trial database and checkpoints.
+
+Layout of a run directory ``RUN/``::
+
+    RUN/config.yaml            the run's configuration (what `hgrasp learn` ran)
+    RUN/trials.db              SQLite: tables meta, trials, demonstrations
+    RUN/checkpoints/init.pt    learner state after initialisation from demonstrations
+    RUN/checkpoints/ckpt_000041.pt   learner state after trial 41 (policies, GPs, contact
+                               database, RNG-free: every trial re-derives its generators)
+    RUN/contact_db/            the contact database at the end of the run (export)
+    RUN/run.rrd, run.1.rrd     Rerun recording segments (one per process that ran the run)
+    RUN/.lock                  advisory lock held by the process writing the run
+
+Commit protocol (what makes ``kill -9`` at any instant safe):
+
+1. the learner finishes trial ``i`` and its updates;
+2. the checkpoint ``ckpt_{i}.pt`` is written to a temporary file, flushed, fsynced and
+   renamed over its final name (``os.replace`` is atomic): a checkpoint file is either
+   absent or complete;
+3. the trial row ``i`` is inserted in one SQLite transaction: **this is the commit point**;
+4. checkpoints older than ``i - 1`` are deleted.
+
+On resume, ``n`` = the number of committed rows (which must be ``0 .. n-1``); the state is
+``ckpt_{n-1}.pt`` (or ``init.pt`` when ``n = 0``), which step 4 never deletes before row
+``n`` is committed; a checkpoint newer than the last row (crash between steps 2 and 3) is
+stale and removed; the trial is re-run with the same generators and gives the same row.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import fcntl
+import io
+import json
+import math
+import os
+import pathlib
+import re
+import sqlite3
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+import torch
+
+from hgrasp_torch.exceptions import RunStoreError
+
+__all__ = ["PHASES", "TrialRecord", "RunStore", "read_trials", "SCHEMA_VERSION"]
+
+#: Phases timed in every trial (seconds). ``physics`` is the part of ``execution`` the
+#: environment reports as physics stepping.
+PHASES: tuple[str, ...] = ("observe", "perception", "selection", "execution", "physics", "update")
+
+SCHEMA_VERSION = 1
+
+_CKPT_RE = re.compile(r"^ckpt_(\d{6,})\.pt$")
+
+
+def _json_list(x: Any) -> str | None:
+    if x is None:
+        return None
+    return json.dumps(np.asarray(x, dtype=float).tolist())
+
+
+@dataclass(frozen=True)
+class TrialRecord:
+    """One committed trial (a row of ``trials``).
+
+    Attributes:
+        trial: index 0, 1, 2, ...
+        object: object name of the scene.
+        pose: ``7`` true object pose ``[x, y, z, qw, qx, qy, qz]`` or ``None``.
+        grasp_type: chosen grasp type value, -1 when the trial failed before selection.
+        context: ``ds`` chosen context in the candidate frame (``None`` if none).
+        context_world: ``ds`` the same context in the world frame.
+        theta: ``10`` executed theta, world frame.
+        theta_local: ``10`` theta in the candidate frame (what the policy produced).
+        ret: the return R (0 for trials that failed before execution).
+        quality: grasp quality Q.
+        force_closure: whether the closure was force closure.
+        success: only ``Outcome.SUCCESS`` counts.
+        outcome: outcome label (``Outcome`` value, or ``"error"``).
+        reason: why the trial failed ("" on success).
+        failed_phase: the learner phase that raised ("" when none did).
+        num_candidates: candidates scored in selection (all grasp types).
+        acq_value: acquisition value of the chosen candidate.
+        acq_values: acquisition value of every candidate, in scoring order.
+        candidate_types: grasp type of every candidate, aligned with ``acq_values``.
+        pred_mean: GP prediction E[R] of the chosen candidate before the trial.
+        pred_std: its standard deviation.
+        lift_height: how far the object rose (m).
+        timings: seconds per phase (keys from :data:`PHASES`, plus ``total``).
+        env_timings: the environment's own per-phase timings.
+    """
+
+    trial: int
+    object: str = ""
+    pose: tuple[float, ...] | None = None
+    grasp_type: int = -1
+    context: tuple[float, ...] | None = None
+    context_world: tuple[float, ...] | None = None
+    theta: tuple[float, ...] | None = None
+    theta_local: tuple[float, ...] | None = None
+    ret: float = 0.0
+    quality: float = 0.0
+    force_closure: bool = False
+    success: bool = False
+    outcome: str = "error"
+    reason: str = ""
+    failed_phase: str = ""
+    num_candidates: int = 0
+    acq_value: float = float("nan")
+    acq_values: tuple[float, ...] = ()
+    candidate_types: tuple[int, ...] = ()
+    pred_mean: float = float("nan")
+    pred_std: float = float("nan")
+    lift_height: float = 0.0
+    timings: Mapping[str, float] = field(default_factory=dict)
+    env_timings: Mapping[str, float] = field(default_factory=dict)
+
+
+_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("trial", "INTEGER PRIMARY KEY"),
+    ("object", "TEXT"),
+    ("pose", "TEXT"),
+    ("g", "INTEGER"),
+    ("g_label", "TEXT"),
+    ("s", "TEXT"),
+    ("s_world", "TEXT"),
+    ("theta", "TEXT"),
+    ("theta_local", "TEXT"),
+    ("R", "REAL"),
+    ("Q", "REAL"),
+    ("force_closure", "INTEGER"),
+    ("success", "INTEGER"),
+    ("outcome", "TEXT"),
+    ("reason", "TEXT"),
+    ("failed_phase", "TEXT"),
+    ("num_candidates", "INTEGER"),
+    ("acq_value", "REAL"),
+    ("acq_values", "TEXT"),
+    ("candidate_g", "TEXT"),
+    ("pred_mean", "REAL"),
+    ("pred_std", "REAL"),
+    ("lift_height", "REAL"),
+    *((f"t_{p}", "REAL") for p in PHASES),
+    ("t_total", "REAL"),
+    ("env_timings", "TEXT"),
+    ("committed_at", "TEXT"),
+)
+
+
+def _g_label(g: int) -> str:
+    from hgrasp_torch.environment import GraspType
+
+    try:
+        return GraspType(g).label
+    except ValueError:
+        return ""
+
+
+def _nan_to_none(x: float) -> float | None:
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else float(x)
+
+
+def _record_to_row(r: TrialRecord) -> tuple[Any, ...]:
+    t = dict(r.timings)
+    return (
+        int(r.trial),
+        r.object,
+        _json_list(r.pose),
+        int(r.grasp_type),
+        _g_label(r.grasp_type),
+        _json_list(r.context),
+        _json_list(r.context_world),
+        _json_list(r.theta),
+        _json_list(r.theta_local),
+        float(r.ret),
+        float(r.quality),
+        int(bool(r.force_closure)),
+        int(bool(r.success)),
+        r.outcome,
+        r.reason,
+        r.failed_phase,
+        int(r.num_candidates),
+        _nan_to_none(r.acq_value),
+        json.dumps([_nan_to_none(float(v)) for v in r.acq_values]),
+        json.dumps([int(v) for v in r.candidate_types]),
+        _nan_to_none(r.pred_mean),
+        _nan_to_none(r.pred_std),
+        float(r.lift_height),
+        *(float(t.get(p, 0.0)) for p in PHASES),
+        float(t.get("total", sum(t.get(p, 0.0) for p in PHASES if p != "physics"))),
+        json.dumps({k: float(v) for k, v in r.env_timings.items()}),
+        _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds"),
+    )
+
+
+def _tuple(text: str | None) -> tuple[float, ...] | None:
+    if text is None:
+        return None
+    return tuple(float(v) for v in json.loads(text))
+
+
+def _row_to_record(row: sqlite3.Row) -> TrialRecord:
+    timings = {p: float(row[f"t_{p}"]) for p in PHASES}
+    timings["total"] = float(row["t_total"])
+    nan = float("nan")
+    return TrialRecord(
+        trial=int(row["trial"]),
+        object=row["object"],
+        pose=_tuple(row["pose"]),
+        grasp_type=int(row["g"]),
+        context=_tuple(row["s"]),
+        context_world=_tuple(row["s_world"]),
+        theta=_tuple(row["theta"]),
+        theta_local=_tuple(row["theta_local"]),
+        ret=float(row["R"]),
+        quality=float(row["Q"]),
+        force_closure=bool(row["force_closure"]),
+        success=bool(row["success"]),
+        outcome=row["outcome"],
+        reason=row["reason"],
+        failed_phase=row["failed_phase"],
+        num_candidates=int(row["num_candidates"]),
+        acq_value=nan if row["acq_value"] is None else float(row["acq_value"]),
+        acq_values=tuple(nan if v is None else float(v) for v in json.loads(row["acq_values"])),
+        candidate_types=tuple(int(v) for v in json.loads(row["candidate_g"])),
+        pred_mean=nan if row["pred_mean"] is None else float(row["pred_mean"]),
+        pred_std=nan if row["pred_std"] is None else float(row["pred_std"]),
+        lift_height=float(row["lift_height"]),
+        timings=timings,
+        env_timings={k: float(v) for k, v in json.loads(row["env_timings"]).items()},
+    )
+
+
+class RunStore:
+    """A run directory: trial database, checkpoints, recording segments.
+
+    Use :meth:`create` for a new run and :meth:`open` to read or resume one. A store opened
+    for writing holds an advisory lock on ``RUN/.lock`` (released when the process dies,
+    even by ``kill -9``), so two learners cannot write one run.
+
+    Example::
+
+        store = RunStore.create("runs/a", config_yaml="seed: 0\\n")
+        store.commit_trial(TrialRecord(trial=0, object="P1"), {"policies": ...})
+        RunStore.open("runs/a").num_committed()   # 1
+    """
+
+    def __init__(self, root: pathlib.Path, conn: sqlite3.Connection, lock: io.TextIOBase | None):
+        self.root = root
+        self._conn = conn
+        self._lock = lock
+
+    # ------------------------------------------------------------------ opening
+    @classmethod
+    def create(cls, root: str | os.PathLike[str], config_yaml: str, *,
+               meta: Mapping[str, str] | None = None) -> RunStore:
+        """Creates a new run directory.
+
+        Raises:
+            RunStoreError: the directory already holds a run, or cannot be created.
+        """
+        root = pathlib.Path(root)
+        if (root / "trials.db").exists():
+            raise RunStoreError(
+                f"run directory {str(root)!r} already holds a run; resume it with "
+                f"`hgrasp learn --resume {root}` or choose another --out"
+            )
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+            (root / "checkpoints").mkdir(exist_ok=True)
+        except OSError as exc:
+            raise RunStoreError(f"cannot create run directory {str(root)!r}: {exc.strerror}") from None
+        lock = cls._acquire_lock(root)
+        _atomic_write_bytes(root / "config.yaml", config_yaml.encode())
+        conn = cls._connect(root / "trials.db")
+        with conn:
+            conn.execute("CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT)")
+            cols = ", ".join(f"{n} {t}" for n, t in _COLUMNS)
+            conn.execute(f"CREATE TABLE IF NOT EXISTS trials ({cols})")
+            conn.execute(
+                "CREATE TABLE IF NOT EXISTS demonstrations (idx INTEGER PRIMARY KEY, "
+                "object TEXT, g INTEGER, g_label TEXT, theta TEXT, R REAL, Q REAL, "
+                "success INTEGER, outcome TEXT, reason TEXT)"
+            )
+            base = {
+                "schema_version": str(SCHEMA_VERSION),
+                "created_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+                "config": config_yaml,
+            }
+            base.update(meta or {})
+            conn.executemany("INSERT OR REPLACE INTO meta VALUES (?, ?)", base.items())
+        return cls(root, conn, lock)
+
+    @classmethod
+    def open(cls, root: str | os.PathLike[str], *, write: bool = False) -> RunStore:
+        """Opens an existing run (``write=True`` to resume it: takes the lock).
+
+        Raises:
+            RunStoreError: not a run directory, an unreadable database, a newer schema,
+                non-contiguous trial indices, or another process holding the run.
+        """
+        root = pathlib.Path(root)
+        db = root / "trials.db"
+        if not root.is_dir():
+            raise RunStoreError(f"run directory {str(root)!r} does not exist")
+        if not db.is_file():
+            raise RunStoreError(
+                f"{str(root)!r} is not a run directory (no trials.db); start one with "
+                f"`hgrasp learn --out {root}`"
+            )
+        lock = cls._acquire_lock(root) if write else None
+        try:
+            conn = cls._connect(db)
+            version = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        except sqlite3.DatabaseError as exc:
+            raise RunStoreError(f"{str(db)!r} is not a readable run database: {exc}") from None
+        if version is None or int(version[0]) > SCHEMA_VERSION:
+            raise RunStoreError(
+                f"{str(db)!r} has schema version {version and version[0]}; this hgrasp "
+                f"reads version {SCHEMA_VERSION} or older"
+            )
+        store = cls(root, conn, lock)
+        store.check_contiguous()
+        return store
+
+    @staticmethod
+    def _connect(db: pathlib.Path) -> sqlite3.Connection:
+        try:
+            conn = sqlite3.connect(str(db), timeout=30.0)
+        except sqlite3.Error as exc:
+            raise RunStoreError(f"cannot open {str(db)!r}: {exc}") from None
+        conn.row_factory = sqlite3.Row
+        conn.execute("PRAGMA synchronous=FULL")
+        return conn
+
+    @staticmethod
+    def _acquire_lock(root: pathlib.Path) -> io.TextIOBase:
+        f = open(root / ".lock", "a+")  # noqa: SIM115 - held for the store's lifetime
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.close()
+            raise RunStoreError(
+                f"run {str(root)!r} is being written by another process (RUN/.lock is held)"
+            ) from None
+        return f
+
+    def close(self) -> None:
+        """Closes the database and releases the lock."""
+        with contextlib.suppress(sqlite3.Error):
+            self._conn.close()
+        if self._lock is not None:
+            with contextlib.suppress(OSError):
+                fcntl.flock(self._lock.fileno(), fcntl.LOCK_UN)
+                self._lock.close()
+            self._lock = None
+
+    def __enter__(self) -> RunStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ meta
+    @property
+    def config_yaml(self) -> str:
+        """The configuration the run was created with (YAML text)."""
+        return self.get_meta("config") or ""
+
+    def get_meta(self, key: str) -> str | None:
+        row = self._conn.execute("SELECT value FROM meta WHERE key=?", (key,)).fetchone()
+        return None if row is None else row[0]
+
+    def set_meta(self, key: str, value: str) -> None:
+        with self._conn:
+            self._conn.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
+
+    # ------------------------------------------------------------------ trials
+    def num_committed(self) -> int:
+        """Number of committed trials (they are ``0 .. n-1``)."""
+        return int(self._conn.execute("SELECT COUNT(*) FROM trials").fetchone()[0])
+
+    def check_contiguous(self) -> None:
+        """Raises RunStoreError unless the committed trial indices are exactly 0 .. n-1."""
+        n, lo, hi = self._conn.execute("SELECT COUNT(*), MIN(trial), MAX(trial) FROM trials").fetchone()
+        if n and (lo != 0 or hi != n - 1):
+            raise RunStoreError(
+                f"run {str(self.root)!r}: trial indices are not contiguous ({n} rows from "
+                f"{lo} to {hi}); the database was edited by hand"
+            )
+
+    def commit_trial(self, record: TrialRecord, checkpoint: Mapping[str, Any] | None) -> None:
+        """Writes the checkpoint of trial ``record.trial``, then commits the row.
+
+        Args:
+            record: the trial; its index must be the next one (``num_committed()``).
+            checkpoint: learner state after the trial (``torch.save``-able), or ``None``
+                to commit without one (only for stores nobody resumes).
+
+        Raises:
+            RunStoreError: the index is not the next one.
+        """
+        expected = self.num_committed()
+        if record.trial != expected:
+            raise RunStoreError(
+                f"trial {record.trial} cannot be committed: the next trial of "
+                f"{str(self.root)!r} is {expected}"
+            )
+        if checkpoint is not None:
+            self.save_checkpoint(record.trial, checkpoint)
+        placeholders = ", ".join("?" for _ in _COLUMNS)
+        with self._conn:
+            self._conn.execute(f"INSERT INTO trials VALUES ({placeholders})", _record_to_row(record))
+        if checkpoint is not None:
+            self.prune_checkpoints(keep_from=record.trial - 1)
+
+    def trials(self) -> list[TrialRecord]:
+        """All committed trials in index order."""
+        rows = self._conn.execute("SELECT * FROM trials ORDER BY trial").fetchall()
+        return [_row_to_record(r) for r in rows]
+
+    def iter_trials(self) -> Iterator[TrialRecord]:
+        for r in self._conn.execute("SELECT * FROM trials ORDER BY trial"):
+            yield _row_to_record(r)
+
+    def add_demonstrations(self, demos: Sequence[Mapping[str, Any]]) -> None:
+        """Stores the demonstrations (idempotent: replaces what is there)."""
+        with self._conn:
+            self._conn.execute("DELETE FROM demonstrations")
+            self._conn.executemany(
+                "INSERT INTO demonstrations VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [
+                    (i, d["object"], int(d["g"]), _g_label(int(d["g"])), _json_list(d["theta"]),
+                     float(d["ret"]), float(d["quality"]), int(bool(d["success"])),
+                     d["outcome"], d.get("reason", ""))
+                    for i, d in enumerate(demos)
+                ],
+            )
+
+    def demonstrations(self) -> list[dict[str, Any]]:
+        rows = self._conn.execute("SELECT * FROM demonstrations ORDER BY idx").fetchall()
+        return [
+            {"object": r["object"], "g": r["g"], "theta": _tuple(r["theta"]), "ret": r["R"],
+             "quality": r["Q"], "success": bool(r["success"]), "outcome": r["outcome"],
+             "reason": r["reason"]}
+            for r in rows
+        ]
+
+    # ------------------------------------------------------------------ checkpoints
+    @property
+    def checkpoint_dir(self) -> pathlib.Path:
+        return self.root / "checkpoints"
+
+    def checkpoint_path(self, trial: int | None) -> pathlib.Path:
+        """``init.pt`` for ``None`` (after initialisation), else ``ckpt_{trial:06d}.pt``."""
+        if trial is None or trial < 0:
+            return self.checkpoint_dir / "init.pt"
+        return self.checkpoint_dir / f"ckpt_{trial:06d}.pt"
+
+    def save_checkpoint(self, trial: int | None, state: Mapping[str, Any]) -> None:
+        """Writes ``state`` atomically (temporary file, fsync, ``os.replace``)."""
+        buf = io.BytesIO()
+        torch.save(dict(state), buf)
+        self.checkpoint_dir.mkdir(exist_ok=True)
+        _atomic_write_bytes(self.checkpoint_path(trial), buf.getvalue())
+
+    def load_checkpoint(self, trial: int | None) -> dict[str, Any]:
+        """Reads the checkpoint after ``trial`` (``None``: the initial one).
+
+        Raises:
+            RunStoreError: the checkpoint is missing or unreadable.
+        """
+        path = self.checkpoint_path(trial)
+        if not path.is_file():
+            raise RunStoreError(
+                f"run {str(self.root)!r} has no checkpoint {path.name}; it cannot be resumed"
+            )
+        try:
+            return torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as exc:  # noqa: BLE001 - any unpickling failure is a store error
+            raise RunStoreError(f"checkpoint {str(path)!r} is unreadable: {exc}") from None
+
+    def checkpoint_trials(self) -> list[int]:
+        """Trial indices that have a checkpoint file, ascending."""
+        if not self.checkpoint_dir.is_dir():
+            return []
+        out = []
+        for p in self.checkpoint_dir.iterdir():
+            m = _CKPT_RE.match(p.name)
+            if m:
+                out.append(int(m.group(1)))
+        return sorted(out)
+
+    def prune_checkpoints(self, keep_from: int) -> None:
+        """Deletes trial checkpoints older than ``keep_from`` (never ``init.pt``)."""
+        for t in self.checkpoint_trials():
+            if t < keep_from:
+                with contextlib.suppress(FileNotFoundError):
+                    self.checkpoint_path(t).unlink()
+        for p in self.checkpoint_dir.glob("*.tmp*"):
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+
+    def resume_state(self) -> tuple[int, dict[str, Any]]:
+        """``(n, state)``: committed trials and the checkpoint after trial ``n - 1``.
+
+        Removes stale checkpoints (written for a trial that was never committed).
+        """
+        self.check_contiguous()
+        n = self.num_committed()
+        for t in self.checkpoint_trials():
+            if t >= n:
+                self.checkpoint_path(t).unlink()
+        state = self.load_checkpoint(n - 1 if n > 0 else None)
+        return n, state
+
+    # ------------------------------------------------------------------ recording segments
+    def next_recording_path(self) -> pathlib.Path:
+        """``run.rrd`` for the first process, then ``run.1.rrd``, ``run.2.rrd``, ..."""
+        if not (self.root / "run.rrd").exists():
+            return self.root / "run.rrd"
+        k = 1
+        while (self.root / f"run.{k}.rrd").exists():
+            k += 1
+        return self.root / f"run.{k}.rrd"
+
+    def recording_paths(self) -> list[pathlib.Path]:
+        """The run's recording segments in the order they were written."""
+        out = []
+        if (self.root / "run.rrd").exists():
+            out.append(self.root / "run.rrd")
+        k = 1
+        while (self.root / f"run.{k}.rrd").exists():
+            out.append(self.root / f"run.{k}.rrd")
+            k += 1
+        return out
+
+
+def _atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    with contextlib.suppress(OSError):
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+
+
+def read_trials(run: str | os.PathLike[str]) -> list[TrialRecord]:
+    """The committed trials of a run directory, read-only (for reports and notebooks)."""
+    with RunStore.open(run) as store:
+        return store.trials()
+
+
+# Keep the field list of TrialRecord and the column list in step (checked by the tests).
+TRIAL_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(TrialRecord))

@@ -1,0 +1,184 @@
+"""Learning curves of runs: success rate and GP estimation error over trials (Fig. 4b, 4c).
+
+Both curves are trailing moving averages over ``window`` trials (fewer at the start):
+
+- success rate: mean of ``success`` (1 for ``Outcome.SUCCESS``, else 0);
+- GP estimation error: mean of ``|pred_mean - R|``, where ``pred_mean`` is the return the
+  chosen grasp type's GP predicted for the chosen candidate *before* the trial (moment
+  matched over the policy, eq. 16) and ``R`` the realised return. Trials without a
+  prediction (they failed before selection) are skipped.
+
+Example::
+
+    from hgrasp_torch.learning.store import read_trials
+    curves = learning_curves(read_trials("runs/a"), window=20)
+    write_report({"REPS+UCB": read_trials("runs/a")}, "runs/a/report")
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import pathlib
+from collections.abc import Mapping, Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from hgrasp_torch.learning.store import TrialRecord
+
+__all__ = [
+    "LearningCurves",
+    "ReportFiles",
+    "moving_average",
+    "learning_curves",
+    "write_report",
+    "plot_curves",
+]
+
+
+class LearningCurves(NamedTuple):
+    """Per-trial series of one run (all length ``n``).
+
+    Attributes:
+        trials: ``n`` trial indices.
+        success: ``n`` 0/1 success.
+        ret: ``n`` realised returns R.
+        pred_mean: ``n`` GP predictions before the trial (NaN where none).
+        abs_error: ``n`` ``|pred_mean - R|`` (NaN where no prediction).
+        success_rate: ``n`` moving-window success rate.
+        gp_error: ``n`` moving-window mean absolute GP error (NaN until one exists).
+    """
+
+    trials: np.ndarray
+    success: np.ndarray
+    ret: np.ndarray
+    pred_mean: np.ndarray
+    abs_error: np.ndarray
+    success_rate: np.ndarray
+    gp_error: np.ndarray
+
+
+class ReportFiles(NamedTuple):
+    """Paths written by :func:`write_report`."""
+
+    success_png: pathlib.Path
+    gp_error_png: pathlib.Path
+    csv: pathlib.Path
+
+
+def moving_average(x: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over the last ``window`` finite values of ``x`` (``n`` -> ``n``).
+
+    NaN entries are skipped; an entry with no finite value in its window is NaN.
+    """
+    x = np.asarray(x, dtype=float)
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    finite = np.isfinite(x)
+    vals = np.where(finite, x, 0.0)
+    csum = np.concatenate([[0.0], np.cumsum(vals)])
+    ccount = np.concatenate([[0], np.cumsum(finite)])
+    idx = np.arange(1, len(x) + 1)
+    lo = np.maximum(0, idx - window)
+    s = csum[idx] - csum[lo]
+    c = ccount[idx] - ccount[lo]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(c > 0, s / np.maximum(c, 1), np.nan)
+
+
+def learning_curves(records: Sequence[TrialRecord], window: int = 20) -> LearningCurves:
+    """Success-rate and GP-error curves of one run's trials."""
+    trials = np.array([r.trial for r in records], dtype=int)
+    success = np.array([1.0 if r.success else 0.0 for r in records])
+    ret = np.array([r.ret for r in records], dtype=float)
+    pred = np.array([r.pred_mean for r in records], dtype=float)
+    abs_err = np.abs(pred - ret)
+    return LearningCurves(
+        trials=trials,
+        success=success,
+        ret=ret,
+        pred_mean=pred,
+        abs_error=abs_err,
+        success_rate=moving_average(success, window),
+        gp_error=moving_average(abs_err, window),
+    )
+
+
+def plot_curves(curves: Mapping[str, LearningCurves], which: str, ax=None, paper: float | None = None):
+    """Draws ``which`` (``"success_rate"`` or ``"gp_error"``) of several runs on ``ax``."""
+    import matplotlib.pyplot as plt
+
+    if ax is None:
+        _, ax = plt.subplots(figsize=(6, 4))
+    for label, c in curves.items():
+        y = getattr(c, which)
+        ax.plot(c.trials, 100 * y if which == "success_rate" else y, label=label)
+    ax.set_xlabel("trial")
+    if which == "success_rate":
+        ax.set_ylabel("success rate (%)")
+        ax.set_ylim(0, 100)
+        if paper is not None:
+            ax.axhline(paper, color="grey", ls="--", lw=0.8, label=f"paper {paper:.1f}%")
+    else:
+        ax.set_ylabel("GP mean absolute error |E[R] - R|")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return ax
+
+
+def write_report(
+    runs: Mapping[str, Sequence[TrialRecord]],
+    out_dir: str | os.PathLike[str],
+    window: int = 20,
+) -> ReportFiles:
+    """Writes ``success_rate.png``, ``gp_error.png`` and ``curves.csv`` under ``out_dir``.
+
+    Args:
+        runs: label -> the run's committed trials.
+        out_dir: created if missing.
+        window: moving-average window (trials).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    curves = {label: learning_curves(recs, window) for label, recs in runs.items()}
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    plot_curves(curves, "success_rate", ax=ax, paper=94.1)
+    ax.set_title(f"Grasp success rate (moving window of {window} trials)")
+    fig.tight_layout()
+    success_png = out / "success_rate.png"
+    fig.savefig(success_png, dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    plot_curves(curves, "gp_error", ax=ax)
+    ax.set_title(f"GP estimation error (moving window of {window} trials)")
+    fig.tight_layout()
+    gp_png = out / "gp_error.png"
+    fig.savefig(gp_png, dpi=120)
+    plt.close(fig)
+
+    csv_path = out / "curves.csv"
+    with open(csv_path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["run", "trial", "success", "R", "pred_mean", "abs_error",
+                    "success_rate", "gp_error"])
+        for label, c in curves.items():
+            for i in range(len(c.trials)):
+                w.writerow([
+                    label, int(c.trials[i]), int(c.success[i]), _fmt(c.ret[i]),
+                    _fmt(c.pred_mean[i]), _fmt(c.abs_error[i]), _fmt(c.success_rate[i]),
+                    _fmt(c.gp_error[i]),
+                ])
+    return ReportFiles(success_png, gp_png, csv_path)
+
+
+def _fmt(x: float) -> str:
+    return "" if not math.isfinite(float(x)) else f"{float(x):.6g}"

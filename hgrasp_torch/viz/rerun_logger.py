@@ -1,0 +1,309 @@
+"""Rerun review of a learning run: every trial on a ``trial`` timeline.
+
+The logger takes an explicit :class:`rerun.RecordingStream` (never the global one) and
+writes, per trial (``trial`` = its index):
+
+==============================  =========================================================
+entity                          what
+==============================  =========================================================
+``world/table``                 the table top (static box)
+``world/object/cloud``          the observed point cloud of the object
+``world/obstacles``             obstacle boxes known to the planner
+``world/candidates/<type>``     candidate contact centres (one point per candidate: the
+                                centroid of its finger contacts), coloured by acquisition
+                                value (viridis, low -> high over that trial), labelled by
+                                grasp type and value
+``world/chosen``                the chosen candidate's finger contact centres and normals
+``world/plan/path``             the planned tool path (start -> via -> grasp)
+``world/plan/body_points``      body points along the planned path
+``world/robot/<link>``          link transforms through the rollout on ``sim_time``,
+                                each link drawn as a small static box (logged once)
+``world/object/body``           the object's pose through the rollout (its cloud moves
+                                with it)
+``world/contacts``              contacts at closure and their normals, coloured by finger
+``trial/outcome``               a text line: object, grasp type, outcome, R, Q, reason
+``metrics/R``, ``metrics/Q``    scalars per trial
+``metrics/success_rate``        running success rate
+``metrics/gp_error``            running mean absolute GP error
+==============================  =========================================================
+
+Timelines: ``trial`` (sequence) for everything; the rollout animation also sits on
+``sim_time`` (duration), with trial ``i``'s rollout starting at ``i * slot`` seconds
+(``slot`` = 20 s by default, longer than any rollout) so rollouts never overlap there.
+Per-rollout link poses are sent as columns (one ``send_columns`` per link) so a trial costs a
+few dozen calls, not thousands.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+import rerun as rr
+
+from hgrasp_torch.environment import GraspType
+from hgrasp_torch.learning.artifacts import TrialArtifacts
+
+__all__ = ["RerunTrialLogger", "open_run_recording", "TYPE_COLORS", "FINGER_COLORS"]
+
+#: RGB per grasp type value.
+TYPE_COLORS: dict[int, tuple[int, int, int]] = {
+    int(GraspType.PRECISION): (230, 80, 60),
+    int(GraspType.POWER): (60, 120, 230),
+    int(GraspType.MEDIUM_WRAP): (60, 190, 90),
+}
+
+#: RGB per finger name.
+FINGER_COLORS: dict[str, tuple[int, int, int]] = {
+    "thumb": (240, 60, 60),
+    "index": (60, 200, 240),
+    "middle": (240, 200, 40),
+    "ring": (170, 90, 230),
+    "little": (240, 130, 200),
+    "palm": (200, 200, 200),
+}
+
+
+def _viridis(x: np.ndarray) -> np.ndarray:
+    """``n`` values in [0, 1] -> ``n x 3`` uint8 viridis colours (5-stop interpolation)."""
+    stops = np.array([
+        [68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37],
+    ], dtype=float)
+    x = np.clip(np.nan_to_num(np.asarray(x, dtype=float), nan=0.0), 0.0, 1.0) * (len(stops) - 1)
+    lo = np.floor(x).astype(int).clip(0, len(stops) - 2)
+    t = (x - lo)[:, None]
+    return (stops[lo] * (1 - t) + stops[lo + 1] * t).astype(np.uint8)
+
+
+def _xyzw(q_wxyz: np.ndarray) -> np.ndarray:
+    q = np.asarray(q_wxyz, dtype=float).reshape(-1, 4)
+    n = np.linalg.norm(q, axis=1, keepdims=True)
+    q = np.where(n > 0, q / np.where(n > 0, n, 1.0), np.array([1.0, 0, 0, 0]))
+    return q[:, [1, 2, 3, 0]]
+
+
+def _quat_rotate(q_wxyz: np.ndarray, v: np.ndarray) -> np.ndarray:
+    w, x, y, z = q_wxyz
+    r = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+    return v @ r.T
+
+
+class RerunTrialLogger:
+    """Logs trials of a learning run to one recording.
+
+    Args:
+        recording: where to log (``rr.RecordingStream``; e.g. from
+            :func:`open_run_recording`).
+        trace_stride: keep every n-th sample of a rollout trace.
+        sim_time_slot: seconds of ``sim_time`` reserved per trial.
+        link_box: half size (m) of the box drawn for each robot link.
+
+    Example::
+
+        rec = rr.RecordingStream("hgrasp", recording_id="run-a")
+        rec.save("RUN/run.rrd")
+        logger = RerunTrialLogger(rec)
+        logger.log_setup([GraspType.PRECISION, GraspType.POWER])
+        logger(artifacts)          # an observer of the learner: one call per trial
+    """
+
+    def __init__(self, recording: rr.RecordingStream, *, trace_stride: int = 8,
+                 sim_time_slot: float = 20.0, link_box: float = 0.012) -> None:
+        self.rec = recording
+        self.trace_stride = max(1, int(trace_stride))
+        self.slot = float(sim_time_slot)
+        self.link_box = float(link_box)
+        self._links_logged: set[str] = set()
+
+    # ------------------------------------------------------------------ static
+    def log_setup(self, grasp_types: Iterable[GraspType | int] = tuple(GraspType),
+                  table_z: float = 0.0, table_half_extent: Sequence[float] = (0.5, 0.5)) -> None:
+        """Static scene parts: table, coordinate system, grasp-type legend."""
+        rec = self.rec
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        hx, hy = table_half_extent
+        rec.log(
+            "world/table",
+            rr.Boxes3D(half_sizes=[[hx, hy, 0.005]], centers=[[0.5, 0.0, table_z - 0.005]],
+                       colors=[(150, 120, 90)], fill_mode="solid"),
+            static=True,
+        )
+        labels = [rr.AnnotationInfo(id=int(g), label=GraspType(int(g)).label,
+                                    color=TYPE_COLORS.get(int(g), (200, 200, 200)))
+                  for g in grasp_types]
+        rec.log("world/candidates", rr.AnnotationContext(labels), static=True)
+
+    # ------------------------------------------------------------------ per trial
+    def __call__(self, art: TrialArtifacts) -> None:
+        self.log_trial(art)
+
+    def log_trial(self, art: TrialArtifacts) -> None:
+        """Logs one trial (see the module docstring for the entities)."""
+        rec = self.rec
+        i = int(art.record.trial)
+        rec.set_time("trial", sequence=i)
+        rec.set_time("sim_time", duration=i * self.slot)
+        obs = art.observation
+        if obs is not None and obs.points is not None and len(obs.points):
+            rec.log("world/object/cloud", rr.Points3D(np.asarray(obs.points, float),
+                                                     colors=[(170, 170, 170)], radii=0.002))
+            obstacles = np.asarray(obs.obstacles, dtype=float).reshape(-1, 10)
+            if len(obstacles):
+                rec.log("world/obstacles", rr.Boxes3D(
+                    centers=obstacles[:, :3], half_sizes=obstacles[:, 3:6],
+                    quaternions=_xyzw(obstacles[:, 6:10]), colors=[(120, 120, 120)]))
+            else:
+                rec.log("world/obstacles", rr.Clear(recursive=False))
+        else:
+            rec.log("world/object/cloud", rr.Clear(recursive=False))
+        self._log_candidates(art)
+        self._log_plan(art)
+        self._log_result(art)
+        self._log_metrics(art)
+
+    def _log_candidates(self, art: TrialArtifacts) -> None:
+        rec = self.rec
+        ctx = np.asarray(art.candidate_contexts, dtype=float)
+        nf = len(art.fingers)
+        types = np.asarray(art.candidate_types, dtype=int).reshape(-1)
+        vals = np.asarray(art.acq_values, dtype=float).reshape(-1)
+        if ctx.size == 0 or nf == 0:
+            rec.log("world/candidates", rr.Clear(recursive=True))
+            rec.log("world/chosen", rr.Clear(recursive=True))
+            return
+        per = ctx.reshape(len(ctx), nf, 6)
+        centres = per[:, :, :3].mean(axis=1)
+        finite = np.isfinite(vals)
+        if finite.any():
+            lo, hi = float(vals[finite].min()), float(vals[finite].max())
+            norm = (vals - lo) / (hi - lo) if hi > lo else np.full_like(vals, 0.5)
+        else:
+            norm = np.zeros_like(vals)
+        colors = _viridis(norm)
+        for g in np.unique(types):
+            m = types == g
+            label = GraspType(int(g)).label if int(g) in TYPE_COLORS else str(int(g))
+            rec.log(
+                f"world/candidates/{label}",
+                rr.Points3D(centres[m], colors=colors[m], radii=0.004,
+                            class_ids=np.full(int(m.sum()), int(g)),
+                            labels=[f"{label} U={v:.3g}" for v in vals[m]], show_labels=False),
+            )
+        for g in TYPE_COLORS:
+            if g not in set(types.tolist()):
+                rec.log(f"world/candidates/{GraspType(g).label}", rr.Clear(recursive=False))
+        if 0 <= art.chosen < len(per):
+            c = per[art.chosen]
+            g = int(types[art.chosen])
+            label = GraspType(g).label if g in TYPE_COLORS else str(g)
+            cols = [FINGER_COLORS.get(f, (255, 255, 255)) for f in art.fingers]
+            rec.log("world/chosen", rr.Points3D(c[:, :3], colors=cols, radii=0.006,
+                                                labels=[f"{label}: {f}" for f in art.fingers]))
+            rec.log("world/chosen/normals", rr.Arrows3D(origins=c[:, :3], vectors=0.03 * c[:, 3:6],
+                                                        colors=cols))
+        else:
+            rec.log("world/chosen", rr.Clear(recursive=True))
+
+    def _log_plan(self, art: TrialArtifacts) -> None:
+        rec = self.rec
+        if art.plan_path is not None and len(art.plan_path) >= 2:
+            rec.log("world/plan/path", rr.LineStrips3D([np.asarray(art.plan_path, float)],
+                                                        colors=[(250, 170, 30)], radii=0.002))
+        else:
+            rec.log("world/plan/path", rr.Clear(recursive=False))
+        if art.body_points is not None and np.size(art.body_points):
+            pts = np.asarray(art.body_points, float).reshape(-1, 3)
+            rec.log("world/plan/body_points", rr.Points3D(pts, colors=[(250, 120, 30)], radii=0.003))
+        else:
+            rec.log("world/plan/body_points", rr.Clear(recursive=False))
+
+    def _log_result(self, art: TrialArtifacts) -> None:
+        rec = self.rec
+        r = art.record
+        res = art.result
+        g = r.grasp_type
+        g_label = GraspType(g).label if g in TYPE_COLORS else "none"
+        level = "INFO" if r.success else "WARN"
+        text = (f"trial {r.trial}: {r.object} {g_label} -> {r.outcome} R={r.ret:.3f} "
+                f"Q={r.quality:.3f}" + (f" ({r.reason})" if r.reason else ""))
+        rec.log("trial/outcome", rr.TextLog(text, level=level))
+        if res is not None and res.contacts is not None and len(res.contacts.points):
+            cs = res.contacts
+            cols = [FINGER_COLORS.get(f, (255, 255, 255)) for f in cs.fingers]
+            pts = np.asarray(cs.points, float)
+            rec.log("world/contacts", rr.Points3D(pts, colors=cols, radii=0.004,
+                                                  labels=list(cs.fingers), show_labels=False))
+            rec.log("world/contacts/normals", rr.Arrows3D(origins=pts,
+                                                          vectors=0.02 * np.asarray(cs.normals, float),
+                                                          colors=cols))
+        else:
+            rec.log("world/contacts", rr.Clear(recursive=True))
+        if res is not None and res.trace is not None:
+            self._log_trace(art)
+
+    def _log_trace(self, art: TrialArtifacts) -> None:
+        rec = self.rec
+        tr = art.result.trace
+        k = slice(None, None, self.trace_stride)
+        times = np.asarray(tr.times, float)[k]
+        if len(times) == 0:
+            return
+        i = int(art.record.trial)
+        t_abs = i * self.slot + (times - times[0])
+        index = [rr.TimeColumn("trial", sequence=np.full(len(times), i)),
+                 rr.TimeColumn("sim_time", duration=t_abs)]
+        pos = np.asarray(tr.positions, float)[k]
+        quat = np.asarray(tr.quaternions, float)[k]
+        for j, name in enumerate(tr.link_names):
+            path = f"world/robot/{_safe(name)}"
+            if path not in self._links_logged:
+                b = self.link_box
+                rec.log(path + "/shape", rr.Boxes3D(half_sizes=[[b, b, b]],
+                                                    colors=[(200, 200, 210)]), static=True)
+                self._links_logged.add(path)
+            rec.send_columns(path, indexes=index, columns=rr.Transform3D.columns(
+                translation=pos[:, j], quaternion=_xyzw(quat[:, j])))
+        obs = art.observation
+        opos = np.asarray(tr.object_positions, float)[k]
+        oq = np.asarray(tr.object_quaternions, float)[k]
+        rec.send_columns("world/object/body", indexes=index, columns=rr.Transform3D.columns(
+            translation=opos, quaternion=_xyzw(oq)))
+        if obs is not None and obs.points is not None and len(obs.points) and len(opos):
+            # The cloud in the object's frame at the first trace sample, so it moves with it.
+            q0 = oq[0] / (np.linalg.norm(oq[0]) or 1.0)
+            q0_inv = np.array([q0[0], -q0[1], -q0[2], -q0[3]])
+            local = _quat_rotate(q0_inv, np.asarray(obs.points, float) - opos[0])
+            rec.set_time("sim_time", duration=t_abs[0])
+            rec.log("world/object/body/cloud", rr.Points3D(local, colors=[(230, 200, 80)],
+                                                           radii=0.0025))
+
+    def _log_metrics(self, art: TrialArtifacts) -> None:
+        rec = self.rec
+        r = art.record
+        rec.log("metrics/R", rr.Scalars(float(r.ret)))
+        rec.log("metrics/Q", rr.Scalars(float(r.quality)))
+        if math.isfinite(art.success_rate):
+            rec.log("metrics/success_rate", rr.Scalars(float(art.success_rate)))
+        if math.isfinite(art.gp_error):
+            rec.log("metrics/gp_error", rr.Scalars(float(art.gp_error)))
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "_-" else "_" for c in name) or "link"
+
+
+def open_run_recording(path: str, recording_id: str, *, application_id: str = "hgrasp"
+                       ) -> rr.RecordingStream:
+    """A recording stream saving to ``path`` (a segment of the run's recording).
+
+    All segments of a run share ``recording_id``, so the viewer merges them into one
+    recording when they are opened together (``rerun RUN/run.rrd RUN/run.1.rrd``).
+    """
+    rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    rec.save(path)
+    return rec

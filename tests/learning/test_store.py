@@ -1,0 +1,126 @@
+"""Run store mechanics: rows round trip, the commit protocol, resume state, locking."""
+
+from __future__ import annotations
+
+import math
+import sqlite3
+
+import pytest
+
+from hgrasp_torch.exceptions import RunStoreError
+from hgrasp_torch.learning.store import PHASES, RunStore, TrialRecord, read_trials
+
+
+def _record(i: int, success: bool = True) -> TrialRecord:
+    return TrialRecord(
+        trial=i, object=f"obj{i % 3}", pose=(0.6, 0.01 * i, 0.02, 1.0, 0.0, 0.0, 0.0),
+        grasp_type=i % 3, context=tuple(0.1 * k + i for k in range(12)),
+        context_world=tuple(float(k) for k in range(12)),
+        theta=tuple(0.5 + 1e-17 * k + 1 / 3 for k in range(10)),
+        theta_local=tuple(-0.1 * k for k in range(10)),
+        ret=1.0 / 7 + i, quality=0.123456789012345, force_closure=success, success=success,
+        outcome="success" if success else "slipped", reason="" if success else "dropped",
+        num_candidates=30, acq_value=0.75, acq_values=(0.1, float("nan"), 0.75),
+        candidate_types=(0, 1, 2), pred_mean=0.5, pred_std=0.1, lift_height=0.15,
+        timings={p: 0.01 * (k + 1) for k, p in enumerate(PHASES)} | {"total": 0.5},
+        env_timings={"physics": 0.04, "plan": 0.01},
+    )
+
+
+def test_rows_round_trip_exactly(tmp_path):
+    store = RunStore.create(tmp_path / "run", "seed: 0\n")
+    recs = [_record(i, success=i % 2 == 0) for i in range(5)]
+    for r in recs:
+        store.commit_trial(r, {"trial": r.trial})
+    back = store.trials()
+    store.close()
+    assert len(back) == 5
+    for a, b in zip(recs, back, strict=True):
+        for name in ("trial", "object", "pose", "grasp_type", "context", "context_world", "theta",
+                     "theta_local", "ret", "quality", "force_closure", "success", "outcome",
+                     "reason", "num_candidates", "acq_value", "candidate_types", "pred_mean",
+                     "pred_std", "lift_height"):
+            assert getattr(a, name) == getattr(b, name), name
+        assert math.isnan(b.acq_values[1]) and b.acq_values[2] == 0.75
+        assert dict(b.timings) == dict(a.timings) and dict(b.env_timings) == dict(a.env_timings)
+    assert [r.trial for r in read_trials(tmp_path / "run")] == [0, 1, 2, 3, 4]
+
+
+def test_commit_protocol_keeps_two_checkpoints_and_resumes(tmp_path):
+    store = RunStore.create(tmp_path / "run", "seed: 0\n")
+    store.save_checkpoint(None, {"state": "init"})
+    for i in range(4):
+        store.commit_trial(_record(i), {"state": i})
+        assert store.checkpoint_trials() == list(range(max(0, i - 1), i + 1))
+    # a crash after writing checkpoint 4 but before its row: checkpoint 4 is stale
+    store.save_checkpoint(4, {"state": "stale"})
+    store.close()
+    with RunStore.open(tmp_path / "run", write=True) as again:
+        n, state = again.resume_state()
+        assert (n, state) == (4, {"state": 3})
+        assert 4 not in again.checkpoint_trials()
+        with pytest.raises(RunStoreError, match="next trial"):
+            again.commit_trial(_record(7), None)
+
+
+def test_resume_of_an_empty_run_uses_init(tmp_path):
+    store = RunStore.create(tmp_path / "run", "seed: 0\n")
+    store.save_checkpoint(None, {"state": "init"})
+    store.close()
+    with RunStore.open(tmp_path / "run", write=True) as again:
+        assert again.resume_state() == (0, {"state": "init"})
+
+
+def test_lock_excludes_a_second_writer(tmp_path):
+    store = RunStore.create(tmp_path / "run", "seed: 0\n")
+    with pytest.raises(RunStoreError, match="another process"):
+        RunStore.open(tmp_path / "run", write=True)
+    RunStore.open(tmp_path / "run").close()  # readers are fine
+    store.close()
+    RunStore.open(tmp_path / "run", write=True).close()
+
+
+def test_bad_directories(tmp_path):
+    with pytest.raises(RunStoreError, match="does not exist"):
+        RunStore.open(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RunStoreError, match="not a run directory"):
+        RunStore.open(tmp_path / "empty")
+    RunStore.create(tmp_path / "run", "seed: 0\n").close()
+    with pytest.raises(RunStoreError, match="already holds a run"):
+        RunStore.create(tmp_path / "run", "seed: 0\n")
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "trials.db").write_bytes(b"not sqlite at all" * 100)
+    with pytest.raises(RunStoreError):
+        RunStore.open(tmp_path / "junk")
+
+
+def test_non_contiguous_rows_are_refused(tmp_path):
+    store = RunStore.create(tmp_path / "run", "seed: 0\n")
+    for i in range(3):
+        store.commit_trial(_record(i), None)
+    store.close()
+    conn = sqlite3.connect(tmp_path / "run" / "trials.db")
+    conn.execute("DELETE FROM trials WHERE trial = 1")
+    conn.commit()
+    conn.close()
+    with pytest.raises(RunStoreError, match="not contiguous"):
+        RunStore.open(tmp_path / "run")
+
+
+def test_missing_checkpoint_is_a_store_error(tmp_path):
+    store = RunStore.create(tmp_path / "run", "seed: 0\n")
+    with pytest.raises(RunStoreError, match="no checkpoint"):
+        store.resume_state()
+    store.close()
+
+
+def test_recording_segments(tmp_path):
+    store = RunStore.create(tmp_path / "run", "seed: 0\n")
+    p0 = store.next_recording_path()
+    p0.write_bytes(b"x")
+    p1 = store.next_recording_path()
+    p1.write_bytes(b"x")
+    assert (p0.name, p1.name) == ("run.rrd", "run.1.rrd")
+    assert store.recording_paths() == [p0, p1]
+    store.close()
