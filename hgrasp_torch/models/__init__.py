@@ -1,1 +1,27 @@
-"""hgrasp_torch.models (see README's architecture section)."""
+"""Return models: one exact GP per grasp type and the uncertain-input predictive layer.
+
+- :class:`ReturnGP` — exact SE-kernel GP over ``z = [theta, s]`` (eq. 11-13), a BoTorch model,
+  with warm-started refits and checkpoints.
+- :func:`moment_match` / :meth:`ReturnGP.predict_uncertain` — mean and variance of the return
+  under ``z ~ N(mu_z, Sigma_z)`` by exact moment matching (eq. 14-19).
+"""
+
+from hgrasp_torch.models.moment_matching import SEGPStats, UncertainPrediction, moment_match
+from hgrasp_torch.models.return_gp import (
+    FitReport,
+    GPHyperparameters,
+    ReturnGP,
+    ReturnGPCheckpoint,
+    ReturnGPConfig,
+)
+
+__all__ = [
+    "ReturnGP",
+    "ReturnGPConfig",
+    "ReturnGPCheckpoint",
+    "FitReport",
+    "GPHyperparameters",
+    "UncertainPrediction",
+    "SEGPStats",
+    "moment_match",
+]

@@ -1,0 +1,936 @@
+r"""The return model of one grasp type: an exact SE-kernel GP over z = [theta, s] (eq. 11-13).
+
+:class:`ReturnGP` is a GPyTorch ``ExactGP`` and a BoTorch ``GPyTorchModel``: ``posterior(X)``
+answers in raw units, so every BoTorch acquisition can use it directly, and
+:meth:`ReturnGP.predict_uncertain` gives the moment-matched return under Gaussian input
+uncertainty (eq. 14-19, see :mod:`hgrasp_torch.models.moment_matching`).
+
+Kernel and likelihood
+    ``ScaleKernel(RBFKernel)`` (eq. 12), one lengthscale (the paper's) or one per dimension
+    (``ard=True``); a constant or zero prior mean; Gaussian noise with a floor. With
+    ``priors=True`` (default) weak priors make the fit a MAP estimate that survives tiny and
+    degenerate data sets (lengthscale ``LogNormal(sqrt(2) + log(d) / 2, sqrt(3))`` as in
+    BoTorch's default, outputscale ``Gamma(2, 0.15)``, noise ``LogNormal(-4, 1)``);
+    ``priors=False`` is the paper's plain maximum likelihood.
+
+Normalisation, and why warm starts stay valid
+    The GP works on normalised data: inputs are mapped to the unit cube of the training
+    data (or of fixed ``input_bounds`` when given; a constant column gets scale 1) and
+    returns are standardised (a constant return vector gets scale 1). The statistics are
+    recomputed from the data on every :meth:`ReturnGP.condition_on`, and the hyperparameters
+    are *mapped* so that the model in raw units is unchanged by the renormalisation:
+    lengthscale ``l' = l * scale_old / scale_new`` per dimension (for the isotropic kernel
+    the geometric mean of the per-dimension ratios, exact when all ratios agree),
+    outputscale and noise ``* (y_std_old / y_std_new)^2``, constant mean
+    ``(c y_std_old + y_mean_old - y_mean_new) / y_std_new``. The previous optimum therefore
+    stays (nearly) an optimum after one new point and a few L-BFGS iterations suffice.
+    With fixed ``input_bounds`` only the output statistics move.
+
+Fitting
+    :meth:`ReturnGP.fit` minimises the negative log marginal likelihood per datum (plus
+    priors) with SciPy's L-BFGS-B on the raw (unconstrained) GPyTorch parameters. The
+    objective is the same number GPyTorch's ``ExactMarginalLogLikelihood`` computes, written
+    out with one Cholesky factor so that an evaluation costs about a millisecond at
+    ``n = 400``. A warm fit starts from the current hyperparameters (``warm_maxiter``
+    iterations); it is accepted unless it failed or its loss is worse than the loss at the
+    default initialisation by more than ``poor_fit_tol``, in which case a cold fit with
+    ``restarts`` random restarts runs. Cholesky failures escalate a diagonal jitter
+    (``1e-8`` .. ``1e-2`` of the mean diagonal); non-finite losses are rejected by the line
+    search; any failure that survives all of that restores the previous hyperparameters and
+    is recorded in the returned :class:`FitReport` (and :attr:`ReturnGP.fit_history`) —
+    a bad fit never raises.
+
+Checkpoints
+    :meth:`ReturnGP.checkpoint` returns a :class:`ReturnGPCheckpoint` (configuration,
+    training data, state dict); its :meth:`~ReturnGPCheckpoint.as_dict` holds only tensors
+    and plain Python values, so ``torch.load(..., weights_only=True)`` reads it back.
+
+Example:
+    >>> gp = ReturnGP(train_Z, train_R, ard=False)
+    >>> report = gp.fit()
+    >>> report = gp.condition_on(z_new.unsqueeze(0), r_new.view(1))  # warm refit
+    >>> pred = gp.predict_uncertain(mu_z, sigma_z)  # pred.mean, pred.variance: n each
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from botorch.models.gpytorch import GPyTorchModel
+from botorch.posteriors.gpytorch import GPyTorchPosterior
+from botorch.posteriors.posterior import Posterior
+from botorch.acquisition.objective import PosteriorTransform
+from botorch.models.utils.assorted import gpt_posterior_settings
+from gpytorch.constraints import GreaterThan
+from gpytorch.distributions import MultivariateNormal
+from gpytorch.kernels import RBFKernel, ScaleKernel
+from gpytorch.likelihoods import GaussianLikelihood
+from gpytorch.means import ConstantMean, ZeroMean
+from gpytorch.models import ExactGP
+from gpytorch.priors import GammaPrior, LogNormalPrior
+from scipy.optimize import minimize
+from torch import Tensor
+
+from hgrasp_torch.exceptions import ConfigError, InputError, ShapeError
+from hgrasp_torch.models._checks import (
+    as_float_tensor,
+    check_covariance,
+    check_finite,
+    check_last_dim,
+)
+from hgrasp_torch.models.moment_matching import SEGPStats, UncertainPrediction, moment_match
+
+__all__ = [
+    "ReturnGP",
+    "ReturnGPConfig",
+    "ReturnGPCheckpoint",
+    "FitReport",
+    "GPHyperparameters",
+]
+
+_DTYPE = torch.float64
+_JITTERS = (0.0, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
+_LOG2PI = math.log(2.0 * math.pi)
+
+
+class _CholeskyFailure(RuntimeError):
+    """The kernel matrix stayed indefinite after every jitter level."""
+
+
+@dataclass(frozen=True)
+class ReturnGPConfig:
+    """Options of a :class:`ReturnGP` (see its docstring for their meaning).
+
+    Attributes:
+        ard: one lengthscale per input dimension instead of one shared (eq. 12).
+        mean: ``"constant"`` (learned) or ``"zero"`` prior mean, in standardised units.
+        priors: weak MAP priors on lengthscale, outputscale and noise (False: plain ML).
+        input_bounds: ``2 x d`` fixed normalisation bounds as nested lists, or None
+            (normalise by the training data's range, recomputed on every refit).
+        noise_floor: lower bound of the noise variance in standardised units.
+        warm_maxiter: L-BFGS iterations of a warm refit.
+        cold_maxiter: L-BFGS iterations of each cold restart.
+        restarts: random restarts of a cold fit in addition to the default start.
+        poor_fit_tol: a warm fit whose loss (per datum) exceeds the default start's loss by
+            more than this triggers a cold fit.
+        seed: seed of the restart generator.
+    """
+
+    ard: bool = False
+    mean: Literal["constant", "zero"] = "constant"
+    priors: bool = True
+    input_bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    noise_floor: float = 1e-6
+    warm_maxiter: int = 40
+    cold_maxiter: int = 300
+    restarts: int = 3
+    poor_fit_tol: float = 0.05
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.mean not in ("constant", "zero"):
+            raise ConfigError(
+                f"mean must be 'constant' or 'zero'; got {self.mean!r}."
+            )
+        for name in ("warm_maxiter", "cold_maxiter"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"{name} must be >= 1; got {getattr(self, name)}.")
+        if self.restarts < 0:
+            raise ConfigError(f"restarts must be >= 0; got {self.restarts}.")
+        if not (self.noise_floor > 0 and math.isfinite(self.noise_floor)):
+            raise ConfigError(
+                f"noise_floor must be a positive finite float; got {self.noise_floor}."
+            )
+
+
+@dataclass(frozen=True)
+class FitReport:
+    """What one :meth:`ReturnGP.fit` did.
+
+    Attributes:
+        success: True if new hyperparameters were accepted; False if the previous ones were
+            kept (``message`` says why).
+        mode: ``"warm"``, ``"cold"``, ``"warm+cold"`` (warm was poor or failed) or ``"kept"``.
+        n_iterations: L-BFGS iterations, summed over all starts.
+        n_evaluations: loss-and-gradient evaluations, summed over all starts.
+        loss: final negative log marginal likelihood (+ log prior) per datum, standardised.
+        n_train: number of training points.
+        message: the optimiser's or the failure's explanation.
+    """
+
+    success: bool
+    mode: str
+    n_iterations: int
+    n_evaluations: int
+    loss: float
+    n_train: int
+    message: str = ""
+
+
+@dataclass(frozen=True)
+class GPHyperparameters:
+    """Hyperparameters in raw (un-normalised) units.
+
+    Attributes:
+        lengthscale: ``d`` lengthscale per input dimension, raw input units.
+        outputscale: kernel variance sigma_f^2, raw return units squared.
+        noise: noise variance sigma_n^2, raw return units squared.
+        mean_constant: prior mean, raw return units.
+    """
+
+    lengthscale: Tensor
+    outputscale: float
+    noise: float
+    mean_constant: float
+
+
+@dataclass(frozen=True)
+class ReturnGPCheckpoint:
+    """Everything needed to rebuild a :class:`ReturnGP` exactly.
+
+    Attributes:
+        config: the model's options.
+        train_Z: ``n x d`` raw training inputs; train_R: ``n`` raw returns.
+        state_dict: the module's state (hyperparameters and normalisation statistics).
+        fitted: whether the model has been fitted at least once.
+    """
+
+    config: ReturnGPConfig
+    train_Z: Tensor
+    train_R: Tensor
+    state_dict: Mapping[str, Tensor]
+    fitted: bool = False
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain tensors and Python values only (safe for ``torch.load(weights_only=True)``)."""
+        return {
+            "config": asdict(self.config),
+            "train_Z": self.train_Z,
+            "train_R": self.train_R,
+            "state_dict": dict(self.state_dict),
+            "fitted": self.fitted,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ReturnGPCheckpoint:
+        """Inverse of :meth:`as_dict`."""
+        cfg = dict(data["config"])
+        if cfg.get("input_bounds") is not None:
+            cfg["input_bounds"] = tuple(tuple(float(v) for v in row) for row in cfg["input_bounds"])
+        return cls(
+            config=ReturnGPConfig(**cfg),
+            train_Z=data["train_Z"],
+            train_R=data["train_R"],
+            state_dict=data["state_dict"],
+            fitted=bool(data.get("fitted", False)),
+        )
+
+
+@dataclass
+class _OptResult:
+    x: np.ndarray
+    loss: float
+    nit: int
+    nfev: int
+    ok: bool
+    message: str
+
+
+@dataclass
+class _Normalisation:
+    offset: Tensor  # d
+    scale: Tensor  # d
+    y_mean: Tensor  # ()
+    y_std: Tensor  # ()
+    extra: dict = field(default_factory=dict)
+
+
+def _check_train_data(train_Z: object, train_R: object) -> tuple[Tensor, Tensor]:
+    z = as_float_tensor(train_Z, "train_Z")
+    r = as_float_tensor(train_R, "train_R")
+    if z.ndim != 2 or z.shape[0] < 1 or z.shape[1] < 1:
+        raise ShapeError(
+            f"train_Z must have shape n x d with n >= 1 and d >= 1; got {tuple(z.shape)}. "
+            "Stack the inputs z = [theta, s] row-wise."
+        )
+    if r.ndim == 2 and r.shape[-1] == 1:
+        r = r.squeeze(-1)
+    if r.ndim != 1 or r.shape[0] != z.shape[0]:
+        raise ShapeError(
+            f"train_R must have shape n (or n x 1) with n = {z.shape[0]} matching train_Z; "
+            f"got {tuple(r.shape)}."
+        )
+    check_finite(z, "train_Z")
+    check_finite(r, "train_R")
+    return z.detach().to(_DTYPE).clone(), r.detach().to(_DTYPE).clone()
+
+
+class ReturnGP(ExactGP, GPyTorchModel):
+    r"""Exact GP return model ``R ~ GP(m0, k_SE)`` of one grasp type (eq. 11-13).
+
+    ``posterior(X)`` for ``X: batch_shape x q x d`` (raw units) returns a
+    ``GPyTorchPosterior`` over the latent return in raw units (``observation_noise=True``
+    adds the noise). See the module docstring for normalisation, fitting and robustness.
+
+    Args:
+        train_Z: ``n x d`` training inputs ``z = [theta, s]`` (raw units).
+        train_R: ``n`` (or ``n x 1``) observed returns.
+        ard: one lengthscale per dimension (default: one shared, as in eq. 12).
+        mean: ``"constant"`` or ``"zero"`` prior mean.
+        priors: weak MAP priors (default) or plain maximum likelihood.
+        input_bounds: ``2 x d`` fixed normalisation bounds (lower row, upper row), or None to
+            normalise by the training data's range.
+        config: a full :class:`ReturnGPConfig`; overrides the keyword options above.
+        **options: further :class:`ReturnGPConfig` fields (``warm_maxiter``, ``restarts``,
+            ``noise_floor``, ``poor_fit_tol``, ``seed``, ``cold_maxiter``).
+
+    Raises:
+        ShapeError, NonFiniteError, InputError: bad training data.
+        ConfigError: unknown or invalid options.
+    """
+
+    _num_outputs = 1
+
+    def __init__(
+        self,
+        train_Z: Tensor,
+        train_R: Tensor,
+        ard: bool = False,
+        *,
+        mean: Literal["constant", "zero"] = "constant",
+        priors: bool = True,
+        input_bounds: Tensor | None = None,
+        config: ReturnGPConfig | None = None,
+        **options: Any,
+    ) -> None:
+        z, r = _check_train_data(train_Z, train_R)
+        d = z.shape[1]
+        if config is None:
+            bounds = None
+            if input_bounds is not None:
+                b = as_float_tensor(input_bounds, "input_bounds").to(_DTYPE)
+                if b.shape != (2, d):
+                    raise ShapeError(
+                        f"input_bounds must have shape 2 x {d} (lower row, upper row); got "
+                        f"{tuple(b.shape)}."
+                    )
+                check_finite(b, "input_bounds")
+                if bool((b[1] <= b[0]).any()):
+                    raise InputError(
+                        "input_bounds must have upper > lower in every dimension; got "
+                        f"widths {(b[1] - b[0]).tolist()}."
+                    )
+                bounds = (tuple(b[0].tolist()), tuple(b[1].tolist()))
+            known = set(ReturnGPConfig.__dataclass_fields__)
+            unknown = set(options) - known
+            if unknown:
+                raise ConfigError(
+                    f"unknown ReturnGP option(s) {sorted(unknown)}; expected some of "
+                    f"{sorted(known - {'ard', 'mean', 'priors', 'input_bounds'})}."
+                )
+            config = ReturnGPConfig(ard=bool(ard), mean=mean, priors=bool(priors),
+                                    input_bounds=bounds, **options)
+        elif options:
+            raise ConfigError(
+                f"pass either config= or keyword options, not both; got config and {sorted(options)}."
+            )
+        if config.input_bounds is not None and len(config.input_bounds[0]) != d:
+            raise ShapeError(
+                f"config.input_bounds has {len(config.input_bounds[0])} columns; train_Z has d = {d}."
+            )
+        self.config = config
+        norm = self._normalisation_for(z, r)
+        likelihood = GaussianLikelihood(
+            noise_prior=LogNormalPrior(-4.0, 1.0) if config.priors else None,
+            noise_constraint=GreaterThan(config.noise_floor),
+        )
+        super().__init__((z - norm.offset) / norm.scale, (r - norm.y_mean) / norm.y_std,
+                         likelihood)
+        self.mean_module = ConstantMean() if config.mean == "constant" else ZeroMean()
+        ls_prior = (LogNormalPrior(math.sqrt(2.0) + 0.5 * math.log(d), math.sqrt(3.0))
+                    if config.priors else None)
+        self.covar_module = ScaleKernel(
+            RBFKernel(ard_num_dims=d if config.ard else None, lengthscale_prior=ls_prior,
+                      lengthscale_constraint=GreaterThan(1e-4)),
+            outputscale_prior=GammaPrior(2.0, 0.15) if config.priors else None,
+            outputscale_constraint=GreaterThan(1e-6),
+        )
+        self.register_buffer("train_Z_raw", z)
+        self.register_buffer("train_R_raw", r)
+        self.register_buffer("x_offset", norm.offset)
+        self.register_buffer("x_scale", norm.scale)
+        self.register_buffer("y_mean", norm.y_mean)
+        self.register_buffer("y_std", norm.y_std)
+        self.fit_history: list[FitReport] = []
+        self._fitted = False
+        self._stats_key: Tensor | None = None
+        self._stats_cache: SEGPStats | None = None
+        self._jitter = 0.0
+        self._restart_gen = torch.Generator().manual_seed(int(config.seed))
+        self.to(_DTYPE)
+        self._set_vector(self._default_start())
+
+    # ------------------------------------------------------------------ basic properties
+    @property
+    def dim(self) -> int:
+        """Input dimension d."""
+        return int(self.train_Z_raw.shape[-1])
+
+    @property
+    def n_train(self) -> int:
+        return int(self.train_Z_raw.shape[0])
+
+    @property
+    def train_Z(self) -> Tensor:
+        """``n x d`` raw training inputs (a copy)."""
+        return self.train_Z_raw.clone()
+
+    @property
+    def train_R(self) -> Tensor:
+        """``n`` raw training returns (a copy)."""
+        return self.train_R_raw.clone()
+
+    @property
+    def fitted(self) -> bool:
+        return self._fitted
+
+    @property
+    def last_fit(self) -> FitReport | None:
+        return self.fit_history[-1] if self.fit_history else None
+
+    @property
+    def hyperparameters(self) -> GPHyperparameters:
+        """Current hyperparameters in raw units."""
+        with torch.no_grad():
+            ls = self.covar_module.base_kernel.lengthscale.reshape(-1).to(_DTYPE)
+            ls = ls.expand(self.dim) * self.x_scale
+            ys2 = float(self.y_std.square())
+            c = float(self._constant()) * float(self.y_std) + float(self.y_mean)
+            return GPHyperparameters(
+                lengthscale=ls.clone(),
+                outputscale=float(self.covar_module.outputscale) * ys2,
+                noise=float(self.likelihood.noise.reshape(-1)[0]) * ys2,
+                mean_constant=c,
+            )
+
+    def forward(self, x: Tensor) -> MultivariateNormal:
+        """Prior over latent f at normalised inputs ``x: batch x n x d`` (used by GPyTorch)."""
+        return MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+    def transform_inputs(self, X: Tensor, input_transform: Any = None) -> Tensor:
+        """Maps raw inputs ``... x d`` to the GP's normalised input space."""
+        return (X - self.x_offset) / self.x_scale
+
+    # ------------------------------------------------------------------ normalisation
+    def _normalisation_for(self, z: Tensor, r: Tensor) -> _Normalisation:
+        cfg = self.config
+        if cfg.input_bounds is not None:
+            lo = torch.tensor(cfg.input_bounds[0], dtype=_DTYPE)
+            scale = torch.tensor(cfg.input_bounds[1], dtype=_DTYPE) - lo
+        else:
+            lo = z.min(0).values
+            rng = z.max(0).values - lo
+            tiny = 1e-12 * lo.abs().clamp_min(1.0)
+            scale = torch.where(rng > tiny, rng, torch.ones_like(rng))
+        y_mean = r.mean()
+        y_std = r.std(unbiased=False) if r.numel() > 1 else torch.zeros((), dtype=_DTYPE)
+        if not bool(y_std > 1e-9 * max(1.0, float(y_mean.abs()))):
+            y_std = torch.ones((), dtype=_DTYPE)
+        return _Normalisation(lo, scale, y_mean, y_std)
+
+    def _constant(self) -> Tensor:
+        if isinstance(self.mean_module, ConstantMean):
+            return self.mean_module.constant.reshape(())
+        return torch.zeros((), dtype=_DTYPE)
+
+    def _renormalise(self, norm: _Normalisation) -> None:
+        """Installs new normalisation statistics and maps hyperparameters (raw model kept)."""
+        with torch.no_grad():
+            ratio = self.x_scale / norm.scale  # old / new
+            kern = self.covar_module.base_kernel
+            ls = kern.lengthscale.detach().clone()
+            if self.config.ard:
+                ls = ls * ratio.reshape(ls.shape)
+            else:
+                ls = ls * torch.exp(torch.log(ratio).mean())
+            s2 = float((self.y_std / norm.y_std).square())
+            os_ = self.covar_module.outputscale.detach() * s2
+            noise = self.likelihood.noise.detach() * s2
+            c_new = (self._constant() * self.y_std + self.y_mean - norm.y_mean) / norm.y_std
+            kern.lengthscale = ls.clamp_min(1.0001e-4)
+            self.covar_module.outputscale = os_.clamp_min(1.0001e-6)
+            self.likelihood.noise = noise.clamp_min(self.config.noise_floor * 1.0001)
+            if isinstance(self.mean_module, ConstantMean):
+                self.mean_module.constant = c_new.reshape(self.mean_module.constant.shape)
+            self.x_offset.copy_(norm.offset)
+            self.x_scale.copy_(norm.scale)
+            self.y_mean.copy_(norm.y_mean)
+            self.y_std.copy_(norm.y_std)
+
+    # ------------------------------------------------------------------ parameter vector
+    def _opt_params(self) -> list[torch.nn.Parameter]:
+        return [p for _, p in sorted(self.named_parameters(), key=lambda kv: kv[0])]
+
+    def _get_vector(self) -> np.ndarray:
+        return torch.cat([p.detach().reshape(-1) for p in self._opt_params()]).cpu().numpy()
+
+    def _set_vector(self, vec: np.ndarray | Tensor) -> None:
+        v = torch.as_tensor(vec, dtype=_DTYPE)
+        i = 0
+        with torch.no_grad():
+            for p in self._opt_params():
+                k = p.numel()
+                p.copy_(v[i:i + k].reshape(p.shape).to(p))
+                i += k
+        self._clear_cache()
+
+    def _set_natural(self, lengthscale: Tensor, outputscale: float, noise: float,
+                     constant: float) -> None:
+        with torch.no_grad():
+            kern = self.covar_module.base_kernel
+            kern.lengthscale = lengthscale.reshape(kern.lengthscale.shape).clamp_min(1.0001e-4)
+            self.covar_module.outputscale = torch.tensor(max(outputscale, 1.0001e-6), dtype=_DTYPE)
+            self.likelihood.noise = torch.tensor(
+                [max(noise, self.config.noise_floor * 1.0001)], dtype=_DTYPE)
+            if isinstance(self.mean_module, ConstantMean):
+                self.mean_module.constant = torch.tensor(constant, dtype=_DTYPE).reshape(
+                    self.mean_module.constant.shape)
+
+    def _median_lengthscale(self) -> float:
+        x = self.train_inputs[0]
+        n = x.shape[0]
+        if n < 2:
+            return 0.5 * math.sqrt(self.dim)
+        if n > 300:
+            x = x[torch.linspace(0, n - 1, 300).long()]
+        dist = torch.cdist(x, x)
+        vals = dist[torch.triu(torch.ones_like(dist, dtype=torch.bool), diagonal=1)]
+        vals = vals[vals > 0]
+        if vals.numel() == 0:
+            return 0.5 * math.sqrt(self.dim)
+        return float(vals.median().clamp(0.05, 10.0 * math.sqrt(self.dim)))
+
+    def _default_start(self) -> np.ndarray:
+        saved = self._get_vector()
+        ls = torch.full((self.dim if self.config.ard else 1,), self._median_lengthscale(),
+                        dtype=_DTYPE)
+        self._set_natural(ls, 1.0, 1e-2, 0.0)
+        out = self._get_vector()
+        self._set_vector(saved)
+        return out
+
+    def _random_start(self) -> np.ndarray:
+        g = self._restart_gen
+        saved = self._get_vector()
+        k = self.dim if self.config.ard else 1
+        ls = self._median_lengthscale() * torch.exp(
+            (torch.rand(k, generator=g, dtype=_DTYPE) * 3.0 - 1.5))
+        noise = 10.0 ** float(torch.rand((), generator=g, dtype=_DTYPE) * 3.5 - 4.0)
+        os_ = 10.0 ** float(torch.rand((), generator=g, dtype=_DTYPE) - 0.5)
+        self._set_natural(ls, os_, noise, 0.0)
+        out = self._get_vector()
+        self._set_vector(saved)
+        return out
+
+    # ------------------------------------------------------------------ objective
+    def _kernel_matrix(self) -> Tensor:
+        """``n x n`` noisy kernel matrix ``K + s2 I`` in normalised units (differentiable)."""
+        x = self.train_inputs[0]
+        ls = self.covar_module.base_kernel.lengthscale.reshape(1, -1)
+        xs = (x - x.mean(0, keepdim=True)) / ls
+        sq = xs.square().sum(-1)
+        dist = (sq.unsqueeze(-1) + sq.unsqueeze(-2) - 2.0 * xs @ xs.transpose(-2, -1))
+        n = x.shape[0]
+        eye = torch.eye(n, dtype=x.dtype)
+        dist = dist.clamp_min(0.0) * (1.0 - eye)
+        k = self.covar_module.outputscale * torch.exp(-0.5 * dist)
+        return k + self.likelihood.noise.reshape(()) * eye
+
+    @staticmethod
+    def _cholesky(a: Tensor) -> tuple[Tensor, float]:
+        """Cholesky factor with jitter escalation; raises :class:`_CholeskyFailure`."""
+        scale = float(torch.diagonal(a).detach().mean().abs()) or 1.0
+        eye = torch.eye(a.shape[0], dtype=a.dtype)
+        for rel in _JITTERS:
+            jit = rel * scale
+            chol, info = torch.linalg.cholesky_ex(a + jit * eye if jit else a)
+            if int(info) == 0 and bool(torch.isfinite(torch.diagonal(chol)).all()):
+                return chol, jit
+        raise _CholeskyFailure(
+            f"kernel matrix not positive definite even with jitter {_JITTERS[-1]:g} x mean diag"
+        )
+
+    def _neg_mll(self) -> Tensor:
+        """Negative log marginal likelihood plus log priors, per datum (standardised units).
+
+        Equal to ``-ExactMarginalLogLikelihood(likelihood, model)(model(X), y)`` of GPyTorch.
+        """
+        y = self.train_targets
+        n = y.shape[0]
+        a = self._kernel_matrix()
+        chol, self._jitter = self._cholesky(a)
+        r = (y - self._constant()).unsqueeze(-1)
+        alpha = torch.cholesky_solve(r, chol)
+        loglik = (-0.5 * (r * alpha).sum() - torch.log(torch.diagonal(chol)).sum()
+                  - 0.5 * n * _LOG2PI)
+        for _, module, prior, closure, _ in self.named_priors():
+            loglik = loglik + prior.log_prob(closure(module)).sum()
+        return -loglik / n
+
+    def _loss_and_grad(self) -> tuple[float, np.ndarray]:
+        """:meth:`_neg_mll` and its gradient w.r.t. the raw parameter vector.
+
+        The kernel-matrix part of the gradient is analytic,
+        ``d(-loglik)/dA = (A^-1 - alpha alpha^T) / 2`` contracted with ``dA/dtheta`` for the
+        lengthscale(s), outputscale, noise and constant; autograd handles only the cheap
+        constraint transforms and priors. About 4x cheaper than back-propagating through
+        the Cholesky factorisation.
+        """
+        params = self._opt_params()
+        for p in params:
+            p.grad = None
+        kern = self.covar_module.base_kernel
+        ls_t = kern.lengthscale.reshape(-1)
+        sf2_t = self.covar_module.outputscale.reshape(())
+        noise_t = self.likelihood.noise.reshape(())
+        c_t = self._constant()
+        y = self.train_targets
+        n = y.shape[0]
+        with torch.no_grad():
+            x = self.train_inputs[0]
+            xc = x - x.mean(0, keepdim=True)
+            ls, sf2, noise = ls_t.detach(), sf2_t.detach(), noise_t.detach()
+            xs = xc / ls
+            sq = xs.square().sum(-1)
+            dist = (sq.unsqueeze(-1) + sq.unsqueeze(-2) - 2.0 * xs @ xs.transpose(-2, -1))
+            dist.clamp_min_(0.0).fill_diagonal_(0.0)
+            kse = torch.exp(-0.5 * dist).mul_(sf2)
+            a = kse.clone()
+            a.diagonal().add_(noise)
+            chol, self._jitter = self._cholesky(a)
+            r = (y - c_t.detach()).unsqueeze(-1)
+            kinv = torch.cholesky_inverse(chol)
+            alpha = kinv @ r
+            data_loss = (0.5 * (r * alpha).sum() + torch.log(torch.diagonal(chol)).sum()
+                         + 0.5 * n * _LOG2PI)
+            w = kinv.sub_(alpha @ alpha.transpose(-2, -1))  # A^-1 - alpha alpha^T
+            g_noise = 0.5 * torch.diagonal(w).sum()
+            pmat = w.mul_(kse)
+            g_sf2 = 0.5 * pmat.sum() / sf2
+            srow = pmat.sum(1)
+            tk = 2.0 * (srow @ xc.square()) - 2.0 * (xc * (pmat @ xc)).sum(0)  # d
+            g_ls = 0.5 * tk / ls.pow(3) if ls.numel() > 1 else (0.5 * tk / ls.pow(3)).sum(
+                ).reshape(1)
+            g_c = -alpha.sum()
+        surrogate = ((ls_t * g_ls).sum() + sf2_t * g_sf2 + noise_t * g_noise) / n
+        if isinstance(self.mean_module, ConstantMean):
+            surrogate = surrogate + c_t * g_c / n
+        logprior = torch.zeros((), dtype=_DTYPE)
+        for _, module, prior, closure, _ in self.named_priors():
+            logprior = logprior + prior.log_prob(closure(module)).sum()
+        (surrogate - logprior / n).backward()
+        val = float(data_loss) / n - float(logprior.detach()) / n
+        grad = torch.cat([
+            (p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
+            for p in params]).cpu().numpy()
+        for p in params:
+            p.grad = None
+        return val, grad
+
+    def _loss_at(self, vec: np.ndarray) -> float:
+        saved = self._get_vector()
+        try:
+            self._set_vector(vec)
+            with torch.no_grad():
+                val = float(self._neg_mll())
+        except _CholeskyFailure:
+            val = math.inf
+        finally:
+            self._set_vector(saved)
+        return val if math.isfinite(val) else math.inf
+
+    def _optimize(self, x0: np.ndarray, maxiter: int) -> _OptResult:
+        params = self._opt_params()
+        best = {"loss": math.inf, "x": x0.copy()}
+
+        def fun(vec: np.ndarray) -> tuple[float, np.ndarray]:
+            self._set_vector(vec)
+            try:
+                val, grad = self._loss_and_grad()
+            except _CholeskyFailure:
+                return 1e10, np.zeros_like(vec)
+            if not (math.isfinite(val) and np.all(np.isfinite(grad))):
+                return 1e10, np.zeros_like(vec)
+            if val < best["loss"]:
+                best["loss"], best["x"] = val, vec.copy()
+            return val, grad
+
+        try:
+            res = minimize(fun, x0, jac=True, method="L-BFGS-B",
+                           options={"maxiter": int(maxiter), "gtol": 1e-6})
+            nit, nfev, msg = int(res.nit), int(res.nfev), str(res.message)
+        except (RuntimeError, ValueError, FloatingPointError) as exc:
+            nit, nfev, msg = 0, 0, f"optimiser raised {type(exc).__name__}: {exc}"
+        finally:
+            for p in params:
+                p.grad = None
+        ok = math.isfinite(best["loss"]) and best["loss"] < 1e9
+        self._set_vector(best["x"])
+        return _OptResult(best["x"], best["loss"], nit, nfev, ok, msg)
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, mode: Literal["auto", "warm", "cold"] = "auto") -> FitReport:
+        """Maximises the marginal likelihood (MAP with priors); never raises on failure.
+
+        Args:
+            mode: ``"warm"`` starts from the current hyperparameters (falling back to a cold
+                fit if the warm one fails or is poor), ``"cold"`` runs the default start plus
+                ``restarts`` random ones, ``"auto"`` is cold for the first fit, else warm.
+
+        Returns:
+            A :class:`FitReport` (also appended to :attr:`fit_history`).
+        """
+        if mode not in ("auto", "warm", "cold"):
+            raise ConfigError(f"mode must be 'auto', 'warm' or 'cold'; got {mode!r}.")
+        if mode == "auto":
+            mode = "warm" if self._fitted else "cold"
+        previous = self._get_vector()
+        was_training = self.training
+        self.train()
+        nit = nfev = 0
+        try:
+            results: list[_OptResult] = []
+            used = mode
+            if mode == "warm":
+                warm = self._optimize(previous, self.config.warm_maxiter)
+                nit, nfev = warm.nit, warm.nfev
+                results.append(warm)
+                ref = self._loss_at(self._default_start())
+                nfev += 1
+                if not warm.ok or warm.loss > ref + self.config.poor_fit_tol:
+                    used = "warm+cold"
+            if used != "warm":
+                starts = [self._default_start()] + [
+                    self._random_start() for _ in range(self.config.restarts)]
+                for x0 in starts:
+                    res = self._optimize(x0, self.config.cold_maxiter)
+                    nit += res.nit
+                    nfev += res.nfev
+                    results.append(res)
+            good = [r for r in results if r.ok]
+            if not good:
+                raise RuntimeError("; ".join(r.message for r in results) or "no start succeeded")
+            best = min(good, key=lambda r: r.loss)
+            self._set_vector(best.x)
+            self._fitted = True
+            report = FitReport(True, used, nit, nfev, float(best.loss), self.n_train,
+                               best.message)
+        except Exception as exc:  # a bad fit must never stop a learning run
+            self._set_vector(previous)
+            report = FitReport(False, "kept", nit, nfev, self._loss_at(previous), self.n_train,
+                               f"fit failed, previous hyperparameters kept: "
+                               f"{type(exc).__name__}: {exc}")
+        finally:
+            self.train(was_training)
+            self._clear_cache()
+        self.fit_history.append(report)
+        return report
+
+    def condition_on(self, Z: Tensor, R: Tensor, refit: bool = True) -> FitReport | None:
+        """Adds observations and (by default) refits warm from the current hyperparameters.
+
+        Args:
+            Z: ``m x d`` (or ``d``) new inputs, raw units.
+            R: ``m`` (or scalar) new returns.
+            refit: False keeps hyperparameters *and* normalisation (exact conditioning).
+
+        Returns:
+            The :class:`FitReport` of the refit, or None when ``refit=False``.
+        """
+        z = as_float_tensor(Z, "Z")
+        r = as_float_tensor(R, "R")
+        if z.ndim == 1:
+            z = z.unsqueeze(0)
+        r = r.reshape(-1) if r.ndim <= 1 or (r.ndim == 2 and r.shape[-1] == 1) else r
+        check_last_dim(z, self.dim, "Z", min_ndim=2)
+        z, r = _check_train_data(z, r)
+        zz = torch.cat([self.train_Z_raw, z])
+        rr = torch.cat([self.train_R_raw, r])
+        if refit:
+            self._renormalise(self._normalisation_for(zz, rr))
+        self._install_data(zz, rr)
+        if not refit:
+            return None
+        return self.fit("warm" if self._fitted else "cold")
+
+    def _install_data(self, z: Tensor, r: Tensor) -> None:
+        self.train_Z_raw = z
+        self.train_R_raw = r
+        self.set_train_data(((z - self.x_offset) / self.x_scale,),
+                            (r - self.y_mean) / self.y_std, strict=False)
+        self._clear_cache()
+
+    def _clear_cache(self) -> None:
+        self.prediction_strategy = None
+        self._stats_key = None
+        self._stats_cache = None
+
+    # ------------------------------------------------------------------ prediction
+    def posterior(
+        self,
+        X: Tensor,
+        output_indices: list[int] | None = None,
+        observation_noise: bool | Tensor = False,
+        posterior_transform: PosteriorTransform | None = None,
+        **kwargs: Any,
+    ) -> Posterior:
+        """Posterior of the return at certain inputs, raw units.
+
+        Args:
+            X: ``batch_shape x q x d`` inputs (raw units).
+            output_indices: must be None or ``[0]`` (single output).
+            observation_noise: add the (homoscedastic) noise variance.
+            posterior_transform: optional BoTorch posterior transform.
+
+        Returns:
+            ``GPyTorchPosterior`` with mean ``batch_shape x q x 1``.
+        """
+        if output_indices not in (None, [0]):
+            raise InputError(f"ReturnGP has one output; got output_indices={output_indices}.")
+        x = as_float_tensor(X, "X")
+        check_last_dim(x, self.dim, "X", min_ndim=2)
+        check_finite(x, "X")
+        self.eval()
+        xn = self.transform_inputs(x.to(_DTYPE))
+        with gpt_posterior_settings():
+            mvn = self(xn)
+            if observation_noise is not False:
+                mvn = self.likelihood(mvn, xn)
+        ys = self.y_std
+        mean = mvn.mean * ys + self.y_mean
+        cov = mvn.lazy_covariance_matrix * ys.square()
+        if x.dtype != _DTYPE:
+            mvn = MultivariateNormal(mean.to(x.dtype), cov.to_dense().to(x.dtype))
+        else:
+            mvn = MultivariateNormal(mean, cov)
+        post = GPyTorchPosterior(distribution=mvn)
+        if posterior_transform is not None:
+            return posterior_transform(post)
+        return post
+
+    def condition_on_observations(self, X: Tensor, Y: Tensor, **kwargs: Any) -> ReturnGP:
+        """BoTorch fantasy conditioning: a copy with the data added, no refit (raw units).
+
+        Args:
+            X: ``m x d`` inputs; Y: ``m x 1`` or ``m`` returns (non-batched only).
+        """
+        if X.ndim > 2 or (Y.ndim > 2):
+            raise ShapeError(
+                "ReturnGP.condition_on_observations supports non-batched X (m x d) and Y "
+                f"(m x 1); got X {tuple(X.shape)}, Y {tuple(Y.shape)}."
+            )
+        new = copy.deepcopy(self)
+        new.condition_on(X, Y.reshape(-1), refit=False)
+        return new
+
+    def gp_stats(self) -> SEGPStats:
+        """Detached float64 statistics for moment matching (cached per hyperparameters/data)."""
+        key = torch.cat([torch.as_tensor(self._get_vector(), dtype=_DTYPE),
+                         torch.tensor([float(self.n_train)], dtype=_DTYPE)])
+        if self._stats_cache is not None and self._stats_key is not None and torch.equal(
+                key, self._stats_key):
+            return self._stats_cache
+        with torch.no_grad():
+            a_mat = self._kernel_matrix().to(_DTYPE)
+            chol, jit = self._cholesky(a_mat)
+            kinv = torch.cholesky_inverse(chol)
+            c = self._constant().to(_DTYPE)
+            beta = torch.cholesky_solve((self.train_targets - c).unsqueeze(-1), chol).squeeze(-1)
+            ls = self.covar_module.base_kernel.lengthscale.reshape(-1).to(_DTYPE)
+            a = self.x_scale * ls.expand(self.dim)
+            center = self.train_Z_raw.mean(0)
+            stats = SEGPStats(
+                train_w=(self.train_Z_raw - center) / a,
+                center=center,
+                a=a,
+                beta=beta,
+                kinv=kinv,
+                outputscale=self.covar_module.outputscale.detach().to(_DTYPE).reshape(()),
+                constant=c.detach().reshape(()),
+                noise=(self.likelihood.noise.detach().reshape(()) + jit).to(_DTYPE),
+                y_mean=self.y_mean.detach().clone(),
+                y_std=self.y_std.detach().clone(),
+            )
+        self._stats_key, self._stats_cache = key, stats
+        return stats
+
+    def predict_uncertain(
+        self, mean: Tensor, cov: Tensor, noisy: bool = False
+    ) -> UncertainPrediction:
+        """Moment-matched return under ``z ~ N(mean, cov)`` (eq. 14-19).
+
+        Args:
+            mean: ``n x d`` input means (raw units); any leading batch shape is allowed.
+            cov: ``d x d`` covariance shared by all inputs (the common case: one grasp
+                type's policy covariance embedded as ``blockdiag(Sigma_theta, 0)``), or
+                ``n x d x d`` (broadcastable to ``mean``'s batch shape). Singular is fine.
+            noisy: False (default) gives the variance of the latent return, True adds the
+                observation noise (variance of one observed return).
+
+        Returns:
+            :class:`UncertainPrediction` with ``mean`` and ``variance`` of shape ``n`` (the
+            batch shape of ``mean``), in ``mean``'s dtype; differentiable in both inputs.
+
+        Raises:
+            ShapeError, NonFiniteError, InputError: malformed inputs.
+            NotPSDError: ``cov`` is not symmetric positive semi-definite.
+        """
+        m = as_float_tensor(mean, "mean")
+        s = as_float_tensor(cov, "cov")
+        d = self.dim
+        check_last_dim(m, d, "mean", min_ndim=1)
+        check_finite(m, "mean")
+        s = check_covariance(s, d, "cov")
+        batch = m.shape[:-1]
+        m2 = m.reshape(-1, d)
+        if s.ndim == 2:
+            s2 = s
+        else:
+            try:
+                s2 = s.expand(*batch, d, d).reshape(-1, d, d)
+            except RuntimeError as exc:
+                raise ShapeError(
+                    f"cov of shape {tuple(s.shape)} does not broadcast to the batch shape "
+                    f"{tuple(batch)} of mean; pass d x d or {tuple(batch)} x d x d."
+                ) from exc
+        pred = moment_match(self.gp_stats(), m2, s2, noisy=noisy)
+        return UncertainPrediction(pred.mean.reshape(batch).to(m.dtype),
+                                   pred.variance.reshape(batch).to(m.dtype))
+
+    # ------------------------------------------------------------------ checkpoints
+    def checkpoint(self) -> ReturnGPCheckpoint:
+        """A :class:`ReturnGPCheckpoint` from which :meth:`from_checkpoint` rebuilds this model."""
+        return ReturnGPCheckpoint(
+            config=self.config,
+            train_Z=self.train_Z_raw.detach().clone(),
+            train_R=self.train_R_raw.detach().clone(),
+            state_dict={k: v.detach().clone() for k, v in self.state_dict().items()},
+            fitted=self._fitted,
+        )
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: ReturnGPCheckpoint | Mapping[str, Any]) -> ReturnGP:
+        """Rebuilds a model exactly (no refit) from :meth:`checkpoint` or its ``as_dict()``."""
+        if not isinstance(ckpt, ReturnGPCheckpoint):
+            ckpt = ReturnGPCheckpoint.from_dict(ckpt)
+        gp = cls(ckpt.train_Z, ckpt.train_R, config=ckpt.config)
+        gp.load_state_dict(dict(ckpt.state_dict))
+        gp._install_data(gp.train_Z_raw.clone(), gp.train_R_raw.clone())
+        gp._fitted = ckpt.fitted
+        return gp
