@@ -1,0 +1,532 @@
+"""Batched point-to-point ICP in torch, with a spatial index built once per target.
+
+:func:`icp` aligns each source cloud onto its target: it finds ``R, t`` minimising
+``sum_i w_i |R x_i + t - y_{c(i)}|^2``, where ``y_{c(i)}`` is the target point nearest to
+the moved source point and ``w_i`` rejects correspondences farther than
+``max_correspondence_distance`` (Besl & McKay 1992; the rigid fit is Kabsch's SVD). Many
+(source, target) pairs run at once; the typical use (Algorithm 1 of the paper) aligns every
+stored contact patch against each of a few target subsets, so a batch may name a small set
+of ``T`` targets shared by ``B`` pairs through ``target_ids``.
+
+What makes it fast (measured in ``benchmarks/bench_icp.py``): a dense ``n x m`` distance
+matrix per pair and iteration is bandwidth-bound and about 25x too slow on a CPU. Instead
+:func:`build_target_index` prepares, once per target,
+
+* a k-nearest-neighbour graph over the target points (``m x k``),
+* a small local lookup grid around every target point (``5 x 5 x 5`` cells of half the
+  target's point spacing, each holding the nearest of that point's neighbours to the cell
+  centre), and
+* a coarse grid over the target's bounding box for the very first correspondence.
+
+Each ICP iteration then updates every correspondence from the previous one (warm start):
+one cell lookup in the local grid of the current match (two small gathers per source point,
+no distance matrix). When a pair meets the stopping rule on these correspondences, it is
+switched to exact greedy descent on the k-NN graph (every step moves to the nearest of
+the current match's neighbours until none is nearer) and must meet the rule again; the
+reported ``rmse`` and ``fitness`` are always measured with these refined correspondences.
+Pairs that have stopped leave the working set (their rows are compacted away), so they cost
+nothing further. There are no per-pair Python loops.
+
+The stopping rule is Open3D's: stop when both the inlier fraction (fitness) and the inlier
+RMSE change by less than ``tolerance`` between iterations; ``converged`` is ``False`` for
+pairs that hit ``max_iterations`` or had fewer than 3 inliers.
+
+Greedy descent on a k-NN graph finds the exact nearest neighbour for query points close to
+a surface sampled without large holes; for points far from the target (outliers beyond the
+correspondence gate) it may stop at a local minimum, which only affects correspondences
+that are rejected anyway. Pass ``exact=True`` to replace the final correspondence pass by
+a brute-force search (for checking; slow).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import torch
+from torch import Tensor
+
+from hgrasp_torch.exceptions import InputError, PointCloudError, ShapeError
+from hgrasp_torch.perception.cloud import pad_clouds
+
+__all__ = ["ICPResult", "TargetIndex", "build_target_index", "icp", "transform_points"]
+
+_K_LOCAL = 16  # neighbours considered when filling a point's local grid
+_K_GRAPH = 16  # neighbours per greedy-descent step
+_G = 5  # local grid cells per axis
+_LOCAL_CELL = 0.5  # local cell edge in units of the target's median point spacing
+_G0 = 12  # coarse grid cells per axis (first correspondence only)
+_INIT_LOCAL = 4  # local-grid steps after the coarse lookup
+_LOCAL_STEPS = 2  # local-grid steps per iteration
+_KEEP_STEPS = 1  # greedy steps per iteration for pairs being refined
+_REFINE_STEPS = 8  # the most greedy steps when a pair starts being refined
+_CHUNK = 1024
+
+
+class ICPResult(NamedTuple):
+    """Result of :func:`icp` for a batch of ``B`` pairs.
+
+    ``R @ x + t`` moves a source point ``x`` onto the target.
+
+    Attributes:
+        rotation: ``B x 3 x 3`` rotation (det +1).
+        translation: ``B x 3``.
+        rmse: ``B`` RMSE of the inlier correspondences at the final transform (Open3D's
+            ``inlier_rmse``; 0 when there are none).
+        converged: ``B`` bool, the stopping rule was met within ``max_iterations``.
+        fitness: ``B`` fraction of the valid source points with a correspondence within
+            ``max_correspondence_distance`` (1 when there is no gate).
+        iterations: ``B`` long, rigid fits computed.
+    """
+
+    rotation: Tensor
+    translation: Tensor
+    rmse: Tensor
+    converged: Tensor
+    fitness: Tensor
+    iterations: Tensor
+
+
+def transform_points(points: Tensor, rotation: Tensor, translation: Tensor) -> Tensor:
+    """Applies ``R x + t`` to batched points.
+
+    Args:
+        points: ``B x n x 3``.
+        rotation: ``B x 3 x 3``.
+        translation: ``B x 3``.
+
+    Returns:
+        ``B x n x 3``.
+    """
+    return points @ rotation.transpose(-1, -2) + translation[..., None, :]
+
+
+@dataclass(frozen=True, eq=False)
+class TargetIndex:
+    """Spatial index over ``T`` padded target clouds, built by :func:`build_target_index`.
+
+    Coordinates are stored relative to each target's centroid (better float32 precision).
+
+    Attributes:
+        points: ``T x m x 3`` padded targets (original coordinates).
+        lengths: ``T`` valid points per target.
+        centroid: ``T x 3``.
+        flat: ``(T * m) x 3`` centred points; row ``t * m + j`` is point ``j`` of target ``t``.
+        neighbors: ``(T * m) x (1 + k)`` flat indices of each point and its k nearest
+            neighbours (self first; padded with self).
+        local_table: ``(T * m * G^3)`` flat index of the nearest neighbour of each local cell.
+        local_inv_cell: ``T`` inverse local cell size.
+        coarse_lo: ``T x 3`` lower corner of the coarse grid (centred coordinates).
+        coarse_inv_cell: ``T x 3`` inverse coarse cell sizes.
+        coarse_table: ``(T * G0^3)`` flat index of the nearest point to each coarse cell.
+        spacing: ``T`` median nearest-neighbour distance of each target.
+    """
+
+    points: Tensor
+    lengths: Tensor
+    centroid: Tensor
+    flat: Tensor
+    neighbors: Tensor
+    local_table: Tensor
+    local_inv_cell: Tensor
+    coarse_lo: Tensor
+    coarse_inv_cell: Tensor
+    coarse_table: Tensor
+    spacing: Tensor
+
+    @property
+    def num_targets(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def device(self) -> torch.device:
+        return self.points.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.points.dtype
+
+
+def _grid_offsets(g: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    r = torch.arange(g, device=device, dtype=dtype)
+    gx, gy, gz = torch.meshgrid(r, r, r, indexing="ij")
+    return torch.stack([gx, gy, gz], dim=-1).reshape(-1, 3)  # g^3 x 3, x slowest
+
+
+def build_target_index(
+    target: Tensor | Sequence[Any], target_lengths: Tensor | Sequence[int] | None = None
+) -> TargetIndex:
+    """Builds the spatial index :func:`icp` uses, once per set of targets.
+
+    Args:
+        target: ``T x m x 3`` padded targets (with ``target_lengths``) or a sequence of
+            ``m_t x 3`` clouds. Each needs at least 3 points.
+        target_lengths: ``T`` valid points per padded target, or ``None`` for full.
+
+    Returns:
+        A :class:`TargetIndex` on the targets' device and dtype.
+    """
+    pts, lens = pad_clouds(target, target_lengths, name="target", min_points=3)
+    t_count, m, _ = pts.shape
+    dev, dt = pts.device, pts.dtype
+    ar_m = torch.arange(m, device=dev)
+    valid = ar_m[None, :] < lens[:, None]  # T x m
+    centroid = (pts * valid[..., None]).sum(1) / lens[:, None].to(dt)
+    pc = torch.where(valid[..., None], pts - centroid[:, None, :], torch.zeros((), dtype=dt))
+    inf = torch.tensor(float("inf"), dtype=dt, device=dev)
+    base = (torch.arange(t_count, device=dev) * m)[:, None, None]  # T x 1 x 1
+
+    # k-NN graph within each target (exact; chunked over targets to bound memory).
+    kk = min(_K_LOCAL, m - 1)
+    nbr_d = torch.empty(t_count, m, kk, dtype=dt, device=dev)
+    nbr_i = torch.empty(t_count, m, kk, dtype=torch.long, device=dev)
+    step = max(1, (1 << 22) // max(1, m * m))
+    for s in range(0, t_count, step):
+        d = torch.cdist(pc[s : s + step], pc[s : s + step]).square_()
+        d.masked_fill_(~valid[s : s + step, None, :], inf)
+        d.diagonal(dim1=1, dim2=2).fill_(inf)
+        v, i = torch.topk(d, kk, dim=2, largest=False, sorted=True)
+        nbr_d[s : s + step] = v
+        nbr_i[s : s + step] = i
+    self_i = ar_m[None, :, None].expand(t_count, m, 1)
+    nbr_i = torch.where(torch.isfinite(nbr_d), nbr_i, self_i)
+    nbr_i = torch.where(valid[..., None], nbr_i, self_i)
+    nn1 = torch.where(valid, nbr_d[..., 0].sqrt(), torch.full((), float("nan"), dtype=dt))
+    spacing = torch.nanmedian(nn1, dim=1).values
+    spacing = torch.where(torch.isfinite(spacing) & (spacing > 0), spacing, torch.ones_like(spacing))
+    cand = torch.cat([self_i, nbr_i], dim=2) + base  # T x m x (1 + kk), flat indices
+    flat = pc.reshape(-1, 3).contiguous()
+    neighbors = cand[..., : 1 + min(_K_GRAPH, kk)].reshape(t_count * m, -1).contiguous()
+
+    # Local grids: for each point, the nearest of (itself + its neighbours) to each cell centre.
+    cell = _LOCAL_CELL * spacing  # T
+    offs = (_grid_offsets(_G, dev, dt) - (_G - 1) / 2.0)  # G^3 x 3, in cells
+    cand_flat = cand.reshape(t_count * m, -1)
+    cell_flat = cell[:, None].expand(t_count, m).reshape(-1)
+    local = torch.empty(t_count * m, _G**3, dtype=torch.long, device=dev)
+    for s in range(0, t_count * m, _CHUNK):
+        c = cand_flat[s : s + _CHUNK]  # c x K
+        centres = flat[s : s + _CHUNK, None, :] + offs[None] * cell_flat[s : s + _CHUNK, None, None]
+        cp = flat[c]  # c x K x 3
+        d = torch.cdist(centres, cp)  # c x G^3 x K
+        local[s : s + _CHUNK] = c.gather(1, d.argmin(dim=2))
+    local_table = local.reshape(-1)
+
+    # Coarse grid over each target's bounding box.
+    big = torch.tensor(float("inf"), dtype=dt, device=dev)
+    lo = torch.where(valid[..., None], pc, big).amin(1)
+    hi = torch.where(valid[..., None], pc, -big).amax(1)
+    ext = (hi - lo).clamp_min(1e-9) * (1 + 1e-6)
+    csize = ext / _G0
+    goffs = _grid_offsets(_G0, dev, dt) + 0.5  # G0^3 x 3
+    centres = lo[:, None, :] + goffs[None] * csize[:, None, :]  # T x G0^3 x 3
+    d = torch.cdist(centres, pc)  # T x G0^3 x m
+    d.masked_fill_(~valid[:, None, :], inf)
+    coarse_table = (d.argmin(dim=2) + base[:, :, 0]).reshape(-1)
+    return TargetIndex(
+        points=pts,
+        lengths=lens,
+        centroid=centroid,
+        flat=flat,
+        neighbors=neighbors,
+        local_table=local_table,
+        local_inv_cell=1.0 / cell,
+        coarse_lo=lo,
+        coarse_inv_cell=1.0 / csize,
+        coarse_table=coarse_table,
+        spacing=spacing,
+    )
+
+
+def _coarse_lookup(index: TargetIndex, q: Tensor, tid: Tensor) -> Tensor:
+    """Flat index of a near point for each query. ``q``: ``b x n x 3``; ``tid``: ``b``."""
+    c = ((q - index.coarse_lo[tid][:, None, :]) * index.coarse_inv_cell[tid][:, None, :]).floor_()
+    c = c.clamp_(0, _G0 - 1).to(torch.long)
+    lin = (c[..., 0] * _G0 + c[..., 1]) * _G0 + c[..., 2] + (tid * _G0**3)[:, None]
+    return index.coarse_table[lin]
+
+
+def _local_step(
+    index: TargetIndex, q: Tensor, cur: Tensor, cur_pt: Tensor, inv_cell: Tensor
+) -> Tensor:
+    """One warm-started lookup. ``q, cur_pt``: ``b x n x 3``; ``cur``: ``b x n``;
+    ``inv_cell``: ``b``. Returns the new flat indices ``b x n``."""
+    c = (q - cur_pt).mul_(inv_cell[:, None, None]).add_(_G / 2.0).floor_()
+    c = c.clamp_(0, _G - 1).to(torch.long)
+    lin = (c[..., 0] * _G + c[..., 1]) * _G + c[..., 2]
+    lin.add_(cur * _G**3)
+    return index.local_table.index_select(0, lin.reshape(-1)).reshape(lin.shape)
+
+
+def _greedy(index: TargetIndex, q: Tensor, cur: Tensor, steps: int) -> Tensor:
+    """Greedy descent on the k-NN graph. ``q``: ``r x 3``; ``cur``: ``r``."""
+    k1 = index.neighbors.shape[1]
+    for s in range(steps):
+        cand = index.neighbors.index_select(0, cur)  # r x (1 + k)
+        pts = index.flat.index_select(0, cand.reshape(-1)).reshape(-1, k1, 3)
+        d = pts.sub_(q[:, None, :]).square_().sum(-1)
+        new = cand.gather(1, d.argmin(dim=1, keepdim=True)).squeeze(1)
+        if s + 1 < steps and bool((new == cur).all()):
+            return new
+        cur = new
+    return cur
+
+
+def _brute(index: TargetIndex, q: Tensor, tid: Tensor) -> Tensor:
+    """Exact nearest neighbours by brute force. ``q``: ``b x n x 3``; ``tid``: ``b``."""
+    m = index.points.shape[1]
+    pc = index.flat.reshape(-1, m, 3)[tid]
+    d = torch.cdist(q, pc)
+    valid = torch.arange(m, device=q.device)[None, :] < index.lengths[tid][:, None]
+    d.masked_fill_(~valid[:, None, :], float("inf"))
+    return d.argmin(dim=2) + (tid * m)[:, None]
+
+
+def _metrics(
+    d2: Tensor, valid: Tensor, lens: Tensor, gate2: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    inl = valid & (d2 <= gate2)
+    cnt = inl.sum(1)
+    w = inl.to(d2.dtype)
+    sse = (d2 * w).sum(1)
+    rmse = (sse / cnt.clamp_min(1).to(d2.dtype)).sqrt()
+    fit = cnt.to(d2.dtype) / lens.to(d2.dtype)
+    return w, cnt, rmse, fit
+
+
+def _kabsch(x: Tensor, p: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+    """Weighted rigid fit ``R x + t ~ p``. ``x, p``: ``b x n x 3``; ``w``: ``b x n``."""
+    ws = w.sum(1).clamp_min(1e-12)
+    xw = x * w[..., None]
+    mx = xw.sum(1) / ws[:, None]
+    mp = (p * w[..., None]).sum(1) / ws[:, None]
+    s = xw.transpose(1, 2) @ p - ws[:, None, None] * mx[:, :, None] * mp[:, None, :]
+    u, _, vh = torch.linalg.svd(s.to(torch.float64))
+    v = vh.transpose(1, 2)
+    det = torch.linalg.det(v @ u.transpose(1, 2))
+    v = torch.cat([v[..., :2], v[..., 2:] * torch.where(det < 0, -1.0, 1.0)[:, None, None]], -1)
+    r = (v @ u.transpose(1, 2)).to(x.dtype)
+    t = mp - (r @ mx[..., None])[..., 0]
+    return r, t
+
+
+def icp(
+    source: Tensor | Sequence[Any],
+    target: Tensor | Sequence[Any] | TargetIndex,
+    max_iterations: int = 30,
+    tolerance: float = 1e-6,
+    max_correspondence_distance: float | None = None,
+    *,
+    source_lengths: Tensor | Sequence[int] | None = None,
+    target_lengths: Tensor | Sequence[int] | None = None,
+    target_ids: Tensor | Sequence[int] | None = None,
+    init_rotation: Tensor | None = None,
+    init_translation: Tensor | None = None,
+    exact: bool = False,
+) -> ICPResult:
+    """Aligns each source cloud onto its target by point-to-point ICP, all pairs at once.
+
+    Example::
+
+        res = icp(patches, subsets, max_correspondence_distance=0.01)
+        moved = transform_points(patches, res.rotation, res.translation)
+
+    Args:
+        source: ``B x n x 3`` padded sources (with ``source_lengths``) or a sequence of
+            ``n_b x 3`` clouds; at least 3 points each.
+        target: ``B x m x 3`` (or a sequence of ``B`` clouds), one target per pair; or ``T``
+            targets shared through ``target_ids``; or a prebuilt :class:`TargetIndex`.
+        max_iterations: the most rigid fits per pair.
+        tolerance: stop a pair when fitness and inlier RMSE both change by less than this.
+        max_correspondence_distance: correspondences farther apart are rejected (outliers);
+            ``None`` keeps all.
+        source_lengths: ``B`` valid points of each padded source.
+        target_lengths: ``T`` valid points of each padded target.
+        target_ids: ``B`` long, the target of each pair (``None``: pair ``b`` uses target
+            ``b``, so ``T`` must equal ``B``).
+        init_rotation: ``B x 3 x 3`` (or ``3 x 3``) initial rotation; identity by default.
+        init_translation: ``B x 3`` (or ``3``) initial translation; zero by default.
+        exact: measure the final correspondences by brute force instead of graph descent.
+
+    Returns:
+        :class:`ICPResult` in the source's dtype, on its device.
+
+    Raises:
+        ShapeError: inconsistent batch sizes or shapes.
+        PointCloudError: empty, non-finite or too small clouds (fewer than 3 points).
+        InputError: bad iteration count, tolerance, gate or target ids.
+    """
+    if int(max_iterations) != max_iterations or max_iterations < 1:
+        raise InputError(f"icp: expected max_iterations >= 1, got {max_iterations}")
+    if not tolerance >= 0:
+        raise InputError(f"icp: expected tolerance >= 0, got {tolerance}")
+    if max_correspondence_distance is not None and not max_correspondence_distance > 0:
+        raise InputError(
+            f"icp: expected max_correspondence_distance > 0 or None, got "
+            f"{max_correspondence_distance}"
+        )
+    x_pad, xl = pad_clouds(source, source_lengths, name="source", min_points=3)
+    index = (
+        target if isinstance(target, TargetIndex) else build_target_index(target, target_lengths)
+    )
+    if index.device != x_pad.device:
+        raise InputError(
+            f"icp: source is on {x_pad.device} but target on {index.device}; move both to "
+            f"the same device"
+        )
+    out_dtype = x_pad.dtype
+    wdt = torch.promote_types(x_pad.dtype, index.dtype)
+    dev = x_pad.device
+    b, n, _ = x_pad.shape
+    t_count = index.num_targets
+    if target_ids is None:
+        if t_count != b:
+            raise ShapeError(
+                f"icp: {b} sources but {t_count} targets; pass one target per source or "
+                f"target_ids (B indices into the targets)"
+            )
+        tid = torch.arange(b, device=dev)
+    else:
+        tid = torch.as_tensor(target_ids, device=dev).reshape(-1)
+        if tid.is_floating_point() or tid.shape[0] != b:
+            raise ShapeError(
+                f"icp: expected target_ids of {b} integers, got shape {tuple(tid.shape)} "
+                f"and dtype {tid.dtype}"
+            )
+        tid = tid.to(torch.long)
+        if bool(((tid < 0) | (tid >= t_count)).any()):
+            raise InputError(
+                f"icp: target_ids must lie in [0, {t_count}), got min {int(tid.min())}, "
+                f"max {int(tid.max())}"
+            )
+    r0 = torch.eye(3, dtype=wdt, device=dev).expand(b, 3, 3)
+    t0 = torch.zeros(b, 3, dtype=wdt, device=dev)
+    if init_rotation is not None:
+        r0 = torch.as_tensor(init_rotation, dtype=wdt, device=dev)
+        if r0.shape[-2:] != (3, 3) or r0.dim() not in (2, 3):
+            raise ShapeError(f"icp: expected init_rotation B x 3 x 3, got {tuple(r0.shape)}")
+        r0 = r0.expand(b, 3, 3)
+    if init_translation is not None:
+        t0 = torch.as_tensor(init_translation, dtype=wdt, device=dev)
+        if t0.shape[-1] != 3 or t0.dim() not in (1, 2):
+            raise ShapeError(f"icp: expected init_translation B x 3, got {tuple(t0.shape)}")
+        t0 = t0.expand(b, 3)
+    gate2 = float("inf") if max_correspondence_distance is None else float(
+        max_correspondence_distance
+    ) ** 2
+
+    x = x_pad.to(wdt)
+    valid_all = torch.arange(n, device=dev)[None, :] < xl[:, None]
+    cx = (x * valid_all[..., None]).sum(1) / xl[:, None].to(wdt)
+    xc = torch.where(valid_all[..., None], x - cx[:, None, :], torch.zeros((), dtype=wdt))
+    ct = index.centroid.to(wdt)[tid]
+    flat = index.flat.to(wdt)
+    if flat.dtype != index.flat.dtype:
+        index = TargetIndex(**{**index.__dict__, "flat": flat})
+    # internal transform maps centred source to centred target: y - ct = R (x - cx) + ti
+    ti0 = t0 - ct + (r0 @ cx[..., None])[..., 0]
+
+    out_r = torch.empty(b, 3, 3, dtype=wdt, device=dev)
+    out_t = torch.empty(b, 3, dtype=wdt, device=dev)
+    out_rmse = torch.zeros(b, dtype=wdt, device=dev)
+    out_fit = torch.zeros(b, dtype=wdt, device=dev)
+    out_conv = torch.zeros(b, dtype=torch.bool, device=dev)
+    out_it = torch.zeros(b, dtype=torch.long, device=dev)
+
+    # working set
+    ids = torch.arange(b, device=dev)
+    xa, va, la, ta = xc, valid_all, xl, tid
+    ra, tra = r0.clone(), ti0.clone()
+    inv_cell = index.local_inv_cell.to(wdt)[tid]
+    y = transform_points(xa, ra, tra)
+    cur = _coarse_lookup(index, y, ta)
+    p = flat[cur]
+    for _ in range(_INIT_LOCAL):
+        cur = _local_step(index, y, cur, p, inv_cell)
+        p = flat[cur]
+    d2 = (y - p).square_().sum(-1)
+    w, cnt, rmse, fit = _metrics(d2, va, la, gate2)
+    refined = torch.zeros(b, dtype=torch.bool, device=dev)
+    it = torch.zeros(b, dtype=torch.long, device=dev)
+
+    def finish(mask: Tensor, conv: Tensor) -> None:
+        sel = ids[mask]
+        out_r[sel] = ra[mask]
+        out_t[sel] = tra[mask]
+        out_rmse[sel] = rmse[mask]
+        out_fit[sel] = fit[mask]
+        out_conv[sel] = conv[mask]
+        out_it[sel] = it[mask]
+
+    for k in range(1, int(max_iterations) + 1):
+        failed = cnt < 3
+        ok = ~failed
+        r_new, t_new = _kabsch(xa, p, w)
+        ra = torch.where(ok[:, None, None], r_new, ra)
+        tra = torch.where(ok[:, None], t_new, tra)
+        it = it + ok.to(torch.long)
+        y = transform_points(xa, ra, tra)
+        for _ in range(_LOCAL_STEPS):
+            cur = _local_step(index, y, cur, p, inv_cell)
+            p = flat[cur]
+        if bool(refined.any()):
+            rows = refined.nonzero().squeeze(1)
+            sub = _greedy(index, y[rows].reshape(-1, 3), cur[rows].reshape(-1), _KEEP_STEPS)
+            cur[rows] = sub.reshape(-1, n)
+            p = flat[cur]
+        d2 = (y - p).square_().sum(-1)
+        prev_rmse, prev_fit = rmse, fit
+        w, cnt, rmse, fit = _metrics(d2, va, la, gate2)
+        crit = ((rmse - prev_rmse).abs() < tolerance) & ((fit - prev_fit).abs() < tolerance)
+        done_conv = crit & refined & ok
+        start = crit & ~refined & ok
+        last = k == int(max_iterations)
+        done = done_conv | failed | (torch.ones_like(crit) if last else torch.zeros_like(crit))
+        # pairs that meet the rule on approximate matches: refine now, test again next round;
+        # pairs that stop without having been refined get refined measurements
+        to_refine = start & ~done | (done & ~refined & ~failed)
+        if bool(to_refine.any()):
+            rows = to_refine.nonzero().squeeze(1)
+            sub = _greedy(index, y[rows].reshape(-1, 3), cur[rows].reshape(-1), _REFINE_STEPS)
+            cur[rows] = sub.reshape(-1, n)
+            p = flat[cur]
+            d2 = (y - p).square_().sum(-1)
+            w2, cnt2, rmse2, fit2 = _metrics(d2, va, la, gate2)
+            # keep the approximate metrics of pairs we did not touch
+            w = torch.where(to_refine[:, None], w2, w)
+            cnt = torch.where(to_refine, cnt2, cnt)
+            rmse = torch.where(to_refine, rmse2, rmse)
+            fit = torch.where(to_refine, fit2, fit)
+            refined = refined | to_refine
+        if bool(done.any()):
+            finish(done, done_conv)
+            keep = ~done
+            if not bool(keep.any()):
+                break
+            ids, xa, va, la, ta = ids[keep], xa[keep], va[keep], la[keep], ta[keep]
+            ra, tra, cur, p, w, cnt = ra[keep], tra[keep], cur[keep], p[keep], w[keep], cnt[keep]
+            rmse, fit, refined, it, inv_cell = (
+                rmse[keep], fit[keep], refined[keep], it[keep], inv_cell[keep]
+            )
+
+    rot = out_r
+    # back to original coordinates: t = ti + ct - R cx
+    trans = out_t + ct - (rot @ cx[..., None])[..., 0]
+    if exact:
+        y = transform_points(xc, rot, out_t)
+        cur = _brute(index, y, tid)
+        d2 = (y - flat[cur]).square_().sum(-1)
+        _, _, out_rmse, out_fit = _metrics(d2, valid_all, xl, gate2)
+    if not bool(torch.isfinite(rot).all()):
+        raise PointCloudError(
+            "icp: the rigid fit produced non-finite values; check for degenerate clouds"
+        )
+    return ICPResult(
+        rotation=rot.to(out_dtype),
+        translation=trans.to(out_dtype),
+        rmse=out_rmse.to(out_dtype),
+        converged=out_conv,
+        fitness=out_fit.to(out_dtype),
+        iterations=out_it,
+    )
