@@ -1,0 +1,252 @@
+"""The ``hgrasp`` command.
+
+Subcommands::
+
+    hgrasp learn [--config FILE] [--set key=value ...] [--trials N] [--seed S]
+                 [--out RUN] [--resume RUN] [--no-rerun] [--no-progress]
+    hgrasp eval RUN [--object PATH ...] [--objects SET] [--poses K] [--seed S]
+    hgrasp report RUN [RUN ...] [--out DIR] [--window W]
+    hgrasp review RUN [--print-only]
+
+Every error the package raises on purpose (bad configuration, missing assets, a run that
+cannot be opened) ends the command with one line on stderr and exit status 2; an
+interrupted run (Ctrl-C) exits with 130 and can be resumed with ``--resume``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+from collections.abc import Sequence
+
+from hgrasp_torch.exceptions import ConfigError, HGraspError, RunStoreError
+
+__all__ = ["main", "build_parser"]
+
+#: Overall success of the paper's transfer to unseen objects (Table 1), for comparison.
+PAPER_UNSEEN_SUCCESS = 90.0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hgrasp",
+        description="Hierarchical reinforcement learning of multiple grasp types "
+                    "(Osa, Peters, Neumann).",
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    learn = sub.add_parser("learn", help="run (or resume) a learning run")
+    learn.add_argument("--config", metavar="FILE", help="YAML configuration (default: built-in "
+                       "defaults = experiments/default.yaml)")
+    learn.add_argument("--set", dest="overrides", action="append", default=[],
+                       metavar="KEY=VALUE", help="override a configuration key, e.g. "
+                       "--set policy.method=rwr (repeatable)")
+    learn.add_argument("--trials", type=int, help="number of learning trials (default 400)")
+    learn.add_argument("--seed", type=int, help="the run's seed (default 0)")
+    learn.add_argument("--out", metavar="RUN", help="new run directory (default runs/<time>)")
+    learn.add_argument("--resume", metavar="RUN", help="continue the run in RUN to its "
+                       "configured number of trials (--trials raises the target)")
+    learn.add_argument("--no-rerun", action="store_true", help="do not write RUN/run.rrd")
+    learn.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    ev = sub.add_parser("eval", help="evaluate a learned policy without learning (Table 1)")
+    ev.add_argument("run", metavar="RUN")
+    ev.add_argument("--object", dest="objects_paths", action="append", default=[],
+                    metavar="PATH", help="a URDF or mesh file to evaluate on (repeatable); "
+                    "default: the run's eval.objects (the unseen set)")
+    ev.add_argument("--objects", dest="object_set", metavar="SET",
+                    help="object set name instead (training | unseen)")
+    ev.add_argument("--poses", type=int, help="poses per object (default: eval.poses, 5)")
+    ev.add_argument("--seed", type=int, default=12345, help="seed of the evaluation poses")
+
+    rep = sub.add_parser("report", help="learning curves (Fig. 4b, 4c) as PNG and CSV")
+    rep.add_argument("runs", nargs="+", metavar="RUN")
+    rep.add_argument("--out", metavar="DIR", help="output directory (default: RUN/report for "
+                     "one run, ./report for several)")
+    rep.add_argument("--window", type=int, default=20, help="moving-average window (trials)")
+
+    rev = sub.add_parser("review", help="open the run's Rerun recording in the viewer")
+    rev.add_argument("run", metavar="RUN")
+    rev.add_argument("--print-only", action="store_true",
+                     help="only print the recording's path(s)")
+    return p
+
+
+# ---------------------------------------------------------------------------- learn
+
+
+def _cmd_learn(args: argparse.Namespace) -> int:
+    from hgrasp_torch.learning.config import load_config
+    from hgrasp_torch.learning.run import RunOptions, run_learning
+
+    if args.resume and (args.config or args.overrides or args.seed is not None or args.out):
+        raise ConfigError("--resume continues a run with its own configuration; only --trials "
+                          "may be given with it (not --config, --set, --seed or --out)")
+    if args.trials is not None and args.trials < 0:
+        raise ConfigError(f"--trials: expected a number >= 0, got {args.trials}")
+    if args.resume:
+        out = pathlib.Path(args.resume)
+        config = None
+    else:
+        overrides = list(args.overrides)
+        if args.trials is not None:
+            overrides.append(f"trials={args.trials}")
+        if args.seed is not None:
+            overrides.append(f"seed={args.seed}")
+        config = load_config(args.config, overrides)
+        if args.out:
+            out = pathlib.Path(args.out)
+        else:
+            stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+            out = pathlib.Path("runs") / f"{config.name}-s{config.seed}-{stamp}"
+    observers = []
+    closers = []
+
+    def recorder(store, cfg, learner_env):  # called by run_learning once the store is open
+        if args.no_rerun or not cfg.record.rerun:
+            return []
+        from hgrasp_torch.viz.session import open_run_logger
+
+        logger, close = open_run_logger(store, cfg, learner_env)
+        closers.append(close)
+        return [logger]
+
+    opts = RunOptions(
+        progress=not args.no_progress,
+        trials=args.trials if args.resume else None,
+        observer_factory=recorder,
+    )
+    try:
+        summary = run_learning(out, config=config, resume=bool(args.resume), options=opts,
+                               observers=observers)
+    finally:
+        for close in closers:
+            close()
+    print(summary.format())
+    return 0
+
+
+# ---------------------------------------------------------------------------- eval
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from hgrasp_torch.learning.evaluation import evaluate_run
+
+    objects: str | tuple[str, ...] | None = None
+    if args.objects_paths:
+        if args.object_set:
+            raise ConfigError("give either --object PATH ... or --objects SET, not both")
+        for path in args.objects_paths:
+            if not pathlib.Path(path).is_file():
+                from hgrasp_torch.exceptions import AssetError
+
+                raise AssetError(f"--object {path!r}: no such file (expected a URDF or mesh)")
+        objects = tuple(str(pathlib.Path(p).resolve()) for p in args.objects_paths)
+    elif args.object_set:
+        objects = args.object_set
+    if args.poses is not None and args.poses < 1:
+        raise ConfigError(f"--poses: expected a number >= 1, got {args.poses}")
+    result = evaluate_run(args.run, objects=objects, poses=args.poses, seed=args.seed)
+    print(result.format(paper_overall=PAPER_UNSEEN_SUCCESS))
+    return 0
+
+
+# ---------------------------------------------------------------------------- report
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from hgrasp_torch.learning.store import RunStore
+    from hgrasp_torch.viz.plots import learning_curves, write_report
+
+    if args.window < 1:
+        raise ConfigError(f"--window: expected a number >= 1, got {args.window}")
+    runs = {}
+    for run in args.runs:
+        with RunStore.open(run) as store:
+            records = store.trials()
+            label = pathlib.Path(run).name
+            if label in runs:
+                label = str(run)
+        if not records:
+            raise RunStoreError(f"run {run!r} has no committed trials yet")
+        runs[label] = records
+    if args.out:
+        out = pathlib.Path(args.out)
+    elif len(args.runs) == 1:
+        out = pathlib.Path(args.runs[0]) / "report"
+    else:
+        out = pathlib.Path("report")
+    files = write_report(runs, out, window=args.window)
+    for label, recs in runs.items():
+        c = learning_curves(recs, window=args.window)
+        first = c.success[: args.window].mean() * 100
+        last = c.success[-args.window:].mean() * 100
+        print(f"{label}: {len(recs)} trials, success {c.success.mean() * 100:.1f}% overall, "
+              f"first {min(args.window, len(recs))} {first:.1f}%, last "
+              f"{min(args.window, len(recs))} {last:.1f}%")
+    print(f"wrote {files.success_png}, {files.gp_error_png}, {files.csv}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- review
+
+
+def _cmd_review(args: argparse.Namespace) -> int:
+    from hgrasp_torch.learning.store import RunStore
+
+    with RunStore.open(args.run) as store:
+        paths = store.recording_paths()
+    if not paths:
+        raise RunStoreError(f"run {args.run!r} has no Rerun recording (it ran with --no-rerun "
+                            "or record.rerun=false)")
+    shown = " ".join(str(p) for p in paths)
+    if args.print_only:
+        print(shown)
+        return 0
+    exe = shutil.which("rerun")
+    if exe is None:
+        print(f"cannot start the Rerun viewer (no `rerun` executable on PATH); recording: {shown}")
+        return 1
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                 or os.environ.get("WAYLAND_DISPLAY")):
+        print(f"cannot start the Rerun viewer (no display); open it elsewhere with "
+              f"`rerun {shown}` or serve it with `rerun --web-viewer {shown}`")
+        return 1
+    try:
+        subprocess.Popen([exe, *map(str, paths)], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL, start_new_session=True)
+    except OSError as exc:
+        print(f"cannot start the Rerun viewer ({exc.strerror}); recording: {shown}")
+        return 1
+    print(f"opened {shown} in the Rerun viewer")
+    return 0
+
+
+_COMMANDS = {"learn": _cmd_learn, "eval": _cmd_eval, "report": _cmd_report,
+             "review": _cmd_review}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``hgrasp`` console script; returns the exit status."""
+    os.environ.setdefault("RERUN_ANALYTICS", "off")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return _COMMANDS[args.command](args)
+    except HGraspError as exc:
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"hgrasp {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"hgrasp {args.command}: interrupted; committed trials are kept "
+              "(continue with `hgrasp learn --resume RUN`)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,699 @@
+r"""The hierarchical learner: Algorithm 2 of the paper, wired from the package's parts.
+
+One :class:`HierarchicalLearner` owns, per grasp type ``g``: a lower-level policy
+``pi_l^g(theta | s)`` (:class:`~hgrasp_torch.policies.ContextualGaussianPolicy`), a return
+model ``GP_g(z)`` over ``z = [theta, s]`` (:class:`~hgrasp_torch.models.ReturnGP`) and the
+window of its last ``K`` rollouts; and one contact database over all types
+(:class:`~hgrasp_torch.perception.ContactDatabase`). It talks to the world only through the
+:class:`~hgrasp_torch.environment.Environment` protocol.
+
+Frames
+    Policies and GPs live in the candidate frame of
+    :class:`hgrasp_torch.perception.frames.CandidateFrame`: origin under the contact
+    centroid of the context fingers at table height, x along thumb -> index projected on
+    the horizontal plane, z up. ``s`` and ``theta`` are converted to that frame before they
+    reach a policy or a GP, and ``theta`` back to the world frame before execution, so what
+    is learned generalises over object position and yaw. The database stores both.
+
+One trial (:meth:`HierarchicalLearner.run_trial`)
+    1. observe: ``env.reset(seed=...)`` places an object and returns its point cloud;
+    2. perception: Algorithm 1 per grasp type (``find_grasp_candidates``) -> contexts;
+    3. selection: for every candidate ``(s, g)``, ``mu_z = [mu^g(s_local), s_local]`` and
+       ``Sigma_z = blockdiag(Sigma^g, 0)`` (eq. 14); the acquisition (UCB, epsilon-greedy
+       or any BoTorch analytic one, optionally minus the collision cost, eq. 23) is
+       evaluated on all candidates through the uncertain-input model and the best one is
+       chosen with BoTorch's discrete optimiser;
+    4. execution: ``theta ~ pi^g(. | s_local)``, quaternion normalised, converted to the
+       world frame and executed with grasp type ``g``;
+    5. update: append ``(s_local, theta_local, R)`` to the type's window, condition
+       ``GP_g`` on ``z`` (warm hyperparameter refit), REPS (or RWR) update of ``pi^g`` on
+       the window, and on success add the contact patches to the database.
+
+    Every phase is timed; an exception in any phase makes the trial a failed trial with
+    ``failed_phase`` and ``reason`` set (the learner's state stays as it was before that
+    phase). ``R`` of a failed rollout is whatever the environment returned; trials that
+    never executed have ``R = 0`` and do not update anything.
+
+Randomness
+    Each trial's generators come from ``(seed, trial)`` (:mod:`hgrasp_torch.learning.seeding`),
+    so the same seed gives the same sequence of trials and a run resumed from a checkpoint
+    continues it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+
+from hgrasp_torch.environment import (
+    THETA_DIM,
+    Environment,
+    GraspType,
+    Observation,
+    Outcome,
+    RolloutResult,
+)
+from hgrasp_torch.exceptions import ConfigError, HGraspError, InputError
+from hgrasp_torch.learning.artifacts import TrialArtifacts
+from hgrasp_torch.learning.config import LearnConfig
+from hgrasp_torch.learning.seeding import INIT_TRIAL, torch_generator, trial_seeds
+from hgrasp_torch.learning.store import PHASES, TrialRecord
+
+__all__ = [
+    "HierarchicalLearner",
+    "TrialOutcome",
+    "InitReport",
+    "CandidateSet",
+    "normalise_theta_quaternion",
+    "CollisionCostFactory",
+]
+
+#: ``(thetas_world N x 10, grasp_types N, observation) -> N`` collision costs (eq. 24).
+CollisionCostFactory = Callable[[np.ndarray, np.ndarray, Observation], np.ndarray]
+
+_Q = slice(6, 10)  # quaternion part of theta (eq. 26)
+
+
+def normalise_theta_quaternion(theta: torch.Tensor, reference: torch.Tensor | None = None
+                               ) -> torch.Tensor:
+    """Normalises the quaternion part ``theta[..., 6:10]`` (w, x, y, z).
+
+    Args:
+        theta: ``... x 10``.
+        reference: optional ``4`` quaternion; each result is put on its hemisphere (q and
+            -q are the same rotation; a consistent sign keeps policies and GPs smooth).
+
+    Returns:
+        A copy of ``theta`` with a unit quaternion (identity where the norm is ~0).
+    """
+    out = theta.clone()
+    q = out[..., _Q]
+    n = q.norm(dim=-1, keepdim=True)
+    ident = torch.zeros_like(q)
+    ident[..., 0] = 1.0
+    q = torch.where(n > 1e-12, q / n.clamp_min(1e-12), ident)
+    if reference is not None:
+        sign = torch.where((q * reference).sum(-1, keepdim=True) < 0, -1.0, 1.0)
+        q = q * sign
+    out[..., _Q] = q
+    return out
+
+
+class CandidateSet(NamedTuple):
+    """The candidates of one trial, all grasp types, in scoring order.
+
+    Attributes:
+        grasp_types: ``N`` grasp type values.
+        contexts_world: ``N x ds`` contexts in the world frame.
+        contexts_local: ``N x ds`` contexts in each candidate's own frame.
+        frames: ``N`` candidate frames (perception.frames.CandidateFrame).
+        residuals: ``N`` ICP residuals of the candidates.
+    """
+
+    grasp_types: np.ndarray
+    contexts_world: np.ndarray
+    contexts_local: np.ndarray
+    frames: tuple[Any, ...]
+    residuals: np.ndarray
+
+
+class TrialOutcome(NamedTuple):
+    """What :meth:`HierarchicalLearner.run_trial` returns."""
+
+    record: TrialRecord
+    artifacts: TrialArtifacts
+
+
+class InitReport(NamedTuple):
+    """What initialisation from demonstrations did.
+
+    Attributes:
+        demos_per_type: demonstrations given, per grasp type value.
+        used_per_type: demonstrations that initialised the policy, per type.
+        successes_per_type: successful demonstrations, per type.
+        patches_added: contact-database entries added from the demonstrations.
+    """
+
+    demos_per_type: Mapping[int, int]
+    used_per_type: Mapping[int, int]
+    successes_per_type: Mapping[int, int]
+    patches_added: int
+
+
+class _TypeModel:
+    """Mutable learner state of one grasp type."""
+
+    def __init__(self, policy: Any, gp: Any, window: Any) -> None:
+        self.policy = policy
+        self.gp = gp
+        self.window = window
+        self.last_update: Any = None
+
+
+@dataclass(frozen=True)
+class _Selection:
+    index: int
+    values: np.ndarray
+    pred_mean: float
+    pred_std: float
+    mu_theta_local: torch.Tensor
+
+
+class HierarchicalLearner:
+    """Algorithm 2 over an :class:`~hgrasp_torch.environment.Environment`.
+
+    Build it with :meth:`from_demonstrations` (a new run) or :meth:`from_state_dict`
+    (a checkpoint); then call :meth:`run_trial` with consecutive trial indices.
+
+    Args:
+        env: the robot (simulated or real).
+        config: the run's configuration.
+        models: per grasp type value, its policy, GP and window.
+        database: the contact database (all grasp types).
+        collision_cost: optional ``(thetas_world N x 10, types N, observation) -> N`` cost,
+            used when ``config.collision.enabled`` (eq. 23); the default is built from the
+            robot's kinematics (:func:`hgrasp_torch.kinematics` collision-cost factory).
+
+    Example::
+
+        learner, report = HierarchicalLearner.from_demonstrations(env, cfg, demos)
+        outcome = learner.run_trial(0)
+        outcome.record.success, outcome.record.timings["physics"]
+    """
+
+    def __init__(self, env: Environment, config: LearnConfig, models: Mapping[int, _TypeModel],
+                 database: Any, *, collision_cost: CollisionCostFactory | None = None) -> None:
+        self.env = env
+        self.config = config
+        self.models: dict[int, _TypeModel] = dict(models)
+        self.database = database
+        self.fingers = tuple(config.perception.fingers)
+        self._collision_cost = collision_cost
+        self._search = _make_policy_search(config)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_demonstrations(
+        cls,
+        env: Environment,
+        config: LearnConfig,
+        demonstrations: Sequence[Any],
+        *,
+        collision_cost: CollisionCostFactory | None = None,
+    ) -> tuple[HierarchicalLearner, InitReport]:
+        """Initialises policies (weighted ML), GPs and the contact database from demos.
+
+        Each demonstration has ``observation``, ``theta`` (world frame), ``grasp_type`` and
+        ``result`` (a :class:`RolloutResult` with finger-labelled contacts), like
+        ``hgrasp_torch.sim.Demonstration``. Its context is computed from its finger contacts
+        on its cloud, as perception computes a candidate's.
+
+        Raises:
+            ConfigError: a grasp type of the environment has fewer than two usable
+                demonstrations.
+        """
+        from hgrasp_torch.models import ReturnGP
+        from hgrasp_torch.perception import ContactDatabase
+        from hgrasp_torch.perception.frames import CandidateFrame
+        from hgrasp_torch.policies import (
+            ContextualGaussianPolicy,
+            RolloutWindow,
+            SquaredExponentialFeatures,
+        )
+
+        fingers = tuple(config.perception.fingers)
+        seeds = trial_seeds(config.seed, INIT_TRIAL)
+        database = ContactDatabase()
+        per: dict[int, list[tuple[torch.Tensor, torch.Tensor, float, bool]]] = {}
+        counts: dict[int, int] = {}
+        successes: dict[int, int] = {}
+        added = 0
+        for demo in demonstrations:
+            g = int(GraspType.parse(demo.grasp_type))
+            counts[g] = counts.get(g, 0) + 1
+            res: RolloutResult = demo.result
+            obs: Observation = demo.observation
+            if res.success:
+                successes[g] = successes.get(g, 0) + 1
+            if res.contacts is None:
+                continue
+            by_finger = res.contacts.by_finger()
+            if any(f not in by_finger for f in fingers):
+                continue
+            s_world = _context_from_contacts(obs, res, fingers)
+            if s_world is None:
+                continue
+            frame = CandidateFrame.from_context(s_world, fingers)
+            s_local = _t(frame.context_to_local(s_world))
+            th_local = _t(frame.theta_to_local(np.asarray(demo.theta, dtype=float)))
+            per.setdefault(g, []).append((s_local, th_local, float(res.ret), res.success))
+            if res.success:
+                database.add(GraspType(g), obs.points, dict(by_finger),
+                             object_pose=obs.object_pose)
+                added += 1
+        models: dict[int, _TypeModel] = {}
+        used: dict[int, int] = {}
+        pc = config.policy
+        for g in (int(t) for t in env.grasp_types):
+            rows = per.get(g, [])
+            ok = [r for r in rows if r[3]] if config.demos.successful_only else rows
+            if len(ok) < 2:
+                raise ConfigError(
+                    f"demos: grasp type {GraspType(g).label} has {len(ok)} usable "
+                    f"demonstration(s) (successful, with contacts on {list(fingers)}); at "
+                    "least 2 are needed to initialise its policy"
+                )
+            s_all = torch.stack([r[0] for r in rows])
+            th_all = torch.stack([r[1] for r in rows])
+            ref = th_all[0, _Q]
+            th_all = normalise_theta_quaternion(th_all, ref)
+            r_all = torch.tensor([r[2] for r in rows], dtype=torch.float64)
+            s_ok = torch.stack([r[0] for r in ok])
+            th_ok = normalise_theta_quaternion(torch.stack([r[1] for r in ok]), ref)
+            features = SquaredExponentialFeatures.from_data(
+                s_ok, num_centres=min(pc.num_features, len(ok)), bandwidth="median",
+                bandwidth_scale=pc.feature_bandwidth,
+                generator=torch_generator(seeds.update + g))
+            floor = torch.tensor([pc.init_std**2] * 6 + [pc.init_std_rotation**2] * 4,
+                                 dtype=torch.float64)
+            policy = ContextualGaussianPolicy.from_demonstrations(
+                s_ok, th_ok, features, ridge=pc.ridge, min_variance=floor)
+            z = torch.cat([th_all, s_all], dim=1)
+            gp = ReturnGP(z, r_all, ard=config.gp.ard, seed=int(seeds.update % 2**31) + g)
+            gp.fit()
+            window = RolloutWindow(s_ok.shape[1], THETA_DIM, maxlen=pc.window)
+            window.extend(s_all, th_all, r_all)
+            models[g] = _TypeModel(policy, gp, window)
+            used[g] = len(ok)
+        learner = cls(env, config, models, database, collision_cost=collision_cost)
+        return learner, InitReport(counts, used, successes, added)
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """Everything the learner needs to continue: policies, GPs, windows, database."""
+        types = {}
+        for g, m in self.models.items():
+            entry = {
+                "policy": m.policy.to_dict(),
+                "gp": m.gp.checkpoint().as_dict(),
+                "window": m.window.to_dict(),
+            }
+            gen = getattr(m.gp, "_restart_gen", None)  # restarts of cold refits (see report)
+            if isinstance(gen, torch.Generator):
+                entry["gp_restart_gen"] = gen.get_state()
+            types[int(g)] = entry
+        return {"version": 1, "types": types, "database": _database_state(self.database)}
+
+    @classmethod
+    def from_state_dict(cls, env: Environment, config: LearnConfig, state: Mapping[str, Any],
+                        *, collision_cost: CollisionCostFactory | None = None
+                        ) -> HierarchicalLearner:
+        """Rebuilds a learner exactly from :meth:`state_dict` (no refit)."""
+        from hgrasp_torch.models import ReturnGP
+        from hgrasp_torch.policies import ContextualGaussianPolicy, RolloutWindow
+
+        models = {}
+        for g, entry in state["types"].items():
+            gp = ReturnGP.from_checkpoint(entry["gp"])
+            if "gp_restart_gen" in entry and isinstance(getattr(gp, "_restart_gen", None),
+                                                        torch.Generator):
+                gp._restart_gen.set_state(entry["gp_restart_gen"])
+            models[int(g)] = _TypeModel(
+                ContextualGaussianPolicy.from_dict(entry["policy"]), gp,
+                RolloutWindow.from_dict(entry["window"]))
+        return cls(env, config, models, _database_from_state(state["database"]),
+                   collision_cost=collision_cost)
+
+    # ------------------------------------------------------------------ one trial
+    def run_trial(self, trial: int, *, learn: bool = True, greedy: bool = False,
+                  object_name: str | None = None, env_seed: int | None = None) -> TrialOutcome:
+        """Runs trial ``trial`` (Algorithm 2, one iteration) and returns its record.
+
+        Args:
+            trial: the trial index (its generators derive from ``(config.seed, trial)``).
+            learn: update GPs, policies and the database (False: evaluation).
+            greedy: exploit only: acquisition = expected return, theta = the policy mean.
+            object_name: place this object instead of drawing one.
+            env_seed: seed of the scene instead of the trial's own.
+
+        Returns:
+            The committed-to-be :class:`TrialRecord` and the trial's artifacts. Nothing is
+            written anywhere: the caller commits.
+        """
+        seeds = trial_seeds(self.config.seed, trial)
+        times = dict.fromkeys(PHASES, 0.0)
+        t_start = time.perf_counter()
+        fields: dict[str, Any] = {"trial": int(trial)}
+        obs: Observation | None = None
+        cands: CandidateSet | None = None
+        sel: _Selection | None = None
+        result: RolloutResult | None = None
+        plan_path: np.ndarray | None = None
+
+        def finish(phase: str = "", exc: BaseException | None = None,
+                   outcome: str | None = None) -> TrialOutcome:
+            if exc is not None:
+                fields["failed_phase"] = phase
+                fields["reason"] = f"{phase}: {type(exc).__name__}: {_one_line(exc)}"
+                fields.setdefault("outcome", outcome or Outcome.ERROR.value)
+                if result is None:
+                    fields["outcome"] = outcome or Outcome.ERROR.value
+            times["total"] = time.perf_counter() - t_start
+            fields["timings"] = dict(times)
+            record = TrialRecord(**fields)
+            art = TrialArtifacts(
+                record=record, observation=obs, fingers=self.fingers,
+                candidate_contexts=(cands.contexts_world if cands is not None
+                                    else np.zeros((0, 6 * len(self.fingers)))),
+                candidate_types=cands.grasp_types if cands is not None else np.zeros(0, int),
+                acq_values=sel.values if sel is not None else np.full(
+                    0 if cands is None else len(cands.grasp_types), np.nan),
+                chosen=sel.index if sel is not None else -1,
+                plan_path=plan_path, result=result)
+            return TrialOutcome(record, art)
+
+        # 1. observe
+        t0 = time.perf_counter()
+        try:
+            obs = self.env.reset(object_name, seed=seeds.env if env_seed is None else env_seed)
+            fields["object"] = obs.object_name
+            if obs.object_pose is not None:
+                fields["pose"] = tuple(float(v) for v in np.asarray(obs.object_pose).reshape(-1))
+        except Exception as exc:  # noqa: BLE001 - one failed trial, not a crashed run
+            times["observe"] = time.perf_counter() - t0
+            return finish("observe", exc)
+        times["observe"] = time.perf_counter() - t0
+
+        # 2. perception
+        t0 = time.perf_counter()
+        try:
+            cands = self._candidates(obs, seeds.perception)
+            fields["num_candidates"] = len(cands.grasp_types)
+            if len(cands.grasp_types) == 0:
+                raise _NoCandidates("Algorithm 1 found no grasp candidate for any grasp type")
+        except Exception as exc:  # noqa: BLE001
+            times["perception"] = time.perf_counter() - t0
+            return finish("perception", exc)
+        times["perception"] = time.perf_counter() - t0
+
+        # 3. selection
+        t0 = time.perf_counter()
+        try:
+            sel = self._select(cands, obs, seeds.selection, greedy=greedy)
+            i = sel.index
+            g = int(cands.grasp_types[i])
+            fields.update(
+                grasp_type=g, acq_value=float(sel.values[i]),
+                acq_values=tuple(float(v) for v in sel.values),
+                candidate_types=tuple(int(v) for v in cands.grasp_types),
+                pred_mean=sel.pred_mean, pred_std=sel.pred_std,
+                context=tuple(float(v) for v in cands.contexts_local[i]),
+                context_world=tuple(float(v) for v in cands.contexts_world[i]))
+        except Exception as exc:  # noqa: BLE001
+            times["selection"] = time.perf_counter() - t0
+            return finish("selection", exc)
+        times["selection"] = time.perf_counter() - t0
+
+        # 4. execution
+        t0 = time.perf_counter()
+        model = self.models[g]
+        frame = cands.frames[i]
+        s_local = torch.as_tensor(cands.contexts_local[i], dtype=torch.float64)
+        try:
+            if greedy:
+                th = sel.mu_theta_local.reshape(1, -1)
+            else:
+                th = model.policy.sample(s_local.reshape(1, -1),
+                                         generator=torch_generator(seeds.policy))
+            ref = model.window.batch().thetas[-1, _Q] if len(model.window) else None
+            theta_local = normalise_theta_quaternion(th[0], ref)
+            theta_world = np.asarray(frame.theta_to_world(theta_local.numpy()), dtype=float)
+            theta_world = normalise_theta_quaternion(torch.as_tensor(theta_world)).numpy()
+            fields["theta_local"] = tuple(float(v) for v in theta_local)
+            fields["theta"] = tuple(float(v) for v in theta_world)
+            plan_path = _via_path(obs, theta_world)
+            result = self.env.execute(theta_world, GraspType(g))
+        except Exception as exc:  # noqa: BLE001
+            times["execution"] = time.perf_counter() - t0
+            return finish("execution", exc)
+        times["execution"] = time.perf_counter() - t0
+        times["physics"] = float(result.timings.get("physics", 0.0)) if result.timings else 0.0
+        fields.update(
+            ret=float(result.ret), quality=float(result.quality),
+            force_closure=bool(result.force_closure), success=bool(result.success),
+            outcome=result.outcome.value, reason=result.reason or "",
+            lift_height=float(result.lift_height),
+            env_timings={k: float(v) for k, v in (result.timings or {}).items()})
+
+        # 5. update
+        if learn:
+            t0 = time.perf_counter()
+            try:
+                self._update(g, s_local, theta_local, result, obs)
+            except Exception as exc:  # noqa: BLE001 - the rollout stays a committed trial
+                times["update"] = time.perf_counter() - t0
+                fields["failed_phase"] = "update"
+                note = f"update: {type(exc).__name__}: {_one_line(exc)}"
+                fields["reason"] = f"{fields['reason']}; {note}" if fields["reason"] else note
+                return finish()
+            times["update"] = time.perf_counter() - t0
+        return finish()
+
+    # ------------------------------------------------------------------ phases
+    def _candidates(self, obs: Observation, seed: int) -> CandidateSet:
+        from hgrasp_torch.perception import find_grasp_candidates
+        from hgrasp_torch.perception.frames import CandidateFrame
+
+        cloud = torch.as_tensor(np.asarray(obs.points, dtype=float))
+        types, ctx_w, ctx_l, frames, resid = [], [], [], [], []
+        errors = []
+        for g in self.models:
+            gen = torch_generator(seed + 7919 * g)
+            try:
+                found = find_grasp_candidates(
+                    cloud, self.database, self.config.perception.num_candidates,
+                    grasp_type=GraspType(g), fingers=self.fingers, generator=gen)
+            except HGraspError as exc:  # e.g. no patches of this type yet, too few points
+                errors.append(f"{GraspType(g).label}: {_one_line(exc)}")
+                continue
+            contexts = np.asarray(_np(found.contexts), dtype=float).reshape(
+                -1, 6 * len(self.fingers))
+            res = np.asarray(_np(found.residuals), dtype=float).reshape(-1)
+            for k in range(len(contexts)):
+                if not np.all(np.isfinite(contexts[k])):
+                    continue
+                frame = CandidateFrame.from_context(contexts[k], self.fingers)
+                types.append(g)
+                ctx_w.append(contexts[k])
+                ctx_l.append(np.asarray(frame.context_to_local(contexts[k]), dtype=float))
+                frames.append(frame)
+                resid.append(res[k] if k < len(res) else np.nan)
+        if not types and errors:
+            raise _NoCandidates("; ".join(errors))
+        ds = 6 * len(self.fingers)
+        return CandidateSet(np.asarray(types, dtype=int), np.asarray(ctx_w).reshape(-1, ds),
+                            np.asarray(ctx_l).reshape(-1, ds), tuple(frames),
+                            np.asarray(resid, dtype=float))
+
+    def _select(self, cands: CandidateSet, obs: Observation, seed: int, *,
+                greedy: bool) -> _Selection:
+        from hgrasp_torch.acquisition import CostPenalizedAcquisition, make_acquisition, select
+        from hgrasp_torch.models import GraspTypeReturnModel, UncertainInputModel
+
+        ac = self.config.acquisition
+        s_local = torch.as_tensor(cands.contexts_local, dtype=torch.float64)
+        n, ds = s_local.shape
+        mu_theta = torch.zeros(n, THETA_DIM, dtype=torch.float64)
+        for g, m in self.models.items():
+            mask = torch.as_tensor(cands.grasp_types == g)
+            if bool(mask.any()):
+                mu = m.policy.mean(s_local[mask])
+                mu_theta[mask] = normalise_theta_quaternion(mu)
+        mu_z = torch.cat([mu_theta, s_local], dim=1)
+        d = mu_z.shape[1]
+        uncertain = {}
+        for g, m in self.models.items():
+            cov = torch.zeros(d, d, dtype=torch.float64)
+            cov[:THETA_DIM, :THETA_DIM] = m.policy.covariance
+            uncertain[g] = UncertainInputModel(m.gp, cov)
+        model = GraspTypeReturnModel(uncertain)
+        X = torch.cat([torch.as_tensor(cands.grasp_types, dtype=torch.float64).reshape(-1, 1),
+                       mu_z], dim=1)
+        best_f = max(float(m.gp.train_R.max()) for m in self.models.values())
+        gen = torch_generator(seed)
+        if greedy:
+            acqf = make_acquisition("ucb", model, beta=0.0)
+        else:
+            acqf = make_acquisition(ac.name, model, beta=ac.beta, epsilon=ac.epsilon,
+                                    best_f=best_f, generator=gen)
+        if self.config.collision.enabled:
+            costs = self._collision_costs(cands, mu_theta, obs)
+            acqf = CostPenalizedAcquisition(acqf, _TableCost(X, self.config.collision.weight
+                                                             * torch.as_tensor(costs)))
+        with torch.no_grad():
+            values = acqf(X.unsqueeze(1)).reshape(-1).detach().numpy().astype(float)
+            chosen = select(acqf, X, q=1)
+        idx = int(torch.as_tensor(chosen.indices).reshape(-1)[0])
+        g = int(cands.grasp_types[idx])
+        cov = torch.zeros(d, d, dtype=torch.float64)
+        cov[:THETA_DIM, :THETA_DIM] = self.models[g].policy.covariance
+        with torch.no_grad():
+            pred = self.models[g].gp.predict_uncertain(mu_z[idx:idx + 1], cov)
+        return _Selection(idx, values, float(pred.mean.reshape(-1)[0]),
+                          float(pred.variance.reshape(-1)[0].clamp_min(0.0).sqrt()),
+                          mu_theta[idx])
+
+    def _collision_costs(self, cands: CandidateSet, mu_theta_local: torch.Tensor,
+                         obs: Observation) -> np.ndarray:
+        thetas_world = np.stack([
+            normalise_theta_quaternion(torch.as_tensor(
+                np.asarray(f.theta_to_world(mu_theta_local[k].numpy()), dtype=float))).numpy()
+            for k, f in enumerate(cands.frames)])
+        if self._collision_cost is None:
+            self._collision_cost = _default_collision_cost(self.env, self.config)
+        costs = np.asarray(self._collision_cost(thetas_world, cands.grasp_types, obs),
+                           dtype=float).reshape(-1)
+        if costs.shape != (len(cands.grasp_types),) or not np.all(np.isfinite(costs)):
+            raise InputError(f"the collision cost returned {costs.shape} values (finite: "
+                             f"{bool(np.all(np.isfinite(costs)))}); expected "
+                             f"{len(cands.grasp_types)} finite costs")
+        return costs
+
+    def _update(self, g: int, s_local: torch.Tensor, theta_local: torch.Tensor,
+                result: RolloutResult, obs: Observation) -> None:
+        m = self.models[g]
+        r = float(result.ret)
+        z = torch.cat([theta_local, s_local]).reshape(1, -1)
+        m.gp.condition_on(z, torch.tensor([r], dtype=torch.float64))
+        m.window.append(s_local, theta_local, r)
+        if len(m.window) >= 2:
+            batch = m.window.batch()
+            upd = self._search.update(m.policy, batch.contexts, batch.thetas, batch.returns)
+            m.last_update = upd
+            if upd.converged:
+                m.policy = upd.policy
+        if result.success and result.contacts is not None:
+            by_finger = result.contacts.by_finger()
+            if all(f in by_finger for f in self.fingers):
+                self.database.add(GraspType(g), obs.points, dict(by_finger),
+                                  object_pose=obs.object_pose)
+
+
+class _NoCandidates(HGraspError):
+    """No grasp candidate was found (a failed trial, never raised out of run_trial)."""
+
+
+class _TableCost:
+    """A cost over the discrete candidate rows ``X`` (eq. 23's c_add), looked up by row.
+
+    The acquisition only ever sees the candidates' rows, so the cost of a row is the cost
+    precomputed for the candidate it equals (world-frame mean theta through the planner).
+    """
+
+    def __init__(self, rows: torch.Tensor, costs: torch.Tensor) -> None:
+        self.rows = rows
+        self.costs = costs.to(rows.dtype)
+
+    def __call__(self, X: torch.Tensor) -> torch.Tensor:
+        flat = X.reshape(-1, X.shape[-1]).to(self.rows.dtype)
+        dist = torch.cdist(flat, self.rows)
+        idx = dist.argmin(dim=1)
+        if bool((dist.gather(1, idx[:, None]) > 1e-9).any()):
+            raise InputError("the collision cost is defined on the trial's candidates only")
+        return self.costs[idx].reshape(X.shape[:-1])
+
+
+def _make_policy_search(config: LearnConfig) -> Any:
+    from hgrasp_torch.policies import REPS, RWR
+
+    pc = config.policy
+    floor = pc.min_std**2
+    if pc.method == "reps":
+        return REPS(epsilon=pc.kl_bound, ridge=pc.ridge, covariance_blend=pc.covariance_blend,
+                    min_variance=floor)
+    return RWR(beta=pc.rwr_temperature, ridge=pc.ridge, covariance_blend=pc.covariance_blend,
+               min_variance=floor)
+
+
+def _default_collision_cost(env: Environment, config: LearnConfig) -> CollisionCostFactory:
+    from hgrasp_torch.kinematics import make_collision_cost
+
+    robot = getattr(env, "robot", None)
+    return make_collision_cost(robot, margin=config.collision.margin)
+
+
+def _context_from_contacts(obs: Observation, result: RolloutResult,
+                           fingers: Sequence[str]) -> np.ndarray | None:
+    """Context (eq. 9) of a demonstration from its finger contacts, as perception does."""
+    from hgrasp_torch.perception import context_from_contacts
+
+    by_finger = result.contacts.by_finger()
+    s = context_from_contacts(obs.points, {f: by_finger[f] for f in fingers}, fingers=fingers,
+                              normals=obs.normals, camera_position=obs.camera_position)
+    s = np.asarray(_np(s), dtype=float).reshape(-1)
+    return s if np.all(np.isfinite(s)) else None
+
+
+def _database_state(db: Any) -> Any:
+    if hasattr(db, "to_dict"):
+        return {"kind": "dict", "data": db.to_dict()}
+    import pathlib
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = pathlib.Path(tmp) / "contact_db"
+        db.save(path)
+        files = {}
+        for p in sorted(path.rglob("*")) if path.is_dir() else [path]:
+            if p.is_file():
+                files[str(p.relative_to(path) if path.is_dir() else p.name)] = p.read_bytes()
+        return {"kind": "files", "dir": path.is_dir(), "files": files}
+
+
+def _database_from_state(state: Mapping[str, Any]) -> Any:
+    from hgrasp_torch.perception import ContactDatabase
+
+    if state["kind"] == "dict":
+        return ContactDatabase.from_dict(state["data"])
+    import pathlib
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = pathlib.Path(tmp) / "contact_db"
+        if state["dir"]:
+            for rel, data in state["files"].items():
+                (path / rel).parent.mkdir(parents=True, exist_ok=True)
+                (path / rel).write_bytes(data)
+        else:
+            ((name, data),) = state["files"].items()
+            path = pathlib.Path(tmp) / name
+            path.write_bytes(data)
+        return ContactDatabase.load(path)
+
+
+def _via_path(obs: Observation, theta_world: np.ndarray) -> np.ndarray:
+    """The planned tool path for review: start (above the via point), via, grasp."""
+    via = theta_world[3:6]
+    grasp = theta_world[0:3]
+    start = via + np.array([0.0, 0.0, 0.12])
+    return np.stack([start, via, grasp])
+
+
+def _t(x: Any) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(_np(x), dtype=float), dtype=torch.float64).reshape(-1)
+
+
+def _np(x: Any) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())[:500] or type(exc).__name__
+

@@ -1,0 +1,351 @@
+"""A learning run end to end: store, environment, demonstrations, trials, summary.
+
+:func:`run_learning` is what ``hgrasp learn`` does. A new run creates ``RUN/`` (see
+:mod:`hgrasp_torch.learning.store`), builds the environment from ``config.env``, asks it for
+scripted demonstrations (``config.demos.per_type`` per grasp type), initialises the learner
+from them, checkpoints that state as ``init.pt``, then runs trials ``0 .. trials-1``,
+committing each (checkpoint, then row). ``resume=True`` reopens ``RUN/``, rebuilds the
+learner from the checkpoint of the last committed trial and continues with the next index.
+
+Observers (e.g. the Rerun logger of :mod:`hgrasp_torch.viz`) are called after each commit
+with the trial's :class:`~hgrasp_torch.learning.artifacts.TrialArtifacts`; an observer that
+raises is reported once and dropped, never stopping the run.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import os
+import pathlib
+import sys
+import time
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from hgrasp_torch.environment import Environment, GraspType
+from hgrasp_torch.learning.artifacts import TrialArtifacts
+from hgrasp_torch.learning.config import LearnConfig, config_from_dict, dump_config
+from hgrasp_torch.learning.learner import HierarchicalLearner
+from hgrasp_torch.learning.seeding import INIT_TRIAL, trial_seeds
+from hgrasp_torch.learning.store import PHASES, RunStore, TrialRecord
+
+__all__ = [
+    "RunOptions",
+    "RunSummary",
+    "PhaseBreakdown",
+    "run_learning",
+    "make_environment",
+    "make_demonstrations",
+    "phase_breakdown",
+    "METRIC_WINDOW",
+]
+
+Observer = Callable[[TrialArtifacts], None]
+
+#: Moving window (trials) of the running success rate and GP error handed to observers.
+METRIC_WINDOW = 20
+
+
+def make_environment(config: LearnConfig, *, seed: int | None = None,
+                     objects: str | Sequence[str] | None = None) -> Environment:
+    """The PyBullet simulator configured by ``config.env`` (objects overridable)."""
+    from hgrasp_torch.sim import GraspSimulator
+
+    ec = config.env
+    kwargs: dict[str, Any] = {
+        "objects": ec.objects if objects is None else objects,
+        "obstacles": ec.obstacles,
+        "gui": ec.gui,
+        "seed": config.seed if seed is None else seed,
+        "record_trace": config.record.rerun and config.record.trace,
+    }
+    if ec.robot:
+        kwargs["robot"] = ec.robot
+    if ec.time_step > 0:
+        kwargs["time_step"] = ec.time_step
+    return GraspSimulator(**kwargs)
+
+
+def make_demonstrations(env: Environment, config: LearnConfig) -> list[Any]:
+    """``config.demos.per_type`` scripted demonstrations per grasp type of ``env``."""
+    from hgrasp_torch.sim import scripted_demonstrations
+
+    seeds = trial_seeds(config.seed, INIT_TRIAL)
+    demos: list[Any] = []
+    for g in env.grasp_types:
+        demos.extend(scripted_demonstrations(env, GraspType(g), n=config.demos.per_type,
+                                             seed=seeds.env + int(g)))
+    return demos
+
+
+@dataclass(frozen=True)
+class PhaseBreakdown:
+    """Time per phase over a set of trials.
+
+    Attributes:
+        totals: seconds per phase (:data:`~hgrasp_torch.learning.store.PHASES`, plus
+            ``total``: the trials' wall time, and ``outside_physics`` = total - physics).
+        trials: number of trials summed.
+    """
+
+    totals: Mapping[str, float]
+    trials: int
+
+    @property
+    def overhead_share(self) -> float:
+        """Share of trial wall time spent outside physics stepping."""
+        total = self.totals.get("total", 0.0)
+        return self.totals.get("outside_physics", 0.0) / total if total > 0 else math.nan
+
+    def format(self) -> str:
+        total = self.totals.get("total", 0.0) or math.nan
+        n = max(self.trials, 1)
+        lines = [f"time per phase over {self.trials} trials (seconds; per trial; share of wall):"]
+        for p in (*PHASES, "outside_physics", "total"):
+            t = self.totals.get(p, 0.0)
+            label = {"execution": "execution (all)", "physics": "  of which physics",
+                     "outside_physics": "outside physics"}.get(p, p)
+            lines.append(f"  {label:<20} {t:9.2f}  {t / n:8.3f}  {100 * t / total:5.1f}%")
+        return "\n".join(lines)
+
+
+def phase_breakdown(records: Sequence[TrialRecord]) -> PhaseBreakdown:
+    """Sums the per-phase times of ``records``."""
+    totals = dict.fromkeys((*PHASES, "total"), 0.0)
+    for r in records:
+        for p in PHASES:
+            totals[p] += float(r.timings.get(p, 0.0))
+        totals["total"] += float(r.timings.get("total", 0.0))
+    totals["outside_physics"] = totals["total"] - totals["physics"]
+    return PhaseBreakdown(totals, len(records))
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What a (possibly resumed) run did.
+
+    Attributes:
+        run_dir: the run directory.
+        name: the configuration's name.
+        trials: committed trials in the run.
+        trials_this_process: trials run by this call.
+        success_rate: over all committed trials.
+        first_window: success rate of the first ``window`` trials.
+        last_window: success rate of the last ``window`` trials.
+        window: that window.
+        outcomes: count per outcome label over all trials.
+        per_type: (trials, successes) per grasp type label.
+        phases: time per phase over this call's trials.
+        wall_time: seconds this call took (including setup and demonstrations).
+    """
+
+    run_dir: pathlib.Path
+    name: str
+    trials: int
+    trials_this_process: int
+    success_rate: float
+    first_window: float
+    last_window: float
+    window: int
+    outcomes: Mapping[str, int]
+    per_type: Mapping[str, tuple[int, int]]
+    phases: PhaseBreakdown
+    wall_time: float
+
+    def format(self) -> str:
+        pct = (lambda x: "n/a" if not math.isfinite(x) else f"{100 * x:.1f}%")
+        lines = [
+            f"run {self.run_dir} ({self.name}): {self.trials} trials committed, "
+            f"{self.trials_this_process} run now in {self.wall_time:.1f} s",
+            f"success rate {pct(self.success_rate)} overall; first {self.window}: "
+            f"{pct(self.first_window)}, last {self.window}: {pct(self.last_window)} "
+            f"(paper: 67.5% -> 94.1% after 400 trials)",
+            "outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(self.outcomes.items())),
+            "per grasp type (trials, successes): " + ", ".join(
+                f"{k} {n}/{s}" for k, (n, s) in self.per_type.items()),
+            self.phases.format(),
+        ]
+        return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How :func:`run_learning` runs (not part of the run's configuration).
+
+    Attributes:
+        progress: show a tqdm progress bar with the running success rate.
+        trials: on resume, a new target number of trials (default: the run's own).
+        env_factory: ``config -> Environment`` (default :func:`make_environment`).
+        demo_factory: ``(env, config) -> demonstrations`` (default
+            :func:`make_demonstrations`).
+        observer_factory: ``(store, config, env) -> observers`` called once the store is
+            open (the CLI builds its Rerun logger here).
+        stop_after: stop after this many trials in this call (tests, benchmarks).
+    """
+
+    progress: bool = True
+    trials: int | None = None
+    env_factory: Callable[[LearnConfig], Environment] | None = None
+    demo_factory: Callable[[Environment, LearnConfig], Sequence[Any]] | None = None
+    observer_factory: Callable[[RunStore, LearnConfig, Environment], Sequence[Observer]] | None = None
+    stop_after: int | None = None
+    extra_meta: Mapping[str, str] = field(default_factory=dict)
+
+
+def run_learning(
+    run_dir: str | os.PathLike[str],
+    *,
+    config: LearnConfig | None = None,
+    resume: bool = False,
+    options: RunOptions = RunOptions(),
+    observers: Sequence[Observer] = (),
+) -> RunSummary:
+    """Runs (or resumes) a learning run in ``run_dir``.
+
+    Args:
+        run_dir: the run directory (created for a new run).
+        config: the configuration of a new run (``None`` with ``resume=False``: defaults);
+            ignored on resume (the run's own is used).
+        resume: continue the run in ``run_dir``.
+        options: see :class:`RunOptions`.
+        observers: called with each committed trial's artifacts.
+
+    Raises:
+        RunStoreError: the directory cannot be created, opened or resumed.
+        ConfigError: the configuration (or the run's stored one) is invalid.
+    """
+    t_wall = time.perf_counter()
+    run_dir = pathlib.Path(run_dir)
+    if resume:
+        store = RunStore.open(run_dir, write=True)
+        import yaml
+
+        config = config_from_dict(yaml.safe_load(store.config_yaml) or {})
+        target = options.trials if options.trials is not None else int(
+            store.get_meta("target_trials") or config.trials)
+        if options.trials is not None:
+            store.set_meta("target_trials", str(target))
+    else:
+        config = config if config is not None else LearnConfig()
+        store = RunStore.create(run_dir, dump_config(config),
+                                meta={"target_trials": str(config.trials),
+                                      "recording_id": f"hgrasp-{run_dir.resolve().name}-"
+                                                      f"{config.seed}-{time.time_ns()}",
+                                      **options.extra_meta})
+        target = config.trials
+    torch.set_num_threads(config.threads)
+    try:
+        env = (options.env_factory or make_environment)(config)
+        if resume:
+            n_done, state = store.resume_state()
+            learner = HierarchicalLearner.from_state_dict(env, config, state)
+        else:
+            demos = (options.demo_factory or make_demonstrations)(env, config)
+            store.add_demonstrations([
+                {"object": d.object_name, "g": int(GraspType.parse(d.grasp_type)),
+                 "theta": np.asarray(d.theta, float), "ret": d.result.ret,
+                 "quality": d.result.quality, "success": d.result.success,
+                 "outcome": d.result.outcome.value, "reason": d.result.reason}
+                for d in demos])
+            learner, report = HierarchicalLearner.from_demonstrations(env, config, demos)
+            store.set_meta("init_report", repr(report))
+            store.save_checkpoint(None, learner.state_dict())
+            n_done = 0
+        all_obs = list(observers)
+        if options.observer_factory is not None:
+            all_obs.extend(options.observer_factory(store, config, env))
+        records = store.trials()
+        recent_s = collections.deque((r.success for r in records[-METRIC_WINDOW:]),
+                                     maxlen=METRIC_WINDOW)
+        recent_e = collections.deque(
+            (abs(r.pred_mean - r.ret) for r in records[-METRIC_WINDOW:]
+             if math.isfinite(r.pred_mean)), maxlen=METRIC_WINDOW)
+        successes = sum(r.success for r in records)
+        bar = _progress(options.progress, target, n_done)
+        this: list[TrialRecord] = []
+        i = n_done
+        while i < target and (options.stop_after is None or len(this) < options.stop_after):
+            outcome = learner.run_trial(i)
+            store.commit_trial(outcome.record, learner.state_dict())
+            rec = outcome.record
+            this.append(rec)
+            successes += rec.success
+            recent_s.append(rec.success)
+            if math.isfinite(rec.pred_mean):
+                recent_e.append(abs(rec.pred_mean - rec.ret))
+            art = replace(outcome.artifacts,
+                          success_rate=float(np.mean(recent_s)) if recent_s else math.nan,
+                          gp_error=float(np.mean(recent_e)) if recent_e else math.nan)
+            for ob in list(all_obs):
+                try:
+                    ob(art)
+                except Exception as exc:  # noqa: BLE001 - review must not stop learning
+                    warnings.warn(f"observer {ob!r} failed on trial {i} and is dropped: "
+                                  f"{type(exc).__name__}: {exc}", stacklevel=1)
+                    all_obs.remove(ob)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(f"success {100 * successes / (i + 1):.0f}% "
+                                    f"(last {len(recent_s)}: {100 * np.mean(recent_s):.0f}%)")
+            i += 1
+        if bar is not None:
+            bar.close()
+        _export_database(store, learner)
+        all_records = store.trials()
+        store.set_meta("status", "finished" if len(all_records) >= target else "partial")
+    finally:
+        close = getattr(locals().get("env"), "close", None)
+        if callable(close):
+            try:
+                close()
+            except Exception:  # noqa: BLE001
+                pass
+        store.close()
+    return _summary(run_dir, config, all_records, this, time.perf_counter() - t_wall)
+
+
+def _export_database(store: RunStore, learner: HierarchicalLearner) -> None:
+    db = learner.database
+    if hasattr(db, "save"):
+        try:
+            db.save(store.root / "contact_db")
+        except Exception as exc:  # noqa: BLE001 - the checkpoint holds it anyway
+            warnings.warn(f"could not export the contact database: {exc}", stacklevel=1)
+
+
+def _progress(enabled: bool, total: int, initial: int) -> Any:
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="trial", dynamic_ncols=True,
+                file=sys.stderr, desc="learning")
+
+
+def _summary(run_dir: pathlib.Path, config: LearnConfig, records: Sequence[TrialRecord],
+             this: Sequence[TrialRecord], wall: float) -> RunSummary:
+    w = min(METRIC_WINDOW, max(1, len(records)))
+    succ = np.array([r.success for r in records], dtype=float)
+    outcomes: dict[str, int] = {}
+    per_type: dict[str, list[int]] = {}
+    for r in records:
+        outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
+        label = GraspType(r.grasp_type).label if r.grasp_type >= 0 else "none"
+        e = per_type.setdefault(label, [0, 0])
+        e[0] += 1
+        e[1] += int(r.success)
+    return RunSummary(
+        run_dir=run_dir, name=config.name, trials=len(records),
+        trials_this_process=len(this),
+        success_rate=float(succ.mean()) if len(succ) else math.nan,
+        first_window=float(succ[:w].mean()) if len(succ) else math.nan,
+        last_window=float(succ[-w:].mean()) if len(succ) else math.nan,
+        window=w, outcomes=outcomes, per_type={k: (v[0], v[1]) for k, v in per_type.items()},
+        phases=phase_breakdown(this), wall_time=wall)
+

@@ -1,0 +1,115 @@
+"""The `hgrasp` command: clean one-line failures, report and review on a stored run."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+
+import pytest
+
+from hgrasp_torch.cli import main
+from hgrasp_torch.learning.store import PHASES, RunStore, TrialRecord
+
+
+def _one_error_line(capsys, argv) -> str:
+    code = main(argv)
+    out = capsys.readouterr()
+    assert code == 2, (code, out)
+    lines = [ln for ln in out.err.splitlines() if ln.strip()]
+    assert len(lines) == 1, out.err
+    assert "Traceback" not in out.err
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["learn", "--set", "policy.method=ppo"], "policy.method"),
+        (["learn", "--set", "policy.kl_bound=-2"], "policy.kl_bound"),
+        (["learn", "--set", "acquisition.name=Bogus"], "acquisition.name"),
+        (["learn", "--set", "nonsense.key=1"], "nonsense"),
+        (["learn", "--set", "trials"], "key.path=value"),
+        (["learn", "--trials", "-3"], "--trials"),
+        (["learn", "--config", "/nonexistent/config.yaml"], "does not exist"),
+        (["learn", "--resume", "/nonexistent/run"], "does not exist"),
+        (["learn", "--resume", "/nonexistent/run", "--seed", "3"], "--resume"),
+        (["report", "/nonexistent/run"], "does not exist"),
+        (["eval", "/nonexistent/run"], "does not exist"),
+        (["review", "/nonexistent/run"], "does not exist"),
+    ],
+)
+def test_bad_input_gives_one_line(capsys, argv, needle):
+    line = _one_error_line(capsys, argv)
+    assert line.startswith(f"hgrasp {argv[0]}: error:") and needle in line
+
+
+def test_bad_yaml_file_and_missing_object(capsys, tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("policy:\n  method: [reps\n")
+    assert "not valid YAML" in _one_error_line(capsys, ["learn", "--config", str(bad)])
+    wrong = tmp_path / "wrong.yaml"
+    wrong.write_text("policy:\n  window: 1\n")
+    assert "policy.window" in _one_error_line(capsys, ["learn", "--config", str(wrong)])
+    run = _fake_run(tmp_path / "run", 3)
+    line = _one_error_line(capsys, ["eval", str(run), "--object", str(tmp_path / "no.urdf")])
+    assert "no such file" in line
+
+
+def test_console_script_exit_status_and_no_traceback(tmp_path):
+    env = dict(os.environ, RERUN_ANALYTICS="off")
+    proc = subprocess.run(
+        [sys.executable, "-m", "hgrasp_torch.cli", "learn", "--set", "policy.method=ppo",
+         "--out", str(tmp_path / "r")], capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists()  # nothing is created for a bad configuration
+
+
+def _fake_run(root, n: int):
+    """A run directory with ``n`` synthetic rows (store mechanics only, no learning)."""
+    store = RunStore.create(root, "seed: 0\n")
+    for i in range(n):
+        store.commit_trial(TrialRecord(
+            trial=i, object="o", grasp_type=i % 3, ret=float(i % 2), success=bool(i % 2),
+            outcome="success" if i % 2 else "slipped", pred_mean=0.5,
+            timings=dict.fromkeys(PHASES, 0.1) | {"total": 1.0}), None)
+    store.close()
+    return root
+
+
+def test_report_writes_png_and_csv(capsys, tmp_path):
+    a = _fake_run(tmp_path / "a", 30)
+    b = _fake_run(tmp_path / "b", 10)
+    out = tmp_path / "rep"
+    assert main(["report", str(a), str(b), "--out", str(out), "--window", "5"]) == 0
+    text = capsys.readouterr().out
+    assert "a: 30 trials" in text and "b: 10 trials" in text
+    for name in ("success_rate.png", "gp_error.png", "curves.csv"):
+        assert (out / name).stat().st_size > 0
+    rows = list(csv.DictReader(open(out / "curves.csv")))
+    assert len(rows) == 40
+    # alternating success -> the 5-trial moving average after trial 4 is 2/5 or 3/5
+    rates = [float(r["success_rate"]) for r in rows if r["run"] == "a"][4:]
+    assert set(round(x, 6) for x in rates) <= {0.4, 0.6}
+    assert all(abs(float(r["abs_error"]) - 0.5) < 1e-12 for r in rows)
+
+
+def test_report_of_an_empty_run_fails_cleanly(capsys, tmp_path):
+    run = _fake_run(tmp_path / "e", 0)
+    assert "no committed trials" in _one_error_line(capsys, ["report", str(run)])
+
+
+def test_review_without_recording_and_print_only(capsys, tmp_path, monkeypatch):
+    run = _fake_run(tmp_path / "r", 2)
+    assert "no Rerun recording" in _one_error_line(capsys, ["review", str(run)])
+    (run / "run.rrd").write_bytes(b"")
+    assert main(["review", str(run), "--print-only"]) == 0
+    assert capsys.readouterr().out.strip() == str(run / "run.rrd")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    code = main(["review", str(run)])
+    out = capsys.readouterr().out.strip().splitlines()
+    assert code == 1 and len(out) == 1 and "cannot start the Rerun viewer" in out[0]
+    assert str(run / "run.rrd") in out[0]
