@@ -4,6 +4,8 @@
   with warm-started refits and checkpoints.
 - :func:`moment_match` / :meth:`ReturnGP.predict_uncertain` — mean and variance of the return
   under ``z ~ N(mu_z, Sigma_z)`` by exact moment matching (eq. 14-19).
+- :class:`UncertainInputModel` / :class:`GraspTypeReturnModel` — BoTorch models whose
+  ``posterior(X)`` is that moment-matched Gaussian (one grasp type / all grasp types).
 """
 
 from hgrasp_torch.models.moment_matching import SEGPStats, UncertainPrediction, moment_match
@@ -13,6 +15,11 @@ from hgrasp_torch.models.return_gp import (
     ReturnGP,
     ReturnGPCheckpoint,
     ReturnGPConfig,
+)
+from hgrasp_torch.models.uncertain_input import (
+    GraspTypeReturnModel,
+    UncertainInputModel,
+    theta_block_covariance,
 )
 
 __all__ = [
@@ -24,4 +31,7 @@ __all__ = [
     "UncertainPrediction",
     "SEGPStats",
     "moment_match",
+    "UncertainInputModel",
+    "GraspTypeReturnModel",
+    "theta_block_covariance",
 ]

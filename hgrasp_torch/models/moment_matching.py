@@ -90,6 +90,8 @@ __all__ = [
     "UncertainPrediction",
     "SEGPStats",
     "MomentTerms",
+    "SharedFactors",
+    "shared_factors",
     "moment_terms",
     "cross_covariance",
     "moment_match",
@@ -195,13 +197,48 @@ def _quad_shared(x: Tensor, mu: Tensor, w: Tensor) -> Tensor:
             + (muw * mu).sum(-1, keepdim=True)).clamp_min(0.0)
 
 
-def moment_terms(stats: SEGPStats, mean_w: Tensor, cov_w: Tensor) -> MomentTerms:
+class SharedFactors(NamedTuple):
+    """Candidate-independent factors for one shared whitened covariance ``S`` (``d x d``).
+
+    Attributes:
+        w1, logdet1: ``(I + S)^-1`` and ``log|I + S|``.
+        w2, logdet2: ``(I + 2S)^-1`` and ``log|I + 2S|``.
+        g: ``n x n`` matrix ``G`` (see the module docstring).
+        kg: ``n x n`` ``(K + s2 I)^-1 o G``.
+    """
+
+    w1: Tensor
+    logdet1: Tensor
+    w2: Tensor
+    logdet2: Tensor
+    g: Tensor
+    kg: Tensor
+
+
+def shared_factors(stats: SEGPStats, cov_w: Tensor) -> SharedFactors:
+    """Precomputes the ``n x n`` factors shared by all candidates with covariance ``cov_w: d x d``."""
+    x = stats.train_w
+    eye = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device)
+    w1, logdet1 = _inv_logdet(eye + cov_w)
+    w2, logdet2 = _inv_logdet(eye + 2.0 * cov_w)
+    t = 0.5 * (eye - w2)
+    xt = x @ t
+    xtx = (xt * x).sum(-1)
+    dist = xtx.unsqueeze(-1) + xtx.unsqueeze(-2) - 2.0 * xt @ x.transpose(-2, -1)
+    g = torch.exp(-0.5 * dist.clamp_min(0.0))
+    return SharedFactors(w1, logdet1, w2, logdet2, g, stats.kinv * g)
+
+
+def moment_terms(
+    stats: SEGPStats, mean_w: Tensor, cov_w: Tensor, factors: SharedFactors | None = None
+) -> MomentTerms:
     """Moment-matching terms for ``c`` candidates in whitened coordinates.
 
     Args:
         stats: the fitted GP's statistics.
         mean_w: ``c x d`` whitened input means.
         cov_w: ``d x d`` whitened covariance shared by all candidates, or ``c x d x d``.
+        factors: :func:`shared_factors` of ``cov_w`` (shared case only) to reuse across calls.
 
     Returns:
         :class:`MomentTerms` with ``c``-vectors (and ``q: c x n``), standardised units.
@@ -211,13 +248,15 @@ def moment_terms(stats: SEGPStats, mean_w: Tensor, cov_w: Tensor) -> MomentTerms
     d = x.shape[-1]
     eye = torch.eye(d, dtype=x.dtype, device=x.device)
     shared = cov_w.ndim == 2
-    w1, logdet1 = _inv_logdet(eye + cov_w)
-    w2, logdet2 = _inv_logdet(eye + 2.0 * cov_w)
-    t = 0.5 * (eye - w2)
     if shared:
+        f = factors if factors is not None else shared_factors(stats, cov_w)
+        w1, logdet1, w2, logdet2 = f.w1, f.logdet1, f.w2, f.logdet2
         quad1 = _quad_shared(x, mean_w, w1)
         quad2 = _quad_shared(x, mean_w, w2)
     else:
+        w1, logdet1 = _inv_logdet(eye + cov_w)
+        w2, logdet2 = _inv_logdet(eye + 2.0 * cov_w)
+        t = 0.5 * (eye - w2)
         u = x.unsqueeze(0) - mean_w.unsqueeze(-2)  # c x n x d
         quad1 = ((u @ w1) * u).sum(-1).clamp_min(0.0)
         quad2 = ((u @ w2) * u).sum(-1).clamp_min(0.0)
@@ -228,12 +267,8 @@ def moment_terms(stats: SEGPStats, mean_w: Tensor, cov_w: Tensor) -> MomentTerms
     c2 = sf2 * sf2 * torch.exp(-0.5 * logdet2)  # () or c
     wb = e * beta
     if shared:
-        xt = x @ t
-        xtx = (xt * x).sum(-1)
-        dist = (xtx.unsqueeze(-1) + xtx.unsqueeze(-2) - 2.0 * xt @ x.transpose(-2, -1))
-        g = torch.exp(-0.5 * dist.clamp_min(0.0))
-        quad_m = ((wb @ g) * wb).sum(-1)
-        quad_k = ((e @ (kinv * g)) * e).sum(-1)
+        quad_m = ((wb @ f.g) * wb).sum(-1)
+        quad_k = ((e @ f.kg) * e).sum(-1)
     else:
         quad_m, quad_k = _per_candidate_quads(x, t, cov_w, e, wb, kinv)
     var_mean = (c2 * quad_m - qbeta.square()).clamp_min(0.0)

@@ -115,6 +115,7 @@ class ReturnGPConfig:
             (normalise by the training data's range, recomputed on every refit).
         noise_floor: lower bound of the noise variance in standardised units.
         warm_maxiter: L-BFGS iterations of a warm refit.
+        warm_ftol: relative loss reduction below which a warm refit stops (L-BFGS-B ftol).
         cold_maxiter: L-BFGS iterations of each cold restart.
         restarts: random restarts of a cold fit in addition to the default start.
         poor_fit_tol: a warm fit whose loss (per datum) exceeds the default start's loss by
@@ -128,6 +129,7 @@ class ReturnGPConfig:
     input_bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None
     noise_floor: float = 1e-6
     warm_maxiter: int = 40
+    warm_ftol: float = 1e-6
     cold_maxiter: int = 300
     restarts: int = 3
     poor_fit_tol: float = 0.05
@@ -655,7 +657,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
             self._set_vector(saved)
         return val if math.isfinite(val) else math.inf
 
-    def _optimize(self, x0: np.ndarray, maxiter: int) -> _OptResult:
+    def _optimize(self, x0: np.ndarray, maxiter: int, ftol: float = 2.2e-9) -> _OptResult:
         params = self._opt_params()
         best = {"loss": math.inf, "x": x0.copy()}
 
@@ -673,7 +675,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
 
         try:
             res = minimize(fun, x0, jac=True, method="L-BFGS-B",
-                           options={"maxiter": int(maxiter), "gtol": 1e-6})
+                           options={"maxiter": int(maxiter), "gtol": 1e-6, "ftol": ftol})
             nit, nfev, msg = int(res.nit), int(res.nfev), str(res.message)
         except (RuntimeError, ValueError, FloatingPointError) as exc:
             nit, nfev, msg = 0, 0, f"optimiser raised {type(exc).__name__}: {exc}"
@@ -708,7 +710,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
             results: list[_OptResult] = []
             used = mode
             if mode == "warm":
-                warm = self._optimize(previous, self.config.warm_maxiter)
+                warm = self._optimize(previous, self.config.warm_maxiter, self.config.warm_ftol)
                 nit, nfev = warm.nit, warm.nfev
                 results.append(warm)
                 ref = self._loss_at(self._default_start())
