@@ -195,6 +195,8 @@ class HierarchicalLearner:
         self.fingers = tuple(config.perception.fingers)
         self._collision_cost = collision_cost
         self._search = _make_policy_search(config)
+        #: compute the planned path and body points of each trial for observers (review)
+        self.review_geometry = bool(config.record.rerun)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -354,6 +356,7 @@ class HierarchicalLearner:
         sel: _Selection | None = None
         result: RolloutResult | None = None
         plan_path: np.ndarray | None = None
+        body_points: np.ndarray | None = None
 
         def finish(phase: str = "", exc: BaseException | None = None,
                    outcome: str | None = None) -> TrialOutcome:
@@ -374,7 +377,7 @@ class HierarchicalLearner:
                 acq_values=sel.values if sel is not None else np.full(
                     0 if cands is None else len(cands.grasp_types), np.nan),
                 chosen=sel.index if sel is not None else -1,
-                plan_path=plan_path, result=result)
+                plan_path=plan_path, body_points=body_points, result=result)
             return TrialOutcome(record, art)
 
         # 1. observe
@@ -436,13 +439,18 @@ class HierarchicalLearner:
             theta_world = normalise_theta_quaternion(torch.as_tensor(theta_world)).numpy()
             fields["theta_local"] = tuple(float(v) for v in theta_local)
             fields["theta"] = tuple(float(v) for v in theta_world)
-            plan_path = _via_path(obs, theta_world)
             result = self.env.execute(theta_world, GraspType(g))
         except Exception as exc:  # noqa: BLE001
             times["execution"] = time.perf_counter() - t0
             return finish("execution", exc)
         times["execution"] = time.perf_counter() - t0
         times["physics"] = float(result.timings.get("physics", 0.0)) if result.timings else 0.0
+        if self.review_geometry:  # for observers only; outside the timed phases
+            try:
+                plan_path = _via_path(theta_world)
+                body_points = _body_points(self.env, result.joint_path)
+            except Exception:  # noqa: BLE001 - review geometry is optional
+                plan_path, body_points = None, None
         fields.update(
             ret=float(result.ret), quality=float(result.quality),
             force_closure=bool(result.force_closure), success=bool(result.success),
@@ -676,12 +684,29 @@ def _database_from_state(state: Mapping[str, Any]) -> Any:
         return ContactDatabase.load(path)
 
 
-def _via_path(obs: Observation, theta_world: np.ndarray) -> np.ndarray:
-    """The planned tool path for review: start (above the via point), via, grasp."""
-    via = theta_world[3:6]
-    grasp = theta_world[0:3]
-    start = via + np.array([0.0, 0.0, 0.12])
-    return np.stack([start, via, grasp])
+def _via_path(theta_world: np.ndarray, num_points: int = 24) -> np.ndarray:
+    """The planned tool path for review (start -> via -> grasp): ``T x 3``, world frame."""
+    from hgrasp_torch.kinematics import plan_grasp_motion
+
+    path = plan_grasp_motion(torch.as_tensor(theta_world, dtype=torch.float64),
+                             num_points=num_points)
+    return path.positions[0].detach().numpy()
+
+
+def _body_points(env: Environment, joint_path: np.ndarray | None, samples: int = 6
+                 ) -> np.ndarray | None:
+    """Body points (``S x B x 3``) along the executed joint path, when the robot exposes its
+    kinematic model (``env.robot_model``, a :class:`hgrasp_torch.kinematics.RobotModel`)."""
+    model = getattr(env, "robot_model", None)
+    if model is None or joint_path is None or len(joint_path) == 0:
+        return None
+    q = torch.as_tensor(np.asarray(joint_path, dtype=float))
+    idx = torch.linspace(0, len(q) - 1, min(samples, len(q))).round().long()
+    base = getattr(env, "robot_base_pose", None)
+    with torch.no_grad():
+        pts = model.body_points(q[idx].to(torch.float64),
+                                None if base is None else torch.as_tensor(base))
+    return pts.detach().numpy()
 
 
 def _t(x: Any) -> torch.Tensor:

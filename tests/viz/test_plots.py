@@ -1,0 +1,39 @@
+"""Learning curves: moving averages against a plain loop, report files."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from hgrasp_torch.learning.store import TrialRecord
+from hgrasp_torch.viz.plots import learning_curves, moving_average, write_report
+
+
+def _loop_average(x, w):
+    out = []
+    for i in range(len(x)):
+        win = [v for v in x[max(0, i - w + 1): i + 1] if math.isfinite(v)]
+        out.append(sum(win) / len(win) if win else math.nan)
+    return np.array(out)
+
+
+def test_moving_average_matches_a_loop():
+    rng = np.random.default_rng(1)
+    for w in (1, 3, 20):
+        x = rng.normal(size=57)
+        x[rng.random(57) < 0.2] = np.nan
+        np.testing.assert_allclose(moving_average(x, w), _loop_average(list(x), w),
+                                   equal_nan=True)
+    assert np.isnan(moving_average(np.array([np.nan, np.nan]), 5)).all()
+
+
+def test_learning_curves_and_report(tmp_path):
+    recs = [TrialRecord(trial=i, success=i >= 10, ret=float(i >= 10),
+                        pred_mean=math.nan if i == 0 else 0.5) for i in range(20)]
+    c = learning_curves(recs, window=5)
+    assert c.success_rate[4] == 0.0 and c.success_rate[-1] == 1.0
+    assert math.isnan(c.gp_error[0]) and c.gp_error[-1] == 0.5
+    files = write_report({"a": recs}, tmp_path / "r", window=5)
+    assert files.success_png.read_bytes()[:4] == b"\x89PNG"
+    assert files.csv.read_text().count("\n") == 21
