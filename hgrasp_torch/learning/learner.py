@@ -242,22 +242,30 @@ class HierarchicalLearner:
             obs: Observation = demo.observation
             if res.success:
                 successes[g] = successes.get(g, 0) + 1
-            if res.contacts is None:
+            contacts = _finger_contacts(res)
+            if any(f not in contacts for f in fingers):
                 continue
-            by_finger = res.contacts.by_finger()
-            if any(f not in by_finger for f in fingers):
+            try:  # the demo's context, computed as perception computes a candidate's
+                patch = database.make_patch(GraspType(g), obs.points, contacts,
+                                            object_normals=obs.normals,
+                                            camera_position=obs.camera_position)
+            except HGraspError:
                 continue
-            s_world = _context_from_contacts(obs, res, fingers)
-            if s_world is None:
+            s_world = _context_from_patch(patch, fingers)
+            if not np.all(np.isfinite(s_world)):
                 continue
             frame = CandidateFrame.from_context(s_world, fingers)
             s_local = _t(frame.context_to_local(s_world))
             th_local = _t(frame.theta_to_local(np.asarray(demo.theta, dtype=float)))
             per.setdefault(g, []).append((s_local, th_local, float(res.ret), res.success))
             if res.success:
-                database.add(GraspType(g), obs.points, dict(by_finger),
-                             object_pose=obs.object_pose)
-                added += 1
+                try:
+                    database.add(GraspType(g), obs.points, contacts,
+                                 object_pose=obs.object_pose, object_normals=obs.normals,
+                                 camera_position=obs.camera_position)
+                    added += 1
+                except HGraspError:
+                    pass
         models: dict[int, _TypeModel] = {}
         used: dict[int, int] = {}
         pc = config.policy
@@ -585,11 +593,15 @@ class HierarchicalLearner:
             m.last_update = upd
             if upd.converged:
                 m.policy = upd.policy
-        if result.success and result.contacts is not None:
-            by_finger = result.contacts.by_finger()
-            if all(f in by_finger for f in self.fingers):
-                self.database.add(GraspType(g), obs.points, dict(by_finger),
-                                  object_pose=obs.object_pose)
+        if result.success:
+            contacts = _finger_contacts(result)
+            if all(f in contacts for f in self.fingers):
+                try:
+                    self.database.add(GraspType(g), obs.points, contacts,
+                                      object_pose=obs.object_pose, object_normals=obs.normals,
+                                      camera_position=obs.camera_position)
+                except HGraspError:  # e.g. contacts off the observed (partial) cloud
+                    pass
 
 
 class _NoCandidates(HGraspError):
@@ -635,52 +647,45 @@ def _default_collision_cost(env: Environment, config: LearnConfig) -> CollisionC
     return make_collision_cost(robot, margin=config.collision.margin)
 
 
-def _context_from_contacts(obs: Observation, result: RolloutResult,
-                           fingers: Sequence[str]) -> np.ndarray | None:
-    """Context (eq. 9) of a demonstration from its finger contacts, as perception does."""
-    from hgrasp_torch.perception import context_from_contacts
+def _finger_contacts(result: RolloutResult) -> dict[str, np.ndarray]:
+    """Contacts per finger name (palm and unknown links dropped), world frame."""
+    from hgrasp_torch.environment import FINGERS
 
-    by_finger = result.contacts.by_finger()
-    s = context_from_contacts(obs.points, {f: by_finger[f] for f in fingers}, fingers=fingers,
-                              normals=obs.normals, camera_position=obs.camera_position)
-    s = np.asarray(_np(s), dtype=float).reshape(-1)
-    return s if np.all(np.isfinite(s)) else None
+    if result.contacts is None:
+        return {}
+    return {f: np.asarray(p, dtype=float) for f, p in result.contacts.by_finger().items()
+            if f in FINGERS and len(p)}
 
 
-def _database_state(db: Any) -> Any:
-    if hasattr(db, "to_dict"):
-        return {"kind": "dict", "data": db.to_dict()}
+def _context_from_patch(patch: Any, fingers: Sequence[str]) -> np.ndarray:
+    """``6F`` context (eq. 9) ``[x_center^f, n_center^f, ...]`` of a world-frame patch."""
+    parts = []
+    for f in fingers:
+        parts.append(_np(patch.center(f)).reshape(3))
+        parts.append(_np(patch.normal(f)).reshape(3))
+    return np.concatenate(parts).astype(float)
+
+
+def _database_state(db: Any) -> dict[str, Any]:
+    """The contact database as the bytes of its own ``.npz`` format (exact round trip)."""
     import pathlib
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        path = pathlib.Path(tmp) / "contact_db"
+        path = pathlib.Path(tmp) / "contact_db.npz"
         db.save(path)
-        files = {}
-        for p in sorted(path.rglob("*")) if path.is_dir() else [path]:
-            if p.is_file():
-                files[str(p.relative_to(path) if path.is_dir() else p.name)] = p.read_bytes()
-        return {"kind": "files", "dir": path.is_dir(), "files": files}
+        return {"format": "npz", "data": path.read_bytes()}
 
 
 def _database_from_state(state: Mapping[str, Any]) -> Any:
-    from hgrasp_torch.perception import ContactDatabase
-
-    if state["kind"] == "dict":
-        return ContactDatabase.from_dict(state["data"])
     import pathlib
     import tempfile
 
+    from hgrasp_torch.perception import ContactDatabase
+
     with tempfile.TemporaryDirectory() as tmp:
-        path = pathlib.Path(tmp) / "contact_db"
-        if state["dir"]:
-            for rel, data in state["files"].items():
-                (path / rel).parent.mkdir(parents=True, exist_ok=True)
-                (path / rel).write_bytes(data)
-        else:
-            ((name, data),) = state["files"].items()
-            path = pathlib.Path(tmp) / name
-            path.write_bytes(data)
+        path = pathlib.Path(tmp) / "contact_db.npz"
+        path.write_bytes(state["data"])
         return ContactDatabase.load(path)
 
 

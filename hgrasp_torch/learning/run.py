@@ -314,7 +314,7 @@ def _export_database(store: RunStore, learner: HierarchicalLearner) -> None:
     db = learner.database
     if hasattr(db, "save"):
         try:
-            db.save(store.root / "contact_db")
+            db.save(store.root / "contact_db.npz")
         except Exception as exc:  # noqa: BLE001 - the checkpoint holds it anyway
             warnings.warn(f"could not export the contact database: {exc}", stacklevel=1)
 

@@ -7,7 +7,7 @@ Layout of a run directory ``RUN/``::
     RUN/checkpoints/init.pt    learner state after initialisation from demonstrations
     RUN/checkpoints/ckpt_000041.pt   learner state after trial 41 (policies, GPs, contact
                                database, RNG-free: every trial re-derives its generators)
-    RUN/contact_db/            the contact database at the end of the run (export)
+    RUN/contact_db.npz         the contact database at the end of the run (export)
     RUN/run.rrd, run.1.rrd     Rerun recording segments (one per process that ran the run)
     RUN/.lock                  advisory lock held by the process writing the run
 
