@@ -111,14 +111,14 @@ class CandidateSet(NamedTuple):
         grasp_types: ``N`` grasp type values.
         contexts_world: ``N x ds`` contexts in the world frame.
         contexts_local: ``N x ds`` contexts in each candidate's own frame.
-        frames: ``N`` candidate frames (perception.frames.CandidateFrame).
+        frames: the ``N`` candidate frames (one batched perception.frames.CandidateFrame).
         residuals: ``N`` ICP residuals of the candidates.
     """
 
     grasp_types: np.ndarray
     contexts_world: np.ndarray
     contexts_local: np.ndarray
-    frames: tuple[Any, ...]
+    frames: Any
     residuals: np.ndarray
 
 
@@ -254,9 +254,10 @@ class HierarchicalLearner:
             s_world = _context_from_patch(patch, fingers)
             if not np.all(np.isfinite(s_world)):
                 continue
-            frame = CandidateFrame.from_context(s_world, fingers)
-            s_local = _t(frame.context_to_local(s_world))
-            th_local = _t(frame.theta_to_local(np.asarray(demo.theta, dtype=float)))
+            frame = CandidateFrame.from_context(torch.as_tensor(s_world).reshape(1, -1), fingers)
+            s_local = _t(frame.context_to_local(torch.as_tensor(s_world).reshape(1, -1)))
+            th_local = _t(frame.theta_to_local(
+                torch.as_tensor(np.asarray(demo.theta, dtype=float)).reshape(1, -1)))
             per.setdefault(g, []).append((s_local, th_local, float(res.ret), res.success))
             if res.success:
                 try:
@@ -433,7 +434,7 @@ class HierarchicalLearner:
         # 4. execution
         t0 = time.perf_counter()
         model = self.models[g]
-        frame = cands.frames[i]
+        frame = _single_frame(cands, i, self.fingers)
         s_local = torch.as_tensor(cands.contexts_local[i], dtype=torch.float64)
         try:
             if greedy:
@@ -443,7 +444,7 @@ class HierarchicalLearner:
                                          generator=torch_generator(seeds.policy))
             ref = model.window.batch().thetas[-1, _Q] if len(model.window) else None
             theta_local = normalise_theta_quaternion(th[0], ref)
-            theta_world = np.asarray(frame.theta_to_world(theta_local.numpy()), dtype=float)
+            theta_world = _np(frame.theta_to_world(theta_local.reshape(1, -1))).reshape(-1)
             theta_world = normalise_theta_quaternion(torch.as_tensor(theta_world)).numpy()
             fields["theta_local"] = tuple(float(v) for v in theta_local)
             fields["theta"] = tuple(float(v) for v in theta_world)
@@ -486,35 +487,37 @@ class HierarchicalLearner:
         from hgrasp_torch.perception.frames import CandidateFrame
 
         cloud = torch.as_tensor(np.asarray(obs.points, dtype=float))
-        types, ctx_w, ctx_l, frames, resid = [], [], [], [], []
+        normals = None if obs.normals is None else torch.as_tensor(
+            np.asarray(obs.normals, dtype=float))
+        ds = 6 * len(self.fingers)
+        types, ctx_w, resid = [], [], []
         errors = []
         for g in self.models:
             gen = torch_generator(seed + 7919 * g)
             try:
                 found = find_grasp_candidates(
                     cloud, self.database, self.config.perception.num_candidates,
-                    grasp_type=GraspType(g), fingers=self.fingers, generator=gen)
-            except HGraspError as exc:  # e.g. no patches of this type yet, too few points
+                    grasp_type=GraspType(g), fingers=self.fingers, generator=gen,
+                    normals=normals, camera_position=obs.camera_position)
+            except HGraspError as exc:  # e.g. too few points for this type's search
                 errors.append(f"{GraspType(g).label}: {_one_line(exc)}")
                 continue
-            contexts = np.asarray(_np(found.contexts), dtype=float).reshape(
-                -1, 6 * len(self.fingers))
+            contexts = np.asarray(_np(found.contexts), dtype=float).reshape(-1, ds)
             res = np.asarray(_np(found.residuals), dtype=float).reshape(-1)
-            for k in range(len(contexts)):
-                if not np.all(np.isfinite(contexts[k])):
-                    continue
-                frame = CandidateFrame.from_context(contexts[k], self.fingers)
-                types.append(g)
-                ctx_w.append(contexts[k])
-                ctx_l.append(np.asarray(frame.context_to_local(contexts[k]), dtype=float))
-                frames.append(frame)
-                resid.append(res[k] if k < len(res) else np.nan)
+            keep = np.all(np.isfinite(contexts), axis=1)
+            types.extend([g] * int(keep.sum()))
+            ctx_w.append(contexts[keep])
+            resid.append(res[keep])
         if not types and errors:
             raise _NoCandidates("; ".join(errors))
-        ds = 6 * len(self.fingers)
-        return CandidateSet(np.asarray(types, dtype=int), np.asarray(ctx_w).reshape(-1, ds),
-                            np.asarray(ctx_l).reshape(-1, ds), tuple(frames),
-                            np.asarray(resid, dtype=float))
+        ctx_w_arr = np.concatenate(ctx_w).reshape(-1, ds) if ctx_w else np.zeros((0, ds))
+        if len(ctx_w_arr):
+            frames = CandidateFrame.from_context(torch.as_tensor(ctx_w_arr), self.fingers)
+            ctx_l = _np(frames.context_to_local(torch.as_tensor(ctx_w_arr))).reshape(-1, ds)
+        else:
+            frames, ctx_l = None, np.zeros((0, ds))
+        return CandidateSet(np.asarray(types, dtype=int), ctx_w_arr, np.asarray(ctx_l, float),
+                            frames, np.concatenate(resid) if resid else np.zeros(0))
 
     def _select(self, cands: CandidateSet, obs: Observation, seed: int, *,
                 greedy: bool) -> _Selection:
@@ -566,10 +569,8 @@ class HierarchicalLearner:
 
     def _collision_costs(self, cands: CandidateSet, mu_theta_local: torch.Tensor,
                          obs: Observation) -> np.ndarray:
-        thetas_world = np.stack([
-            normalise_theta_quaternion(torch.as_tensor(
-                np.asarray(f.theta_to_world(mu_theta_local[k].numpy()), dtype=float))).numpy()
-            for k, f in enumerate(cands.frames)])
+        thetas_world = normalise_theta_quaternion(
+            torch.as_tensor(_np(cands.frames.theta_to_world(mu_theta_local)))).numpy()
         if self._collision_cost is None:
             self._collision_cost = _default_collision_cost(self.env, self.config)
         costs = np.asarray(self._collision_cost(thetas_world, cands.grasp_types, obs),
@@ -647,6 +648,13 @@ def _default_collision_cost(env: Environment, config: LearnConfig) -> CollisionC
     return make_collision_cost(robot, margin=config.collision.margin)
 
 
+def _single_frame(cands: CandidateSet, i: int, fingers: Sequence[str]) -> Any:
+    """The frame of candidate ``i`` alone (N = 1)."""
+    from hgrasp_torch.perception.frames import CandidateFrame
+
+    return CandidateFrame.from_context(torch.as_tensor(cands.contexts_world[i:i + 1]), fingers)
+
+
 def _finger_contacts(result: RolloutResult) -> dict[str, np.ndarray]:
     """Contacts per finger name (palm and unknown links dropped), world frame."""
     from hgrasp_torch.environment import FINGERS
@@ -660,8 +668,8 @@ def _finger_contacts(result: RolloutResult) -> dict[str, np.ndarray]:
 def _context_from_patch(patch: Any, fingers: Sequence[str]) -> np.ndarray:
     """``6F`` context (eq. 9) ``[x_center^f, n_center^f, ...]`` of a world-frame patch."""
     parts = []
-    for f in fingers:
-        parts.append(_np(patch.center(f)).reshape(3))
+    for f in fingers:  # region centre (mean of its cloud points), as find_grasp_candidates
+        parts.append(_np(patch.finger_points(f)).reshape(-1, 3).mean(axis=0))
         parts.append(_np(patch.normal(f)).reshape(3))
     return np.concatenate(parts).astype(float)
 
