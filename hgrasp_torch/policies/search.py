@@ -49,7 +49,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
-from scipy.optimize import minimize
+from scipy.optimize import brentq
 from torch import Tensor
 
 from hgrasp_torch.exceptions import InputError, NotPSDError
@@ -343,16 +343,40 @@ class EpisodicPolicySearch(abc.ABC):
         return None, "the weighted ML covariance is not positive definite"
 
 
+#: Convergence tolerance on the v-gradient of the dual (whitened value features).
+_V_TOL = 1e-10
+
+
+def _v_tolerance(c: np.ndarray) -> float:
+    """The v-gradient tolerance for log weights ``c = r / eta``: the gradient cannot be
+    resolved below about ``eps_mach * max |c|`` (large at eta near its lower bound)."""
+    return max(_V_TOL, 64.0 * float(np.finfo(np.float64).eps) * float(np.max(np.abs(c))))
+
+
+class _InnerFailure(Exception):
+    """Internal: the Newton solve on v failed (turned into converged=False)."""
+
+
 class REPS(EpisodicPolicySearch):
     r"""Episodic contextual relative entropy policy search (paper eq. 20-21).
 
     Maximises the expected return subject to ``E_s KL(pi || q) <= epsilon`` and the context
     marginal being kept, in the sample-based form: weights ``p_i ∝ exp((R_i - V(s_i)) /
     eta)`` with ``V(s) = phi_V(s)^T v`` linear in value features, ``(eta, v)`` minimising
-    :func:`reps_dual`. The dual is solved by L-BFGS-B with ``eta >= min_eta``; a failed
-    solve (optimiser's flag false, after one restart, and no KKT point reached) keeps the old
-    policy with ``converged=False``. If the solver stops with a sample KL above epsilon,
-    ``eta`` is raised (with ``v`` fixed, by bisection on ``log eta``) until ``KL <= epsilon``.
+    :func:`reps_dual`. The dual is solved as a nested convex problem: for fixed ``eta``,
+    ``v`` minimises a log-sum-exp (damped Newton with the analytic Hessian on whitened value
+    features, warm-started); by the envelope theorem the remaining 1-D function of ``eta``
+    has derivative ``epsilon - KL(p*(eta) || u)``, increasing in ``eta``, whose root is found
+    by Brent's method on ``log eta`` (bracketed, success flag checked), landing on the side
+    where ``KL <= epsilon``; if the bound is inactive down to ``min_eta``, ``eta = min_eta``.
+    The KKT conditions of :func:`reps_dual` (analytic gradient) are checked at the result.
+    Any failure (Newton or Brent not converged, KKT residual above 1e-6) keeps the old policy
+    with ``converged=False`` and says why. (A joint L-BFGS-B solve was tried first: it took
+    hundreds of iterations on collinear SE features and stalled in ``v`` near ``min_eta``.)
+
+    Few rollouts: the optimum matches the value features' means under ``p`` and under the
+    data; with ``n <= rank(phi_V) + 1`` rollouts only uniform weights do, so REPS can only
+    refit the samples. Use fewer value features than rollouts (``value_features=``).
 
     With a constant context (``ds = 1``, all zeros) every value feature is constant, ``V``
     drops out, and this is plain episodic REPS.
@@ -368,7 +392,7 @@ class REPS(EpisodicPolicySearch):
         value_features: features ``phi_V`` of the value function (default: the policy's
             features; a constant column is implied in any case).
         min_eta: lower bound on ``eta`` for normalised returns in ``[-1, 0]`` (Osa: 1e-8).
-        max_iterations: L-BFGS-B iteration limit.
+        max_iterations: iteration limit of the Newton solve on v and of Brent's method.
         ridge, covariance_blend, min_variance: see :class:`EpisodicPolicySearch`.
     """
 
@@ -405,63 +429,132 @@ class REPS(EpisodicPolicySearch):
         centred = phi - phi.mean(axis=0)
         # Whiten: V(s) only matters through the span of the centred features, so solve the
         # dual on an orthonormal basis of it (constant and collinear columns dropped). The
-        # v-block of the dual's Hessian, Cov_p(phi) / eta, is then close to I / eta, which
-        # L-BFGS-B handles in a few dozen iterations instead of hundreds.
+        # Hessian of the inner problem, Cov_p(phi), is then close to I at moderate eta.
         u, sv, _ = np.linalg.svd(centred, full_matrices=False)
         keep = sv > 1e-8 * max(1.0, float(sv[0]) if sv.size else 1.0)
         return u[:, keep] * math.sqrt(s.shape[0])
+
+    def _solve_v(
+        self, c: np.ndarray, x: np.ndarray, u: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, bool, int]:
+        """Newton's method on ``L(u) = log mean exp(c - x u)`` (convex, analytic Hessian).
+
+        Returns ``(u, p, converged, iterations)`` with ``p = softmax(c - x u)``.
+        """
+        n, f = x.shape
+        if f == 0:
+            return u, _softmax(c), True, 0
+
+        def value(uu: np.ndarray) -> tuple[float, np.ndarray]:
+            a = c - x @ uu
+            m = float(a.max())
+            e = np.exp(a - m)
+            z = float(e.sum())
+            return m + math.log(z / n), e / z
+
+        tol = _v_tolerance(c)
+        val, p = value(u)
+        lam = 1e-9  # Levenberg-Marquardt damping: the Hessian is singular when p collapses
+        eye = np.eye(f)
+        for it in range(self.max_iterations):
+            xp = x.T @ p
+            if float(np.max(np.abs(xp))) <= tol:
+                return u, p, True, it
+            hess = (x.T * p) @ x - np.outer(xp, xp)
+            while True:
+                step = np.linalg.solve(hess + lam * eye, xp)  # -H^-1 grad with grad = -x^T p
+                slope = -float(xp @ step)
+                u_new = u + step
+                val_new, p_new = value(u_new)
+                # below the float resolution of L the decrease cannot be checked: accept
+                if val_new <= val + 1e-4 * slope or slope > -1e-13 * max(1.0, abs(val)):
+                    lam = max(lam * 0.1, 1e-12)
+                    break
+                lam *= 10.0
+                if lam > 1e12:
+                    return u, p, False, it + 1
+            u, val, p = u_new, val_new, p_new
+        xp = x.T @ p
+        return u, p, bool(np.max(np.abs(xp)) <= tol), self.max_iterations
 
     def sample_weights(
         self, policy: ContextualGaussianPolicy, contexts: Tensor, normalised_returns: np.ndarray
     ) -> SampleWeights:
         """REPS weights ``(r_i - V(s_i)) / eta`` from the solved dual (see the class doc)."""
         r = normalised_returns
-        phi = self._value_design(policy, contexts)
-        f = phi.shape[1]
+        x = self._value_design(policy, contexts)
+        f = x.shape[1]
         eps = self.epsilon
-        bounds = [(self.min_eta, None)] + [(None, None)] * f
+        state = {"u": np.zeros(f), "eta": 1.0, "p": _softmax(r), "evals": 0, "ok": True,
+                 "newton": 0}
 
-        def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
-            return reps_dual(x, r, phi, eps)
+        def excess_kl(t: float) -> float:
+            """KL(p*(eta) || u) - epsilon at eta = exp(t), v re-optimised (decreasing in t)."""
+            eta = math.exp(t)
+            u0 = state["u"] * (state["eta"] / eta)  # u* grows like 1 / eta
+            u, p, ok, its = self._solve_v(r / eta, x, u0)
+            state["evals"] += 1
+            state["newton"] += its
+            if not ok:
+                state["ok"] = False
+                raise _InnerFailure
+            state.update(u=u, eta=eta, p=p)
+            return sample_kl(p) - eps
 
-        starts = (np.concatenate([[1.0], np.zeros(f)]), np.concatenate([[0.05], np.zeros(f)]))
-        res = None
-        for x0 in starts:
-            res = minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=bounds,
-                           options={"maxiter": self.max_iterations, "gtol": 1e-9,
-                                    "ftol": 1e-13})
-            if res.success:
-                break
-        assert res is not None  # internal invariant: the loop above ran
-        x = np.asarray(res.x, dtype=np.float64)
-        eta, v = max(float(x[0]), self.min_eta), x[1:]
-        delta = r - phi @ v
-        message = f"dual solved in {res.nit} iterations"
-        if not res.success:
-            _, g = fun(np.concatenate([[eta], v]))
-            g_eta = 0.0 if (eta <= self.min_eta * (1 + 1e-9) and g[0] > 0) else g[0]
-            kkt = math.sqrt(g_eta ** 2 + float(g[1:] @ g[1:]))
-            if not kkt < 1e-6:
-                return SampleWeights(delta / eta, eta, False,
-                                     f"REPS dual not solved: {res.message} "
-                                     f"(projected gradient {kkt:.2e})")
-            message = f"dual at a KKT point (scipy: {res.message})"
-        kl = sample_kl(_softmax(delta / eta))
-        if kl > eps:
-            lo, hi = math.log(eta), math.log(eta) + 1.0
-            while sample_kl(_softmax(delta / math.exp(hi))) > eps:
-                hi += 1.0
-            for _ in range(60):
-                mid = 0.5 * (lo + hi)
-                if sample_kl(_softmax(delta / math.exp(mid))) > eps:
-                    lo = mid
-                else:
-                    hi = mid
-            if math.exp(hi) > eta * (1.0 + 1e-6):
-                message += (f"; eta raised from {eta:.3e} to {math.exp(hi):.3e} to meet the "
-                            "KL bound")
-            eta = math.exp(hi)
-        return SampleWeights(delta / eta, eta, True, message)
+        def fail(why: str) -> SampleWeights:
+            eta = state["eta"]
+            return SampleWeights(r / eta - x @ state["u"], eta, False,
+                                 f"REPS dual not solved: {why}")
+
+        t_min = math.log(self.min_eta)
+        try:
+            t_lo = t_hi = min(0.0, max(t_min, 0.0))
+            f_here = excess_kl(t_lo)
+            if f_here > 0:  # too greedy at eta = 1: raise eta until the bound holds
+                while f_here > 0:
+                    t_lo, t_hi = t_hi, t_hi + 2.0
+                    if t_hi > 200.0:
+                        return fail("no eta up to e^200 meets the KL bound")
+                    f_here = excess_kl(t_hi)
+            else:  # lower eta until the bound binds, or stop at min_eta
+                while f_here <= 0 and t_lo > t_min:
+                    t_hi, t_lo = t_lo, max(t_min, t_lo - 2.0)
+                    f_here = excess_kl(t_lo)
+                if f_here <= 0:
+                    return self._finish(r, x, state, "the KL bound is inactive: eta at min_eta")
+            root, info = brentq(excess_kl, t_lo, t_hi, xtol=1e-12, rtol=1e-12,
+                                maxiter=self.max_iterations, full_output=True, disp=False)
+            if not info.converged:
+                return fail(f"Brent's method on eta: {info.flag}")
+            step = 1e-10 * (1.0 + abs(root))
+            t = root
+            while excess_kl(t) > 0:  # land on the feasible side of the root
+                t = min(root + step, t_hi)
+                step *= 4.0
+        except _InnerFailure:
+            return fail(f"Newton's method on v did not converge in {self.max_iterations} "
+                        "iterations")
+        return self._finish(r, x, state, "dual solved")
+
+    def _finish(
+        self, r: np.ndarray, x: np.ndarray, state: dict[str, Any], what: str
+    ) -> SampleWeights:
+        """Checks the KKT conditions of :func:`reps_dual` at the solution."""
+        eta, u = state["eta"], state["u"]
+        v = eta * u
+        _, g = reps_dual(np.concatenate([[eta], v]), r, x, self.epsilon)
+        at_bound = eta <= self.min_eta * (1.0 + 1e-9)
+        g_eta = max(0.0, -g[0]) if at_bound else g[0]  # at the bound only g_eta < 0 violates
+        g_v = float(np.max(np.abs(g[1:]))) if g.size > 1 else 0.0
+        log_w = r / eta - x @ u
+        tol_v = max(1e-6, 4.0 * _v_tolerance(r / eta))
+        if abs(g_eta) > 1e-6 or g_v > tol_v:
+            return SampleWeights(log_w, eta, False,
+                                 f"REPS dual not solved: KKT residuals d/deta {g_eta:.2e}, "
+                                 f"d/dv {g_v:.2e}")
+        return SampleWeights(log_w, eta, True,
+                             f"{what} ({state['evals']} eta evaluations, "
+                             f"{state['newton']} Newton steps on v)")
 
     def __repr__(self) -> str:
         return (f"REPS(epsilon={self.epsilon}, ridge={self.ridge}, "

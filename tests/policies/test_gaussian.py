@@ -70,7 +70,8 @@ def test_kl_matches_torch_distributions_and_is_zero_to_itself():
     kl = p.kl(q, s)
     mp, mq = p.mean(s), q.mean(s)
     expect = torch.stack([
-        kl_divergence(MultivariateNormal(mp[i], p.covariance), MultivariateNormal(mq[i], q.covariance))
+        kl_divergence(MultivariateNormal(mp[i], p.covariance),
+                      MultivariateNormal(mq[i], q.covariance))
         for i in range(s.shape[0])])
     torch.testing.assert_close(kl, expect, rtol=1e-10, atol=1e-12)
     assert p.expected_kl(q, s) == pytest.approx(float(expect.mean()), rel=1e-12)
