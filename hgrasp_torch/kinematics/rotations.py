@@ -95,8 +95,10 @@ def quat_rotate(q: Tensor, v: Tensor) -> Tensor:
 
 def quat_angle(a: Tensor, b: Tensor) -> Tensor:
     """Geodesic angle (rad, in [0, pi]) between ``... x 4`` unit quaternions; ``...``."""
-    d = (a * b).sum(-1).abs().clamp(max=1.0)
-    return 2 * torch.acos(d)
+    # atan2 of the relative rotation's vector and scalar parts: accurate near 0, unlike acos,
+    # and insensitive to small normalisation errors (e.g. float32 quaternions from PyBullet)
+    d = quat_multiply(quat_conjugate(a), b)
+    return 2 * torch.atan2(d[..., 1:].norm(dim=-1), d[..., 0].abs())
 
 
 def quat_slerp(a: Tensor, b: Tensor, s: Tensor) -> Tensor:
