@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import abc
 import math
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -375,8 +375,12 @@ class REPS(EpisodicPolicySearch):
     hundreds of iterations on collinear SE features and stalled in ``v`` near ``min_eta``.)
 
     Few rollouts: the optimum matches the value features' means under ``p`` and under the
-    data; with ``n <= rank(phi_V) + 1`` rollouts only uniform weights do, so REPS can only
-    refit the samples. Use fewer value features than rollouts (``value_features=``).
+    data; with ``n <= rank(phi_V) + 1`` rollouts only uniform weights do (REPS could only
+    refit the samples), and with a few more the bound cannot bind and the weights collapse
+    onto ``rank + 1`` rollouts. A window that starts with 12 demonstrations and 13 features
+    is in that regime, so by default (``value_rank="auto"``) ``V`` uses at most
+    ``(n - 1) // 4`` leading principal directions of the centred value features; all of
+    them once ``n > 4 rank``. ``value_rank=None`` gives the paper's unrestricted ``V``.
 
     With a constant context (``ds = 1``, all zeros) every value feature is constant, ``V``
     drops out, and this is plain episodic REPS.
@@ -391,6 +395,9 @@ class REPS(EpisodicPolicySearch):
         epsilon: KL bound (Osa: 0.3).
         value_features: features ``phi_V`` of the value function (default: the policy's
             features; a constant column is implied in any case).
+        value_rank: how many leading principal directions of the centred value features
+            ``V`` may use: ``"auto"`` (default) at most ``(n - 1) // 4`` (four rollouts per
+            value parameter), ``None`` all (Osa's code), or an int cap.
         min_eta: lower bound on ``eta`` for normalised returns in ``[-1, 0]`` (Osa: 1e-8).
         max_iterations: iteration limit of the Newton solve on v and of Brent's method.
         ridge, covariance_blend, min_variance: see :class:`EpisodicPolicySearch`.
@@ -401,6 +408,7 @@ class REPS(EpisodicPolicySearch):
         epsilon: float = 0.3,
         *,
         value_features: ContextFeatures | None = None,
+        value_rank: int | Literal["auto"] | None = "auto",
         min_eta: float = 1e-8,
         max_iterations: int = 500,
         ridge: float = 1e-3,
@@ -419,6 +427,12 @@ class REPS(EpisodicPolicySearch):
             raise InputError("value_features must provide context_dim, dim, __call__ and "
                              f"to_dict; got {type(value_features).__name__}.")
         self.value_features = value_features
+        if not (value_rank is None or value_rank == "auto" or (
+                isinstance(value_rank, int) and not isinstance(value_rank, bool)
+                and value_rank >= 0)):
+            raise InputError(f"value_rank must be 'auto', None or an int >= 0; got "
+                             f"{value_rank!r}.")
+        self.value_rank = value_rank
 
     def _value_design(self, policy: ContextualGaussianPolicy, s: Tensor) -> np.ndarray:
         feats = self.value_features if self.value_features is not None else policy.features
@@ -430,9 +444,14 @@ class REPS(EpisodicPolicySearch):
         # Whiten: V(s) only matters through the span of the centred features, so solve the
         # dual on an orthonormal basis of it (constant and collinear columns dropped). The
         # Hessian of the inner problem, Cov_p(phi), is then close to I at moderate eta.
+        n = s.shape[0]
         u, sv, _ = np.linalg.svd(centred, full_matrices=False)
-        keep = sv > 1e-8 * max(1.0, float(sv[0]) if sv.size else 1.0)
-        return u[:, keep] * math.sqrt(s.shape[0])
+        rank = int(np.sum(sv > 1e-8 * max(1.0, float(sv[0]) if sv.size else 1.0)))
+        if self.value_rank == "auto":
+            rank = min(rank, (n - 1) // 4)
+        elif self.value_rank is not None:
+            rank = min(rank, int(self.value_rank))
+        return u[:, :rank] * math.sqrt(n)  # leading principal directions first
 
     def _solve_v(
         self, c: np.ndarray, x: np.ndarray, u: np.ndarray

@@ -111,12 +111,42 @@ def test_reps_respects_the_kl_bound_on_many_random_problems():
         if out.eta / (ret.max() - ret.min()) > 1e-6:
             binding += 1
             assert out.kl == pytest.approx(eps, rel=1e-3)
-        # the optimum in v matches the value features' means (nabla_v g = 0)
-        phi_v = pi.features(s).numpy()
-        np.testing.assert_allclose(p @ phi_v, phi_v.mean(axis=0), atol=2e-4)
+        # the optimum in v matches the value features' means (nabla_v g = 0) along the
+        # leading (n - 1) // 4 principal directions V may use by default (all, once n is large)
+        centred = pi.features(s).numpy() - pi.features(s).numpy().mean(axis=0)
+        _, sv, vt = np.linalg.svd(centred, full_matrices=False)
+        k = min(int(np.sum(sv > 1e-8 * max(1.0, sv[0]))), (len(p) - 1) // 4)
+        scale = sv[:k] / np.sqrt(len(p))  # std of each principal coordinate
+        np.testing.assert_allclose((p @ centred) @ vt[:k].T / scale, 0.0, atol=1e-6)
         assert np.all(np.isfinite(out.policy.covariance.numpy()))
         assert out.gaussian_kl == pytest.approx(out.policy.expected_kl(pi, s), rel=1e-12)
     assert binding > 40
+
+
+def test_unrestricted_value_function_matches_every_feature_mean():
+    for seed in (5, 6, 23, 29):  # includes n = 20 rollouts with 10 features
+        pi, s, th, ret = _problem(seed)
+        eps = [0.05, 0.3, 1.0][seed % 3]
+        out = REPS(epsilon=eps, value_rank=None).update(pi, s, th, ret)
+        assert out.converged, out.message
+        assert out.kl <= eps * (1 + 1e-9)
+        phi_v = pi.features(s).numpy()
+        np.testing.assert_allclose(out.weights.numpy() @ phi_v, phi_v.mean(axis=0), atol=2e-6)
+
+
+def test_a_window_of_twelve_demonstrations_with_thirteen_features_still_updates():
+    rng = np.random.default_rng(2)
+    s = rng.normal(size=(12, 30))
+    phi = SquaredExponentialFeatures.from_data(s, 12)
+    pi = ContextualGaussianPolicy(30, 10, phi)
+    th = pi.sample(s, torch.Generator().manual_seed(0)).numpy()
+    ret = -np.sum(th**2, axis=1)
+    out = REPS(epsilon=0.3).update(pi, s, th, ret)
+    assert out.converged and out.kl == pytest.approx(0.3, rel=1e-3)
+    # with the paper's unrestricted V the only feature-matching weights are uniform
+    full = REPS(epsilon=0.3, value_rank=None).update(pi, s, th, ret)
+    assert full.converged
+    np.testing.assert_allclose(full.weights.numpy(), np.full(12, 1 / 12), atol=1e-6)
 
 
 def test_constant_context_is_plain_episodic_reps():
@@ -295,6 +325,8 @@ def test_bad_inputs_raise_typed_errors():
         RWR(beta=-1.0)
     with pytest.raises(InputError, match="max_iterations"):
         REPS(max_iterations=0)
+    with pytest.raises(InputError, match="value_rank"):
+        REPS(value_rank=-1)
     other = SquaredExponentialFeatures.from_data(np.zeros((5, 4)), 2)
     with pytest.raises(InputError, match="value_features"):
         REPS(value_features=other).update(pi, s, th, ret)
