@@ -242,10 +242,10 @@ def run_learning(
     torch.set_num_threads(config.threads)
     try:
         env = (options.env_factory or make_environment)(config)
-        if resume:
+        if resume and (store.num_committed() > 0 or store.checkpoint_path(None).is_file()):
             n_done, state = store.resume_state()
             learner = HierarchicalLearner.from_state_dict(env, config, state)
-        else:
+        else:  # a new run, or one killed before its initial checkpoint: (re)initialise
             demos = (options.demo_factory or make_demonstrations)(env, config)
             store.add_demonstrations([
                 {"object": d.object_name, "g": int(GraspType.parse(d.grasp_type)),
