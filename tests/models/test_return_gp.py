@@ -1,0 +1,218 @@
+"""ReturnGP: its objective against GPyTorch, hyperparameter recovery, warm refits, robustness."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import pytest
+import torch
+from gpytorch.mlls import ExactMarginalLogLikelihood
+
+from hgrasp_torch.exceptions import ConfigError, InputError, NonFiniteError, ShapeError
+from hgrasp_torch.models import ReturnGP, ReturnGPCheckpoint
+
+D64 = torch.float64
+
+
+def _data(n: int, d: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    z = torch.rand(n, d, generator=g, dtype=D64)
+    r = torch.sin(4 * z[:, 0]) + z[:, 1:].sum(-1) + 0.05 * torch.randn(n, generator=g, dtype=D64)
+    return z, r
+
+
+@pytest.mark.parametrize("ard,priors,mean", [(False, True, "constant"), (True, False, "zero")])
+def test_objective_equals_gpytorch_mll(ard, priors, mean):
+    z, r = _data(30, 3)
+    gp = ReturnGP(z, r, ard=ard, priors=priors, mean=mean)
+    with torch.no_grad():
+        gp.covar_module.base_kernel.lengthscale = torch.full_like(
+            gp.covar_module.base_kernel.lengthscale, 0.37)
+        gp.likelihood.noise = torch.tensor([0.03], dtype=D64)
+    gp.train()
+    mll = ExactMarginalLogLikelihood(gp.likelihood, gp)
+    ref = -mll(gp(gp.train_inputs[0]), gp.train_targets)
+    ours = gp._neg_mll()
+    assert torch.allclose(ours, ref, rtol=1e-10, atol=1e-10)
+    # the analytic gradient used by the optimiser equals autograd through GPyTorch
+    params = gp._opt_params()
+    grads = torch.autograd.grad(ref, params, allow_unused=True)
+    ref_grad = torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1)
+                          for g, p in zip(grads, params, strict=True)])
+    val, grad = gp._loss_and_grad()
+    assert math.isclose(val, float(ref), rel_tol=1e-10)
+    assert torch.allclose(torch.as_tensor(grad), ref_grad, rtol=1e-7, atol=1e-9)
+
+
+def test_fit_recovers_known_lengthscale_and_noise():
+    # Draw one function from a GP prior with known raw-space hyperparameters.
+    g = torch.Generator().manual_seed(11)
+    n, ls, sf2, noise = 300, 0.3, 1.5, 0.01
+    z = torch.rand(n, 2, generator=g, dtype=D64)
+    k = sf2 * torch.exp(-0.5 * torch.cdist(z, z).square() / ls**2)
+    f = torch.linalg.cholesky(k + 1e-8 * torch.eye(n, dtype=D64)) @ torch.randn(
+        n, generator=g, dtype=D64)
+    r = f + math.sqrt(noise) * torch.randn(n, generator=g, dtype=D64)
+    gp = ReturnGP(z, r, ard=True, priors=False)
+    rep = gp.fit()
+    assert rep.success and rep.mode == "cold"
+    hp = gp.hyperparameters
+    assert torch.all((hp.lengthscale / ls - 1).abs() < 0.25), hp.lengthscale
+    assert abs(hp.noise / noise - 1) < 0.35, hp.noise
+    # the fitted optimum is a stationary point of the objective
+    _, grad = gp._loss_and_grad()
+    assert max(abs(x) for x in grad) < 1e-3
+
+
+def test_warm_refit_close_to_cold_and_cheaper():
+    z, r = _data(120, 4, seed=2)
+    gp = ReturnGP(z[:-1], r[:-1], ard=True)
+    cold0 = gp.fit()
+    assert cold0.success
+    warm = gp.condition_on(z[-1:], r[-1:])
+    assert warm.success and warm.mode == "warm" and warm.n_train == 120
+    cold = ReturnGP(z, r, ard=True).fit()
+    # warm ends at (nearly) the same optimum as a cold fit with restarts, for far fewer
+    # loss evaluations
+    assert warm.loss <= cold.loss + 1e-3
+    assert warm.n_evaluations * 4 < cold.n_evaluations
+    assert len(gp.fit_history) == 2
+
+
+def test_renormalisation_keeps_the_raw_model():
+    z, r = _data(40, 3, seed=3)
+    gp = ReturnGP(z, r, ard=True)
+    gp.fit()
+    x = torch.rand(6, 1, 3, dtype=D64)
+    before = gp.posterior(x)
+    # new data far outside the old range changes every normalisation statistic
+    z2 = torch.cat([z, torch.tensor([[3.0, -2.0, 5.0]], dtype=D64)])
+    r2 = torch.cat([r, torch.tensor([10.0], dtype=D64)])
+    old_scale = gp.x_scale.clone()
+    gp._renormalise(gp._normalisation_for(z2, r2))
+    assert not torch.allclose(gp.x_scale, old_scale)
+    gp._install_data(z, r)  # same data, new statistics
+    after = gp.posterior(x)
+    assert torch.allclose(before.mean, after.mean, rtol=1e-6, atol=1e-8)
+    assert torch.allclose(before.variance, after.variance, rtol=1e-6, atol=1e-10)
+
+
+def test_condition_on_without_refit_is_exact_conditioning():
+    z, r = _data(30, 2, seed=4)
+    gp = ReturnGP(z[:-3], r[:-3])
+    gp.fit()
+    vec = gp._get_vector()
+    gp.condition_on(z[-3:], r[-3:], refit=False)
+    assert gp.n_train == 30
+    assert (gp._get_vector() == vec).all()
+    p = gp.posterior(z[-3:].unsqueeze(-2))
+    # at an observed input the latent variance is at most the noise
+    assert torch.all(p.variance.reshape(-1) <= gp.hyperparameters.noise * 1.0001)
+    fantasy = gp.condition_on_observations(z[:1], r[:1].unsqueeze(-1))
+    assert fantasy.n_train == 31 and gp.n_train == 30
+
+
+@pytest.mark.parametrize("case", ["duplicates", "constant", "single", "tiny_range"])
+def test_fit_survives_pathological_data(case):
+    d = 3
+    if case == "duplicates":
+        z = torch.full((20, d), 0.3, dtype=D64)
+        r = torch.linspace(0, 1, 20, dtype=D64)
+    elif case == "constant":
+        z = torch.rand(20, d, dtype=D64)
+        r = torch.zeros(20, dtype=D64)
+    elif case == "single":
+        z = torch.rand(1, d, dtype=D64)
+        r = torch.ones(1, dtype=D64)
+    else:
+        z = 1e3 + 1e-13 * torch.rand(15, d, dtype=D64)
+        r = torch.rand(15, dtype=D64)
+    gp = ReturnGP(z, r)
+    rep = gp.fit()
+    assert isinstance(rep.success, bool)
+    rep2 = gp.condition_on(z[:1] + 0.01, r[:1])
+    assert rep2 is not None
+    p = gp.posterior(torch.rand(4, 1, d, dtype=D64) + z[:1])
+    assert torch.isfinite(p.mean).all() and torch.isfinite(p.variance).all()
+    pu = gp.predict_uncertain(torch.rand(4, d, dtype=D64), 0.01 * torch.eye(d, dtype=D64))
+    assert torch.isfinite(pu.mean).all() and (pu.variance >= 0).all()
+
+
+def test_failed_fit_keeps_previous_hyperparameters(monkeypatch):
+    z, r = _data(20, 2, seed=5)
+    gp = ReturnGP(z, r)
+    gp.fit()
+    before = gp._get_vector().copy()
+
+    def broken(self):
+        raise FloatingPointError("boom")
+
+    monkeypatch.setattr(ReturnGP, "_loss_and_grad", broken)
+    rep = gp.fit("cold")
+    assert not rep.success and rep.mode == "kept" and "previous hyperparameters kept" in rep.message
+    assert (gp._get_vector() == before).all()
+
+    def nan_loss(self):
+        return float("nan"), before * float("nan")
+
+    monkeypatch.setattr(ReturnGP, "_loss_and_grad", nan_loss)
+    rep = gp.fit("warm")
+    assert not rep.success
+    assert (gp._get_vector() == before).all()
+
+
+def test_checkpoint_round_trip_weights_only():
+    z, r = _data(25, 3, seed=6)
+    gp = ReturnGP(z, r, ard=True, input_bounds=torch.tensor([[0.0] * 3, [1.0] * 3]))
+    gp.fit()
+    buf = io.BytesIO()
+    torch.save(gp.checkpoint().as_dict(), buf)
+    buf.seek(0)
+    data = torch.load(buf, weights_only=True)
+    gp2 = ReturnGP.from_checkpoint(data)
+    assert isinstance(gp.checkpoint(), ReturnGPCheckpoint)
+    x = torch.rand(5, 1, 3, dtype=D64)
+    assert torch.allclose(gp.posterior(x).mean, gp2.posterior(x).mean, atol=1e-12)
+    assert torch.allclose(gp.posterior(x).variance, gp2.posterior(x).variance, atol=1e-12)
+    assert gp2.fitted and gp2.config == gp.config
+    # the restored model keeps learning
+    assert gp2.condition_on(z[:1] * 0.5, r[:1]).success
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("batch", [(), (3,), (2, 2)])
+def test_posterior_shapes_and_dtypes(dtype, batch):
+    z, r = _data(15, 2, seed=7)
+    gp = ReturnGP(z, r)
+    x = torch.rand(*batch, 4, 2, dtype=dtype)
+    p = gp.posterior(x)
+    assert p.mean.shape == (*batch, 4, 1) and p.mean.dtype == dtype
+    ref = gp.posterior(x.double())
+    assert torch.allclose(p.mean.double(), ref.mean, atol=1e-5)
+    assert gp.num_outputs == 1
+
+
+def test_bad_training_data_and_options():
+    with pytest.raises(ShapeError, match="n x d"):
+        ReturnGP(torch.rand(5, dtype=D64), torch.rand(5, dtype=D64))
+    with pytest.raises(ShapeError, match="train_R must have shape"):
+        ReturnGP(torch.rand(5, 2, dtype=D64), torch.rand(4, dtype=D64))
+    with pytest.raises(NonFiniteError):
+        ReturnGP(torch.tensor([[0.0, float("nan")]], dtype=D64), torch.ones(1, dtype=D64))
+    with pytest.raises(InputError, match="dtype"):
+        ReturnGP(torch.ones(3, 2, dtype=torch.int32), torch.ones(3, dtype=D64))
+    with pytest.raises(ConfigError, match="unknown ReturnGP option"):
+        ReturnGP(torch.rand(3, 2, dtype=D64), torch.rand(3, dtype=D64), warm_iters=3)
+    with pytest.raises(ConfigError, match="mean"):
+        ReturnGP(torch.rand(3, 2, dtype=D64), torch.rand(3, dtype=D64), mean="linear")
+    with pytest.raises(ShapeError, match="input_bounds"):
+        ReturnGP(torch.rand(3, 2, dtype=D64), torch.rand(3, dtype=D64),
+                 input_bounds=torch.zeros(2, 3))
+    gp = ReturnGP(torch.rand(3, 2, dtype=D64), torch.rand(3, dtype=D64))
+    with pytest.raises(ShapeError, match="2"):
+        gp.condition_on(torch.rand(1, 3, dtype=D64), torch.rand(1, dtype=D64))
+    with pytest.raises(ShapeError):
+        gp.posterior(torch.rand(4, 3, dtype=D64))
+    with pytest.raises(ConfigError):
+        gp.fit("hot")
