@@ -1,0 +1,132 @@
+"""Learner and run-driver mechanics on a deterministic toy environment.
+
+What is checked here is bookkeeping, not learning: failed phases become failed trials,
+checkpoints restore the learner exactly, the same seed repeats the same trials, and a
+stopped run resumed through the store continues the uninterrupted sequence. The toy
+environment's "physics" is a closed form (tests/learning/toy_env.py); the evidence that
+learning works is the simulator test in test_end_to_end.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from hgrasp_torch.learning.config import load_config
+from hgrasp_torch.learning.learner import HierarchicalLearner, normalise_theta_quaternion
+from hgrasp_torch.learning.run import RunOptions, run_learning
+from hgrasp_torch.learning.store import RunStore
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from toy_env import ToyEnvironment, toy_demonstrations  # noqa: E402
+
+if not hasattr(pytest.importorskip("hgrasp_torch.acquisition"), "make_acquisition"):
+    pytest.skip("hgrasp_torch.acquisition.make_acquisition has not landed", allow_module_level=True)
+
+CFG = load_config(None, ["perception.num_candidates=3", "trials=6", "record.rerun=false",
+                         "demos.per_type=4", "policy.window=10"])
+
+
+@pytest.fixture(scope="module")
+def demos():
+    return toy_demonstrations(ToyEnvironment(), per_type=4, seed=1)
+
+
+def _strip(rec):
+    d = dataclasses.asdict(rec)
+    d.pop("timings")
+    return d
+
+
+def _same(a, b) -> bool:
+    da, db = _strip(a), _strip(b)
+    for k in da:
+        x, y = da[k], db[k]
+        if isinstance(x, float) and math.isnan(x):
+            if not (isinstance(y, float) and math.isnan(y)):
+                return False
+        elif isinstance(x, tuple) and x and isinstance(x[0], float):
+            if not np.allclose(np.array(x), np.array(y), equal_nan=True, rtol=0, atol=0):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+def test_quaternion_normalisation_and_hemisphere():
+    th = torch.zeros(3, 10, dtype=torch.float64)
+    th[0, 6:] = torch.tensor([2.0, 0, 0, 0])
+    th[1, 6:] = torch.tensor([-1.0, -1.0, 0, 0])
+    out = normalise_theta_quaternion(th, torch.tensor([1.0, 0, 0, 0], dtype=torch.float64))
+    assert torch.allclose(out[:, 6:].norm(dim=1), torch.ones(3, dtype=torch.float64))
+    assert out[1, 6] > 0 and torch.equal(out[2, 6:], torch.tensor([1.0, 0, 0, 0], dtype=torch.float64))
+
+
+def test_failed_phases_are_failed_trials_and_change_nothing(demos):
+    env = ToyEnvironment(fail_on={"reset": {1}, "execute": {1}})
+    learner, _ = HierarchicalLearner.from_demonstrations(env, CFG, demos)
+    n_train = {g: m.gp.n_train for g, m in learner.models.items()}
+    r0 = learner.run_trial(0).record
+    assert r0.failed_phase == "" and r0.grasp_type >= 0
+    after0 = {g: m.gp.n_train for g, m in learner.models.items()}
+    assert sum(after0.values()) == sum(n_train.values()) + 1
+    r1 = learner.run_trial(1).record   # reset raises
+    assert (r1.failed_phase, r1.outcome, r1.ret, r1.grasp_type) == ("observe", "error", 0.0, -1)
+    assert "injected reset failure" in r1.reason
+    r2 = learner.run_trial(2).record   # execute raises (its second call)
+    assert r2.failed_phase == "execution" and r2.outcome == "error" and r2.theta is not None
+    assert {g: m.gp.n_train for g, m in learner.models.items()} == after0
+    r3 = learner.run_trial(3).record
+    assert r3.failed_phase == "" and r3.outcome in ("success", "slipped")
+    for r in (r0, r1, r2, r3):
+        assert set(r.timings) >= {"observe", "perception", "selection", "execution", "physics",
+                                  "update", "total"}
+
+
+def test_checkpoint_restores_the_learner_exactly(demos):
+    env_a = ToyEnvironment()
+    a, _ = HierarchicalLearner.from_demonstrations(env_a, CFG, demos)
+    recs_a = [a.run_trial(i).record for i in range(3)]
+    state = a.state_dict()
+    recs_a += [a.run_trial(i).record for i in range(3, 6)]
+    b = HierarchicalLearner.from_state_dict(ToyEnvironment(), CFG, state)
+    recs_b = [b.run_trial(i).record for i in range(3, 6)]
+    for x, y in zip(recs_a[3:], recs_b, strict=True):
+        assert _same(x, y), (x, y)
+
+
+def test_same_seed_same_trials_other_seed_other_trials(demos):
+    runs = []
+    for seed in (0, 0, 1):
+        cfg = dataclasses.replace(CFG, seed=seed)
+        lrn, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), cfg, demos)
+        runs.append([lrn.run_trial(i).record for i in range(3)])
+    assert all(_same(x, y) for x, y in zip(runs[0], runs[1], strict=True))
+    assert any(x.theta != y.theta or x.object != y.object for x, y in zip(runs[0], runs[2],
+                                                                            strict=True))
+
+
+def test_stopped_run_resumes_to_the_uninterrupted_sequence(tmp_path, demos):
+    opts = dict(progress=False, env_factory=lambda cfg: ToyEnvironment(),
+                demo_factory=lambda env, cfg: demos)
+    full = run_learning(tmp_path / "full", config=CFG, options=RunOptions(**opts))
+    assert full.trials == 6
+    part = run_learning(tmp_path / "part", config=CFG, options=RunOptions(stop_after=2, **opts))
+    assert part.trials == 2
+    with RunStore.open(tmp_path / "part") as st:
+        assert st.checkpoint_trials() == [0, 1]
+    again = run_learning(tmp_path / "part", resume=True, options=RunOptions(**opts))
+    assert again.trials == 6 and again.trials_this_process == 4
+    with RunStore.open(tmp_path / "full") as s1, RunStore.open(tmp_path / "part") as s2:
+        r1, r2 = s1.trials(), s2.trials()
+    assert [r.trial for r in r2] == list(range(6))
+    assert all(_same(x, y) for x, y in zip(r1, r2, strict=True))
+    # the resumed run may raise its target
+    more = run_learning(tmp_path / "part", resume=True, options=RunOptions(trials=7, **opts))
+    assert more.trials == 7
