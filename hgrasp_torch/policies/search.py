@@ -21,8 +21,12 @@ setting               default       meaning
 Differences from Osa's code, on purpose: the weighted covariance is
 ``sum_i d_i e_i e_i^T / Z`` (his code multiplies the residuals by ``d`` before the outer
 product, i.e. weights them by ``d^2``); the value function's constant feature is dropped
-from the dual (it cannot change the weights); returns are normalised first, so ``eta``'s
-lower bound and starting point do not depend on the returns' units.
+from the dual (it cannot change the weights) and the rest are whitened; by default ``V`` uses
+at most ``(n - 1) // 4`` principal directions of its features (``REPS(value_rank=None)`` for
+all), so that small windows can still update; the dual is solved as Newton on ``v`` inside
+Brent's method on ``log eta`` instead of a joint bounded quasi-Newton solve; returns are
+normalised first, so ``eta``'s lower bound and starting point do not depend on the returns'
+units.
 
 Returns are normalised as ``r = (R - R_max) / (R_max - R_min)`` (computed after an exact
 power-of-two rescaling, so returns from 1e-8 to 1e300 neither overflow nor lose digits to
