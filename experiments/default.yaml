@@ -25,6 +25,7 @@ collision:
   enabled: false
   weight: 1.0
   margin: 0.02
+  body: auto            # auto | full (arm + hand, solved joint path) | hand (no IK)
 perception:
   num_candidates: 10    # per grasp type
   fingers: [thumb, index]

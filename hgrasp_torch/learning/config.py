@@ -141,11 +141,15 @@ class CollisionConfig:
         enabled: use the cost in selection.
         weight: multiplier of c_obs in U_col = U - weight * c_obs.
         margin: epsilon of eq. 25 (m).
+        body: ``"full"`` (arm and hand body points along the solved joint path), ``"hand"``
+            (hand body points carried rigidly along the task path: no IK, cheaper), or
+            ``"auto"`` (full for a robot with an arm).
     """
 
     enabled: bool = False
     weight: float = field(default=1.0, metadata=_range(0.0, None))
     margin: float = field(default=0.02, metadata=_range(0.0, None, lo_open=True))
+    body: str = field(default="auto", metadata=_choices("auto", "full", "hand"))
 
 
 @dataclass(frozen=True)

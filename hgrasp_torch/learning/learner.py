@@ -642,10 +642,39 @@ def _make_policy_search(config: LearnConfig) -> Any:
 
 
 def _default_collision_cost(env: Environment, config: LearnConfig) -> CollisionCostFactory:
-    from hgrasp_torch.kinematics import make_collision_cost
+    """CHOMP obstacle cost (eq. 24-25) of each candidate's planned motion among the scene's
+    obstacles (``Observation.obstacles``), from the robot's kinematics.
 
-    robot = getattr(env, "robot", None)
-    return make_collision_cost(robot, margin=config.collision.margin)
+    The robot model is the environment's (``env.robot_model``) when it exposes one, else
+    the configured description. Candidates whose joint path cannot be solved cost
+    ``UNREACHABLE_COST`` (finite, so that a scene where nothing is reachable still selects).
+    Scenes without obstacles cost 0 everywhere (no planning is done).
+    """
+    from hgrasp_torch.kinematics import DEFAULT_ROBOT, RobotModel
+    from hgrasp_torch.kinematics.collision import TrajectoryCollisionCost
+    from hgrasp_torch.kinematics.sdf import BoxSDF
+
+    cc = config.collision
+    model = getattr(env, "robot_model", None)
+    if model is None:
+        model = RobotModel(config.env.robot or DEFAULT_ROBOT)
+    body = None if cc.body == "auto" else cc.body
+
+    def cost(thetas_world: np.ndarray, grasp_types: np.ndarray, obs: Observation) -> np.ndarray:
+        boxes = np.asarray(obs.obstacles, dtype=float).reshape(-1, 10)
+        if len(boxes) == 0 or len(thetas_world) == 0:
+            return np.zeros(len(thetas_world))
+        fn = TrajectoryCollisionCost(model, BoxSDF.from_obstacles(torch.as_tensor(boxes)),
+                                     epsilon=cc.margin, body=body,
+                                     unreachable_cost=UNREACHABLE_COST)
+        with torch.no_grad():
+            return fn(torch.as_tensor(thetas_world, dtype=torch.float64)).numpy()
+
+    return cost
+
+
+#: Collision cost of a candidate whose approach cannot be planned (returns are O(1)).
+UNREACHABLE_COST = 10.0
 
 
 def _single_frame(cands: CandidateSet, i: int, fingers: Sequence[str]) -> Any:
