@@ -54,9 +54,10 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
@@ -97,6 +98,24 @@ __all__ = [
 _DTYPE = torch.float64
 _JITTERS = (0.0, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
 _LOG2PI = math.log(2.0 * math.pi)
+
+
+@contextlib.contextmanager
+def _single_torch_thread() -> Iterator[None]:
+    """Runs the block with one torch intra-op thread, then restores the previous count.
+
+    SciPy's L-BFGS-B step runs between torch calls; with several OpenMP threads, torch's
+    idle threads spin and starve it (measured 10x slower fits on 2 cores). The GP matrices
+    (n <= a few thousand) gain little from threads anyway.
+    """
+    old = torch.get_num_threads()
+    if old > 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if old > 1:
+            torch.set_num_threads(old)
 
 
 class _CholeskyFailure(RuntimeError):
@@ -674,8 +693,9 @@ class ReturnGP(ExactGP, GPyTorchModel):
             return val, grad
 
         try:
-            res = minimize(fun, x0, jac=True, method="L-BFGS-B",
-                           options={"maxiter": int(maxiter), "gtol": 1e-6, "ftol": ftol})
+            with _single_torch_thread():
+                res = minimize(fun, x0, jac=True, method="L-BFGS-B",
+                               options={"maxiter": int(maxiter), "gtol": 1e-6, "ftol": ftol})
             nit, nfev, msg = int(res.nit), int(res.nfev), str(res.message)
         except (RuntimeError, ValueError, FloatingPointError) as exc:
             nit, nfev, msg = 0, 0, f"optimiser raised {type(exc).__name__}: {exc}"
