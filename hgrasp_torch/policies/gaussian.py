@@ -111,6 +111,7 @@ class ContextualGaussianPolicy:
     can keep the old one for the KL of an update or a rollback.
 
     Example:
+        >>> from hgrasp_torch.policies import SquaredExponentialFeatures
         >>> s = torch.rand(12, 2, dtype=torch.float64)
         >>> theta = torch.randn(12, 3, dtype=torch.float64)
         >>> phi = SquaredExponentialFeatures.from_data(s, num_centres=5)

@@ -235,7 +235,12 @@ class EpisodicPolicySearch(abc.ABC):
             check_positive(min_variance, "min_variance", strict=False)
             self._min_variance: Any = float(min_variance)
         else:
-            self._min_variance = as_float64(min_variance, "min_variance", ndim=1)
+            mv = as_float64(min_variance, "min_variance", ndim=1)
+            if bool((mv < 0).any()) or (bool((mv == 0).any()) and bool((mv > 0).any())):
+                raise InputError(
+                    f"min_variance must be all zero (no floor) or all > 0; got {mv.tolist()}."
+                    " Use a tiny positive value for dimensions that need no floor.")
+            self._min_variance = mv
 
     # ------------------------------------------------------------------ interface
     @abc.abstractmethod
@@ -390,9 +395,15 @@ class REPS(EpisodicPolicySearch):
     drops out, and this is plain episodic REPS.
 
     Example:
-        >>> reps = REPS(epsilon=0.3)
-        >>> result = reps.update(policy, contexts, thetas, returns)
-        >>> result.kl <= 0.3 + 1e-6, result.converged
+        >>> from hgrasp_torch.policies import SquaredExponentialFeatures
+        >>> g = torch.Generator().manual_seed(0)
+        >>> contexts = torch.rand(100, 2, dtype=torch.float64, generator=g)
+        >>> phi = SquaredExponentialFeatures.from_data(contexts, 10, generator=g)
+        >>> policy = ContextualGaussianPolicy(2, 3, phi)
+        >>> thetas = policy.sample(contexts, generator=g)
+        >>> returns = -(thetas - contexts.sum(1, keepdim=True)).square().sum(1)
+        >>> result = REPS(epsilon=0.3).update(policy, contexts, thetas, returns)
+        >>> result.converged, abs(result.kl - 0.3) < 1e-6
         (True, True)
 
     Args:

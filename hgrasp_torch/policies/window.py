@@ -45,8 +45,10 @@ class RolloutWindow:
     Example:
         >>> window = RolloutWindow(context_dim=2, theta_dim=3, maxlen=50)
         >>> window.append(torch.zeros(2), torch.ones(3), 0.7)
+        >>> window.append(torch.ones(2), torch.zeros(3), 0.2)
         >>> contexts, thetas, returns = window.batch()
-        >>> reps.update(policy, contexts, thetas, returns)  # doctest: +SKIP
+        >>> contexts.shape, thetas.shape, returns.shape
+        (torch.Size([2, 2]), torch.Size([2, 3]), torch.Size([2]))
 
     Args:
         context_dim: ``ds``.

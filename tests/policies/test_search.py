@@ -8,9 +8,12 @@ problem with a known non-linear optimum theta*(s) and a closed-form expected ret
 
 import math
 
+import hypothesis.extra.numpy as hnp
+import hypothesis.strategies as st
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
 from scipy.optimize import brentq
 
 from hgrasp_torch.exceptions import InputError, NonFiniteError, ShapeError
@@ -375,3 +378,38 @@ def test_contextual_learning_converges_near_the_nonlinear_optimum(algorithm):
 def test_sample_kl_helper():
     assert sample_kl(np.full(7, 1 / 7)) == pytest.approx(0.0, abs=1e-15)
     assert sample_kl(np.array([1.0, 0.0, 0.0, 0.0])) == pytest.approx(math.log(4))
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    import hgrasp_torch.policies.features as features
+    import hgrasp_torch.policies.gaussian as gaussian
+    import hgrasp_torch.policies.search as search
+    import hgrasp_torch.policies.window as window
+
+    for module in (features, gaussian, search, window):
+        result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
+        assert result.failed == 0, module.__name__
+        assert result.attempted > 0, module.__name__
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    ret=hnp.arrays(np.float64, st.integers(2, 40),
+                   elements=st.floats(-1e12, 1e12, allow_nan=False, allow_infinity=False)),
+    eps=st.floats(0.01, 2.0),
+)
+def test_reps_is_robust_to_arbitrary_finite_returns(ret, eps):
+    n = ret.shape[0]
+    s = np.linspace(-1, 1, n)[:, None]
+    phi = SquaredExponentialFeatures.from_data(s, 5, generator=torch.Generator().manual_seed(0))
+    pi = ContextualGaussianPolicy(1, 2, phi)
+    th = np.stack([np.cos(7 * s[:, 0]), np.sin(5 * s[:, 0])], axis=1)
+    keep = ret.copy()
+    out = REPS(epsilon=eps).update(pi, s, th, ret)
+    np.testing.assert_array_equal(ret, keep)
+    assert out.converged, out.message
+    assert np.all(np.isfinite(out.weights.numpy()))
+    assert out.kl <= eps * (1 + 1e-9) + 1e-12
+    assert np.all(np.isfinite(out.policy.covariance.numpy()))
