@@ -413,3 +413,28 @@ def test_reps_is_robust_to_arbitrary_finite_returns(ret, eps):
     assert np.all(np.isfinite(out.weights.numpy()))
     assert out.kl <= eps * (1 + 1e-9) + 1e-12
     assert np.all(np.isfinite(out.policy.covariance.numpy()))
+
+
+def test_non_contextual_reps_agrees_with_mushroom_rl_when_installed():
+    # an independent implementation (MushroomRL 1.10.2's REPS: 1-D dual in eta, weighted ML
+    # of a full-covariance Gaussian); ours with blend 1 and no ridge is the same update
+    pytest.importorskip("mushroom_rl")
+    from mushroom_rl.algorithms.policy_search import REPS as MushroomREPS
+    from mushroom_rl.core import MDPInfo
+    from mushroom_rl.distributions import GaussianCholeskyDistribution
+    from mushroom_rl.utils.spaces import Box
+
+    rng = np.random.default_rng(21)
+    d, n = 4, 120
+    theta = rng.normal(size=(n, d))
+    ret = -np.sum((theta - 0.7) ** 2, axis=1)
+    dist = GaussianCholeskyDistribution(np.zeros(d), np.eye(d))
+    info = MDPInfo(Box(-np.ones(1), np.ones(1)), Box(-np.ones(d), np.ones(d)), 1.0, 1)
+    MushroomREPS(info, dist, None, 0.3)._update(ret.copy(), theta)
+    s = np.zeros((n, 1))
+    pi = ContextualGaussianPolicy(1, d, SquaredExponentialFeatures.from_data(s, 0))
+    out = REPS(epsilon=0.3, ridge=0.0, covariance_blend=1.0).update(pi, s, theta, ret)
+    np.testing.assert_allclose(out.policy.mean(s[:1]).numpy()[0], dist._mu, rtol=1e-4,
+                               atol=1e-5)
+    np.testing.assert_allclose(out.policy.covariance.numpy(),
+                               dist._chol_sigma @ dist._chol_sigma.T, rtol=1e-4, atol=1e-5)
