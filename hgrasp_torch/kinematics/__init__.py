@@ -4,12 +4,27 @@
 - :mod:`~hgrasp_torch.kinematics.model`: :class:`RobotModel` (batched FK, body points, IK).
 - :mod:`~hgrasp_torch.kinematics.trajectory`: theta -> task path -> joint path.
 - :mod:`~hgrasp_torch.kinematics.rotations`: quaternion (w, x, y, z) helpers.
+- :mod:`~hgrasp_torch.kinematics.sdf`: signed distance functions (table, boxes, point clouds).
+- :mod:`~hgrasp_torch.kinematics.collision`: the CHOMP obstacle cost (eq. 24-25) and the
+  acquisition's cost hook.
 
 Nothing here imports ``sim``, ``learning`` or ``viz``.
 """
 
+from hgrasp_torch.kinematics.collision import (
+    TrajectoryCollisionCost,
+    chomp_obstacle_cost,
+    make_cost_hook,
+)
 from hgrasp_torch.kinematics.model import IKResult, RobotModel
 from hgrasp_torch.kinematics.robot import DEFAULT_ROBOT, RobotDescription
+from hgrasp_torch.kinematics.sdf import (
+    BoxSDF,
+    HalfSpaceSDF,
+    PointCloudSDF,
+    UnionSDF,
+    table_sdf,
+)
 from hgrasp_torch.kinematics.trajectory import (
     JointPath,
     TaskPath,
@@ -20,7 +35,15 @@ from hgrasp_torch.kinematics.trajectory import (
 )
 
 __all__ = [
+    "BoxSDF",
     "DEFAULT_ROBOT",
+    "HalfSpaceSDF",
+    "PointCloudSDF",
+    "TrajectoryCollisionCost",
+    "UnionSDF",
+    "chomp_obstacle_cost",
+    "make_cost_hook",
+    "table_sdf",
     "IKResult",
     "JointPath",
     "RobotDescription",

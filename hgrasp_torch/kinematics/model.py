@@ -124,6 +124,7 @@ class RobotModel:
         joint_names: ``J`` actuated joints, arm first, then hand.
         arm_joint_names: ``J_arm`` (empty for a free hand).
         hand_joint_names: ``J_hand``.
+        hand_link_names: the links of the hand's URDF.
         link_names: every link (frame) of the chain.
         lower, upper: ``J`` joint limits (rad) from the URDFs.
         effort, velocity: ``J`` effort (N m) and velocity (rad/s) limits from the URDFs.
@@ -162,6 +163,7 @@ class RobotModel:
             ) from exc
         self.chain = chain.to(dtype=dtype, device=self.device)
         tk = dict(dtype=dtype, device=self.device)
+        self._exact_offsets(ET.fromstring(text))
 
         pk_names = list(self.chain.get_joint_parameter_names())
         arm = list(description.arm_joint_names)
@@ -173,6 +175,10 @@ class RobotModel:
             for j in hand_xml.findall("joint")
             if j.get("type") != "fixed" and j.get("name") in pk_names
         ]
+        #: links that come from the hand's URDF (move with the hand, not the arm)
+        self.hand_link_names: frozenset[str] = frozenset(
+            lk.get("name", "") for lk in hand_xml.findall("link")
+        )
         names = arm + hand
         if sorted(names) != sorted(pk_names):
             raise ConfigError(
@@ -250,6 +256,34 @@ class RobotModel:
         self._arm_chain = self._build_arm_chain() if self.n_arm else None
 
     # ------------------------------------------------------------------------ helpers
+    def _exact_offsets(self, root: ET.Element) -> None:
+        """Re-derives the chain's joint origins from the URDF text in the model's dtype.
+
+        pytorch-kinematics 0.10 parses every ``<origin rpy>`` in float32 (``urdf.py``), which
+        caps FK at about 2e-7 m / 1e-7 rad even in float64. Its chain keeps the per-frame
+        static transforms in ``_static_offsets``; when that attribute exists and no link
+        carries a non-identity offset, they are recomputed here from the XML in full precision.
+        Otherwise the chain is left as pytorch-kinematics built it.
+        """
+        offs = getattr(self.chain, "_static_offsets", None)
+        link_offsets = getattr(self.chain, "link_offsets", None)
+        if offs is None or link_offsets is None:
+            return
+        eye = torch.eye(4, dtype=offs.dtype, device=offs.device)
+        for o in link_offsets:
+            if o is not None and not torch.allclose(o.reshape(4, 4).to(eye), eye):
+                return
+        by_child = {j.find("child").get("link"): j for j in root.findall("joint")}  # type: ignore[union-attr]
+        new = offs.clone()
+        for idx, name in self.chain.idx_to_frame.items():
+            j = by_child.get(name)
+            if j is None:
+                continue  # the root frame: identity
+            new[idx] = _origin_matrix(j.find("origin"), self.dtype).to(self.device)
+        if (new - offs).abs().max() > 1e-5:  # not the same chain: leave pk's own
+            return
+        self.chain._static_offsets = new
+
     def _frame(self, link: str) -> int:
         if link not in self._frame_index:
             raise KinematicsError(
@@ -570,6 +604,75 @@ class RobotModel:
         if not ac["identity_order"]:
             jac = jac[:, :, ac["inverse_order"]]
         return rt, pt, jac
+
+    def _arm_frames(self, q_arm: Tensor) -> tuple[Tensor, Tensor]:
+        """World frames of the arm's joints: ``N x J_arm`` -> R ``N x (J+1) x 3 x 3``, p
+        ``N x (J+1) x 3``; index 0 is the base, index k + 1 the frame after chain joint k."""
+        ac = self._arm_chain
+        qo = q_arm if ac["identity_order"] else q_arm[:, ac["order"]]
+        c = torch.cos(qo)[..., None, None]
+        s = torch.sin(qo)[..., None, None]
+        ar = ac["pre_r"] @ (ac["eye"] + s * ac["k"] + (1 - c) * ac["k2"])
+        n = q_arm.shape[0]
+        r = ac["base_r"].expand(n, 3, 3)
+        p = ac["base_p"].expand(n, 3)
+        rs, ps = [r], [p]
+        for k in range(self.n_arm):
+            p = p + r @ ac["pre_p"][k]
+            r = r @ ar[:, k]
+            rs.append(r)
+            ps.append(p)
+        return torch.stack(rs, 1), torch.stack(ps, 1)
+
+    def _fixed_hand_points(self, q_hand: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Body points in the frame of the arm joint that carries them, hand held at q_hand.
+
+        Returns ``(frame_index B, offsets B x 3)`` for :meth:`_arm_frames` (cached per q_hand).
+        """
+        qh = self.hand_rest if q_hand is None else self._as_tensor("q_hand", q_hand, self.n_hand)
+        if qh.dim() != 1:
+            raise ShapeError(f"q_hand: expected a single posture of {self.n_hand}, got {tuple(qh.shape)}")
+        key = tuple(qh.tolist())
+        cache = self.__dict__.setdefault("_fixed_hand_cache", {})
+        if key in cache:
+            return cache[key]
+        ac = self._arm_chain
+        # the arm joint (chain index) that carries each body point's link; 0 = base
+        by_child = {j.find("child").get("link"): j for j in self._xml_joints.values()}  # type: ignore[union-attr]
+        chain_names = [self.arm_joint_names[i] for i in ac["order"].tolist()]
+        carrier = {}
+        for lk in self._bp_links_unique:
+            cur, idx = lk, 0
+            while cur in by_child:
+                j = by_child[cur]
+                if j.get("name") in chain_names:
+                    idx = chain_names.index(j.get("name")) + 1
+                    break
+                cur = j.find("parent").get("link")  # type: ignore[union-attr]
+            carrier[lk] = idx
+        q_ref = self.full_q(torch.zeros(self.n_arm, dtype=self.dtype, device=self.device), qh)
+        pts = self.body_points(q_ref)  # B x 3 world
+        fr_r, fr_p = self._arm_frames(q_ref[: self.n_arm].unsqueeze(0))
+        fidx = torch.tensor([carrier[lk] for lk in self.body_point_links], device=self.device)
+        r, p = fr_r[0, fidx], fr_p[0, fidx]  # B x 3 x 3, B x 3
+        local = ((pts - p).unsqueeze(-2) @ r).squeeze(-2)  # R^T (x - p)
+        cache[key] = (fidx, local)
+        return fidx, local
+
+    def arm_body_points(self, q_arm: Tensor, q_hand: Tensor | None = None) -> Tensor:
+        """Body points with the hand held at one posture: ``... x J_arm`` -> ``... x B x 3``.
+
+        Equal to ``body_points(full_q(q_arm, q_hand))`` but much cheaper (the lean arm chain;
+        hand points ride rigidly on the flange). Used along planned approach paths.
+        """
+        if self._arm_chain is None:
+            raise KinematicsError(f"robot {self.description.name!r} has no arm joints")
+        qa = self._as_tensor("q_arm", q_arm, self.n_arm)
+        shape = qa.shape[:-1]
+        fidx, local = self._fixed_hand_points(q_hand)
+        r, p = self._arm_frames(qa.reshape(-1, self.n_arm))
+        out = torch.einsum("nbij,bj->nbi", r[:, fidx], local) + p[:, fidx]
+        return out.reshape(*shape, len(fidx), 3)
 
     def _tool_post(self, root_tool: Tensor) -> tuple[Tensor, Tensor]:
         m = self._arm_chain["post"] @ root_tool

@@ -1,0 +1,311 @@
+"""The CHOMP obstacle cost of the paper's eq. 24-25 along planned grasp motions.
+
+``c_obs(tau) = 1/2 int_0^1 int_B c(x_u(t)) ||d/dt x_u(t)|| du dt`` (eq. 24) with the local
+cost (eq. 25, margin ``epsilon``, ``d`` the signed distance of body point ``u``)::
+
+    c(d) = 0                          if d > epsilon
+         = (d - epsilon)^2 / (2 eps)  if 0 <= d <= epsilon
+         = -d + epsilon / 2           if d < 0
+
+Erratum: the paper prints ``d + epsilon/2`` for ``d < 0``, which *decreases* with
+penetration depth and is discontinuous at 0. CHOMP (Ratliff et al. 2009; Zucker et al. 2013),
+which the paper cites, uses ``-d + epsilon/2``: continuous with the quadratic branch (value
+``epsilon/2`` and slope ``-1`` at ``d = 0``) and growing with depth. That is what is
+implemented.
+
+Discretisation (documented, tested against the closed form): the body points are given at
+``T`` samples of ``t`` in [0, 1]; the time integral is the trapezoid rule on ``c`` with the
+speed from finite differences, ``||dx/dt|| dt ~ ||x_{t+1} - x_t||``, i.e.
+``sum_t 0.5 (c_t + c_{t+1}) ||x_{t+1} - x_t||`` (independent of the time parameterisation,
+as the integral is). The integral over the body is the mean over the ``B`` body points
+(``reduction="mean"``, the body measure normalised to 1) or their sum (``"sum"``). Each body
+point may carry a radius ``r_u``; its signed distance is ``d(x_u) - r_u`` (a sphere).
+
+:class:`TrajectoryCollisionCost` plans the motion of a batch of candidate thetas (the means
+of the lower-level policies, world frame) and evaluates the cost; :func:`make_cost_hook`
+turns it into the acquisition's cost hook (``X: batch x q x d -> batch x q``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any, NamedTuple
+
+import torch
+from torch import Tensor
+
+from hgrasp_torch.environment import THETA_DIM
+from hgrasp_torch.exceptions import ConfigError, NonFiniteError, ShapeError
+from hgrasp_torch.kinematics.model import RobotModel
+from hgrasp_torch.kinematics.rotations import quat_to_matrix
+from hgrasp_torch.kinematics.sdf import SignedDistance
+from hgrasp_torch.kinematics.trajectory import (
+    JointPath,
+    plan_grasp_motion,
+    solve_joint_path,
+    split_theta,
+)
+
+__all__ = [
+    "chomp_local_cost",
+    "chomp_obstacle_cost",
+    "BodyPointPaths",
+    "TrajectoryCollisionCost",
+    "make_cost_hook",
+]
+
+
+def chomp_local_cost(d: Tensor, epsilon: float) -> Tensor:
+    """Eq. 25 with CHOMP's penetration branch (see the module docstring): ``...`` -> ``...``."""
+    if not epsilon > 0:
+        raise ConfigError(f"epsilon must be > 0 (the margin in m), got {epsilon}")
+    quad = (d - epsilon).square() / (2 * epsilon)
+    return torch.where(
+        d > epsilon, torch.zeros_like(d), torch.where(d < 0, -d + 0.5 * epsilon, quad)
+    )
+
+
+def chomp_obstacle_cost(
+    points: Tensor,
+    signed_distance: SignedDistance,
+    epsilon: float,
+    *,
+    radii: Tensor | None = None,
+    reduction: str = "mean",
+) -> Tensor:
+    """CHOMP obstacle cost (eq. 24-25) of body-point trajectories.
+
+    Args:
+        points: ``batch x T x B x 3`` positions of ``B`` body points at ``T`` times spread over
+            ``t`` in [0, 1] (``T >= 2``).
+        signed_distance: maps ``... x 3`` points to ``...`` signed distances (m; negative
+            inside obstacles).
+        epsilon: margin (m), > 0.
+        radii: optional ``B`` body-point radii subtracted from the signed distance.
+        reduction: ``"mean"`` or ``"sum"`` over body points.
+
+    Returns:
+        ``batch`` costs, differentiable in ``points``.
+
+    Raises:
+        ShapeError: points is not ``batch x T x B x 3`` with ``T >= 2``.
+        NonFiniteError: points hold NaN/inf.
+        ConfigError: bad epsilon or reduction.
+    """
+    if points.dim() != 4 or points.shape[-1] != 3 or points.shape[1] < 2:
+        raise ShapeError(
+            f"points: expected batch x T x B x 3 with T >= 2, got {tuple(points.shape)}"
+        )
+    if not bool(torch.isfinite(points).all()):
+        raise NonFiniteError("points hold NaN or infinite values; expected finite positions")
+    if reduction not in ("mean", "sum"):
+        raise ConfigError(f"reduction: expected 'mean' or 'sum', got {reduction!r}")
+    d = signed_distance(points)
+    if d.shape != points.shape[:-1]:
+        raise ShapeError(
+            f"signed_distance returned shape {tuple(d.shape)} for points of shape "
+            f"{tuple(points.shape)}; expected {tuple(points.shape[:-1])}"
+        )
+    if radii is not None:
+        r = torch.as_tensor(radii, dtype=points.dtype, device=points.device)
+        if r.shape != (points.shape[2],):
+            raise ShapeError(f"radii: expected {points.shape[2]}, got {tuple(r.shape)}")
+        d = d - r
+    c = chomp_local_cost(d, epsilon)  # batch x T x B
+    step = torch.linalg.vector_norm(points[:, 1:] - points[:, :-1], dim=-1)  # batch x (T-1) x B
+    per_point = 0.5 * (0.5 * (c[:, 1:] + c[:, :-1]) * step).sum(1)  # batch x B (1/2 of eq. 24)
+    return per_point.mean(-1) if reduction == "mean" else per_point.sum(-1)
+
+
+class BodyPointPaths(NamedTuple):
+    """Body-point trajectories of planned grasp motions.
+
+    Attributes:
+        points: ``batch x T x B x 3`` world positions.
+        radii: ``B`` body-point radii.
+        links: ``B`` link of each body point.
+        reachable: ``batch`` whether the joint path was solved (always True for
+            ``body="hand"``, which needs no IK).
+        joint_path: the solved :class:`JointPath` (``body="full"``), else ``None``.
+    """
+
+    points: Tensor
+    radii: Tensor
+    links: tuple[str, ...]
+    reachable: Tensor
+    joint_path: JointPath | None
+
+
+class TrajectoryCollisionCost:
+    """Collision cost of candidate thetas: plan the motion, move the body points, integrate.
+
+    Two levels of fidelity:
+
+    - ``body="full"`` (default for a robot with an arm): :func:`plan_grasp_motion` +
+      :func:`solve_joint_path` for the batch, then forward kinematics of every body point of
+      the description (arm, forearm, hand) along the joint path. Candidates whose path cannot
+      be solved get ``unreachable_cost``.
+    - ``body="hand"``: a cheaper approximation without IK. The hand holds a fixed posture
+      during the approach, so its body points are rigidly attached to the tool frame; they
+      are moved along the task path directly. Arm links are not included.
+
+    Args:
+        model: the robot model.
+        signed_distance: the scene's SDF (``... x 3 -> ...``); can be replaced per call.
+        epsilon: CHOMP margin (m).
+        num_points: ``T`` samples of the path.
+        duration: path duration (s; affects nothing but the time stamps).
+        body: ``"full"`` or ``"hand"``.
+        q_hand: ``J_hand`` hand posture during the approach (default the hand's rest).
+        q_seed: ``J_arm`` seed of the path's first IK (default the rest pose).
+        unreachable_cost: cost given to candidates whose joint path fails (``inf`` keeps
+            them from being selected by ``U - c``).
+        reduction: ``"mean"`` or ``"sum"`` over body points.
+        plan_kwargs: extra keyword arguments of :func:`plan_grasp_motion`.
+        solve_kwargs: extra keyword arguments of :func:`solve_joint_path`.
+    """
+
+    def __init__(
+        self,
+        model: RobotModel,
+        signed_distance: SignedDistance,
+        epsilon: float = 0.02,
+        *,
+        num_points: int = 32,
+        duration: float = 1.0,
+        body: str | None = None,
+        q_hand: Tensor | None = None,
+        q_seed: Tensor | None = None,
+        unreachable_cost: float = float("inf"),
+        reduction: str = "mean",
+        plan_kwargs: Mapping[str, Any] | None = None,
+        solve_kwargs: Mapping[str, Any] | None = None,
+    ) -> None:
+        body = body or ("full" if model.n_arm else "hand")
+        if body not in ("full", "hand"):
+            raise ConfigError(f"body: expected 'full' or 'hand', got {body!r}")
+        if body == "full" and model.n_arm == 0:
+            raise ConfigError(
+                f"robot {model.description.name!r} has no arm: use body='hand' (rigid hand)"
+            )
+        if not epsilon > 0:
+            raise ConfigError(f"epsilon must be > 0, got {epsilon}")
+        if not model.body_point_links:
+            raise ConfigError(
+                f"robot {model.description.name!r} has no body points; add 'body_points' to "
+                f"{model.description.source}"
+            )
+        self.model = model
+        self.signed_distance = signed_distance
+        self.epsilon = float(epsilon)
+        self.num_points = int(num_points)
+        self.duration = float(duration)
+        self.body = body
+        self.q_hand = model.hand_rest if q_hand is None else model._as_tensor(
+            "q_hand", q_hand, model.n_hand
+        )
+        self.q_seed = q_seed
+        self.unreachable_cost = float(unreachable_cost)
+        self.reduction = reduction
+        self.plan_kwargs = dict(plan_kwargs or {})
+        self.solve_kwargs = dict(solve_kwargs or {})
+        if body == "hand":
+            hand_links = model.hand_link_names
+            keep = [i for i, lk in enumerate(model.body_point_links) if lk in hand_links]
+            if not keep:
+                raise ConfigError("no body points on hand links for body='hand'")
+            self._keep = torch.tensor(keep, device=model.device)
+            # body points in the tool frame at the approach posture (rigid during approach)
+            q = model.full_q(None, self.q_hand)
+            t_tool = model.tool_transform(q)
+            pts = model.body_points(q)[self._keep]  # B x 3
+            r, p = t_tool[:3, :3], t_tool[:3, 3]
+            self._tool_points = (pts - p) @ r  # B x 3 (= R^T (x - p))
+            self._links = tuple(model.body_point_links[i] for i in keep)
+            self._radii = model.body_point_radii[self._keep]
+        else:
+            self._links = model.body_point_links
+            self._radii = model.body_point_radii
+
+    def body_point_paths(self, theta: Tensor) -> BodyPointPaths:
+        """Plans the motions of ``batch x 10`` thetas and returns their body-point paths."""
+        theta = self._theta(theta)
+        path = plan_grasp_motion(theta, self.num_points, self.duration, **self.plan_kwargs)
+        if self.body == "hand":
+            r = quat_to_matrix(path.quaternions)  # batch x T x 3 x 3
+            pts = torch.einsum("btij,uj->btui", r, self._tool_points) + path.positions[:, :, None]
+            ok = torch.ones(theta.shape[0], dtype=torch.bool, device=theta.device)
+            return BodyPointPaths(pts, self._radii, self._links, ok, None)
+        kwargs = {"q_seed": self.q_seed, "q_hand": self.q_hand, **self.solve_kwargs}
+        jp = solve_joint_path(self.model, path, **kwargs)
+        pts = self.model.arm_body_points(jp.q, self.q_hand)  # batch x T x B x 3
+        return BodyPointPaths(pts, self._radii, self._links, jp.success, jp)
+
+    def __call__(
+        self, theta: Tensor, signed_distance: SignedDistance | None = None
+    ) -> Tensor:
+        """Costs of thetas: ``... x 10`` -> ``...`` (``unreachable_cost`` where no path)."""
+        theta = torch.as_tensor(theta)
+        if theta.dim() == 0 or theta.shape[-1] != THETA_DIM:
+            raise ShapeError(f"theta: expected ... x {THETA_DIM}, got {tuple(theta.shape)}")
+        shape = theta.shape[:-1]
+        flat = theta.reshape(-1, THETA_DIM)
+        if flat.shape[0] == 0:
+            return flat.new_zeros(shape)
+        bp = self.body_point_paths(flat)
+        cost = chomp_obstacle_cost(
+            bp.points,
+            signed_distance or self.signed_distance,
+            self.epsilon,
+            radii=bp.radii,
+            reduction=self.reduction,
+        )
+        cost = torch.where(bp.reachable, cost, torch.full_like(cost, self.unreachable_cost))
+        return cost.reshape(shape)
+
+    def _theta(self, theta: Tensor) -> Tensor:
+        theta = torch.as_tensor(theta, dtype=self.model.dtype, device=self.model.device)
+        if theta.dim() == 1:
+            theta = theta.unsqueeze(0)
+        if theta.dim() != 2:
+            raise ShapeError(f"theta: expected batch x {THETA_DIM}, got {tuple(theta.shape)}")
+        split_theta(theta)  # validates shape, finiteness, quaternion
+        return theta
+
+
+def make_cost_hook(
+    theta_of: Callable[[Tensor], Tensor],
+    cost: Callable[[Tensor], Tensor],
+    weight: float = 1.0,
+) -> Callable[[Tensor], Tensor]:
+    """The acquisition's cost hook ``c_add(X)`` (eq. 23) from a theta map and a cost.
+
+    The acquisition evaluates ``U(X) - c_add(X)`` on candidates ``X: batch x q x d``. This
+    side stays generic: ``theta_of`` maps each candidate to the *mean theta of its
+    lower-level policy in the world frame* (the learner knows how: for candidate (s, g) it
+    takes ``pi_l^g``'s mean at context s and converts it from the candidate frame to the
+    world), and ``cost`` (e.g. a :class:`TrajectoryCollisionCost`) maps ``n x 10`` thetas to
+    ``n`` costs.
+
+    Args:
+        theta_of: ``batch x q x d -> batch x q x 10`` (world-frame mean thetas).
+        cost: ``n x 10 -> n``.
+        weight: multiplies the cost (the configuration's collision weight).
+
+    Returns:
+        ``hook(X) -> batch x q`` in X's dtype.
+    """
+    if not weight >= 0:
+        raise ConfigError(f"weight must be >= 0, got {weight}")
+
+    def hook(x: Tensor) -> Tensor:
+        theta = theta_of(x)
+        if theta.shape[:-1] != x.shape[:-1] or theta.shape[-1] != THETA_DIM:
+            raise ShapeError(
+                f"theta_of returned {tuple(theta.shape)} for X of shape {tuple(x.shape)}; "
+                f"expected {tuple(x.shape[:-1]) + (THETA_DIM,)}"
+            )
+        c = cost(theta.reshape(-1, THETA_DIM)).reshape(x.shape[:-1])
+        return (weight * c).to(dtype=x.dtype, device=x.device)
+
+    return hook

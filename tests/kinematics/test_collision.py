@@ -1,0 +1,181 @@
+"""CHOMP obstacle cost (eq. 24-25): closed forms, gradients, monotonicity, batch vs loop,
+and the trajectory-based cost of candidate thetas."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from hgrasp_torch.exceptions import ConfigError, NonFiniteError, ShapeError
+from hgrasp_torch.kinematics.collision import (
+    TrajectoryCollisionCost,
+    chomp_local_cost,
+    chomp_obstacle_cost,
+    make_cost_hook,
+)
+from hgrasp_torch.kinematics.rotations import quat_multiply
+from hgrasp_torch.kinematics.sdf import BoxSDF, UnionSDF, table_sdf
+
+DT = torch.float64
+EPS = 0.03
+
+
+def _line(start, end, n: int) -> torch.Tensor:
+    """``1 x n x 1 x 3``: one body point moving at constant speed from start to end."""
+    s = torch.linspace(0, 1, n, dtype=DT)[:, None]
+    a, b = torch.tensor(start, dtype=DT), torch.tensor(end, dtype=DT)
+    return (a + s * (b - a))[None, :, None, :]
+
+
+def test_local_cost_branches_are_continuous_and_grow_with_depth():
+    d = torch.tensor([-0.05, -1e-9, 0.0, 1e-9, 0.01, EPS - 1e-9, EPS, 0.1], dtype=DT)
+    c = chomp_local_cost(d, EPS)
+    assert torch.allclose(c[:2], -d[:2] + EPS / 2)
+    assert torch.allclose(c[2:7], (d[2:7] - EPS) ** 2 / (2 * EPS))
+    assert c[-1] == 0
+    assert abs(float(c[1] - c[3])) < 1e-8 and abs(float(c[5] - c[6])) < 1e-8
+    dd = torch.linspace(-0.1, 0.1, 2001, dtype=DT)
+    cc = chomp_local_cost(dd, EPS)
+    assert bool((cc[1:] <= cc[:-1]).all())  # non-increasing in d = non-decreasing in depth
+
+
+def test_zero_far_from_obstacles():
+    g = torch.Generator().manual_seed(0)
+    pts = 0.2 + torch.rand(4, 16, 9, 3, generator=g, dtype=DT)  # z >= 0.2 > eps
+    assert torch.equal(chomp_obstacle_cost(pts, table_sdf(), EPS), torch.zeros(4, dtype=DT))
+
+
+@pytest.mark.parametrize("lateral", [0.0, 0.07])
+def test_constant_speed_through_a_plane_matches_the_closed_form(lateral):
+    a, b = 0.05, 0.02  # from 5 cm above the table to 2 cm inside it
+    pts = _line([0.0, 0.0, a], [lateral, 0.0, -b], 4001)
+    cost = chomp_obstacle_cost(pts, table_sdf(), EPS)
+    # 1/2 int c(d) ||v|| dt with d = z, dz = v_z dt:  (||v|| / |v_z|) * 1/2 int_{-b}^{a} c(z) dz
+    integral = EPS**2 / 6 + EPS * b / 2 + b**2 / 2
+    scale = math.hypot(lateral, a + b) / (a + b)
+    assert float(cost) == pytest.approx(0.5 * scale * integral, rel=1e-6)
+
+
+def test_monotone_in_penetration_depth_with_closed_form():
+    costs = []
+    for depth in (0.0, 0.005, 0.01, 0.02, 0.04):
+        pts = _line([0.0, 0.0, -depth], [0.2, 0.0, -depth], 33)
+        costs.append(float(chomp_obstacle_cost(pts, table_sdf(), EPS)))
+        assert costs[-1] == pytest.approx(0.5 * (depth + EPS / 2) * 0.2, rel=1e-9)
+    assert all(b > a for a, b in zip(costs, costs[1:]))
+
+
+def test_gradient_check_float64():
+    g = torch.Generator().manual_seed(1)
+    box = BoxSDF([[0.1, 0.0, 0.05]], [[0.04, 0.04, 0.05]])
+    sdf = UnionSDF(table_sdf(), box)
+    pts = torch.rand(2, 6, 3, 3, generator=g, dtype=DT) * torch.tensor([0.2, 0.1, 0.08], dtype=DT)
+    pts = pts - torch.tensor([0.0, 0.05, 0.01], dtype=DT)
+    pts.requires_grad_(True)
+    radii = torch.tensor([0.0, 0.01, 0.005], dtype=DT)
+    assert float(chomp_obstacle_cost(pts.detach(), sdf, EPS, radii=radii).sum()) > 0
+    assert torch.autograd.gradcheck(
+        lambda x: chomp_obstacle_cost(x, sdf, EPS, radii=radii), (pts,), eps=1e-7, atol=1e-6
+    )
+
+
+def test_batch_equals_loop_and_reductions():
+    g = torch.Generator().manual_seed(2)
+    pts = torch.rand(5, 12, 7, 3, generator=g, dtype=DT) * 0.1 - 0.02
+    sdf = UnionSDF(table_sdf(), BoxSDF([[0.05, 0.05, 0.0]], [[0.02, 0.02, 0.02]]))
+    batch = chomp_obstacle_cost(pts, sdf, EPS)
+    loop = torch.stack([chomp_obstacle_cost(pts[i : i + 1], sdf, EPS)[0] for i in range(5)])
+    assert torch.allclose(batch, loop, atol=1e-15)
+    total = chomp_obstacle_cost(pts, sdf, EPS, reduction="sum")
+    assert torch.allclose(total, 7 * batch)
+    # a radius is the same as moving the obstacle surface outwards by it
+    r = torch.full((7,), 0.01, dtype=DT)
+    shifted = chomp_obstacle_cost(pts, lambda x: sdf(x) - 0.01, EPS)
+    assert torch.allclose(chomp_obstacle_cost(pts, sdf, EPS, radii=r), shifted)
+
+
+def test_bad_inputs():
+    with pytest.raises(ShapeError, match="batch x T x B x 3"):
+        chomp_obstacle_cost(torch.zeros(3, 4, 3, dtype=DT), table_sdf(), EPS)
+    with pytest.raises(ShapeError, match="T >= 2"):
+        chomp_obstacle_cost(torch.zeros(1, 1, 2, 3, dtype=DT), table_sdf(), EPS)
+    with pytest.raises(NonFiniteError):
+        chomp_obstacle_cost(torch.full((1, 2, 1, 3), float("nan"), dtype=DT), table_sdf(), EPS)
+    with pytest.raises(ConfigError):
+        chomp_obstacle_cost(torch.zeros(1, 2, 1, 3, dtype=DT), table_sdf(), 0.0)
+    with pytest.raises(ShapeError, match="signed_distance returned"):
+        chomp_obstacle_cost(torch.zeros(1, 2, 1, 3, dtype=DT), lambda x: x.sum(), EPS)
+
+
+def _thetas(n: int, seed: int) -> torch.Tensor:
+    yaw = math.pi / 2
+    qz = torch.tensor([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)], dtype=DT)
+    q = quat_multiply(qz, torch.tensor([0.0, 1.0, 0.0, 0.0], dtype=DT))
+    g = torch.Generator().manual_seed(seed)
+    xy = torch.tensor([0.6, 0.0], dtype=DT) + 0.06 * (torch.rand(n, 2, generator=g, dtype=DT) - 0.5)
+    grasp = torch.cat([xy, torch.full((n, 1), 0.10, dtype=DT)], -1)
+    return torch.cat([grasp, grasp + torch.tensor([0.0, 0.0, 0.06], dtype=DT), q.expand(n, 4)], -1)
+
+
+def test_trajectory_cost_hand_points_agree_between_full_and_rigid(arm_model):
+    th = _thetas(3, 3)
+    full = TrajectoryCollisionCost(arm_model, table_sdf(), EPS, num_points=24, body="full")
+    rigid = TrajectoryCollisionCost(arm_model, table_sdf(), EPS, num_points=24, body="hand")
+    a, b = full.body_point_paths(th), rigid.body_point_paths(th)
+    assert bool(a.reachable.all())
+    hand = [i for i, lk in enumerate(a.links) if lk in arm_model.hand_link_names]
+    assert len(hand) == b.points.shape[2] and len(hand) < a.points.shape[2]
+    assert torch.allclose(a.points[:, :, hand], b.points, atol=1e-6)
+    # the joint path's body points are the model's FK of that path
+    fk = arm_model.body_points(arm_model.full_q(a.joint_path.q))
+    assert torch.allclose(a.points, fk, atol=1e-12)
+
+
+def test_trajectory_cost_sees_an_obstacle_on_the_approach(arm_model):
+    th = _thetas(2, 4)
+    far_box = BoxSDF([[0.0, -0.8, 0.1]], [[0.05, 0.05, 0.1]])
+    # a box right where the first candidate's hand descends
+    hit_box = BoxSDF([th[0, :3].tolist()], [[0.03, 0.03, 0.03]])
+    cost = TrajectoryCollisionCost(arm_model, far_box, EPS, num_points=24)
+    c_far = cost(th)
+    assert torch.equal(c_far, torch.zeros(2, dtype=DT))
+    c_hit = cost(th, signed_distance=hit_box)
+    # the palm's points end 3 cm inside the box: a mean over all 44 points of about 1e-4
+    assert float(c_hit[0]) > 2e-5
+    paths = cost.body_point_paths(th)
+    d = hit_box(paths.points[0]) - paths.radii
+    assert bool((d < 0).any())  # some body points do penetrate
+    # batch equals loop through the planner too
+    single = torch.stack([cost(th[i], signed_distance=hit_box) for i in range(2)]).reshape(2)
+    assert torch.allclose(c_hit, single, atol=1e-9)
+
+
+def test_unreachable_candidates_get_the_unreachable_cost(arm_model):
+    th = _thetas(2, 5)
+    th[1, :3] = torch.tensor([1.7, 0.0, 0.1], dtype=DT)
+    th[1, 3:6] = th[1, :3] + torch.tensor([0.0, 0.0, 0.06], dtype=DT)
+    cost = TrajectoryCollisionCost(
+        arm_model, table_sdf(), EPS, num_points=16, unreachable_cost=7.0,
+        solve_kwargs={"restarts": 2, "seed_iterations": 40},
+    )
+    c = cost(th)
+    assert float(c[1]) == 7.0 and float(c[0]) < 7.0
+
+
+def test_cost_hook_maps_candidates_to_costs(arm_model):
+    th = _thetas(6, 6).reshape(2, 3, 10)
+    cost = TrajectoryCollisionCost(arm_model, table_sdf(), EPS, num_points=12, body="hand")
+    x = torch.randn(2, 3, 5, dtype=torch.float32)  # candidate features, whatever the learner uses
+    lookup = {i: th.reshape(6, 10)[i] for i in range(6)}
+
+    def theta_of(xx: torch.Tensor) -> torch.Tensor:
+        return torch.stack([lookup[i] for i in range(6)]).reshape(2, 3, 10)
+
+    hook = make_cost_hook(theta_of, cost, weight=2.0)
+    out = hook(x)
+    assert out.shape == (2, 3) and out.dtype == torch.float32
+    assert torch.allclose(out.double(), 2.0 * cost(th), atol=1e-6)
+    with pytest.raises(ShapeError):
+        make_cost_hook(lambda xx: torch.zeros(2, 3, 9), cost)(x)
