@@ -52,7 +52,9 @@ def _candidates() -> torch.Tensor:
     yaw = math.pi / 2 + 0.4 * (torch.rand(N_CAND, generator=g, dtype=DT) - 0.5)
     qz = torch.stack([torch.cos(yaw / 2), 0 * yaw, 0 * yaw, torch.sin(yaw / 2)], -1)
     q = quat_multiply(qz, torch.tensor([0.0, 1.0, 0.0, 0.0], dtype=DT).expand(N_CAND, 4))
-    xy = torch.tensor([0.6, 0.0], dtype=DT) + 0.1 * (torch.rand(N_CAND, 2, generator=g, dtype=DT) - 0.5)
+    xy = torch.tensor([0.6, 0.0], dtype=DT) + 0.1 * (
+        torch.rand(N_CAND, 2, generator=g, dtype=DT) - 0.5
+    )
     grasp = torch.cat([xy, 0.08 + 0.04 * torch.rand(N_CAND, 1, generator=g, dtype=DT)], -1)
     via = grasp + torch.tensor([0.0, 0.0, 0.06], dtype=DT)
     return torch.cat([grasp, via, q], -1)
@@ -74,8 +76,9 @@ def _bullet_peer(points: torch.Tensor, boxes: BoxSDF, n_sample: int = 400) -> fl
         for c, h, q in zip(boxes.centers, boxes.half_extents, boxes.quaternions, strict=True):
             shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=h.tolist(), physicsClientId=cid)
             w, x, y, z = q.tolist()
-            p.createMultiBody(0, shape, basePosition=c.tolist(), baseOrientation=[x, y, z, w],
-                              physicsClientId=cid)
+            p.createMultiBody(
+                0, shape, basePosition=c.tolist(), baseOrientation=[x, y, z, w], physicsClientId=cid
+            )
         sph = p.createCollisionShape(p.GEOM_SPHERE, radius=1e-3, physicsClientId=cid)
         probe = p.createMultiBody(0, sph, basePosition=[5, 5, 5], physicsClientId=cid)
         flat = points.reshape(-1, 3)
@@ -103,18 +106,24 @@ def main() -> None:
     cloud_pts, cloud_n = _cylinder_cloud([0.6, 0.0, 0.0], 0.02, 0.12, 500)
     scene_cloud = UnionSDF(scene, PointCloudSDF(cloud_pts, cloud_n, far=EPS))
 
-    print(f"collision cost: {N_CAND} candidates x {T} time steps x "
-          f"{len(model.body_point_links)} body points, float64, one torch thread")
+    print(
+        f"collision cost: {N_CAND} candidates x {T} time steps x "
+        f"{len(model.body_point_links)} body points, float64, one torch thread"
+    )
 
     t_task, m_task, path = _timeit(lambda: plan_grasp_motion(theta, T), 20)
     t_solve, m_solve, jp = _timeit(lambda: solve_joint_path(model, path), 3)
-    print(f"  planning   task paths {t_task:7.2f} ms   joint paths (IK) {t_solve:8.1f} ms "
-          f"(median {m_solve:.1f}); solved {int(jp.success.sum())}/{N_CAND}, "
-          f"max error {float(jp.max_position_error.max()):.1e} m")
+    print(
+        f"  planning   task paths {t_task:7.2f} ms   joint paths (IK) {t_solve:8.1f} ms "
+        f"(median {m_solve:.1f}); solved {int(jp.success.sum())}/{N_CAND}, "
+        f"max error {float(jp.max_position_error.max()):.1e} m"
+    )
     t_fk, m_fk, pts = _timeit(lambda: model.arm_body_points(jp.q), 10)
     t_fk_pk, _, _ = _timeit(lambda: model.body_points(model.full_q(jp.q)), 3)
-    print(f"  body points along the paths: {t_fk:6.2f} ms (median {m_fk:.2f}); "
-          f"full-chain pytorch-kinematics FK: {t_fk_pk:.1f} ms")
+    print(
+        f"  body points along the paths: {t_fk:6.2f} ms (median {m_fk:.2f}); "
+        f"full-chain pytorch-kinematics FK: {t_fk_pk:.1f} ms"
+    )
     radii = model.body_point_radii
     t_cost, m_cost, c = _timeit(lambda: chomp_obstacle_cost(pts, scene, EPS, radii=radii), 20)
     t_cost_pc, m_cost_pc, _ = _timeit(
@@ -123,24 +132,34 @@ def main() -> None:
     t_cost32, m_cost32, _ = _timeit(
         lambda: chomp_obstacle_cost(pts.float(), scene, EPS, radii=radii.float()), 20
     )
-    print(f"  cost (table + 3 boxes)          {t_cost:6.2f} ms (median {m_cost:.2f}) "
-          f"-> target {TARGET_MS:.0f} ms: {'MET' if t_cost <= TARGET_MS else 'MISSED'} "
-          f"({TARGET_MS / t_cost:.1f}x under)")
+    print(
+        f"  cost (table + 3 boxes)          {t_cost:6.2f} ms (median {m_cost:.2f}) "
+        f"-> target {TARGET_MS:.0f} ms: {'MET' if t_cost <= TARGET_MS else 'MISSED'} "
+        f"({TARGET_MS / t_cost:.1f}x under)"
+    )
     print(f"  cost (+ 500-point object cloud) {t_cost_pc:6.2f} ms (median {m_cost_pc:.2f})")
     print(f"  cost in float32                 {t_cost32:6.2f} ms (median {m_cost32:.2f})")
-    print(f"  costs: min {float(c.min()):.2e} max {float(c.max()):.2e}, "
-          f"{int((c > 0).sum())} of {N_CAND} candidates > 0")
+    print(
+        f"  costs: min {float(c.min()):.2e} max {float(c.max()):.2e}, "
+        f"{int((c > 0).sum())} of {N_CAND} candidates > 0"
+    )
     rigid = TrajectoryCollisionCost(model, scene, EPS, num_points=T, body="hand")
     t_rigid, m_rigid, _ = _timeit(lambda: rigid(theta), 10)
-    print(f"  rigid-hand approximation end to end (plan + points + cost): {t_rigid:6.2f} ms "
-          f"(median {m_rigid:.2f})")
+    print(
+        f"  rigid-hand approximation end to end (plan + points + cost): {t_rigid:6.2f} ms "
+        f"(median {m_rigid:.2f})"
+    )
     full = TrajectoryCollisionCost(model, scene, EPS, num_points=T)
     t_full, m_full, _ = _timeit(lambda: full(theta), 3)
-    print(f"  full pipeline end to end (IK paths + points + cost):     {t_full:6.1f} ms "
-          f"(median {m_full:.1f})")
+    print(
+        f"  full pipeline end to end (IK paths + points + cost):     {t_full:6.1f} ms "
+        f"(median {m_full:.1f})"
+    )
     peer = _bullet_peer(pts, boxes)
-    print(f"  peer: PyBullet getClosestPoints per body point and step (boxes only, no table): "
-          f"{peer:.0f} ms -> ours {peer / t_cost:.0f}x faster")
+    print(
+        f"  peer: PyBullet getClosestPoints per body point and step (boxes only, no table): "
+        f"{peer:.0f} ms -> ours {peer / t_cost:.0f}x faster"
+    )
 
 
 if __name__ == "__main__":

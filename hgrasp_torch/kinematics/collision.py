@@ -201,8 +201,8 @@ class TrajectoryCollisionCost:
         self.num_points = int(num_points)
         self.duration = float(duration)
         self.body = body
-        self.q_hand = model.hand_rest if q_hand is None else model._as_tensor(
-            "q_hand", q_hand, model.n_hand
+        self.q_hand = (
+            model.hand_rest if q_hand is None else model._as_tensor("q_hand", q_hand, model.n_hand)
         )
         self.q_seed = q_seed
         self.unreachable_cost = float(unreachable_cost)
@@ -241,9 +241,7 @@ class TrajectoryCollisionCost:
         pts = self.model.arm_body_points(jp.q, self.q_hand)  # batch x T x B x 3
         return BodyPointPaths(pts, self._radii, self._links, jp.success, jp)
 
-    def __call__(
-        self, theta: Tensor, signed_distance: SignedDistance | None = None
-    ) -> Tensor:
+    def __call__(self, theta: Tensor, signed_distance: SignedDistance | None = None) -> Tensor:
         """Costs of thetas: ``... x 10`` -> ``...`` (``unreachable_cost`` where no path)."""
         theta = torch.as_tensor(theta)
         if theta.dim() == 0 or theta.shape[-1] != THETA_DIM:

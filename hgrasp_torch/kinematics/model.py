@@ -95,7 +95,14 @@ def _origin_matrix(el: ET.Element | None, dtype: torch.dtype) -> Tensor:
         xyz = [float(v) for v in el.get("xyz", "0 0 0").split()]
         rpy = [float(v) for v in el.get("rpy", "0 0 0").split()]
     r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r),
+        math.sin(r),
+        math.cos(p),
+        math.sin(p),
+        math.cos(y),
+        math.sin(y),
+    )
     m = torch.tensor(
         [
             [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr, xyz[0]],
@@ -297,11 +304,7 @@ class RobotModel:
         if last is not None and (t.dim() == 0 or t.shape[-1] != last):
             raise ShapeError(
                 f"{name}: expected shape ... x {last}, got {tuple(t.shape)}"
-                + (
-                    f" (joint order: {list(self.joint_names)})"
-                    if last == self.n_joints
-                    else ""
-                )
+                + (f" (joint order: {list(self.joint_names)})" if last == self.n_joints else "")
             )
         _check_finite(name, t)
         return t
@@ -541,7 +544,10 @@ class RobotModel:
             if j.get("type") not in ("revolute", "continuous"):
                 raise ConfigError(f"{desc.source}: arm joint {j.get('name')} must be revolute")
             ax_el = j.find("axis")
-            ax = [float(v) for v in (ax_el.get("xyz", "1 0 0") if ax_el is not None else "1 0 0").split()]
+            ax = [
+                float(v)
+                for v in (ax_el.get("xyz", "1 0 0") if ax_el is not None else "1 0 0").split()
+            ]
             a = torch.tensor(ax, dtype=self.dtype)
             pre.append(acc)
             axes.append(a / a.norm())
@@ -631,7 +637,9 @@ class RobotModel:
         """
         qh = self.hand_rest if q_hand is None else self._as_tensor("q_hand", q_hand, self.n_hand)
         if qh.dim() != 1:
-            raise ShapeError(f"q_hand: expected a single posture of {self.n_hand}, got {tuple(qh.shape)}")
+            raise ShapeError(
+                f"q_hand: expected a single posture of {self.n_hand}, got {tuple(qh.shape)}"
+            )
         key = tuple(qh.tolist())
         cache = self.__dict__.setdefault("_fixed_hand_cache", {})
         if key in cache:
@@ -723,8 +731,11 @@ class RobotModel:
         lo, hi = self.lower[: self.n_arm], self.upper[: self.n_arm]
         eye6 = torch.eye(6, dtype=self.dtype, device=self.device)
         lam_eye = [(lam * lam) * eye6 for lam in damping]
-        w = torch.tensor([1.0, 1.0, 1.0, rotation_weight, rotation_weight, rotation_weight],
-                         dtype=self.dtype, device=self.device)
+        w = torch.tensor(
+            [1.0, 1.0, 1.0, rotation_weight, rotation_weight, rotation_weight],
+            dtype=self.dtype,
+            device=self.device,
+        )
         m_r, m_p = self._tool_post(root_tool)
         t_r, t_p = target[:, :3, :3], target[:, :3, 3]
         n_switch = int(round(0.6 * iterations)) if len(damping) > 1 else iterations
@@ -756,7 +767,7 @@ class RobotModel:
     def tool_errors(
         self, q_arm: Tensor, target_pos: Tensor, target_quat: Tensor, q_hand: Tensor | None = None
     ) -> tuple[Tensor, Tensor]:
-        """Position (m) and rotation (rad) errors of the tool frame: ``N x J_arm`` -> ``N``, ``N``."""
+        """Tool-frame position (m) and rotation (rad) errors: ``N x J_arm`` -> ``N``, ``N``."""
         t, _ = self.arm_tool_kinematics(q_arm, self.tool_in_root(q_hand))
         tgt = pose_to_matrix(target_pos, target_quat)
         _, ang = rotation_error(tgt[..., :3, :3], t[:, :3, :3])
@@ -879,7 +890,9 @@ class RobotModel:
         ar = torch.arange(b, device=self.device)
         return IKResult(q[best, ar], ep[best, ar], er[best, ar], ok[best, ar])
 
-    def ik_strict(self, target_pos: Tensor, target_quat: Tensor, *args: Any, **kwargs: Any) -> IKResult:
+    def ik_strict(
+        self, target_pos: Tensor, target_quat: Tensor, *args: Any, **kwargs: Any
+    ) -> IKResult:
         """:meth:`ik`, raising :class:`UnreachableError` if any target is not reached."""
         res = self.ik(target_pos, target_quat, *args, **kwargs)
         if not bool(res.success.all()):

@@ -130,7 +130,14 @@ def resolve_asset(ref: str, relative_to: Path, *, key: str, source: Path | str) 
 def rpy_to_quaternion(rpy: Sequence[float]) -> tuple[float, float, float, float]:
     """URDF roll-pitch-yaw (fixed axes x, y, z) to a (w, x, y, z) quaternion."""
     r, p, y = (0.5 * float(a) for a in rpy)
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r),
+        math.sin(r),
+        math.cos(p),
+        math.sin(p),
+        math.cos(y),
+        math.sin(y),
+    )
     w = cr * cp * cy + sr * sp * sy
     x = sr * cp * cy - cr * sp * sy
     yy = cr * sp * cy + sr * cp * sy
@@ -319,9 +326,7 @@ class RobotDescription:
             raise ConfigError(f"{self.grasps_file}: not valid YAML ({exc})") from exc
         if isinstance(data, Mapping) and isinstance(data.get("grasps"), Mapping):
             data = data["grasps"]
-        if not isinstance(data, Mapping) or not all(
-            isinstance(v, Mapping) for v in data.values()
-        ):
+        if not isinstance(data, Mapping) or not all(isinstance(v, Mapping) for v in data.values()):
             raise ConfigError(
                 f"{self.grasps_file}: expected a mapping grasp-type name -> mapping, got "
                 f"{type(data).__name__}; see robots/README.md"
@@ -472,8 +477,10 @@ class _Reader:
 
     def strs(self, key: str, default: Any = ...) -> tuple[str, ...]:
         v = self.get(key, default)
-        if not isinstance(v, Sequence) or isinstance(v, str) or not all(
-            isinstance(x, str) for x in v
+        if (
+            not isinstance(v, Sequence)
+            or isinstance(v, str)
+            or not all(isinstance(x, str) for x in v)
         ):
             raise self.fail(key, "a list of strings", v)
         return tuple(v)

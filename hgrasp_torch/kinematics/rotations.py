@@ -54,9 +54,15 @@ def quat_to_matrix(q: Tensor) -> Tensor:
     w, x, y, z = q.unbind(-1)
     return torch.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         dim=-1,
     ).reshape(q.shape[:-1] + (3, 3))
@@ -142,7 +148,11 @@ def rotation_error(r_target: Tensor, r_current: Tensor) -> tuple[Tensor, Tensor]
     """
     re = r_target @ r_current.transpose(-1, -2)
     v = 0.5 * torch.stack(
-        [re[..., 2, 1] - re[..., 1, 2], re[..., 0, 2] - re[..., 2, 0], re[..., 1, 0] - re[..., 0, 1]],
+        [
+            re[..., 2, 1] - re[..., 1, 2],
+            re[..., 0, 2] - re[..., 2, 0],
+            re[..., 1, 0] - re[..., 0, 1],
+        ],
         dim=-1,
     )
     s = v.norm(dim=-1)

@@ -118,7 +118,9 @@ class BoxSDF:
         else:
             q = _as(quaternions, c).reshape(-1, 4)
             if q.shape[0] != c.shape[0]:
-                raise ShapeError(f"BoxSDF: expected {c.shape[0]} x 4 quaternions, got {tuple(q.shape)}")
+                raise ShapeError(
+                    f"BoxSDF: expected {c.shape[0]} x 4 quaternions, got {tuple(q.shape)}"
+                )
         self.centers, self.half_extents = c, h
         self.quaternions = quat_normalize(q)
         self._rt = quat_to_matrix(self.quaternions).transpose(-1, -2)  # k x 3 x 3 (world->box)
@@ -233,7 +235,9 @@ class PointCloudSDF:
         outs = []
         for s in range(0, x.shape[0], self.chunk):
             xc = x[s : s + self.chunk]
-            d2 = (xc.square().sum(-1, keepdim=True) - 2 * xc @ pts.T + pts.square().sum(-1)).clamp_min(0)
+            d2 = (
+                xc.square().sum(-1, keepdim=True) - 2 * xc @ pts.T + pts.square().sum(-1)
+            ).clamp_min(0)
             if self.k == 1:
                 idx = d2.argmin(-1)
                 diff = xc - pts[idx]

@@ -213,15 +213,13 @@ def plan_grasp_motion(
     svb = sv.unsqueeze(-1)
     u1 = (s / svb.clamp_min(1e-12)).clamp(0, 1)
     u2 = ((s - svb) / (1 - svb).clamp_min(1e-12)).clamp(0, 1)
-    seg1 = _hermite(
-        p0[:, None], p1[:, None], c1[:, None], (tv * l1[:, None])[:, None], u1
-    )
-    seg2 = _hermite(
-        p1[:, None], p2[:, None], (tv * l2[:, None])[:, None], c2[:, None], u2
-    )
+    seg1 = _hermite(p0[:, None], p1[:, None], c1[:, None], (tv * l1[:, None])[:, None], u1)
+    seg2 = _hermite(p1[:, None], p2[:, None], (tv * l2[:, None])[:, None], c2[:, None], u2)
     pos = torch.where((s <= svb).unsqueeze(-1), seg1, seg2)
     ur = u1 if orientation_until == "via" else s
-    quat = quat_slerp(q0[:, None].expand(b, num_points, 4), qg[:, None].expand(b, num_points, 4), ur)
+    quat = quat_slerp(
+        q0[:, None].expand(b, num_points, 4), qg[:, None].expand(b, num_points, 4), ur
+    )
     # the time at which s = sv (invert min-jerk numerically on the grid: nearest sample)
     via_idx = (s - svb).abs().argmin(-1)
     return TaskPath(times, times * duration, pos, quat_normalize(quat), times[via_idx])
@@ -364,8 +362,11 @@ def solve_joint_path(
     er = er.reshape(b, t_n)
     mps, mrs = ep.amax(-1), er.amax(-1)
     mjs = _max_step(qp)
-    ok = first.success & (mps < position_tolerance) & (mrs < rotation_tolerance) & (
-        mjs <= max_joint_step
+    ok = (
+        first.success
+        & (mps < position_tolerance)
+        & (mrs < rotation_tolerance)
+        & (mjs <= max_joint_step)
     )
     return JointPath(qp, task_path.times, task_path.times_s, ok, mps, mrs, mjs)
 

@@ -64,7 +64,7 @@ def test_monotone_in_penetration_depth_with_closed_form():
         pts = _line([0.0, 0.0, -depth], [0.2, 0.0, -depth], 33)
         costs.append(float(chomp_obstacle_cost(pts, table_sdf(), EPS)))
         assert costs[-1] == pytest.approx(0.5 * (depth + EPS / 2) * 0.2, rel=1e-9)
-    assert all(b > a for a, b in zip(costs, costs[1:]))
+    assert all(b > a for a, b in zip(costs, costs[1:], strict=False))
 
 
 def test_gradient_check_float64():
@@ -157,7 +157,11 @@ def test_unreachable_candidates_get_the_unreachable_cost(arm_model):
     th[1, :3] = torch.tensor([1.7, 0.0, 0.1], dtype=DT)
     th[1, 3:6] = th[1, :3] + torch.tensor([0.0, 0.0, 0.06], dtype=DT)
     cost = TrajectoryCollisionCost(
-        arm_model, table_sdf(), EPS, num_points=16, unreachable_cost=7.0,
+        arm_model,
+        table_sdf(),
+        EPS,
+        num_points=16,
+        unreachable_cost=7.0,
         solve_kwargs={"restarts": 2, "seed_iterations": 40},
     )
     c = cost(th)

@@ -188,7 +188,9 @@ def test_free_hand_base_pose_for_tool_is_exact(free_model):
     qh = random_q(free_model, 5, seed=7)
     g = torch.Generator().manual_seed(3)
     pos = torch.rand(5, 3, generator=g, dtype=torch.float64)
-    quat = torch.nn.functional.normalize(torch.randn(5, 4, generator=g, dtype=torch.float64), dim=-1)
+    quat = torch.nn.functional.normalize(
+        torch.randn(5, 4, generator=g, dtype=torch.float64), dim=-1
+    )
     base = free_model.base_pose_for_tool(pos, quat, qh)
     got_pos, got_quat = free_model.tool_pose(qh, base_pose=base)
     assert torch.allclose(got_pos, pos, atol=1e-10)

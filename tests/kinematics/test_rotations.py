@@ -42,8 +42,10 @@ def test_multiply_rotate_and_angle():
     assert torch.allclose(quat_rotate(ab, v), quat_rotate(a, quat_rotate(b, v)), atol=1e-12)
     assert torch.allclose(quat_to_matrix(ab), quat_to_matrix(a) @ quat_to_matrix(b), atol=1e-12)
     ang = quat_angle(a, b)
-    ref = (Rotation.from_quat(a[:, [1, 2, 3, 0]].numpy()).inv()
-           * Rotation.from_quat(b[:, [1, 2, 3, 0]].numpy())).magnitude()
+    ref = (
+        Rotation.from_quat(a[:, [1, 2, 3, 0]].numpy()).inv()
+        * Rotation.from_quat(b[:, [1, 2, 3, 0]].numpy())
+    ).magnitude()
     assert torch.allclose(ang, torch.as_tensor(ref), atol=1e-9)
 
 

@@ -32,8 +32,9 @@ def _bullet_distance(cid: int, body: int, pts: np.ndarray) -> np.ndarray:
 def _box_body(cid: int, center, half, quat_wxyz) -> int:
     shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(half), physicsClientId=cid)
     w, x, y, z = quat_wxyz
-    return p.createMultiBody(0, shape, basePosition=list(center), baseOrientation=[x, y, z, w],
-                             physicsClientId=cid)
+    return p.createMultiBody(
+        0, shape, basePosition=list(center), baseOrientation=[x, y, z, w], physicsClientId=cid
+    )
 
 
 def _random_quat(g: torch.Generator) -> torch.Tensor:
@@ -70,8 +71,11 @@ def test_box_sdf_matches_pybullet(bullet):
 
 def test_box_union_and_gradients():
     g = torch.Generator().manual_seed(2)
-    boxes = BoxSDF(torch.rand(3, 3, generator=g, dtype=DT), 0.05 + 0.05 * torch.rand(3, 3, generator=g, dtype=DT),
-                   torch.stack([_random_quat(g) for _ in range(3)]))
+    boxes = BoxSDF(
+        torch.rand(3, 3, generator=g, dtype=DT),
+        0.05 + 0.05 * torch.rand(3, 3, generator=g, dtype=DT),
+        torch.stack([_random_quat(g) for _ in range(3)]),
+    )
     x = torch.rand(7, 5, 3, generator=g, dtype=DT) * 1.2 - 0.1
     per = boxes.per_box(x)
     assert per.shape == (7, 5, 3)
@@ -91,7 +95,9 @@ def _box_cloud(center, half, n_per_face: int):
     g = torch.Generator().manual_seed(3)
     for axis in range(3):
         for sgn in (-1.0, 1.0):
-            u = (2 * torch.rand(n_per_face, 3, generator=g, dtype=DT) - 1) * torch.tensor(half, dtype=DT)
+            u = (2 * torch.rand(n_per_face, 3, generator=g, dtype=DT) - 1) * torch.tensor(
+                half, dtype=DT
+            )
             u[:, axis] = sgn * half[axis]
             n = torch.zeros(n_per_face, 3, dtype=DT)
             n[:, axis] = sgn
@@ -111,7 +117,11 @@ def _cylinder_cloud(center, radius, height, n: int):
     a = 2 * math.pi * torch.rand(m, generator=g, dtype=DT)
     caps, caps_n = [], []
     for sgn in (-1.0, 1.0):
-        caps.append(torch.stack([r * torch.cos(a), r * torch.sin(a), torch.full_like(r, sgn * height / 2)], -1))
+        caps.append(
+            torch.stack(
+                [r * torch.cos(a), r * torch.sin(a), torch.full_like(r, sgn * height / 2)], -1
+            )
+        )
         caps_n.append(torch.tensor([0.0, 0.0, sgn], dtype=DT).expand(m, 3))
     pts = torch.cat([side, *caps]) + torch.tensor(center, dtype=DT)
     return pts, torch.cat([side_n, *caps_n])
@@ -126,7 +136,9 @@ def test_point_cloud_sign_agrees_with_pybullet(bullet, shape, k):
         body = _box_body(bullet, center, half, [1.0, 0.0, 0.0, 0.0])
         pts, nrm = _box_cloud(center, half, 400)
     else:
-        col = p.createCollisionShape(p.GEOM_CYLINDER, radius=0.03, height=0.1, physicsClientId=bullet)
+        col = p.createCollisionShape(
+            p.GEOM_CYLINDER, radius=0.03, height=0.1, physicsClientId=bullet
+        )
         body = p.createMultiBody(0, col, basePosition=center, physicsClientId=bullet)
         pts, nrm = _cylinder_cloud(center, 0.03, 0.1, 2400)
     sdf = PointCloudSDF(pts, nrm, k=k)

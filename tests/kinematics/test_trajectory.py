@@ -134,7 +134,12 @@ def test_joint_move_with_and_without_lift(arm_model):
     )
     assert bool(direct.success.all())
     high = plan_joint_move(
-        arm_model, home, q_start, num_points=51, lift=0.1, generator=torch.Generator().manual_seed(0)
+        arm_model,
+        home,
+        q_start,
+        num_points=51,
+        lift=0.1,
+        generator=torch.Generator().manual_seed(0),
     )
     assert bool(high.success.all())
     z_direct = arm_model.tool_pose(arm_model.full_q(direct.q))[0][..., 2].max()
