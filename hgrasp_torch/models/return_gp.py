@@ -393,6 +393,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
         self._stats_key: Tensor | None = None
         self._stats_cache: SEGPStats | None = None
         self._jitter = 0.0
+        self._ls0: float | None = None
         self._restart_gen = torch.Generator().manual_seed(int(config.seed))
         self.to(_DTYPE)
         self._set_vector(self._default_start())
@@ -537,10 +538,13 @@ class ReturnGP(ExactGP, GPyTorchModel):
             return 0.5 * math.sqrt(self.dim)
         return float(vals.median().clamp(0.05, 10.0 * math.sqrt(self.dim)))
 
-    def _default_start(self) -> np.ndarray:
+    def _default_start(self, refresh: bool = False) -> np.ndarray:
+        """Median-heuristic lengthscale, unit outputscale, noise 1e-2 (median cached between
+        cold fits: a warm refit's sanity check must stay cheap)."""
         saved = self._get_vector()
-        ls = torch.full((self.dim if self.config.ard else 1,), self._median_lengthscale(),
-                        dtype=_DTYPE)
+        if refresh or self._ls0 is None:
+            self._ls0 = self._median_lengthscale()
+        ls = torch.full((self.dim if self.config.ard else 1,), self._ls0, dtype=_DTYPE)
         self._set_natural(ls, 1.0, 1e-2, 0.0)
         out = self._get_vector()
         self._set_vector(saved)
@@ -722,6 +726,12 @@ class ReturnGP(ExactGP, GPyTorchModel):
             raise ConfigError(f"mode must be 'auto', 'warm' or 'cold'; got {mode!r}.")
         if mode == "auto":
             mode = "warm" if self._fitted else "cold"
+        with _single_torch_thread():
+            report = self._fit(mode)
+        self.fit_history.append(report)
+        return report
+
+    def _fit(self, mode: str) -> FitReport:
         previous = self._get_vector()
         was_training = self.training
         self.train()
@@ -738,7 +748,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
                 if not warm.ok or warm.loss > ref + self.config.poor_fit_tol:
                     used = "warm+cold"
             if used != "warm":
-                starts = [self._default_start()] + [
+                starts = [self._default_start(refresh=True)] + [
                     self._random_start() for _ in range(self.config.restarts)]
                 for x0 in starts:
                     res = self._optimize(x0, self.config.cold_maxiter)
@@ -761,7 +771,6 @@ class ReturnGP(ExactGP, GPyTorchModel):
         finally:
             self.train(was_training)
             self._clear_cache()
-        self.fit_history.append(report)
         return report
 
     def condition_on(self, Z: Tensor, R: Tensor, refit: bool = True) -> FitReport | None:
