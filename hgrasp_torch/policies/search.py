@@ -220,6 +220,12 @@ class EpisodicPolicySearch(abc.ABC):
             b Sigma_ML``; 1 is plain weighted ML (MushroomRL), Osa uses 0.5.
         min_variance: scalar or ``dtheta`` floor on the updated covariance (Loewner order,
             see :func:`floor_covariance`); 0 (default) is no floor, as in the paper.
+        max_policy_kl: optional bound on the *realised* ``mean_s KL(pi_new || pi_old)``:
+            when the weighted ML update exceeds it, the step from the old to the new
+            ``(w, Sigma)`` is shortened by bisection until it holds. ``None`` (default, the
+            paper's algorithm) reports that KL without bounding it. The sample-based REPS
+            bound does not bound it: with few rollouts per feature the ridge fit of ``w``
+            can move the mean far more than the weights do.
     """
 
     def __init__(
@@ -228,7 +234,10 @@ class EpisodicPolicySearch(abc.ABC):
         ridge: float = 1e-3,
         covariance_blend: float = 0.5,
         min_variance: float | Tensor | Any = 0.0,
+        max_policy_kl: float | None = None,
     ) -> None:
+        self.max_policy_kl = (None if max_policy_kl is None
+                              else check_positive(max_policy_kl, "max_policy_kl"))
         self.ridge = check_positive(ridge, "ridge", strict=False)
         self.covariance_blend = check_fraction(covariance_blend, "covariance_blend")
         if isinstance(min_variance, (int, float)) and not isinstance(min_variance, bool):
@@ -313,8 +322,46 @@ class EpisodicPolicySearch(abc.ABC):
             return PolicyUpdate(policy, kl, eta, False, ess, weights,
                                 f"{sw.message}; {note}; the old policy is kept", 0.0)
         message = sw.message if not note else f"{sw.message}; {note}"
-        return PolicyUpdate(new, kl, eta, True, ess, weights, message,
-                            new.expected_kl(policy, s))
+        gkl = new.expected_kl(policy, s)
+        if self.max_policy_kl is not None and gkl > self.max_policy_kl:
+            new, alpha = self._limit_policy_kl(policy, new, s)
+            message += (f"; realised Gaussian KL {gkl:.3g} > max_policy_kl: step shortened "
+                        f"to {alpha:.3g} of the weighted ML update")
+            gkl = new.expected_kl(policy, s)
+        return PolicyUpdate(new, kl, eta, True, ess, weights, message, gkl)
+
+    def _limit_policy_kl(
+        self, old: ContextualGaussianPolicy, new: ContextualGaussianPolicy, s: Tensor
+    ) -> tuple[ContextualGaussianPolicy, float]:
+        """The largest step ``alpha`` (bisection) along ``(1 - a) old + a new`` in ``(w,
+        Sigma)`` whose ``mean_s KL(. || old) <= max_policy_kl``; the covariance stays PD as
+        a convex combination of PD matrices."""
+        bound = float(self.max_policy_kl)  # type: ignore[arg-type]
+        w0, w1 = old.mean_weights, new.mean_weights
+        c0, c1 = old.covariance, new.covariance
+        d = old.theta_dim
+        l0 = old.scale_tril
+        dm = old.features(s) @ (w1 - w0)  # n x d: the mean moves by alpha * dm
+        maha = float(torch.linalg.solve_triangular(l0, dm.T, upper=False).square().sum(0)
+                     .mean())
+        tr1 = float(torch.cholesky_solve(c1, l0).diagonal().sum())  # tr(S0^-1 S1)
+        logdet0 = 2.0 * float(torch.log(torch.diagonal(l0)).sum())
+
+        def kl(a: float) -> float:
+            ca = (1 - a) * c0 + a * c1
+            logdet = 2.0 * float(torch.log(torch.diagonal(torch.linalg.cholesky(ca))).sum())
+            return 0.5 * ((1 - a) * d + a * tr1 + a * a * maha - d + logdet0 - logdet)
+
+        lo, hi = 0.0, 1.0
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            if kl(mid) <= bound * (1.0 - 1e-9):
+                lo = mid
+            else:
+                hi = mid
+        if lo == 0.0:
+            return old, 0.0
+        return old.with_parameters((1 - lo) * w0 + lo * w1, (1 - lo) * c0 + lo * c1), lo
 
     # ------------------------------------------------------------------ weighted ML
     def _weighted_ml(
@@ -415,7 +462,8 @@ class REPS(EpisodicPolicySearch):
             value parameter), ``None`` all (Osa's code), or an int cap.
         min_eta: lower bound on ``eta`` for normalised returns in ``[-1, 0]`` (Osa: 1e-8).
         max_iterations: iteration limit of the Newton solve on v and of Brent's method.
-        ridge, covariance_blend, min_variance: see :class:`EpisodicPolicySearch`.
+        ridge, covariance_blend, min_variance, max_policy_kl: see
+            :class:`EpisodicPolicySearch`.
     """
 
     def __init__(
@@ -429,9 +477,10 @@ class REPS(EpisodicPolicySearch):
         ridge: float = 1e-3,
         covariance_blend: float = 0.5,
         min_variance: float | Tensor | Any = 0.0,
+        max_policy_kl: float | None = None,
     ) -> None:
         super().__init__(ridge=ridge, covariance_blend=covariance_blend,
-                         min_variance=min_variance)
+                         min_variance=min_variance, max_policy_kl=max_policy_kl)
         self.epsilon = check_positive(epsilon, "epsilon")
         self.min_eta = check_positive(min_eta, "min_eta")
         if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) or \
@@ -604,7 +653,8 @@ class RWR(EpisodicPolicySearch):
     Args:
         beta: sharpness of the weights (> 0); the equivalent temperature is
             ``eta = (R_max - R_min) / beta`` in return units.
-        ridge, covariance_blend, min_variance: see :class:`EpisodicPolicySearch`.
+        ridge, covariance_blend, min_variance, max_policy_kl: see
+            :class:`EpisodicPolicySearch`.
     """
 
     def __init__(
@@ -614,9 +664,10 @@ class RWR(EpisodicPolicySearch):
         ridge: float = 1e-3,
         covariance_blend: float = 0.5,
         min_variance: float | Tensor | Any = 0.0,
+        max_policy_kl: float | None = None,
     ) -> None:
         super().__init__(ridge=ridge, covariance_blend=covariance_blend,
-                         min_variance=min_variance)
+                         min_variance=min_variance, max_policy_kl=max_policy_kl)
         self.beta = check_positive(beta, "beta")
 
     def sample_weights(

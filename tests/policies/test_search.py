@@ -330,6 +330,8 @@ def test_bad_inputs_raise_typed_errors():
         REPS(max_iterations=0)
     with pytest.raises(InputError, match="value_rank"):
         REPS(value_rank=-1)
+    with pytest.raises(InputError, match="max_policy_kl"):
+        RWR(max_policy_kl=0.0)
     other = SquaredExponentialFeatures.from_data(np.zeros((5, 4)), 2)
     with pytest.raises(InputError, match="value_features"):
         REPS(value_features=other).update(pi, s, th, ret)
@@ -438,3 +440,24 @@ def test_non_contextual_reps_agrees_with_mushroom_rl_when_installed():
                                atol=1e-5)
     np.testing.assert_allclose(out.policy.covariance.numpy(),
                                dist._chol_sigma @ dist._chol_sigma.T, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("algorithm", [REPS, RWR], ids=["REPS", "RWR"])
+def test_max_policy_kl_bounds_the_realised_gaussian_kl(algorithm):
+    shortened = 0
+    for seed in range(16):
+        pi, s, th, ret = _problem(seed)
+        bound = 0.1
+        free = algorithm(max_policy_kl=None).update(pi, s, th, ret)
+        out = algorithm(max_policy_kl=bound).update(pi, s, th, ret)
+        assert out.converged, out.message
+        # the reported value is recomputed independently by the policy's closed-form KL
+        assert out.gaussian_kl == pytest.approx(out.policy.expected_kl(pi, s), rel=1e-10)
+        assert out.gaussian_kl <= bound * (1 + 1e-9)
+        if free.gaussian_kl > bound:
+            shortened += 1
+            assert "step shortened" in out.message
+            assert out.gaussian_kl == pytest.approx(bound, rel=1e-6)  # the largest step
+        else:
+            torch.testing.assert_close(out.policy.covariance, free.policy.covariance)
+    assert shortened > 3
