@@ -568,8 +568,8 @@ class REPS(EpisodicPolicySearch):
         x = self._value_design(policy, contexts)
         f = x.shape[1]
         eps = self.epsilon
-        state = {"u": np.zeros(f), "eta": 1.0, "p": _softmax(r), "evals": 0, "ok": True,
-                 "newton": 0}
+        # the last evaluated point (warm start of the next) and counters
+        state: dict[str, Any] = {"u": np.zeros(f), "eta": 1.0, "evals": 0, "newton": 0}
 
         def excess_kl(t: float) -> float:
             """KL(p*(eta) || u) - epsilon at eta = exp(t), v re-optimised (decreasing in t)."""
@@ -579,9 +579,8 @@ class REPS(EpisodicPolicySearch):
             state["evals"] += 1
             state["newton"] += its
             if not ok:
-                state["ok"] = False
                 raise _InnerFailure
-            state.update(u=u, eta=eta, p=p)
+            state.update(u=u, eta=eta)
             return sample_kl(p) - eps
 
         def fail(why: str) -> SampleWeights:
@@ -591,7 +590,7 @@ class REPS(EpisodicPolicySearch):
 
         t_min = math.log(self.min_eta)
         try:
-            t_lo = t_hi = min(0.0, max(t_min, 0.0))
+            t_lo = t_hi = max(t_min, 0.0)  # eta = 1 for returns normalised to [-1, 0]
             f_here = excess_kl(t_lo)
             if f_here > 0:  # too greedy at eta = 1: raise eta until the bound holds
                 while f_here > 0:
