@@ -50,6 +50,9 @@ from hgrasp_torch.kinematics.rotations import (
 
 __all__ = ["IKResult", "RobotModel"]
 
+#: Weighted pose error (m) below which a problem switches to the small damping.
+_DAMPING_SWITCH = 0.01
+
 
 class IKResult(NamedTuple):
     """Result of a batched IK solve.
@@ -730,7 +733,7 @@ class RobotModel:
             raise KinematicsError(f"robot {self.description.name!r} has no arm joints")
         lo, hi = self.lower[: self.n_arm], self.upper[: self.n_arm]
         eye6 = torch.eye(6, dtype=self.dtype, device=self.device)
-        lam_eye = [(lam * lam) * eye6 for lam in damping]
+        lam0, lam1 = float(damping[0]) ** 2, float(damping[-1]) ** 2
         w = torch.tensor(
             [1.0, 1.0, 1.0, rotation_weight, rotation_weight, rotation_weight],
             dtype=self.dtype,
@@ -740,7 +743,6 @@ class RobotModel:
         t_r, t_p = target[:, :3, :3], target[:, :3, 3]
         n_switch = int(round(0.6 * iterations)) if len(damping) > 1 else iterations
         for it in range(iterations):
-            le = lam_eye[0] if it < n_switch else lam_eye[-1]
             r, p, jac = self._arm_kin(q, m_r, m_p)
             ep = t_p - p
             er, ang = rotation_error(t_r, r)
@@ -749,9 +751,15 @@ class RobotModel:
                 if bool(ok.reshape(groups, -1).any(0).all()):
                     break
             e = torch.cat([ep, er], -1) * w
+            if it < n_switch and lam0 != lam1:
+                # per problem: the large damping while the weighted error exceeds 1 cm, then
+                # the small one (fast final convergence); all small after the switch iteration
+                lam2 = torch.where(e.norm(dim=-1) > _DAMPING_SWITCH, lam0, lam1)
+            else:
+                lam2 = torch.full_like(e[:, 0], lam1)
             jw = jac * w[:, None]
             jwt = jw.transpose(1, 2)
-            a = jw @ jwt + le
+            a = jw @ jwt + lam2[:, None, None] * eye6
             if null_gain > 0:
                 z = null_gain * (q_null - q)
                 rhs = torch.stack([e, (jw @ z.unsqueeze(-1)).squeeze(-1)], -1)  # N x 6 x 2
@@ -798,10 +806,11 @@ class RobotModel:
         batch: the first is ``q_init`` (default the rest pose), half of the others perturb it
         uniformly by ``+-restart_noise`` times each joint's range, the rest are uniform within
         the limits. Every iteration takes a damped least-squares step on the weighted pose error
-        ``[e_pos, rotation_weight * e_rot]`` (lambda ``damping[0]`` for the first 60% of the
-        iterations, then ``damping[-1]``), adds a null-space pull towards ``q_rest`` (default
-        ``q_init`` if given, else the rest pose), limits the largest joint change to
-        ``max_step`` and clamps into the joint limits. Among the restarts that meet both
+        ``[e_pos, rotation_weight * e_rot]`` (lambda ``damping[0]`` while a problem's weighted
+        error exceeds 1 cm during the first 60% of the iterations, else ``damping[-1]``), adds a
+        null-space pull towards ``q_rest`` (default ``q_init`` if given, else the rest pose),
+        limits the largest joint change to ``max_step`` and clamps into the joint limits.
+        Iterations stop early once every target has a restart within 1% of both tolerances. Among the restarts that meet both
         tolerances the one closest to the seed is returned; otherwise the one with the smallest
         weighted error, flagged ``success=False`` (unreachable targets are reported, not hidden).
 
