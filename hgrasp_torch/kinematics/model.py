@@ -810,9 +810,10 @@ class RobotModel:
         error exceeds 1 cm during the first 60% of the iterations, else ``damping[-1]``), adds a
         null-space pull towards ``q_rest`` (default ``q_init`` if given, else the rest pose),
         limits the largest joint change to ``max_step`` and clamps into the joint limits.
-        Iterations stop early once every target has a restart within 1% of both tolerances. Among the restarts that meet both
-        tolerances the one closest to the seed is returned; otherwise the one with the smallest
-        weighted error, flagged ``success=False`` (unreachable targets are reported, not hidden).
+        Iterations stop early once every target has a restart within 1% of both tolerances.
+        Among the restarts that meet both tolerances the one closest to the seed is returned;
+        otherwise the one with the smallest weighted error, flagged ``success=False``
+        (unreachable targets are reported, not hidden).
 
         Args:
             target_pos: ``B x 3`` tool-frame positions (world, m).
