@@ -183,3 +183,24 @@ def test_cost_hook_maps_candidates_to_costs(arm_model):
     assert torch.allclose(out.double(), 2.0 * cost(th), atol=1e-6)
     with pytest.raises(ShapeError):
         make_cost_hook(lambda xx: torch.zeros(2, 3, 9), cost)(x)
+
+
+def test_free_hand_cost_uses_the_rigid_hand(free_model):
+    th = _thetas(2, 7)
+    cost = TrajectoryCollisionCost(free_model, table_sdf(), EPS, num_points=16)
+    assert cost.body == "hand"
+    paths = cost.body_point_paths(th)
+    # oracle: the tool path moved by base_pose_for_tool, then the model's own FK of the hand
+    from hgrasp_torch.kinematics import plan_grasp_motion
+
+    tp = plan_grasp_motion(th, 16)
+    base = free_model.base_pose_for_tool(tp.positions, tp.quaternions)
+    fk = free_model.body_points(free_model.hand_rest.expand(2, 16, -1), base_pose=base)
+    assert torch.allclose(paths.points, fk, atol=1e-12)
+    low = th.clone()
+    low[:, 2] = -0.01  # the palm ends 1 cm inside the table
+    assert bool((cost(low) > cost(th)).all())
+    with pytest.raises(ConfigError, match="no arm"):
+        TrajectoryCollisionCost(free_model, table_sdf(), EPS, body="full")
+    with pytest.raises(ConfigError):
+        TrajectoryCollisionCost(free_model, table_sdf(), 0.0)
