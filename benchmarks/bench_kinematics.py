@@ -167,7 +167,8 @@ def main() -> None:
     print(
         f"  joint path, 120 points: {t_path * 1e3:.1f} ms from a solved seed (median "
         f"{m_path * 1e3:.1f}), {t_cold * 1e3:.1f} ms from the rest pose (IK restarts for the "
-        f"first point); target 100 ms: {'MET' if max(t_path, t_cold) <= 0.1 else 'MISSED'}; max error {float(jp.max_position_error[0]):.1e} m, "
+        f"first point); target 100 ms: {'MET' if max(t_path, t_cold) <= 0.1 else 'MISSED'}; "
+        f"max error {float(jp.max_position_error[0]):.1e} m, "
         f"max joint step {float(jp.max_joint_step[0]):.3f} rad"
     )
     th60 = torch.cat([pos, pos + torch.tensor([0.0, 0.0, 0.06], dtype=DT), quat], -1)
