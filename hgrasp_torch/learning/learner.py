@@ -521,10 +521,10 @@ class HierarchicalLearner:
 
     def _select(self, cands: CandidateSet, obs: Observation, seed: int, *,
                 greedy: bool) -> _Selection:
-        from hgrasp_torch.acquisition import CostPenalizedAcquisition, make_acquisition, select
-        from hgrasp_torch.models import GraspTypeReturnModel, UncertainInputModel
+        from hgrasp_torch.acquisition import CostPenalizedAcquisition, TabulatedCost, select
+        from hgrasp_torch.models import GraspTypeReturnModel, UncertainInputModel, \
+            theta_block_covariance
 
-        ac = self.config.acquisition
         s_local = torch.as_tensor(cands.contexts_local, dtype=torch.float64)
         n, ds = s_local.shape
         mu_theta = torch.zeros(n, THETA_DIM, dtype=torch.float64)
@@ -535,32 +535,22 @@ class HierarchicalLearner:
                 mu_theta[mask] = normalise_theta_quaternion(mu)
         mu_z = torch.cat([mu_theta, s_local], dim=1)
         d = mu_z.shape[1]
-        uncertain = {}
-        for g, m in self.models.items():
-            cov = torch.zeros(d, d, dtype=torch.float64)
-            cov[:THETA_DIM, :THETA_DIM] = m.policy.covariance
-            uncertain[g] = UncertainInputModel(m.gp, cov)
-        model = GraspTypeReturnModel(uncertain)
+        model = GraspTypeReturnModel({
+            g: UncertainInputModel(m.gp, theta_block_covariance(m.policy.covariance, d))
+            for g, m in self.models.items()})
         X = torch.cat([torch.as_tensor(cands.grasp_types, dtype=torch.float64).reshape(-1, 1),
                        mu_z], dim=1)
-        best_f = max(float(m.gp.train_R.max()) for m in self.models.values())
-        gen = torch_generator(seed)
-        if greedy:
-            acqf = make_acquisition("ucb", model, beta=0.0)
-        else:
-            acqf = make_acquisition(ac.name, model, beta=ac.beta, epsilon=ac.epsilon,
-                                    best_f=best_f, generator=gen)
-        if self.config.collision.enabled:
+        acqf = _build_acquisition("mean" if greedy else self.config.acquisition.name, model,
+                                  self.config, torch_generator(seed))
+        if self.config.collision.enabled and not greedy:
             costs = self._collision_costs(cands, mu_theta, obs)
-            acqf = CostPenalizedAcquisition(acqf, _TableCost(X, self.config.collision.weight
-                                                             * torch.as_tensor(costs)))
-        with torch.no_grad():
-            values = acqf(X.unsqueeze(1)).reshape(-1).detach().numpy().astype(float)
-            chosen = select(acqf, X, q=1)
+            acqf = CostPenalizedAcquisition(acqf, TabulatedCost(X, torch.as_tensor(costs)),
+                                            weight=self.config.collision.weight)
+        chosen = select(acqf, X, q=1)
+        values = chosen.all_values.detach().reshape(-1).numpy().astype(float)
         idx = int(torch.as_tensor(chosen.indices).reshape(-1)[0])
         g = int(cands.grasp_types[idx])
-        cov = torch.zeros(d, d, dtype=torch.float64)
-        cov[:THETA_DIM, :THETA_DIM] = self.models[g].policy.covariance
+        cov = theta_block_covariance(self.models[g].policy.covariance, d)
         with torch.no_grad():
             pred = self.models[g].gp.predict_uncertain(mu_z[idx:idx + 1], cov)
         return _Selection(idx, values, float(pred.mean.reshape(-1)[0]),
@@ -609,24 +599,28 @@ class _NoCandidates(HGraspError):
     """No grasp candidate was found (a failed trial, never raised out of run_trial)."""
 
 
-class _TableCost:
-    """A cost over the discrete candidate rows ``X`` (eq. 23's c_add), looked up by row.
+def _build_acquisition(name: str, model: Any, config: LearnConfig,
+                       generator: torch.Generator) -> Any:
+    """The configured acquisition with the arguments its class takes.
 
-    The acquisition only ever sees the candidates' rows, so the cost of a row is the cost
-    precomputed for the candidate it equals (world-frame mean theta through the planner).
+    ``ucb``: ``beta`` (on the standard deviation, eq. 10); ``epsilon_greedy``: ``epsilon`` and
+    the trial's generator; any other name (EI, LogEI, PI, a BoTorch class): ``best_f`` = the
+    largest observed return when the class takes it, else its defaults.
     """
+    from hgrasp_torch.acquisition import make_acquisition
 
-    def __init__(self, rows: torch.Tensor, costs: torch.Tensor) -> None:
-        self.rows = rows
-        self.costs = costs.to(rows.dtype)
-
-    def __call__(self, X: torch.Tensor) -> torch.Tensor:
-        flat = X.reshape(-1, X.shape[-1]).to(self.rows.dtype)
-        dist = torch.cdist(flat, self.rows)
-        idx = dist.argmin(dim=1)
-        if bool((dist.gather(1, idx[:, None]) > 1e-9).any()):
-            raise InputError("the collision cost is defined on the trial's candidates only")
-        return self.costs[idx].reshape(X.shape[:-1])
+    ac = config.acquisition
+    key = name.strip().lower()
+    if key == "ucb":
+        return make_acquisition("ucb", model, beta=ac.beta)
+    if key == "epsilon_greedy":
+        return make_acquisition("epsilon_greedy", model, epsilon=ac.epsilon, generator=generator)
+    for kwargs in ({"best_f": "observed"}, {"beta": ac.beta}, {}):
+        try:
+            return make_acquisition(name, model, **kwargs)
+        except ConfigError as exc:
+            last = exc
+    raise last
 
 
 def _make_policy_search(config: LearnConfig) -> Any:
