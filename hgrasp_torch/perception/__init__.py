@@ -5,8 +5,16 @@ tensors (``n x 3``, world frame unless stated) and follows their device.
 
 - :mod:`~hgrasp_torch.perception.cloud`       validation, normals, downsampling, outliers
 - :mod:`~hgrasp_torch.perception.icp`         batched point-to-point ICP with a spatial index
+- :mod:`~hgrasp_torch.perception.database`    the contact database D_contact per grasp type
+- :mod:`~hgrasp_torch.perception.candidates`  Algorithm 1 and the contexts s of eq. 9
+- :mod:`~hgrasp_torch.perception.frames`      the candidate-local frame of s and theta
 """
 
+from hgrasp_torch.perception.candidates import (
+    GraspCandidates,
+    context_dim,
+    find_grasp_candidates,
+)
 from hgrasp_torch.perception.cloud import (
     OutlierResult,
     as_cloud,
@@ -18,6 +26,13 @@ from hgrasp_torch.perception.cloud import (
     remove_statistical_outliers,
     voxel_downsample,
 )
+from hgrasp_torch.perception.database import (
+    AddResult,
+    ContactDatabase,
+    ContactPatch,
+    pose_to_matrix,
+)
+from hgrasp_torch.perception.frames import CandidateFrame, quaternion_multiply
 from hgrasp_torch.perception.icp import (
     ICPResult,
     TargetIndex,
@@ -41,4 +56,13 @@ __all__ = [
     "build_target_index",
     "icp",
     "transform_points",
+    "AddResult",
+    "ContactDatabase",
+    "ContactPatch",
+    "pose_to_matrix",
+    "GraspCandidates",
+    "context_dim",
+    "find_grasp_candidates",
+    "CandidateFrame",
+    "quaternion_multiply",
 ]

@@ -53,14 +53,14 @@ from hgrasp_torch.perception.cloud import pad_clouds
 __all__ = ["ICPResult", "TargetIndex", "build_target_index", "icp", "transform_points"]
 
 _K_LOCAL = 16  # neighbours considered when filling a point's local grid
-_K_GRAPH = 16  # neighbours per greedy-descent step
+_K_GRAPH = 16  # neighbours per greedy-descent step ("exact" matching)
+_K_NEAR = 8  # neighbours per greedy-descent step ("fast" matching)
 _G = 5  # local grid cells per axis
 _LOCAL_CELL = 0.5  # local cell edge in units of the target's median point spacing
 _G0 = 12  # coarse grid cells per axis (first correspondence only)
-_INIT_LOCAL = 4  # local-grid steps after the coarse lookup
-_LOCAL_STEPS = 2  # local-grid steps per iteration
-_KEEP_STEPS = 1  # greedy steps per iteration for pairs being refined
-_REFINE_STEPS = 8  # the most greedy steps when a pair starts being refined
+_FAR_STEPS = 3  # greedy steps for queries outside their match's local grid
+_KEEP_STEPS = 1  # greedy steps per iteration for every match
+_REFINE_STEPS = 8  # the most greedy steps for the first matches
 _CHUNK = 1024
 
 
@@ -114,8 +114,10 @@ class TargetIndex:
         centroid: ``T x 3``.
         flat: ``(T * m) x 3`` centred points; row ``t * m + j`` is point ``j`` of target ``t``.
         neighbors: ``(T * m) x (1 + k)`` flat indices of each point and its k nearest
-            neighbours (self first; padded with self).
-        local_table: ``(T * m * G^3)`` flat index of the nearest neighbour of each local cell.
+            neighbours (self first; padded with self), ``k = 16``.
+        neighbors_near: the first ``1 + 8`` columns of ``neighbors`` (per-iteration check).
+        local_table: ``(T * m * G^3) x 2`` flat indices of the two points nearest to each
+            local cell's centre.
         local_inv_cell: ``T`` inverse local cell size.
         coarse_lo: ``T x 3`` lower corner of the coarse grid (centred coordinates).
         coarse_inv_cell: ``T x 3`` inverse coarse cell sizes.
@@ -128,6 +130,7 @@ class TargetIndex:
     centroid: Tensor
     flat: Tensor
     neighbors: Tensor
+    neighbors_near: Tensor
     local_table: Tensor
     local_inv_cell: Tensor
     coarse_lo: Tensor
@@ -194,24 +197,27 @@ def build_target_index(
     nbr_i = torch.where(valid[..., None], nbr_i, self_i)
     nn1 = torch.where(valid, nbr_d[..., 0].sqrt(), torch.full((), float("nan"), dtype=dt))
     spacing = torch.nanmedian(nn1, dim=1).values
-    spacing = torch.where(torch.isfinite(spacing) & (spacing > 0), spacing, torch.ones_like(spacing))
+    good = torch.isfinite(spacing) & (spacing > 0)
+    spacing = torch.where(good, spacing, torch.ones_like(spacing))
     cand = torch.cat([self_i, nbr_i], dim=2) + base  # T x m x (1 + kk), flat indices
     flat = pc.reshape(-1, 3).contiguous()
     neighbors = cand[..., : 1 + min(_K_GRAPH, kk)].reshape(t_count * m, -1).contiguous()
+    neighbors_near = cand[..., : 1 + min(_K_NEAR, kk)].reshape(t_count * m, -1).contiguous()
 
     # Local grids: for each point, the nearest of (itself + its neighbours) to each cell centre.
     cell = _LOCAL_CELL * spacing  # T
     offs = (_grid_offsets(_G, dev, dt) - (_G - 1) / 2.0)  # G^3 x 3, in cells
     cand_flat = cand.reshape(t_count * m, -1)
     cell_flat = cell[:, None].expand(t_count, m).reshape(-1)
-    local = torch.empty(t_count * m, _G**3, dtype=torch.long, device=dev)
+    local = torch.empty(t_count * m, _G**3, 2, dtype=torch.long, device=dev)
     for s in range(0, t_count * m, _CHUNK):
         c = cand_flat[s : s + _CHUNK]  # c x K
         centres = flat[s : s + _CHUNK, None, :] + offs[None] * cell_flat[s : s + _CHUNK, None, None]
         cp = flat[c]  # c x K x 3
         d = torch.cdist(centres, cp)  # c x G^3 x K
-        local[s : s + _CHUNK] = c.gather(1, d.argmin(dim=2))
-    local_table = local.reshape(-1)
+        two = d.topk(2, dim=2, largest=False).indices  # c x G^3 x 2
+        local[s : s + _CHUNK] = c[:, None, :].expand(-1, _G**3, -1).gather(2, two)
+    local_table = local.reshape(-1, 2)
 
     # Coarse grid over each target's bounding box.
     big = torch.tensor(float("inf"), dtype=dt, device=dev)
@@ -230,6 +236,7 @@ def build_target_index(
         centroid=centroid,
         flat=flat,
         neighbors=neighbors,
+        neighbors_near=neighbors_near,
         local_table=local_table,
         local_inv_cell=1.0 / cell,
         coarse_lo=lo,
@@ -241,31 +248,49 @@ def build_target_index(
 
 def _coarse_lookup(index: TargetIndex, q: Tensor, tid: Tensor) -> Tensor:
     """Flat index of a near point for each query. ``q``: ``b x n x 3``; ``tid``: ``b``."""
-    c = ((q - index.coarse_lo[tid][:, None, :]) * index.coarse_inv_cell[tid][:, None, :]).floor_()
-    c = c.clamp_(0, _G0 - 1).to(torch.long)
-    lin = (c[..., 0] * _G0 + c[..., 1]) * _G0 + c[..., 2] + (tid * _G0**3)[:, None]
-    return index.coarse_table[lin]
+    return _coarse_flat(index, q.reshape(-1, 3), tid.repeat_interleave(q.shape[1])).reshape(
+        q.shape[:2]
+    )
+
+
+def _coarse_flat(index: TargetIndex, q: Tensor, tid: Tensor) -> Tensor:
+    """As :func:`_coarse_lookup` for ``r x 3`` queries with ``r`` target ids."""
+    lo = index.coarse_lo.to(q.dtype).index_select(0, tid)
+    inv = index.coarse_inv_cell.to(q.dtype).index_select(0, tid)
+    c = ((q - lo) * inv).floor_().clamp_(0, _G0 - 1).to(torch.long)
+    lin = (c[:, 0] * _G0 + c[:, 1]) * _G0 + c[:, 2] + tid * _G0**3
+    return index.coarse_table.index_select(0, lin)
 
 
 def _local_step(
     index: TargetIndex, q: Tensor, cur: Tensor, cur_pt: Tensor, inv_cell: Tensor
-) -> Tensor:
+) -> tuple[Tensor, Tensor]:
     """One warm-started lookup. ``q, cur_pt``: ``b x n x 3``; ``cur``: ``b x n``;
-    ``inv_cell``: ``b``. Returns the new flat indices ``b x n``."""
+    ``inv_cell``: ``b``. Returns the new flat indices ``b x n`` (the nearer of the cell's
+    two stored points) and a ``b x n`` mask of queries outside the local grid (moved too
+    far for the lookup to be trusted)."""
     c = (q - cur_pt).mul_(inv_cell[:, None, None]).add_(_G / 2.0).floor_()
+    far = ((c < 0) | (c > _G - 1)).any(-1)
     c = c.clamp_(0, _G - 1).to(torch.long)
     lin = (c[..., 0] * _G + c[..., 1]) * _G + c[..., 2]
     lin.add_(cur * _G**3)
-    return index.local_table.index_select(0, lin.reshape(-1)).reshape(lin.shape)
+    two = index.local_table.index_select(0, lin.reshape(-1))  # r x 2
+    pts = index.flat.index_select(0, two.reshape(-1)).reshape(-1, 2, 3)
+    d = _sqdist(pts, q.reshape(-1, 1, 3))  # r x 2
+    pick = (d[:, 1] < d[:, 0]).to(torch.long)
+    return two.gather(1, pick[:, None]).reshape(lin.shape), far
 
 
-def _greedy(index: TargetIndex, q: Tensor, cur: Tensor, steps: int) -> Tensor:
+def _greedy(
+    index: TargetIndex, q: Tensor, cur: Tensor, steps: int, near: bool = False
+) -> Tensor:
     """Greedy descent on the k-NN graph. ``q``: ``r x 3``; ``cur``: ``r``."""
-    k1 = index.neighbors.shape[1]
+    table = index.neighbors_near if near else index.neighbors
+    k1 = table.shape[1]
     for s in range(steps):
-        cand = index.neighbors.index_select(0, cur)  # r x (1 + k)
+        cand = table.index_select(0, cur)  # r x (1 + k)
         pts = index.flat.index_select(0, cand.reshape(-1)).reshape(-1, k1, 3)
-        d = pts.sub_(q[:, None, :]).square_().sum(-1)
+        d = _sqdist(pts, q[:, None, :])
         new = cand.gather(1, d.argmin(dim=1, keepdim=True)).squeeze(1)
         if s + 1 < steps and bool((new == cur).all()):
             return new
@@ -281,6 +306,19 @@ def _brute(index: TargetIndex, q: Tensor, tid: Tensor) -> Tensor:
     valid = torch.arange(m, device=q.device)[None, :] < index.lengths[tid][:, None]
     d.masked_fill_(~valid[:, None, :], float("inf"))
     return d.argmin(dim=2) + (tid * m)[:, None]
+
+
+_ONES3: dict[tuple[torch.dtype, torch.device], Tensor] = {}
+
+
+def _sqdist(a: Tensor, b: Tensor) -> Tensor:
+    """Squared distances of matching rows, ``... x 3 -> ...`` (a GEMV is faster than sum)."""
+    key = (a.dtype, a.device)
+    if key not in _ONES3:
+        _ONES3[key] = torch.ones(3, dtype=a.dtype, device=a.device)
+    d = a - b
+    d.square_()
+    return d @ _ONES3[key]
 
 
 def _metrics(
@@ -324,6 +362,8 @@ def icp(
     init_rotation: Tensor | None = None,
     init_translation: Tensor | None = None,
     exact: bool = False,
+    dtype: torch.dtype | None = torch.float32,
+    matching: str = "exact",
 ) -> ICPResult:
     """Aligns each source cloud onto its target by point-to-point ICP, all pairs at once.
 
@@ -348,6 +388,13 @@ def icp(
         init_rotation: ``B x 3 x 3`` (or ``3 x 3``) initial rotation; identity by default.
         init_translation: ``B x 3`` (or ``3``) initial translation; zero by default.
         exact: measure the final correspondences by brute force instead of graph descent.
+        matching: ``"exact"`` (greedy descent on the 16-NN graph: matches agree with a
+            brute-force search, residuals with Open3D's) or ``"fast"`` (the 8-NN graph: about
+            twice as fast, occasionally stuck at a near neighbour, residuals a few percent
+            higher).
+        dtype: working precision (float32 by default: coordinates are centred per cloud,
+            so float32 resolves nanometres on objects of centimetres); ``None`` uses the
+            inputs' dtype. Results come back in the source's dtype.
 
     Returns:
         :class:`ICPResult` in the source's dtype, on its device.
@@ -366,6 +413,9 @@ def icp(
             f"icp: expected max_correspondence_distance > 0 or None, got "
             f"{max_correspondence_distance}"
         )
+    if matching not in ("exact", "fast"):
+        raise InputError(f"icp: expected matching 'exact' or 'fast', got {matching!r}")
+    near = matching == "fast"
     x_pad, xl = pad_clouds(source, source_lengths, name="source", min_points=3)
     index = (
         target if isinstance(target, TargetIndex) else build_target_index(target, target_lengths)
@@ -376,7 +426,7 @@ def icp(
             f"the same device"
         )
     out_dtype = x_pad.dtype
-    wdt = torch.promote_types(x_pad.dtype, index.dtype)
+    wdt = torch.promote_types(x_pad.dtype, index.dtype) if dtype is None else dtype
     dev = x_pad.device
     b, n, _ = x_pad.shape
     t_count = index.num_targets
@@ -440,24 +490,12 @@ def icp(
     ra, tra = r0.clone(), ti0.clone()
     inv_cell = index.local_inv_cell.to(wdt)[tid]
     y = transform_points(xa, ra, tra)
-    cur = _coarse_lookup(index, y, ta)
-    p = flat[cur]
-    for _ in range(_INIT_LOCAL):
-        cur = _local_step(index, y, cur, p, inv_cell)
-        p = flat[cur]
-    d2 = (y - p).square_().sum(-1)
-    w, cnt, rmse, fit = _metrics(d2, va, la, gate2)
-    refined = torch.zeros(b, dtype=torch.bool, device=dev)
     it = torch.zeros(b, dtype=torch.long, device=dev)
-
-    def finish(mask: Tensor, conv: Tensor) -> None:
-        sel = ids[mask]
-        out_r[sel] = ra[mask]
-        out_t[sel] = tra[mask]
-        out_rmse[sel] = rmse[mask]
-        out_fit[sel] = fit[mask]
-        out_conv[sel] = conv[mask]
-        out_it[sel] = it[mask]
+    # first matches: coarse grid, then greedy descent on the 16-NN graph
+    cur = _coarse_lookup(index, y, ta)
+    cur = _greedy(index, y.reshape(-1, 3), cur.reshape(-1), _REFINE_STEPS).reshape(b, n)
+    p = flat[cur]
+    w, cnt, rmse, fit = _metrics(_sqdist(y, p), va, la, gate2)
 
     for k in range(1, int(max_iterations) + 1):
         failed = cnt < 3
@@ -467,48 +505,37 @@ def icp(
         tra = torch.where(ok[:, None], t_new, tra)
         it = it + ok.to(torch.long)
         y = transform_points(xa, ra, tra)
-        for _ in range(_LOCAL_STEPS):
-            cur = _local_step(index, y, cur, p, inv_cell)
-            p = flat[cur]
-        if bool(refined.any()):
-            rows = refined.nonzero().squeeze(1)
-            sub = _greedy(index, y[rows].reshape(-1, 3), cur[rows].reshape(-1), _KEEP_STEPS)
-            cur[rows] = sub.reshape(-1, n)
-            p = flat[cur]
-        d2 = (y - p).square_().sum(-1)
+        # warm start: one lookup in the local grid of the previous match ...
+        cur, far = _local_step(index, y, cur, p, inv_cell)
+        if bool(far.any()):
+            # ... queries that moved beyond it continue by greedy descent ...
+            rows = far.reshape(-1).nonzero().squeeze(1)
+            qf = y.reshape(-1, 3).index_select(0, rows)
+            cf = _greedy(index, qf, cur.reshape(-1).index_select(0, rows), _FAR_STEPS, near)
+            cur = cur.reshape(-1).index_copy(0, rows, cf).reshape(cur.shape)
+        # ... and every match is checked against its graph neighbours
+        cur = _greedy(index, y.reshape(-1, 3), cur.reshape(-1), _KEEP_STEPS, near).reshape(
+            cur.shape
+        )
+        p = flat.index_select(0, cur.reshape(-1)).reshape(cur.shape[0], n, 3)
         prev_rmse, prev_fit = rmse, fit
-        w, cnt, rmse, fit = _metrics(d2, va, la, gate2)
+        w, cnt, rmse, fit = _metrics(_sqdist(y, p), va, la, gate2)
         crit = ((rmse - prev_rmse).abs() < tolerance) & ((fit - prev_fit).abs() < tolerance)
-        done_conv = crit & refined & ok
-        start = crit & ~refined & ok
-        last = k == int(max_iterations)
-        done = done_conv | failed | (torch.ones_like(crit) if last else torch.zeros_like(crit))
-        # pairs that meet the rule on approximate matches: refine now, test again next round;
-        # pairs that stop without having been refined get refined measurements
-        to_refine = start & ~done | (done & ~refined & ~failed)
-        if bool(to_refine.any()):
-            rows = to_refine.nonzero().squeeze(1)
-            sub = _greedy(index, y[rows].reshape(-1, 3), cur[rows].reshape(-1), _REFINE_STEPS)
-            cur[rows] = sub.reshape(-1, n)
-            p = flat[cur]
-            d2 = (y - p).square_().sum(-1)
-            w2, cnt2, rmse2, fit2 = _metrics(d2, va, la, gate2)
-            # keep the approximate metrics of pairs we did not touch
-            w = torch.where(to_refine[:, None], w2, w)
-            cnt = torch.where(to_refine, cnt2, cnt)
-            rmse = torch.where(to_refine, rmse2, rmse)
-            fit = torch.where(to_refine, fit2, fit)
-            refined = refined | to_refine
+        done_conv = crit & ok
+        done = done_conv | failed | (ok if k == int(max_iterations) else torch.zeros_like(ok))
         if bool(done.any()):
-            finish(done, done_conv)
+            sel = ids[done]
+            out_r[sel], out_t[sel], out_rmse[sel], out_fit[sel] = (
+                ra[done], tra[done], rmse[done], fit[done]
+            )
+            out_conv[sel] = done_conv[done]
+            out_it[sel] = it[done]
             keep = ~done
             if not bool(keep.any()):
                 break
             ids, xa, va, la, ta = ids[keep], xa[keep], va[keep], la[keep], ta[keep]
             ra, tra, cur, p, w, cnt = ra[keep], tra[keep], cur[keep], p[keep], w[keep], cnt[keep]
-            rmse, fit, refined, it, inv_cell = (
-                rmse[keep], fit[keep], refined[keep], it[keep], inv_cell[keep]
-            )
+            rmse, fit, it, inv_cell = rmse[keep], fit[keep], it[keep], inv_cell[keep]
 
     rot = out_r
     # back to original coordinates: t = ti + ct - R cx
@@ -516,7 +543,7 @@ def icp(
     if exact:
         y = transform_points(xc, rot, out_t)
         cur = _brute(index, y, tid)
-        d2 = (y - flat[cur]).square_().sum(-1)
+        d2 = _sqdist(y, flat[cur])
         _, _, out_rmse, out_fit = _metrics(d2, valid_all, xl, gate2)
     if not bool(torch.isfinite(rot).all()):
         raise PointCloudError(

@@ -1,0 +1,73 @@
+"""Synthetic object clouds shared by the perception tests (exposed as the ``shapes`` fixture)."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import pytest
+import torch
+from torch import Tensor
+
+
+def blob_directions(n: int) -> Tensor:
+    """``n x 3`` near-uniform unit directions (Fibonacci sphere), float64."""
+    i = torch.arange(n, dtype=torch.float64) + 0.5
+    phi = torch.acos(1 - 2 * i / n)
+    theta = math.pi * (1 + 5**0.5) * i
+    return torch.stack([phi.sin() * theta.cos(), phi.sin() * theta.sin(), phi.cos()], 1)
+
+
+def blob_radius(v: Tensor) -> Tensor:
+    """Radius of an asymmetric bumpy object (about 2-3 cm) in unit direction ``v``."""
+    x, y, z = v.unbind(-1)
+    return 0.025 * (1 + 0.25 * torch.sin(2.0 * x + 0.5) * torch.cos(1.5 * y) + 0.15 * z**3
+                    + 0.1 * x * y)
+
+
+def blob(n: int = 2000, base_z: float = 0.03) -> tuple[Tensor, Tensor]:
+    """Surface points and outward normals of the bumpy object, centred at (0, 0, base_z).
+
+    Normals are numerical (gradient of |p| - r(p/|p|)).
+    """
+    v = blob_directions(n)
+    p = v * blob_radius(v)[:, None]
+    p.requires_grad_(True)
+    f = p.norm(dim=1) - blob_radius(p / p.norm(dim=1, keepdim=True))
+    (g,) = torch.autograd.grad(f.sum(), p)
+    nrm = torch.nn.functional.normalize(g, dim=1)
+    pts = p.detach() + torch.tensor([0.0, 0.0, base_z], dtype=torch.float64)
+    return pts, nrm
+
+
+def yaw_matrix(psi: float) -> Tensor:
+    c, s = math.cos(psi), math.sin(psi)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def random_rotation(generator: torch.Generator, max_angle: float | None = None) -> Tensor:
+    """A random rotation (uniform, or about a random axis by at most ``max_angle``)."""
+    if max_angle is None:
+        q = torch.randn(4, generator=generator, dtype=torch.float64)
+        q = q / q.norm()
+        w, x, y, z = q.tolist()
+        return torch.tensor(
+            [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+             [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+             [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]],
+            dtype=torch.float64)
+    ax = torch.randn(3, generator=generator, dtype=torch.float64)
+    ax = ax / ax.norm()
+    ang = float(torch.rand(1, generator=generator)) * max_angle
+    k = torch.tensor([[0, -ax[2], ax[1]], [ax[2], 0, -ax[0]], [-ax[1], ax[0], 0]],
+                     dtype=torch.float64)
+    return torch.eye(3, dtype=torch.float64) + math.sin(ang) * k + (1 - math.cos(ang)) * k @ k
+
+
+@pytest.fixture
+def shapes() -> SimpleNamespace:
+    """The helpers above: ``blob``, ``blob_directions``, ``yaw_matrix``, ``random_rotation``."""
+    return SimpleNamespace(
+        blob=blob, blob_radius=blob_radius, blob_directions=blob_directions, yaw_matrix=yaw_matrix,
+        random_rotation=random_rotation,
+    )

@@ -1,0 +1,238 @@
+"""Batched ICP: recovery of known transforms, batch = loop, ragged = singles, errors."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from hgrasp_torch.exceptions import InputError, PointCloudError, ShapeError
+from hgrasp_torch.perception.icp import (
+    ICPResult,
+    build_target_index,
+    icp,
+    transform_points,
+)
+
+
+def _angle_deg(r_est: torch.Tensor, r_true: torch.Tensor) -> torch.Tensor:
+    tr = (r_est.transpose(-1, -2) @ r_true).diagonal(dim1=-2, dim2=-1).sum(-1)
+    return torch.rad2deg(torch.acos(((tr - 1) / 2).clamp(-1, 1)))
+
+
+def _pairs(shapes, b: int, seed: int, max_angle: float = 25.0, n_src: int = 220):
+    """Targets: the whole bumpy object (300 points, a different sampling each pair, centred);
+    sources: random subsets of them, moved by a known rigid transform.
+
+    Returns source (b x n x 3), target (b x 300 x 3), true R, t with R @ src + t = target.
+    """
+    g = torch.Generator().manual_seed(seed)
+    tgts, srcs, rs, ts = [], [], [], []
+    for _ in range(b):
+        v = torch.randn(300, 3, generator=g, dtype=torch.float64)
+        v = v / v.norm(dim=1, keepdim=True)
+        near = v * shapes.blob_radius(v)[:, None]
+        near = near - near.mean(0)
+        r = shapes.random_rotation(g, math.radians(max_angle))
+        t = (torch.rand(3, generator=g, dtype=torch.float64) - 0.5) * 0.01
+        sub = near[torch.randperm(300, generator=g)[:n_src]]
+        srcs.append((sub - t) @ r)  # R^T (y - t): so R x + t = y
+        tgts.append(near)
+        rs.append(r)
+        ts.append(t)
+    return torch.stack(srcs), torch.stack(tgts), torch.stack(rs), torch.stack(ts)
+
+
+def _dense_reference(src, tgt, iters, tol, gate):
+    """Straightforward dense ICP with the same stopping rule (an independent oracle)."""
+    b = src.shape[0]
+    r = torch.eye(3, dtype=src.dtype).repeat(b, 1, 1)
+    t = torch.zeros(b, 3, dtype=src.dtype)
+    g2 = gate**2
+
+    def corr(r, t):
+        y = src @ r.transpose(1, 2) + t[:, None]
+        d, ix = torch.cdist(y, tgt).min(2)
+        p = torch.gather(tgt, 1, ix[..., None].expand(-1, -1, 3))
+        w = (d**2 <= g2).to(src.dtype)
+        cnt = w.sum(1)
+        return p, w, ((d**2 * w).sum(1) / cnt.clamp_min(1)).sqrt(), cnt / src.shape[1]
+
+    p, w, rmse, fit = corr(r, t)
+    done = torch.zeros(b, dtype=torch.bool)
+    for _ in range(iters):
+        ws = w.sum(1)
+        mx = (src * w[..., None]).sum(1) / ws[:, None]
+        mp = (p * w[..., None]).sum(1) / ws[:, None]
+        s = ((src - mx[:, None]) * w[..., None]).transpose(1, 2) @ (p - mp[:, None])
+        u, _, vh = torch.linalg.svd(s)
+        v = vh.transpose(1, 2)
+        d = torch.linalg.det(v @ u.transpose(1, 2))
+        v = torch.cat([v[..., :2], v[..., 2:] * torch.where(d < 0, -1.0, 1.0)[:, None, None]], -1)
+        rn = v @ u.transpose(1, 2)
+        tn = mp - (rn @ mx[..., None])[..., 0]
+        r = torch.where(done[:, None, None], r, rn)
+        t = torch.where(done[:, None], t, tn)
+        p2, w2, r2, f2 = corr(r, t)
+        crit = ((r2 - rmse).abs() < tol) & ((f2 - fit).abs() < tol)
+        p = torch.where(done[:, None, None], p, p2)
+        w = torch.where(done[:, None], w, w2)
+        rmse = torch.where(done, rmse, r2)
+        fit = torch.where(done, fit, f2)
+        done = done | crit
+        if bool(done.all()):
+            break
+    return r, t, rmse, fit
+
+
+def test_recovers_random_rigid_transforms(shapes):
+    src, tgt, r_true, t_true = _pairs(shapes, 24, seed=0)
+    res = icp(src, tgt, max_iterations=50, max_correspondence_distance=0.02)
+    assert isinstance(res, ICPResult)
+    assert res.rotation.shape == (24, 3, 3) and res.translation.shape == (24, 3)
+    assert res.rmse.shape == (24,) and res.converged.dtype == torch.bool
+    ang = _angle_deg(res.rotation, r_true)
+    terr = (res.translation - t_true).norm(dim=1)
+    # the source is a subset of the target: the true transform is the global optimum
+    assert (ang < 1.0).float().mean() >= 0.9, ang
+    assert (terr < 1e-3).float().mean() >= 0.9, terr
+    good = (ang < 1.0) & (terr < 1e-3)
+    assert bool((res.rmse[good] < 1e-4).all())
+    assert bool(res.converged[good].all())
+    det = torch.linalg.det(res.rotation)
+    assert torch.allclose(det, torch.ones_like(det), atol=1e-5)
+
+
+def test_residuals_match_an_independent_dense_implementation(shapes):
+    src, tgt, _, _ = _pairs(shapes, 16, seed=1, max_angle=15.0)
+    ours = icp(src, tgt, max_iterations=30, tolerance=1e-7, max_correspondence_distance=0.01)
+    r_ref, t_ref, rmse_ref, _ = _dense_reference(src, tgt, 30, 1e-7, 0.01)
+    # exact re-measure of ours at its final transform
+    moved = transform_points(src, ours.rotation, ours.translation)
+    d = torch.cdist(moved, tgt).min(2).values
+    inl = d <= 0.01
+    rmse_exact = ((d.square() * inl).sum(1) / inl.sum(1)).sqrt()
+    assert torch.allclose(ours.rmse, rmse_exact, atol=2e-5)
+    # ours ends at the same optimum as the dense reference on (nearly) every pair
+    close = (ours.rmse - rmse_ref).abs() < 1e-4
+    assert close.float().mean() >= 0.85
+
+
+def test_batch_equals_loop(shapes):
+    src, tgt, _, _ = _pairs(shapes, 6, seed=2)
+    batch = icp(src, tgt, max_correspondence_distance=0.02, dtype=torch.float64)
+    for i in range(6):
+        one = icp(src[i : i + 1], tgt[i : i + 1], max_correspondence_distance=0.02,
+                  dtype=torch.float64)
+        assert torch.allclose(one.rotation[0], batch.rotation[i], atol=1e-9)
+        assert torch.allclose(one.translation[0], batch.translation[i], atol=1e-9)
+        assert torch.allclose(one.rmse[0], batch.rmse[i], atol=1e-9)
+        assert bool(one.converged[0] == batch.converged[i])
+        assert int(one.iterations[0]) == int(batch.iterations[i])
+
+
+def test_ragged_batches_equal_unpadded_singles(shapes):
+    g = torch.Generator().manual_seed(3)
+    src, tgt, _, _ = _pairs(shapes, 4, seed=3)
+    n_src = [220, 150, 90, 200]
+    n_tgt = [300, 260, 210, 180]
+    srcs = [src[i, torch.randperm(220, generator=g)[: n_src[i]]] for i in range(4)]
+    tgts = [tgt[i, : n_tgt[i]] for i in range(4)]
+    # padded with garbage beyond the lengths: must be ignored
+    sp = torch.full((4, 220, 3), 5.0, dtype=torch.float64)
+    tp = torch.full((4, 300, 3), -5.0, dtype=torch.float64)
+    for i in range(4):
+        sp[i, : n_src[i]] = srcs[i]
+        tp[i, : n_tgt[i]] = tgts[i]
+    kw = dict(max_correspondence_distance=0.02, dtype=torch.float64)
+    padded = icp(sp, tp, source_lengths=n_src, target_lengths=n_tgt, **kw)
+    as_list = icp(srcs, tgts, **kw)
+    for i in range(4):
+        one = icp(srcs[i][None], tgts[i][None], **kw)
+        for res in (padded, as_list):
+            assert torch.allclose(res.rotation[i], one.rotation[0], atol=1e-8)
+            assert torch.allclose(res.translation[i], one.translation[0], atol=1e-8)
+            assert torch.allclose(res.rmse[i], one.rmse[0], atol=1e-8)
+            assert torch.allclose(res.fitness[i], one.fitness[0], atol=1e-12)
+
+
+def test_shared_targets_equal_repeated_targets(shapes):
+    src, tgt, _, _ = _pairs(shapes, 3, seed=4)
+    ids = torch.tensor([0, 1, 2, 0, 1, 2])
+    s6 = torch.cat([src, src.flip(1)])
+    shared = icp(s6, build_target_index(tgt), target_ids=ids, max_correspondence_distance=0.02,
+                 dtype=torch.float64)
+    repeated = icp(s6, tgt[ids], max_correspondence_distance=0.02, dtype=torch.float64)
+    assert torch.allclose(shared.rotation, repeated.rotation, atol=1e-9)
+    assert torch.allclose(shared.rmse, repeated.rmse, atol=1e-9)
+
+
+def test_result_does_not_depend_on_point_order(shapes):
+    src, tgt, _, _ = _pairs(shapes, 4, seed=5)
+    g = torch.Generator().manual_seed(0)
+    a = icp(src, tgt, max_correspondence_distance=0.02, dtype=torch.float64)
+    b = icp(src[:, torch.randperm(src.shape[1], generator=g)],
+            tgt[:, torch.randperm(tgt.shape[1], generator=g)],
+            max_correspondence_distance=0.02, dtype=torch.float64)
+    assert torch.allclose(a.rotation, b.rotation, atol=1e-6)
+    assert torch.allclose(a.rmse, b.rmse, atol=1e-6)
+
+
+def test_gate_rejects_outliers(shapes):
+    src, tgt, r_true, t_true = _pairs(shapes, 4, seed=6, max_angle=10.0)
+    far = torch.full((4, 40, 3), 0.5, dtype=torch.float64)  # 40 outliers 0.5 m away
+    res = icp(torch.cat([src, far], 1), tgt, max_correspondence_distance=0.01)
+    assert torch.allclose(res.fitness, torch.full((4,), 220 / 260, dtype=torch.float64),
+                          atol=1e-6)
+    assert bool((_angle_deg(res.rotation, r_true) < 1.0).all())
+    assert bool(((res.translation - t_true).norm(dim=1) < 1e-3).all())
+
+
+def test_init_transform_is_used(shapes):
+    src, tgt, r_true, t_true = _pairs(shapes, 2, seed=7, max_angle=5.0)
+    # start exactly at the answer: nothing to do, zero residual after one fit
+    res = icp(src, tgt, init_rotation=r_true, init_translation=t_true,
+              max_correspondence_distance=0.01)
+    assert bool((res.rmse < 1e-6).all())
+    assert bool((_angle_deg(res.rotation, r_true) < 0.05).all())
+
+
+def test_float32_inputs_give_float32_results(shapes):
+    src, tgt, r_true, _ = _pairs(shapes, 3, seed=8)
+    res = icp(src.float(), tgt.float(), max_correspondence_distance=0.02)
+    assert res.rotation.dtype == torch.float32 and res.rmse.dtype == torch.float32
+    assert (_angle_deg(res.rotation.double(), r_true) < 1.0).float().mean() >= 2 / 3
+
+
+def test_bad_inputs_raise_typed_errors(shapes):
+    src, tgt, _, _ = _pairs(shapes, 2, seed=9)
+    with pytest.raises(ShapeError, match="B x n x 3"):
+        icp(src[0], tgt)
+    with pytest.raises(ShapeError, match="targets"):
+        icp(src, tgt[:1])
+    nan = src.clone()
+    nan[0, 3, 1] = float("nan")
+    with pytest.raises(PointCloudError, match="finite"):
+        icp(nan, tgt)
+    with pytest.raises(PointCloudError, match="at least 3"):
+        icp(src[:, :2], tgt)
+    with pytest.raises(PointCloudError, match="at least 3"):
+        icp(src, tgt, target_lengths=[300, 2])
+    with pytest.raises(PointCloudError):
+        icp([torch.zeros(0, 3)], [tgt[0]])
+    with pytest.raises(InputError, match="max_iterations"):
+        icp(src, tgt, max_iterations=0)
+    with pytest.raises(InputError, match="max_correspondence_distance"):
+        icp(src, tgt, max_correspondence_distance=-1.0)
+    with pytest.raises(InputError, match="target_ids"):
+        icp(src, tgt, target_ids=[0, 5])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_runs_on_gpu_and_matches_cpu(shapes):
+    src, tgt, _, _ = _pairs(shapes, 4, seed=10)
+    cpu = icp(src, tgt, max_correspondence_distance=0.02, dtype=torch.float64)
+    gpu = icp(src.cuda(), tgt.cuda(), max_correspondence_distance=0.02, dtype=torch.float64)
+    assert gpu.rotation.device.type == "cuda"
+    assert torch.allclose(gpu.rotation.cpu(), cpu.rotation, atol=1e-6)
