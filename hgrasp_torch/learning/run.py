@@ -167,8 +167,8 @@ class RunSummary:
             f"{pct(self.first_window)}, last {self.window}: {pct(self.last_window)} "
             f"(paper: 67.5% -> 94.1% after 400 trials)",
             "outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(self.outcomes.items())),
-            "per grasp type (trials, successes): " + ", ".join(
-                f"{k} {n}/{s}" for k, (n, s) in self.per_type.items()),
+            "successes per grasp type: " + ", ".join(
+                f"{k} {s} of {n}" for k, (n, s) in self.per_type.items()),
             self.phases.format(),
         ]
         return "\n".join(lines)
