@@ -13,7 +13,8 @@ grasp, starting from demonstrations). A new patch that is a near duplicate of a 
 of the same grasp type is merged into it (the stored patch's ``count`` grows; its points
 stay): two patches are near duplicates when they have the same fingers and, after the best
 rigid alignment of their finger centres and normal tips (``centre + radius * normal``), no
-centre or tip is farther than ``merge_tolerance`` from its partner. At most
+centre or tip is farther than ``merge_tolerance`` from its partner (single-finger patches
+are compared where they are stored, without alignment). At most
 ``max_patches_per_type`` patches are kept per grasp type; beyond that the patch with the
 least support (smallest ``count``, oldest first) is dropped.
 
@@ -347,6 +348,10 @@ class ContactDatabase:
             return False
         ka = torch.cat([a.centers, a.centers + self.radius * a.normals])
         kb = torch.cat([b.centers, b.centers + self.radius * b.normals])
+        if len(a.fingers) == 1:
+            # one centre and its normal carry no shape information once aligned: compare
+            # them where they are stored
+            return float((ka - kb).norm(dim=1).max()) <= self.merge_tolerance
         return _align_residual(kb, ka) <= self.merge_tolerance
 
     # ------------------------------------------------------------------ persistence
