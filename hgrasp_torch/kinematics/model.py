@@ -606,7 +606,7 @@ class RobotModel:
             ps.append(p)
         z = (torch.stack(rs, 1) @ ac["axes_col"]).squeeze(-1)  # N x J x 3
         o = torch.stack(ps, 1)  # N x J x 3
-        pt = p + r @ m_p
+        pt = p + (r @ m_p.unsqueeze(-1)).squeeze(-1) if m_p.dim() == 2 else p + r @ m_p
         rt = r @ m_r
         jv = torch.cross(z, pt.unsqueeze(1) - o, dim=-1)
         jac = torch.cat([jv, z], -1).transpose(1, 2)  # N x 6 x J (chain order)
@@ -861,7 +861,10 @@ class RobotModel:
         root_tool = self.tool_in_root(q_hand)
         if root_tool.dim() == 3:
             if root_tool.shape[0] != b:
-                raise ShapeError(f"q_hand: expected J_hand or {b} x J_hand")
+                raise ShapeError(
+                    f"q_hand: expected {self.n_hand} or {b} x {self.n_hand} (one posture per "
+                    f"target), got {tuple(torch.as_tensor(q_hand).shape)}"
+                )
             root_tool = root_tool.repeat(restarts, 1, 1)
         target = pose_to_matrix(pos, quat_normalize(quat))
 

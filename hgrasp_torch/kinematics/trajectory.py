@@ -266,7 +266,8 @@ def solve_joint_path(
         model: the robot model (with an arm).
         task_path: ``B x T`` tool-frame path (:func:`plan_grasp_motion`).
         q_seed: ``J_arm`` or ``B x J_arm`` seed of the first point (default the rest pose).
-        q_hand: ``J_hand`` hand posture held along the path (default the hand's rest).
+        q_hand: ``J_hand`` hand posture held along the paths, or ``B x J_hand`` one per path
+            (default the hand's rest).
         restarts: IK restarts for the first point.
         seed_iterations: IK iterations for the first point.
         stride: solve every ``stride``-th point sequentially (1: every point).
@@ -309,9 +310,13 @@ def solve_joint_path(
         rotation_weight=rotation_weight,
         generator=generator,
     )
-    root_tool = model.tool_in_root(q_hand)
-    if root_tool.dim() == 3:
-        raise ShapeError("q_hand: expected a single J_hand posture for a joint path")
+    root_tool = model.tool_in_root(q_hand)  # 4 x 4, or B x 4 x 4 for one posture per path
+    if root_tool.dim() == 3 and root_tool.shape[0] != b:
+        raise ShapeError(
+            f"q_hand: expected J_hand or {b} x J_hand (one posture per path), got "
+            f"{tuple(torch.as_tensor(q_hand).shape)}"
+        )
+    root_tool_all = root_tool.repeat_interleave(t_n, 0) if root_tool.dim() == 3 else root_tool
     targets = pose_to_matrix(pos, quat)  # B x T x 4 x 4
     keys = list(range(0, t_n, stride))
     if keys[-1] != t_n - 1:
@@ -347,7 +352,7 @@ def solve_joint_path(
         qf = model._dls(
             qp.reshape(b * t_n, -1),
             flat_t,
-            root_tool,
+            root_tool_all,
             qp.reshape(b * t_n, -1),
             polish_iterations,
             (damping,),
@@ -356,7 +361,7 @@ def solve_joint_path(
             max_step=0.3,
         )
         qp = qf.reshape(b, t_n, -1)
-    tt, _ = model.arm_tool_kinematics(qp.reshape(b * t_n, -1), root_tool)
+    tt, _ = model.arm_tool_kinematics(qp.reshape(b * t_n, -1), root_tool_all)
     ep = (flat_t[:, :3, 3] - tt[:, :3, 3]).norm(dim=-1).reshape(b, t_n)
     _, er = rotation_error(flat_t[:, :3, :3], tt[:, :3, :3])
     er = er.reshape(b, t_n)

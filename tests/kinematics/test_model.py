@@ -195,3 +195,15 @@ def test_free_hand_base_pose_for_tool_is_exact(free_model):
     got_pos, got_quat = free_model.tool_pose(qh, base_pose=base)
     assert torch.allclose(got_pos, pos, atol=1e-10)
     assert float(quat_angle(got_quat, quat).max()) < 1e-6
+
+
+def test_ik_with_one_hand_posture_per_target(arm_model):
+    qh = random_q(arm_model, 5, seed=8, margin=0.1)[:, 7:]
+    qa = random_q(arm_model, 5, seed=9, margin=0.1)[:, :7]
+    pos, quat = arm_model.tool_pose(arm_model.full_q(qa, qh))
+    res = arm_model.ik(pos, quat, q_hand=qh, generator=torch.Generator().manual_seed(4))
+    got, got_q = arm_model.tool_pose(arm_model.full_q(res.q, qh))
+    assert bool(res.success.all()) and float((got - pos).norm(dim=-1).max()) < 1e-3
+    # each target was solved with its own posture: swapping postures breaks the fit
+    wrong, _ = arm_model.tool_pose(arm_model.full_q(res.q, qh.roll(1, 0)))
+    assert float((wrong - pos).norm(dim=-1).min()) > 1e-3

@@ -167,3 +167,16 @@ def test_bad_theta_inputs():
         plan_grasp_motion(_thetas(1), num_points=1)
     with pytest.raises(ConfigError):
         plan_grasp_motion(_thetas(1), via_tangent="spline")
+
+
+def test_joint_paths_with_one_hand_posture_per_path(arm_model):
+    th = _thetas(3, seed=5)
+    qh = arm_model.hand_rest.expand(3, -1).clone()
+    qh[:, arm_model.hand_joint_names.index("rh_WRJ1")] = torch.tensor([-0.6, -0.4, -0.5])
+    path = plan_grasp_motion(th, num_points=24)
+    jp = solve_joint_path(arm_model, path, q_hand=qh, generator=torch.Generator().manual_seed(0))
+    assert bool(jp.success.all())
+    pos, _ = arm_model.tool_pose(arm_model.full_q(jp.q, qh[:, None, :]))
+    assert float((pos - path.positions).norm(dim=-1).max()) < 1e-3
+    with pytest.raises(ShapeError, match="q_hand: expected"):
+        solve_joint_path(arm_model, path, q_hand=qh[:2])
