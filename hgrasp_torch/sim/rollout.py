@@ -1,0 +1,494 @@
+"""One grasp rollout in PyBullet: plan, approach, close, read contacts, lift, hold, shake.
+
+Phases (durations from :class:`~hgrasp_torch.sim.config.RolloutConfig` and the recipe):
+
+1. **plan** -- :func:`~hgrasp_torch.kinematics.plan_grasp_motion` turns theta into a
+   task-space path start (above the via point) -> via -> grasp; a straight lift of
+   ``lift_height`` is appended and the whole path is solved ahead into one arm joint path by
+   :func:`~hgrasp_torch.kinematics.solve_joint_path` (hand held at the pre-shape). An
+   unsolvable path ends the trial as ``UNREACHABLE`` before any physics.
+2. **approach** -- the robot is placed at the path's start with the pre-shape and tracks the
+   path with position motors (force limits, velocity feed-forward, targets interpolated
+   between path samples). The object being displaced or tipped, or an arm/palm link touching
+   the table, or any link touching an obstacle, ends it as ``COLLISION``.
+3. **close** -- the recipe's stages ramp the finger targets (the arm holds the grasp pose);
+   the fingers stop where contact and their force limits balance. Contacts are read and
+   labelled by finger; no contact ends it as ``NO_CONTACT``. The quality (L1 epsilon, force
+   closure) is computed from these contacts.
+4. **lift, hold, shake** -- the arm follows the lift; the trial ends early as ``SLIPPED``
+   as soon as the object lags the hand by 5 cm. Success: the object is risen by
+   ``success_fraction * lift_height`` after the shake and still touches the hand.
+
+Non-finite or exploding states end the trial as ``PHYSICS_BLOWUP``; any other exception
+as ``ERROR``. Nothing raises to the caller.
+
+Per-step Python overhead is kept low: one ``setJointMotorControlArray`` call every
+``control_every`` physics steps, outcome checks every ``check_interval`` seconds, no per-step
+contact queries.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+import torch
+
+from hgrasp_torch.environment import (
+    THETA_DIM,
+    ContactSet,
+    GraspType,
+    Outcome,
+    RolloutResult,
+    RolloutTrace,
+)
+from hgrasp_torch.exceptions import HGraspError
+from hgrasp_torch.kinematics import TaskPath, plan_grasp_motion, solve_joint_path
+from hgrasp_torch.sim.config import PhysicsConfig, RewardConfig, RolloutConfig
+from hgrasp_torch.sim.grasps import GraspRecipe
+from hgrasp_torch.sim.quality import grasp_quality
+from hgrasp_torch.sim.scene import Scene
+
+__all__ = ["RolloutEngine", "PlannedPath", "finger_of_link"]
+
+#: Physics steps between motor-target updates.
+CONTROL_EVERY = 2
+
+
+class _Stop(Exception):
+    """Internal: a phase decided the outcome."""
+
+    def __init__(self, outcome: Outcome, reason: str) -> None:
+        super().__init__(reason)
+        self.outcome, self.reason = outcome, reason
+
+
+@dataclass(frozen=True)
+class PlannedPath:
+    """A solved joint path for one rollout.
+
+    Attributes:
+        q: ``T x J_arm`` arm joint path (approach then lift).
+        n_approach: number of samples of the approach part (the last is the grasp pose).
+        dt: seconds between samples.
+    """
+
+    q: np.ndarray
+    n_approach: int
+    dt: float
+
+
+def finger_of_link(description, link: str) -> str:
+    """The finger name of a hand link (``palm`` for palm links, ``hand``/``arm`` otherwise)."""
+    for name, f in description.fingers.items():
+        if link in f.links or link == f.tip:
+            return name
+    if link in description.palm_links:
+        return "palm"
+    return "arm" if link.startswith("lbr_") else "hand"
+
+
+class RolloutEngine:
+    """Executes theta with a grasp type in a :class:`Scene`.
+
+    Args:
+        scene: the scene (object already placed).
+        recipes: grasp type -> recipe.
+        physics: the physics setting (gains, forces).
+        rollout: phase timings and rules.
+        reward: the return's constants.
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        recipes: dict[GraspType, GraspRecipe],
+        physics: PhysicsConfig,
+        rollout: RolloutConfig,
+        reward: RewardConfig,
+    ) -> None:
+        self.scene = scene
+        self.model = scene.model
+        self.recipes = recipes
+        self.physics = physics
+        self.cfg = rollout
+        self.reward = reward
+        d = self.model.description
+        self.finger_by_link = {li: finger_of_link(d, name) for name, li in scene.link_index.items()}
+        self.n_arm = self.model.n_arm
+        self.n_hand = self.model.n_hand
+        j = scene.joint_indices
+        self.arm_j, self.hand_j = j[: self.n_arm], j[self.n_arm:]
+        names = list(self.model.hand_joint_names)
+        self.hand_names = names
+        self.palm_link = scene.link_index[d.tool.link]
+        self.table_forbidden = scene.arm_links | {scene.link_index[n] for n in d.palm_links
+                                                  if n in scene.link_index}
+
+    # ================================================================== planning
+    def plan(self, theta: np.ndarray, recipe: GraspRecipe, generator: torch.Generator) -> PlannedPath:
+        """Solves the approach + lift joint path.
+
+        Raises:
+            HGraspError: IK failed (the caller reports ``UNREACHABLE``).
+        """
+        cfg = self.cfg
+        n_app = max(2, int(round(cfg.approach_duration * cfg.path_rate)) + 1)
+        th = torch.as_tensor(theta, dtype=self.model.dtype)
+        tp = plan_grasp_motion(th, num_points=n_app, duration=cfg.approach_duration,
+                               start_height=cfg.start_height)
+        n_lift = max(2, int(round(cfg.lift_duration * cfg.path_rate)))
+        tau = torch.arange(1, n_lift + 1, dtype=th.dtype) / n_lift
+        s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+        grasp = tp.positions[:, -1:, :]
+        lift = grasp + s[None, :, None] * torch.tensor([0.0, 0.0, cfg.lift_height], dtype=th.dtype)
+        pos = torch.cat([tp.positions, lift], 1)
+        quat = torch.cat([tp.quaternions, tp.quaternions[:, -1:, :].expand(1, n_lift, 4)], 1)
+        dt = cfg.approach_duration / (n_app - 1)
+        t_total = pos.shape[1]
+        times_s = torch.arange(t_total, dtype=th.dtype) * dt
+        path = TaskPath(times=times_s / times_s[-1], times_s=times_s, positions=pos,
+                        quaternions=quat, via_times=tp.via_times)
+        q_hand = torch.as_tensor(recipe.preshape, dtype=self.model.dtype)
+        jp = solve_joint_path(self.model, path, q_hand=q_hand, generator=generator)
+        if not bool(jp.success[0]):
+            raise _Stop(
+                Outcome.UNREACHABLE,
+                f"IK could not follow the path: max position error "
+                f"{float(jp.max_position_error[0]) * 1e3:.1f} mm, rotation error "
+                f"{float(jp.max_rotation_error[0]):.3f} rad, largest joint step "
+                f"{float(jp.max_joint_step[0]):.3f} rad",
+            )
+        return PlannedPath(q=jp.q[0].detach().cpu().numpy().astype(np.float64), n_approach=n_app,
+                           dt=dt)
+
+    # ================================================================== execution
+    def execute(
+        self,
+        theta: np.ndarray,
+        grasp_type: GraspType,
+        generator: torch.Generator,
+        record_trace: bool = False,
+    ) -> RolloutResult:
+        """Runs one rollout; never raises (see the module docstring for the outcomes)."""
+        t_start = time.perf_counter()
+        timings = {"plan": 0.0, "physics": 0.0, "quality": 0.0}
+        self._phys = 0.0
+        self._trace: list | None = [] if record_trace else None
+        self._sim_t = 0.0
+        joint_path = None
+        contacts: ContactSet | None = None
+        quality, fc, lift = 0.0, False, 0.0
+        try:
+            g = GraspType.parse(grasp_type)
+            if g not in self.recipes:
+                raise _Stop(Outcome.ERROR, f"no recipe for grasp type {g.label}; known: "
+                                           f"{[k.label for k in self.recipes]}")
+            recipe = self.recipes[g]
+            theta = self._check_theta(theta)
+            t0 = time.perf_counter()
+            try:
+                plan = self.plan(theta, recipe, generator)
+            except _Stop:
+                raise
+            except HGraspError as exc:
+                raise _Stop(Outcome.UNREACHABLE, f"IK failed: {exc}") from None
+            finally:
+                timings["plan"] = time.perf_counter() - t0
+            joint_path = plan.q
+            contacts, quality, fc, lift = self._physics(plan, recipe, timings)
+            outcome, reason = Outcome.SUCCESS, ""
+        except _Stop as stop:
+            outcome, reason = stop.outcome, stop.reason
+            contacts = getattr(self, "_contacts", contacts)
+            quality, fc = getattr(self, "_q", (quality, fc))
+            lift = getattr(self, "_lift", lift)
+        except p.error as exc:
+            outcome, reason = Outcome.ERROR, f"PyBullet error: {exc}"
+        except Exception as exc:  # noqa: BLE001 - the contract: never raise for a trial
+            outcome, reason = Outcome.ERROR, f"{type(exc).__name__}: {exc}"
+        finally:
+            for k in ("_contacts", "_q", "_lift"):
+                if hasattr(self, k):
+                    delattr(self, k)
+        if outcome is Outcome.PHYSICS_BLOWUP:
+            quality, fc = 0.0, False
+        ret = self.reward.c1 * quality + self.reward.c2 * float(fc)
+        if self.reward.require_success and outcome is not Outcome.SUCCESS:
+            ret = 0.0
+        timings["physics"] = self._phys
+        timings["total"] = time.perf_counter() - t_start
+        trace = self._build_trace() if record_trace else None
+        return RolloutResult(
+            outcome=outcome, ret=float(ret), quality=float(quality), force_closure=bool(fc),
+            contacts=contacts, lift_height=float(lift), reason=reason, timings=dict(timings),
+            trace=trace, joint_path=joint_path,
+        )
+
+    @staticmethod
+    def _check_theta(theta: np.ndarray) -> np.ndarray:
+        try:
+            th = np.asarray(theta, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise _Stop(Outcome.ERROR, f"theta is not numeric: {exc}") from None
+        if th.shape != (THETA_DIM,):
+            raise _Stop(Outcome.ERROR, f"theta must have {THETA_DIM} entries [x_grasp, x_via, "
+                                       f"q_grasp], got shape {np.shape(theta)}")
+        if not np.all(np.isfinite(th)):
+            raise _Stop(Outcome.ERROR, f"theta holds NaN or infinite values: {th.tolist()}")
+        qn = np.linalg.norm(th[6:])
+        if qn < 1e-6:
+            raise _Stop(Outcome.ERROR, "theta's quaternion q_grasp is zero; give a unit (w, x, y, z)")
+        th[6:] /= qn
+        return th
+
+    # ------------------------------------------------------------------ physics helpers
+    def _step(self, n: int) -> None:
+        c = self.scene.client
+        t0 = time.perf_counter()
+        for _ in range(n):
+            p.stepSimulation(physicsClientId=c)
+        self._phys += time.perf_counter() - t0
+        self._sim_t += n * self.physics.time_step
+        if self._trace is not None:
+            self._record()
+
+    def _command(self, q_arm: np.ndarray, v_arm: np.ndarray, q_hand: np.ndarray) -> None:
+        ph = self.physics
+        p.setJointMotorControlArray(
+            self.scene.robot, self._all_j, p.POSITION_CONTROL,
+            targetPositions=np.concatenate([q_arm, q_hand]).tolist(),
+            targetVelocities=np.concatenate([v_arm, self._zero_hand]).tolist(),
+            forces=self._forces, positionGains=self._kp, velocityGains=self._kd,
+            physicsClientId=self.scene.client,
+        )
+
+    def _object_state(self) -> tuple[np.ndarray, np.ndarray, float]:
+        c, b = self.scene.client, self.scene.obj.body
+        pos, q = p.getBasePositionAndOrientation(b, physicsClientId=c)
+        lin, _ = p.getBaseVelocity(b, physicsClientId=c)
+        pos, lin = np.asarray(pos), np.asarray(lin)
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(lin)) and np.all(np.isfinite(q))):
+            raise _Stop(Outcome.PHYSICS_BLOWUP, "non-finite object state")
+        speed = float(np.linalg.norm(lin))
+        if speed > self.physics.blowup_speed or abs(pos[2]) > 10:
+            raise _Stop(Outcome.PHYSICS_BLOWUP, f"object exploded: speed {speed:.1f} m/s at "
+                                                f"{np.round(pos, 2).tolist()}")
+        # tilt: angle between the object's z axis and the world's
+        x, y, z, w = q
+        cos_tilt = 1 - 2 * (x * x + y * y)
+        return pos, lin, math.acos(max(-1.0, min(1.0, cos_tilt)))
+
+    def _palm_z(self) -> float:
+        s = p.getLinkState(self.scene.robot, self.palm_link, physicsClientId=self.scene.client)
+        z = s[4][2]
+        if not math.isfinite(z) or abs(z) > 10:
+            raise _Stop(Outcome.PHYSICS_BLOWUP, "non-finite or exploded robot state")
+        return float(z)
+
+    def _collision_check(self) -> None:
+        sc = self.scene
+        c = sc.client
+        for cp in p.getContactPoints(sc.robot, sc.table, physicsClientId=c):
+            if cp[3] in self.table_forbidden:
+                raise _Stop(Outcome.COLLISION, f"{sc.index_link.get(cp[3], cp[3])} hit the table "
+                                               f"during the approach")
+        for ob in sc.obstacles:
+            cps = p.getContactPoints(sc.robot, ob, physicsClientId=c)
+            if cps:
+                raise _Stop(Outcome.COLLISION, f"{sc.index_link.get(cps[0][3], cps[0][3])} hit an "
+                                               f"obstacle")
+        if sc.obj.pedestal >= 0:
+            for cp in p.getContactPoints(sc.robot, sc.obj.pedestal, physicsClientId=c):
+                if cp[3] in self.table_forbidden:
+                    raise _Stop(Outcome.COLLISION, "the hand hit the pedestal")
+
+    def _physics(self, plan: PlannedPath, recipe: GraspRecipe, timings: dict) -> tuple:
+        sc, cfg, ph = self.scene, self.cfg, self.physics
+        dt = ph.time_step
+        self._all_j = self.arm_j + self.hand_j
+        self._zero_hand = np.zeros(self.n_hand)
+        arm_force = [ph.arm_force] * self.n_arm
+        self._forces = arm_force + recipe.efforts.tolist()
+        wrist = [i for i, n in enumerate(self.hand_names) if n in recipe.wrist]
+        for i in wrist:
+            self._forces[self.n_arm + i] = max(self._forces[self.n_arm + i], ph.wrist_force)
+        self._kp = [ph.arm_position_gain] * self.n_arm + [ph.finger_position_gain] * self.n_hand
+        self._kd = [ph.arm_velocity_gain] * self.n_arm + [ph.finger_velocity_gain] * self.n_hand
+        q = plan.q
+        qh = recipe.preshape.copy()
+        sc.set_robot(np.concatenate([q[0], qh]))
+        obj0, _, _ = self._object_state()
+        check_steps = max(CONTROL_EVERY, int(round(cfg.check_interval / dt)))
+        sub = max(1, int(round(plan.dt / dt)))
+
+        # settle at the start
+        self._command(q[0], np.zeros(self.n_arm), qh)
+        self._step(max(1, int(round(cfg.settle / dt))))
+
+        def follow(i0: int, i1: int, qhand: np.ndarray, check) -> None:
+            k = 0
+            for i in range(i0, i1):
+                v = (q[i + 1] - q[i]) / plan.dt
+                for s in range(0, sub, CONTROL_EVERY):
+                    a = min(1.0, (s + CONTROL_EVERY) / sub)
+                    self._command(q[i] + a * (q[i + 1] - q[i]), v, qhand)
+                    n = min(CONTROL_EVERY, sub - s)
+                    self._step(n)
+                    k += n
+                    if k >= check_steps:
+                        k = 0
+                        check()
+
+        def approach_check() -> None:
+            pos, _, tilt = self._object_state()
+            d = float(np.linalg.norm(pos - obj0))
+            if d > cfg.knock_distance or tilt > cfg.knock_tilt:
+                raise _Stop(Outcome.COLLISION, f"the object was knocked before closure "
+                                               f"(moved {d * 100:.1f} cm, tilted {tilt:.2f} rad)")
+            self._collision_check()
+
+        na = plan.n_approach
+        follow(0, na - 1, qh, approach_check)
+        approach_check()
+
+        # close
+        qg = q[na - 1]
+        zero = np.zeros(self.n_arm)
+        targets = recipe.stage_targets()
+        for st, q_to in zip(recipe.stages, targets, strict=True):
+            q_from = qh
+            nr = max(1, int(round(st.duration * st.ramp / dt)))
+            nt = max(nr, int(round(st.duration / dt)))
+            for s in range(0, nr, CONTROL_EVERY * 2):
+                a = min(1.0, (s + CONTROL_EVERY * 2) / nr)
+                self._command(qg, zero, q_from + a * (q_to - q_from))
+                self._step(min(CONTROL_EVERY * 2, nr - s))
+            qh = q_to
+            self._command(qg, zero, qh)
+            if nt > nr:
+                self._step(nt - nr)
+            self._object_state()
+        t0 = time.perf_counter()
+        contacts = self._read_contacts()
+        self._contacts = contacts
+        if contacts is None:
+            timings["quality"] = time.perf_counter() - t0
+            raise _Stop(Outcome.NO_CONTACT, "the hand closed without touching the object")
+        qual = self._quality(contacts)
+        self._q = (qual.epsilon, qual.force_closure)
+        timings["quality"] = time.perf_counter() - t0
+
+        # lift
+        z0 = float(obj0[2])
+        palm0 = self._palm_z()
+
+        def lift_check() -> None:
+            pos, _, _ = self._object_state()
+            hand_rise = self._palm_z() - palm0
+            self._lift = float(pos[2] - z0)
+            if hand_rise - self._lift > 0.05:
+                raise _Stop(Outcome.SLIPPED, f"the object slipped during the lift (risen "
+                                             f"{self._lift * 100:.1f} cm, hand {hand_rise * 100:.1f} cm)")
+
+        follow(na - 1, len(q) - 1, qh, lift_check)
+        lift_check()
+        # hold
+        q_end = q[-1]
+        self._command(q_end, zero, qh)
+        n_hold = int(round(cfg.hold_duration / dt))
+        for s in range(0, n_hold, check_steps):
+            self._step(min(check_steps, n_hold - s))
+            lift_check()
+        # shake: sinusoids on the last two arm joints, velocity feed-forward
+        n_shake = int(round(cfg.shake_duration / dt))
+        if n_shake > 0 and self.n_arm >= 2:
+            w = 2 * math.pi * cfg.shake_frequency
+            amp = np.zeros(self.n_arm)
+            amp[-2], amp[-1] = cfg.shake_amplitudes
+            k = 0
+            for s in range(0, n_shake, CONTROL_EVERY):
+                t = (s + CONTROL_EVERY) * dt
+                self._command(q_end + amp * math.sin(w * t), amp * w * math.cos(w * t), qh)
+                self._step(min(CONTROL_EVERY, n_shake - s))
+                k += CONTROL_EVERY
+                if k >= check_steps:
+                    k = 0
+                    lift_check()
+            # settle back to the centre
+            self._command(q_end, zero, qh)
+            self._step(check_steps)
+        lift_check()
+        touching = len(p.getContactPoints(sc.robot, sc.obj.body, physicsClientId=sc.client)) > 0
+        need = cfg.success_fraction * cfg.lift_height
+        if self._lift < need or not touching:
+            raise _Stop(Outcome.SLIPPED, f"the object is risen {self._lift * 100:.1f} cm after "
+                                         f"the shake (needs {need * 100:.1f} cm)"
+                                         + ("" if touching else " and no longer touches the hand"))
+        return contacts, qual.epsilon, qual.force_closure, self._lift
+
+    # ------------------------------------------------------------------ contacts and quality
+    def _read_contacts(self) -> ContactSet | None:
+        sc = self.scene
+        cps = p.getContactPoints(sc.robot, sc.obj.body, physicsClientId=sc.client)
+        if not cps:
+            return None
+        pts = np.array([cp[6] for cp in cps], dtype=np.float64)  # on the object (B)
+        nrm = -np.array([cp[7] for cp in cps], dtype=np.float64)  # B->A flipped: into object
+        forces = np.array([cp[9] for cp in cps], dtype=np.float64)
+        fingers = tuple(self.finger_by_link.get(cp[3], "hand") for cp in cps)
+        self._contact_links = [cp[3] for cp in cps]
+        return ContactSet(points=pts, normals=nrm, fingers=fingers, forces=forces)
+
+    def _quality(self, contacts: ContactSet):
+        """L1 epsilon of the contacts, merged per link (force-weighted mean point and normal)."""
+        sc = self.scene
+        links = np.asarray(self._contact_links)
+        pts, nrms = [], []
+        for li in np.unique(links):
+            m = links == li
+            w = contacts.forces[m]
+            w = w / w.sum() if w.sum() > 1e-12 else np.full(m.sum(), 1.0 / m.sum())
+            pts.append((contacts.points[m] * w[:, None]).sum(0))
+            n = (contacts.normals[m] * w[:, None]).sum(0)
+            nn = np.linalg.norm(n)
+            nrms.append(n / nn if nn > 1e-9 else contacts.normals[m][0])
+        mu = self.reward.friction
+        if mu is None:
+            mu = self.physics.hand_friction * sc.obj.friction
+        pos, _, _ = self._object_state()
+        center = pos + (sc.obj.center_offset if not sc.obj.spec.is_primitive else 0.0)
+        return grasp_quality(np.asarray(pts), np.asarray(nrms), float(mu), center,
+                             sc.obj.size_scale, self.reward.num_cone_edges)
+
+    # ------------------------------------------------------------------ trace
+    def _record(self) -> None:
+        if self._trace is None:
+            return
+        if self._trace and self._sim_t - self._trace[-1][0] < 1.0 / 30.0 - 1e-9:
+            return
+        sc, c = self.scene, self.scene.client
+        idx = sorted(sc.index_link)
+        states = p.getLinkStates(sc.robot, idx, physicsClientId=c)
+        pos = np.array([s[4] for s in states])
+        quat = np.array([[s[5][3], s[5][0], s[5][1], s[5][2]] for s in states])
+        op, oq = p.getBasePositionAndOrientation(sc.obj.body, physicsClientId=c)
+        self._trace.append((self._sim_t, pos, quat, np.array(op),
+                            np.array([oq[3], oq[0], oq[1], oq[2]])))
+
+    def _build_trace(self) -> RolloutTrace | None:
+        tr = self._trace
+        if not tr:
+            return None
+        sc = self.scene
+        names = tuple(sc.index_link[i] for i in sorted(sc.index_link))
+        return RolloutTrace(
+            times=np.array([t[0] for t in tr]), link_names=names,
+            positions=np.stack([t[1] for t in tr]), quaternions=np.stack([t[2] for t in tr]),
+            object_positions=np.stack([t[3] for t in tr]),
+            object_quaternions=np.stack([t[4] for t in tr]),
+        )
+

@@ -1,0 +1,322 @@
+"""The PyBullet scene: table, robot, one object (optionally on a pedestal) and obstacles.
+
+The world is built once per :class:`Scene` (the robot's URDF loads in about 0.2 s); a trial
+removes the previous object and obstacles, restores the robot, and places new ones. Objects
+and obstacles never collide with the links the robot description filters (forearm, wrist).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+from hgrasp_torch.exceptions import AssetError, SimulationError
+from hgrasp_torch.sim.config import PhysicsConfig, SceneConfig
+from hgrasp_torch.sim.grasps import ObjectGeometry
+from hgrasp_torch.sim.objects import ObjectSpec
+
+__all__ = ["Scene", "PlacedObject"]
+
+
+@dataclass(frozen=True)
+class PlacedObject:
+    """An object in the scene.
+
+    Attributes:
+        spec: what was loaded.
+        body: PyBullet body id.
+        pedestal: body id of its pedestal, or -1.
+        position: ``3`` initial base position (world).
+        quaternion: ``4`` initial orientation (w, x, y, z).
+        geometry: what the scripted operator knows (bounding-box centre, top, half width, yaw).
+        center_offset: ``3`` bounding-box centre minus base position at placement (world).
+        friction: the object's lateral friction in the simulation.
+        size_scale: a characteristic radius (m) for torque scaling in the quality metric.
+    """
+
+    spec: ObjectSpec
+    body: int
+    pedestal: int
+    position: np.ndarray
+    quaternion: np.ndarray
+    geometry: ObjectGeometry
+    center_offset: np.ndarray
+    friction: float
+    size_scale: float
+
+
+def _xyzw(q_wxyz: Sequence[float]) -> list[float]:
+    return [float(q_wxyz[1]), float(q_wxyz[2]), float(q_wxyz[3]), float(q_wxyz[0])]
+
+
+class Scene:
+    """A PyBullet world with a table (top at z = 0), the robot and one object.
+
+    Args:
+        model: the robot's :class:`~hgrasp_torch.kinematics.RobotModel` (it loads the combined
+            URDF).
+        physics: the physics setting.
+        scene: object and obstacle placement.
+        gui: open PyBullet's GUI instead of DIRECT.
+
+    Raises:
+        SimulationError: PyBullet could not connect.
+        AssetError: the robot's URDF could not be loaded.
+    """
+
+    def __init__(self, model, physics: PhysicsConfig, scene: SceneConfig, gui: bool = False) -> None:
+        self.model = model
+        self.physics = physics
+        self.config = scene
+        mode = p.GUI if gui else p.DIRECT
+        self.client = p.connect(mode)
+        if self.client < 0:
+            raise SimulationError("could not connect to PyBullet; is another GUI open?")
+        c = self.client
+        try:
+            self._build_world()
+        except p.error as exc:
+            p.disconnect(c)
+            raise AssetError(f"could not load the robot's URDF {model.urdf_path}: {exc}") from exc
+        self.obj: PlacedObject | None = None
+        self.obstacles: list[int] = []
+        self.obstacle_boxes: np.ndarray = np.zeros((0, 10))
+
+    # ------------------------------------------------------------------ building
+    def _build_world(self) -> None:
+        c, ph, sc = self.client, self.physics, self.config
+        p.resetSimulation(physicsClientId=c)
+        p.setGravity(0, 0, -ph.gravity, physicsClientId=c)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=ph.time_step, numSolverIterations=ph.solver_iterations,
+            enableConeFriction=int(ph.cone_friction), deterministicOverlappingPairs=1,
+            physicsClientId=c,
+        )
+        he = sc.table_half_extents
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=he, physicsClientId=c)
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=he, rgbaColor=[0.75, 0.7, 0.6, 1],
+                                  physicsClientId=c)
+        self.table = p.createMultiBody(0, col, vis, [sc.table_center_xy[0], sc.table_center_xy[1],
+                                                     -he[2]], physicsClientId=c)
+        p.changeDynamics(self.table, -1, lateralFriction=ph.table_friction,
+                         spinningFriction=ph.spinning_friction, physicsClientId=c)
+        self.robot = self.model.load_in_pybullet(c)
+        self.joint_indices = list(self.model.pybullet_joint_indices(self.robot, c))
+        self.link_index = dict(self.model.pybullet_link_indices(self.robot, c))
+        self.index_link = {v: k for k, v in self.link_index.items()}
+        n_links = p.getNumJoints(self.robot, physicsClientId=c)
+        for i in range(-1, n_links):
+            p.changeDynamics(self.robot, i, lateralFriction=ph.hand_friction,
+                             spinningFriction=ph.spinning_friction, physicsClientId=c)
+        self.filtered_links = [self.link_index[n] for n in
+                               self.model.description.collision_filtered_links
+                               if n in self.link_index]
+        for li in self.filtered_links:
+            p.setCollisionFilterPair(self.robot, self.table, li, -1, 0, physicsClientId=c)
+        self.n_arm = self.model.n_arm
+        self.arm_links = {self.link_index[n] for n in self.link_index
+                          if n.startswith("lbr_")} | ({-1} if self.n_arm else set())
+        self._clean_state = p.saveState(physicsClientId=c)
+
+    def _filter(self, body: int) -> None:
+        for li in self.filtered_links:
+            p.setCollisionFilterPair(self.robot, body, li, -1, 0, physicsClientId=self.client)
+
+    # ------------------------------------------------------------------ trial setup
+    def clear(self) -> None:
+        """Removes the object, its pedestal and the obstacles; restores the clean robot state."""
+        c = self.client
+        if self.obj is not None:
+            p.removeBody(self.obj.body, physicsClientId=c)
+            if self.obj.pedestal >= 0:
+                p.removeBody(self.obj.pedestal, physicsClientId=c)
+        for b in self.obstacles:
+            p.removeBody(b, physicsClientId=c)
+        self.obj, self.obstacles = None, []
+        self.obstacle_boxes = np.zeros((0, 10))
+        p.restoreState(self._clean_state, physicsClientId=c)
+
+    def set_robot(self, q: np.ndarray) -> None:
+        """Teleports all actuated joints (``J``, model order) with zero velocity."""
+        c = self.client
+        for j, v in zip(self.joint_indices, q, strict=True):
+            p.resetJointState(self.robot, j, float(v), 0.0, physicsClientId=c)
+
+    def place_object(self, spec: ObjectSpec, xy: Sequence[float], yaw: float) -> PlacedObject:
+        """Loads ``spec`` resting on the table (or its pedestal) at ``xy`` with ``yaw``.
+
+        Raises:
+            AssetError: a URDF or mesh file could not be loaded.
+        """
+        c = self.client
+        base_q = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+        if spec.lying:
+            # lay the primitive's z axis along the object's x axis: rotate 90 deg about y
+            ly = np.array([math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0])
+            base_q = _qmul(base_q, ly)
+        pedestal = -1
+        support = 0.0
+        if spec.pedestal is not None:
+            pedestal, support = self._pedestal(spec, xy)
+        body = self._load_body(spec, base_q)
+        # rest the object: its lowest point on the support
+        aabb_min, aabb_max = p.getAABB(body, -1, physicsClientId=c)
+        pos0, _ = p.getBasePositionAndOrientation(body, physicsClientId=c)
+        if spec.pedestal is not None and spec.shape == "sphere":
+            r = spec.size[0]
+            rr = spec.pedestal.ring_radius
+            z_center = support + math.sqrt(max(r * r - rr * rr, 0.0))
+            z = z_center  # primitive frame is its centre
+        else:
+            z = pos0[2] - aabb_min[2] + support + 1e-4
+        pos = np.array([xy[0], xy[1], z], dtype=np.float64)
+        p.resetBasePositionAndOrientation(body, pos.tolist(), _xyzw(base_q), physicsClientId=c)
+        self._filter(body)
+        aabb_min, aabb_max = (np.array(v) for v in p.getAABB(body, -1, physicsClientId=c))
+        if spec.shape == "urdf":  # multi-link URDFs: union of all links
+            for li in range(p.getNumJoints(body, physicsClientId=c)):
+                lo, hi = p.getAABB(body, li, physicsClientId=c)
+                aabb_min, aabb_max = np.minimum(aabb_min, lo), np.maximum(aabb_max, hi)
+        center = 0.5 * (aabb_min + aabb_max)
+        if spec.is_primitive:
+            center = pos.copy()
+        half = 0.5 * (aabb_max - aabb_min)
+        if spec.is_primitive and spec.shape != "box":
+            half_width = float(spec.local_half_extents()[:2].min())
+        elif spec.shape == "box":
+            half_width = float(min(spec.size[0], spec.size[1]))
+        else:
+            half_width = float(min(half[0], half[1]))
+        geometry = ObjectGeometry(center=center, top=float(aabb_max[2]), half_width=half_width,
+                                  yaw=float(yaw), is_box=spec.shape == "box")
+        dyn = p.getDynamicsInfo(body, -1, physicsClientId=c)
+        self.obj = PlacedObject(
+            spec=spec, body=body, pedestal=pedestal, position=pos, quaternion=base_q,
+            geometry=geometry, center_offset=center - pos, friction=float(dyn[1]),
+            size_scale=float(max(half.max(), 0.01)),
+        )
+        return self.obj
+
+    def _load_body(self, spec: ObjectSpec, q_wxyz: np.ndarray) -> int:
+        c = self.client
+        orn = _xyzw(q_wxyz)
+        try:
+            if spec.shape == "urdf":
+                body = p.loadURDF(str(spec.path), [0, 0, 1.0], orn, globalScaling=spec.scale,
+                                  physicsClientId=c)
+            else:
+                if spec.shape == "box":
+                    kw = {"halfExtents": list(spec.size)}
+                    geom = p.GEOM_BOX
+                elif spec.shape == "sphere":
+                    kw, geom = {"radius": spec.size[0]}, p.GEOM_SPHERE
+                elif spec.shape == "cylinder":
+                    kw, geom = {"radius": spec.size[0], "height": spec.size[1]}, p.GEOM_CYLINDER
+                elif spec.shape == "capsule":
+                    kw, geom = {"radius": spec.size[0], "height": spec.size[1]}, p.GEOM_CAPSULE
+                else:  # mesh
+                    kw = {"fileName": str(spec.path), "meshScale": [spec.scale] * 3}
+                    geom = p.GEOM_MESH
+                col = p.createCollisionShape(geom, physicsClientId=c, **kw)
+                vkw = dict(kw)
+                if geom == p.GEOM_CYLINDER or geom == p.GEOM_CAPSULE:
+                    vkw = {"radius": spec.size[0], "length": spec.size[1]}
+                vis = p.createVisualShape(geom, rgbaColor=list(spec.color), physicsClientId=c,
+                                          **vkw)
+                body = p.createMultiBody(spec.mass or 0.1, col, vis, [0, 0, 1.0], orn,
+                                         physicsClientId=c)
+        except p.error as exc:
+            raise AssetError(f"object {spec.name!r}: PyBullet could not load it ({exc})") from exc
+        if body < 0:
+            raise AssetError(f"object {spec.name!r}: PyBullet could not load {spec.path}")
+        dyn = {"spinningFriction": spec.spinning_friction, "rollingFriction": 0.0}
+        if spec.friction is not None:
+            dyn["lateralFriction"] = spec.friction
+        if spec.mass is not None and spec.shape == "urdf":
+            dyn["mass"] = spec.mass
+        for li in range(-1, p.getNumJoints(body, physicsClientId=c)):
+            p.changeDynamics(body, li, physicsClientId=c, **dyn)
+        return body
+
+    def _pedestal(self, spec: ObjectSpec, xy: Sequence[float]) -> tuple[int, float]:
+        c, ped = self.client, spec.pedestal
+        assert ped is not None
+        n = 3
+        ang = [2 * math.pi * k / n for k in range(n)]
+        col = p.createCollisionShapeArray(
+            [p.GEOM_CYLINDER] * n, radii=[ped.post_radius] * n, lengths=[ped.post_height] * n,
+            collisionFramePositions=[[ped.ring_radius * math.cos(a), ped.ring_radius * math.sin(a),
+                                      0.0] for a in ang],
+            physicsClientId=c,
+        )
+        vis = p.createVisualShapeArray(
+            [p.GEOM_CYLINDER] * n, radii=[ped.post_radius] * n, lengths=[ped.post_height] * n,
+            visualFramePositions=[[ped.ring_radius * math.cos(a), ped.ring_radius * math.sin(a),
+                                   0.0] for a in ang],
+            rgbaColors=[[0.4, 0.4, 0.4, 1]] * n, physicsClientId=c,
+        )
+        body = p.createMultiBody(0, col, vis, [xy[0], xy[1], ped.post_height / 2],
+                                 physicsClientId=c)
+        p.changeDynamics(body, -1, lateralFriction=self.physics.table_friction,
+                         physicsClientId=c)
+        self._filter(body)
+        return body, ped.post_height
+
+    def place_obstacles(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """Places ``n`` static boxes around the object at random azimuths.
+
+        Returns:
+            ``n x 10`` boxes ``[cx, cy, cz, hx, hy, hz, qw, qx, qy, qz]``.
+        """
+        c, sc = self.client, self.config
+        if self.obj is None or n == 0:
+            return self.obstacle_boxes
+        he = np.asarray(sc.obstacle_half_extents, dtype=np.float64)
+        boxes = []
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=he.tolist(), physicsClientId=c)
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=he.tolist(),
+                                  rgbaColor=[0.5, 0.5, 0.55, 1], physicsClientId=c)
+        for _ in range(n):
+            az = rng.uniform(-math.pi, math.pi)
+            d = rng.uniform(*sc.obstacle_distance)
+            cxy = self.obj.position[:2] + d * np.array([math.cos(az), math.sin(az)])
+            yaw = az  # long side tangent to the circle around the object
+            q = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+            center = np.array([cxy[0], cxy[1], he[2]])
+            b = p.createMultiBody(0, col, vis, center.tolist(), _xyzw(q), physicsClientId=c)
+            self._filter(b)
+            self.obstacles.append(b)
+            boxes.append(np.concatenate([center, he, q]))
+        self.obstacle_boxes = np.asarray(boxes).reshape(-1, 10)
+        return self.obstacle_boxes
+
+    # ------------------------------------------------------------------ queries
+    def object_pose(self) -> np.ndarray:
+        """``7`` current object pose ``[x, y, z, qw, qx, qy, qz]``."""
+        assert self.obj is not None
+        pos, q = p.getBasePositionAndOrientation(self.obj.body, physicsClientId=self.client)
+        return np.array([*pos, q[3], q[0], q[1], q[2]])
+
+    def close(self) -> None:
+        """Disconnects from PyBullet (idempotent)."""
+        if self.client is not None and self.client >= 0:
+            try:
+                p.disconnect(physicsClientId=self.client)
+            except p.error:
+                pass
+            self.client = -1
+
+
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ])
