@@ -59,9 +59,12 @@ def chomp_local_cost(d: Tensor, epsilon: float) -> Tensor:
     """Eq. 25 with CHOMP's penetration branch (see the module docstring): ``...`` -> ``...``."""
     if not epsilon > 0:
         raise ConfigError(f"epsilon must be > 0 (the margin in m), got {epsilon}")
-    quad = (d - epsilon).square() / (2 * epsilon)
-    return torch.where(
-        d > epsilon, torch.zeros_like(d), torch.where(d < 0, -d + 0.5 * epsilon, quad)
+    # With u = max(epsilon - d, 0) the three branches are Huber's function of u with
+    # threshold epsilon, divided by epsilon: u^2 / (2 eps) for u <= eps, u - eps / 2 beyond.
+    u = (epsilon - d).clamp_min(0)
+    return (
+        torch.nn.functional.huber_loss(u, torch.zeros_like(u), reduction="none", delta=epsilon)
+        / epsilon
     )
 
 
@@ -156,7 +159,8 @@ class TrajectoryCollisionCost:
         num_points: ``T`` samples of the path.
         duration: path duration (s; affects nothing but the time stamps).
         body: ``"full"`` or ``"hand"``.
-        q_hand: ``J_hand`` hand posture during the approach (default the hand's rest).
+        q_hand: ``J_hand`` hand posture during the approach (default the hand's rest); a call
+            may pass one posture per theta instead.
         q_seed: ``J_arm`` seed of the path's first IK (default the rest pose).
         unreachable_cost: cost given to candidates whose joint path fails (``inf`` keeps
             them from being selected by ``U - c``).
@@ -215,34 +219,85 @@ class TrajectoryCollisionCost:
             if not keep:
                 raise ConfigError("no body points on hand links for body='hand'")
             self._keep = torch.tensor(keep, device=model.device)
-            # body points in the tool frame at the approach posture (rigid during approach)
-            q = model.full_q(None, self.q_hand)
-            t_tool = model.tool_transform(q)
-            pts = model.body_points(q)[self._keep]  # B x 3
-            r, p = t_tool[:3, :3], t_tool[:3, 3]
-            self._tool_points = (pts - p) @ r  # B x 3 (= R^T (x - p))
             self._links = tuple(model.body_point_links[i] for i in keep)
             self._radii = model.body_point_radii[self._keep]
         else:
             self._links = model.body_point_links
             self._radii = model.body_point_radii
+        self._tool_points_cache: dict[tuple[float, ...], Tensor] = {}
 
-    def body_point_paths(self, theta: Tensor) -> BodyPointPaths:
-        """Plans the motions of ``batch x 10`` thetas and returns their body-point paths."""
+    def _tool_points(self, q_hand: Tensor) -> Tensor:
+        """Hand body points in the tool frame at one posture (rigid during the approach)."""
+        key = tuple(q_hand.tolist())
+        if key not in self._tool_points_cache:
+            q = self.model.full_q(None, q_hand)
+            t_tool = self.model.tool_transform(q)
+            pts = self.model.body_points(q)[self._keep]  # B x 3
+            self._tool_points_cache[key] = (pts - t_tool[:3, 3]) @ t_tool[:3, :3]  # R^T (x - p)
+        return self._tool_points_cache[key]
+
+    def _postures(self, q_hand: Tensor | None, n: int) -> Tensor:
+        """``J_hand`` (one for all) or ``n x J_hand`` hand postures."""
+        if q_hand is None:
+            return self.q_hand
+        qh = self.model._as_tensor("q_hand", q_hand, self.model.n_hand)
+        if qh.dim() > 1:
+            qh = qh.reshape(-1, self.model.n_hand)
+            if qh.shape[0] != n:
+                raise ShapeError(
+                    f"q_hand: expected {self.model.n_hand} or one posture per theta "
+                    f"({n} x {self.model.n_hand}), got {tuple(q_hand.shape)}"
+                )
+        return qh
+
+    def body_point_paths(self, theta: Tensor, q_hand: Tensor | None = None) -> BodyPointPaths:
+        """Plans the motions of ``batch x 10`` thetas and returns their body-point paths.
+
+        Args:
+            theta: ``batch x 10`` world-frame thetas.
+            q_hand: ``J_hand`` or ``batch x J_hand`` approach postures (default: the one
+                given at construction), e.g. each candidate's grasp-type pre-shape.
+        """
         theta = self._theta(theta)
+        n = theta.shape[0]
+        qh = self._postures(q_hand, n)
         path = plan_grasp_motion(theta, self.num_points, self.duration, **self.plan_kwargs)
+        groups: list[tuple[Tensor, Tensor]] = []  # (posture, candidate indices)
+        if qh.dim() == 1:
+            groups.append((qh, torch.arange(n, device=theta.device)))
+        else:
+            uniq, inv = torch.unique(qh, dim=0, return_inverse=True)
+            groups = [(u, (inv == k).nonzero().squeeze(-1)) for k, u in enumerate(uniq)]
         if self.body == "hand":
             r = quat_to_matrix(path.quaternions)  # batch x T x 3 x 3
-            pts = torch.einsum("btij,uj->btui", r, self._tool_points) + path.positions[:, :, None]
-            ok = torch.ones(theta.shape[0], dtype=torch.bool, device=theta.device)
+            local = torch.empty(n, len(self._links), 3, dtype=theta.dtype, device=theta.device)
+            for u, idx in groups:
+                local[idx] = self._tool_points(u)
+            pts = torch.einsum("btij,buj->btui", r, local) + path.positions[:, :, None]
+            ok = torch.ones(n, dtype=torch.bool, device=theta.device)
             return BodyPointPaths(pts, self._radii, self._links, ok, None)
-        kwargs = {"q_seed": self.q_seed, "q_hand": self.q_hand, **self.solve_kwargs}
+        kwargs = {"q_seed": self.q_seed, "q_hand": qh, **self.solve_kwargs}
         jp = solve_joint_path(self.model, path, **kwargs)
-        pts = self.model.arm_body_points(jp.q, self.q_hand)  # batch x T x B x 3
+        if len(groups) == 1:
+            pts = self.model.arm_body_points(jp.q, groups[0][0])  # batch x T x B x 3
+        else:
+            pts = torch.empty(
+                n, jp.q.shape[1], len(self._links), 3, dtype=theta.dtype, device=theta.device
+            )
+            for u, idx in groups:
+                pts[idx] = self.model.arm_body_points(jp.q[idx], u)
         return BodyPointPaths(pts, self._radii, self._links, jp.success, jp)
 
-    def __call__(self, theta: Tensor, signed_distance: SignedDistance | None = None) -> Tensor:
-        """Costs of thetas: ``... x 10`` -> ``...`` (``unreachable_cost`` where no path)."""
+    def __call__(
+        self,
+        theta: Tensor,
+        signed_distance: SignedDistance | None = None,
+        q_hand: Tensor | None = None,
+    ) -> Tensor:
+        """Costs of thetas: ``... x 10`` -> ``...`` (``unreachable_cost`` where no path).
+
+        ``q_hand``: optional ``J_hand`` or ``... x J_hand`` approach postures (one per theta).
+        """
         theta = torch.as_tensor(theta)
         if theta.dim() == 0 or theta.shape[-1] != THETA_DIM:
             raise ShapeError(f"theta: expected ... x {THETA_DIM}, got {tuple(theta.shape)}")
@@ -250,7 +305,7 @@ class TrajectoryCollisionCost:
         flat = theta.reshape(-1, THETA_DIM)
         if flat.shape[0] == 0:
             return flat.new_zeros(shape)
-        bp = self.body_point_paths(flat)
+        bp = self.body_point_paths(flat, q_hand)
         cost = chomp_obstacle_cost(
             bp.points,
             signed_distance or self.signed_distance,

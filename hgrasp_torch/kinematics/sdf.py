@@ -39,7 +39,8 @@ def _check_points(x: Tensor) -> None:
 
 
 def _as(x: object, like: Tensor | None = None, dtype: torch.dtype = torch.float64) -> Tensor:
-    t = torch.as_tensor(x)
+    # lists and arrays become float64 (torch.as_tensor would make Python floats float32)
+    t = x if isinstance(x, Tensor) else torch.as_tensor(x, dtype=dtype)
     if not t.is_floating_point():
         t = t.to(dtype)
     if like is not None:
@@ -134,20 +135,31 @@ class BoxSDF:
             raise ShapeError(f"obstacles: expected k x 10 with k >= 1, got {tuple(o.shape)}")
         return cls(o[:, :3], o[:, 3:6], o[:, 6:])
 
-    def per_box(self, x: Tensor) -> Tensor:
-        """``... x 3`` -> ``... x k`` signed distance to each box."""
+    def _planes(self, x: Tensor) -> Tensor:
+        """``... x 3`` -> ``k x N`` box SDFs, computed box-major (contiguous rows: fast)."""
         _check_points(x)
         k = self.centers.shape[0]
-        m = self._rt.to(x).transpose(-1, -2).permute(1, 0, 2).reshape(3, 3 * k)  # world -> boxes
-        off = torch.einsum("kij,kj->ki", self._rt.to(x), self.centers.to(x)).reshape(3 * k)
-        local = (x @ m - off).unflatten(-1, (k, 3))  # ... x k x 3 in each box's frame
-        u = local.abs() - self.half_extents.to(x)
-        outside = torch.linalg.vector_norm(u.clamp_min(0), dim=-1)
-        inside = u.amax(-1).clamp_max(0)
+        rt = self._rt.to(x)
+        m = rt.reshape(3 * k, 3)  # rows: box axes in world coordinates
+        off = torch.einsum("kij,kj->ki", rt, self.centers.to(x)).reshape(3 * k, 1)
+        u = torch.addmm(-off, m, x.reshape(-1, 3).T).abs() - self.half_extents.to(x).reshape(
+            3 * k, 1
+        )  # 3k x N
+        u = u.view(k, 3, -1)
+        uc = u.clamp_min(0)
+        # sum of squares over the middle axis written out: a strided vector_norm over dim 1 was
+        # 100x slower; the sqrt is guarded so the gradient is 0 (not NaN) inside the box
+        s = uc[:, 0] * uc[:, 0] + uc[:, 1] * uc[:, 1] + uc[:, 2] * uc[:, 2]
+        outside = torch.where(s > 1e-30, s.clamp_min(1e-30).sqrt(), torch.zeros_like(s))
+        inside = u.amax(1).clamp_max(0)
         return outside + inside
 
+    def per_box(self, x: Tensor) -> Tensor:
+        """``... x 3`` -> ``... x k`` signed distance to each box."""
+        return self._planes(x).T.reshape(*x.shape[:-1], self.centers.shape[0])
+
     def __call__(self, x: Tensor) -> Tensor:
-        return self.per_box(x).amin(-1)
+        return self._planes(x).amin(0).reshape(x.shape[:-1])
 
 
 class UnionSDF:

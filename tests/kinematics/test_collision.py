@@ -204,3 +204,24 @@ def test_free_hand_cost_uses_the_rigid_hand(free_model):
         TrajectoryCollisionCost(free_model, table_sdf(), EPS, body="full")
     with pytest.raises(ConfigError):
         TrajectoryCollisionCost(free_model, table_sdf(), 0.0)
+
+
+@pytest.mark.parametrize("body", ["full", "hand"])
+def test_one_posture_per_candidate_equals_separate_costs(arm_model, body):
+    th = _thetas(4, 8)
+    qa = arm_model.hand_rest.clone()
+    qb = arm_model.hand_rest.clone()
+    qb[arm_model.hand_joint_names.index("rh_WRJ1")] = -0.4
+    qb[arm_model.hand_joint_names.index("rh_FFJ3")] = 0.8
+    sdf = UnionSDF(table_sdf(), BoxSDF([th[0, :3].tolist()], [[0.03, 0.03, 0.03]]))
+    mixed = torch.stack([qa, qb, qb, qa])
+    cost = TrajectoryCollisionCost(arm_model, sdf, EPS, num_points=16, body=body)
+    got = cost(th, q_hand=mixed)
+    for i in range(4):
+        one = TrajectoryCollisionCost(
+            arm_model, sdf, EPS, num_points=16, body=body, q_hand=mixed[i]
+        )
+        assert torch.allclose(got[i], one(th[i : i + 1])[0], atol=1e-9)
+    assert not torch.allclose(cost(th, q_hand=qb), cost(th, q_hand=qa))
+    with pytest.raises(ShapeError, match="one posture per theta"):
+        cost(th, q_hand=mixed[:3])
