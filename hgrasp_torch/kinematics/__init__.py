@@ -28,6 +28,8 @@ from hgrasp_torch.kinematics.sdf import (
 from hgrasp_torch.kinematics.trajectory import (
     JointPath,
     TaskPath,
+    interpolate_joint_path,
+    joint_velocities,
     plan_grasp_motion,
     plan_joint_move,
     solve_joint_path,
@@ -49,6 +51,8 @@ __all__ = [
     "RobotDescription",
     "RobotModel",
     "TaskPath",
+    "interpolate_joint_path",
+    "joint_velocities",
     "plan_grasp_motion",
     "plan_joint_move",
     "solve_joint_path",

@@ -48,6 +48,8 @@ __all__ = [
     "plan_grasp_motion",
     "solve_joint_path",
     "plan_joint_move",
+    "joint_velocities",
+    "interpolate_joint_path",
 ]
 
 
@@ -447,3 +449,60 @@ def plan_joint_move(
     mjs = _max_step(q)
     ok = ok & (mjs <= max_joint_step)
     return JointPath(q, times, times * duration, ok, perr, rerr, mjs)
+
+
+def joint_velocities(path: JointPath) -> Tensor:
+    """Finite-difference joint velocities (rad/s) of a joint path: ``B x T x J_arm``.
+
+    Central differences inside, one-sided at the ends, on the path's times in seconds.
+    """
+    q, t = path.q, path.times_s.to(path.q)
+    if q.shape[-2] < 2:
+        return torch.zeros_like(q)
+    return torch.gradient(q, spacing=(t,), dim=-2)[0]
+
+
+def interpolate_joint_path(path: JointPath, times_s: Tensor) -> tuple[Tensor, Tensor]:
+    """Joint targets and velocities at arbitrary times (e.g. every physics step).
+
+    Cubic Hermite interpolation through the samples with the finite-difference velocities of
+    :func:`joint_velocities` as tangents: positions are C1, pass through every sample, and the
+    velocities are continuous (what a position controller's ``targetVelocity`` wants). Times
+    outside the path are clamped to its ends (velocity 0 there).
+
+    Args:
+        path: :class:`JointPath` with ``q: B x T x J``.
+        times_s: ``S`` query times in seconds.
+
+    Returns:
+        ``(q, qd)``: ``B x S x J`` positions and velocities.
+    """
+    q, t = path.q, path.times_s.to(path.q)
+    ts = torch.as_tensor(times_s, dtype=q.dtype, device=q.device).reshape(-1)
+    if q.shape[-2] < 2:
+        return q[:, :1].expand(-1, ts.numel(), -1), torch.zeros(
+            q.shape[0], ts.numel(), q.shape[-1], dtype=q.dtype, device=q.device
+        )
+    v = joint_velocities(path)
+    inside = (ts >= t[0]) & (ts <= t[-1])
+    tc = ts.clamp(t[0], t[-1])
+    k = (torch.searchsorted(t, tc, right=True) - 1).clamp(0, t.numel() - 2)
+    h = t[k + 1] - t[k]  # S
+    u = ((tc - t[k]) / h)[None, :, None]
+    hh = h[None, :, None]
+    q0, q1, v0, v1 = q[:, k], q[:, k + 1], v[:, k], v[:, k + 1]
+    u2, u3 = u * u, u * u * u
+    qi = (
+        (2 * u3 - 3 * u2 + 1) * q0
+        + (u3 - 2 * u2 + u) * hh * v0
+        + (-2 * u3 + 3 * u2) * q1
+        + (u3 - u2) * hh * v1
+    )
+    vi = (
+        (6 * u2 - 6 * u) * q0
+        + (3 * u2 - 4 * u + 1) * hh * v0
+        + (-6 * u2 + 6 * u) * q1
+        + (3 * u2 - 2 * u) * hh * v1
+    ) / hh
+    vi = torch.where(inside[None, :, None], vi, torch.zeros_like(vi))
+    return qi, vi

@@ -180,3 +180,39 @@ def test_joint_paths_with_one_hand_posture_per_path(arm_model):
     assert float((pos - path.positions).norm(dim=-1).max()) < 1e-3
     with pytest.raises(ShapeError, match="q_hand: expected"):
         solve_joint_path(arm_model, path, q_hand=qh[:2])
+
+
+def _synthetic_path(q: torch.Tensor, times_s: torch.Tensor):
+    from hgrasp_torch.kinematics import JointPath
+
+    b = q.shape[0]
+    z = torch.zeros(b, dtype=DT)
+    return JointPath(q, times_s / times_s[-1], times_s, torch.ones(b, dtype=torch.bool), z, z, z)
+
+
+def test_joint_velocities_and_interpolation_closed_forms():
+    from hgrasp_torch.kinematics.trajectory import interpolate_joint_path, joint_velocities
+
+    t = torch.linspace(0.0, 2.0, 41, dtype=DT)
+    a = torch.tensor([0.3, -0.2, 0.1], dtype=DT)
+    b = torch.tensor([0.05, 0.4, -0.7], dtype=DT)
+    q = (a + b * t[:, None])[None]  # linear in time: velocity b everywhere
+    path = _synthetic_path(q, t)
+    assert torch.allclose(joint_velocities(path), b.expand(1, 41, 3), atol=1e-12)
+    ts = torch.linspace(-0.1, 2.1, 157, dtype=DT)
+    qi, vi = interpolate_joint_path(path, ts)
+    inside = (ts >= 0) & (ts <= 2)
+    tc = ts.clamp(0, 2)
+    assert torch.allclose(qi[0], a + b * tc[:, None], atol=1e-12)
+    assert torch.allclose(vi[0, inside], b.expand(int(inside.sum()), 3), atol=1e-12)
+    assert bool((vi[0, ~inside] == 0).all())
+    # through every sample, and close to a smooth (sine) motion between them
+    qs = torch.sin(t)[None, :, None].expand(2, 41, 1)
+    qi, vi = interpolate_joint_path(_synthetic_path(qs, t), t)
+    assert torch.allclose(qi, qs, atol=1e-12)
+    mid = 0.5 * (t[1:] + t[:-1])
+    qm, vm = interpolate_joint_path(_synthetic_path(qs, t), mid)
+    # O(h^3) inside (central-difference tangents); the end segments use one-sided ones
+    assert float((qm[0, 1:-1, 0] - torch.sin(mid[1:-1])).abs().max()) < 1e-5
+    assert float((qm[0, :, 0] - torch.sin(mid)).abs().max()) < 5e-4
+    assert float((vm[0, 1:-1, 0] - torch.cos(mid[1:-1])).abs().max()) < 2e-3
