@@ -82,7 +82,11 @@ def bench_botorch(z, r, repeats: int):
                              outcome_transform=Standardize(1))
         mll = ExactMarginalLogLikelihood(model.likelihood, model)
         count = [0]
-        hook = mll.register_forward_hook(lambda *a: count.__setitem__(0, count[0] + 1))
+
+        def tick(*_args, count=count):
+            count[0] += 1
+
+        hook = mll.register_forward_hook(tick)
         fit_gpytorch_mll(mll)
         hook.remove()
         times.append(time.perf_counter() - t0)

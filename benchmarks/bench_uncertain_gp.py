@@ -185,9 +185,11 @@ def main() -> None:
     print(f"  BoTorch MC (1,000) vs analytic    | {am_err[0]:7.3%} | {am_err[1]:9.3%} |"
           f" {am_err[2]:7.3%}")
     print("\ntime (median of", repeats, "runs, one thread)")
-    print(f"  analytic, cold (n x n factors)    {1e3 * t_cold:9.2f} ms  (min {1e3 * t_cold_min:.2f})")
+    print(f"  analytic, cold (n x n factors)    {1e3 * t_cold:9.2f} ms"
+          f"  (min {1e3 * t_cold_min:.2f})")
     print(f"  analytic, cached factors          {1e3 * t_warm:9.2f} ms")
-    print(f"  BoTorch InputPerturbation, 1,000  {1e3 * t_mc:9.2f} ms  (min {1e3 * t_mc_min:.2f})")
+    print(f"  BoTorch InputPerturbation, 1,000  {1e3 * t_mc:9.2f} ms"
+          f"  (min {1e3 * t_mc_min:.2f})")
     print(f"ratio BoTorch MC / analytic cold:   {t_mc / t_cold:8.1f}x  (target >= 20x)")
     print(f"ratio BoTorch MC / analytic cached: {t_mc / t_warm:8.1f}x")
     ok_speed = t_mc / t_cold >= 20

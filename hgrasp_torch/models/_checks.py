@@ -56,7 +56,7 @@ def check_finite(x: Tensor, name: str) -> None:
 
 
 def check_last_dim(x: Tensor, d: int, name: str, min_ndim: int = 1) -> None:
-    """Raises :class:`ShapeError` unless ``x`` has at least ``min_ndim`` dims and ``x.shape[-1] == d``."""
+    """Raises :class:`ShapeError` unless ``x.ndim >= min_ndim`` and ``x.shape[-1] == d``."""
     if x.ndim < min_ndim or x.shape[-1] != d:
         raise ShapeError(
             f"{name} must have shape (... x {d}) with at least {min_ndim} dimension(s); got "

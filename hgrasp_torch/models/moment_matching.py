@@ -31,11 +31,15 @@ With :math:`u_j = z_j - \mu` and :math:`K_\sigma^{-1} = (K + \sigma_n^2 I)^{-1}`
             = \sigma_f^2 + \sum_{ij} (\beta\beta^\top - K_\sigma^{-1})_{ij} Q_{ij}
               - (q^\top\beta)^2,
 
-  :math:`Q_{ij} = E_z[k(z, z_i) k(z, z_j)]`. The printed eq. 17 adds
-  :math:`-k^\top K^{-1} k` and :math:`k k^\top` terms that do not belong to the uncertain-input
-  result (they are the certain-input variance evaluated at the mean), and its eq. 19 writes
+  :math:`Q_{ij} = E_z[k(z, z_i) k(z, z_j)]`. The printed eq. 17 is this result once
+  :math:`k_g` there is read as the vector :math:`k(\mu)` at the input mean (its
+  :math:`-k^\top K^{-1} k` and :math:`\mathrm{Tr}[K^{-1} k k^\top]` cancel; Girard writes it as
+  "certain-input variance at the mean + correction") and :math:`k(z^*, z^*)` as
+  :math:`\sigma_f^2` without the noise term of eq. 12. What is misprinted is around it:
+  :math:`\sigma_R` is called a variance but is used as a standard deviation in eq. 10,
+  eq. 18 drops the factor :math:`\sigma_f^2`, and eq. 19 drops :math:`\sigma_f^4`, writes
   :math:`2\Lambda` where :math:`(2\Lambda)^{-1}` is meant and :math:`\Lambda_2` for
-  :math:`\Lambda/2`, and drops :math:`\sigma_f^4`. Correctly,
+  :math:`\Lambda/2`. Correctly,
 
   .. math:: Q_{ij} = \sigma_f^4\,|2\Sigma\Lambda^{-1} + I|^{-1/2}
             \exp(-\tfrac14 (z_i - z_j)^\top\Lambda^{-1}(z_i - z_j))
@@ -189,7 +193,7 @@ def _inv_logdet(b: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def _quad_shared(x: Tensor, mu: Tensor, w: Tensor) -> Tensor:
-    """``(x_j - mu_c)^T W (x_j - mu_c)`` for ``x: n x d``, ``mu: c x d``, shared ``W: d x d`` -> ``c x n``."""
+    """``(x_j - mu_c)^T W (x_j - mu_c)``: ``x: n x d``, ``mu: c x d``, ``W: d x d`` -> ``c x n``."""
     xw = x @ w
     xwx = (xw * x).sum(-1)
     muw = mu @ w
@@ -216,7 +220,7 @@ class SharedFactors(NamedTuple):
 
 
 def shared_factors(stats: SEGPStats, cov_w: Tensor) -> SharedFactors:
-    """Precomputes the ``n x n`` factors shared by all candidates with covariance ``cov_w: d x d``."""
+    """Precomputes the ``n x n`` factors shared by all candidates of covariance ``cov_w: d x d``."""
     x = stats.train_w
     eye = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device)
     w1, logdet1 = _inv_logdet(eye + cov_w)
@@ -279,7 +283,7 @@ def moment_terms(
 def _per_candidate_quads(
     x: Tensor, t: Tensor, cov_w: Tensor, e: Tensor, wb: Tensor, kinv: Tensor
 ) -> tuple[Tensor, Tensor]:
-    """The two ``n x n`` quadratic forms when each candidate has its own ``T`` (``c x d x d``)."""
+    """The two ``n x n`` quadratic forms when each candidate has its own ``T: c x d x d``."""
     n = x.shape[0]
     c = t.shape[0]
     if not (torch.is_grad_enabled() and (cov_w.requires_grad or x.requires_grad)):

@@ -63,11 +63,11 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
+from botorch.acquisition.objective import PosteriorTransform
 from botorch.models.gpytorch import GPyTorchModel
+from botorch.models.utils.assorted import gpt_posterior_settings
 from botorch.posteriors.gpytorch import GPyTorchPosterior
 from botorch.posteriors.posterior import Posterior
-from botorch.acquisition.objective import PosteriorTransform
-from botorch.models.utils.assorted import gpt_posterior_settings
 from gpytorch.constraints import GreaterThan
 from gpytorch.distributions import MultivariateNormal
 from gpytorch.kernels import RBFKernel, ScaleKernel
@@ -183,6 +183,7 @@ class FitReport:
         loss: final negative log marginal likelihood (+ log prior) per datum, standardised.
         n_train: number of training points.
         message: the optimiser's or the failure's explanation.
+        jitter: diagonal jitter the final kernel matrix needed (0 when none).
     """
 
     success: bool
@@ -192,6 +193,7 @@ class FitReport:
     loss: float
     n_train: int
     message: str = ""
+    jitter: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -359,11 +361,13 @@ class ReturnGP(ExactGP, GPyTorchModel):
                                     input_bounds=bounds, **options)
         elif options:
             raise ConfigError(
-                f"pass either config= or keyword options, not both; got config and {sorted(options)}."
+                "pass either config= or keyword options, not both; got config and "
+                f"{sorted(options)}."
             )
         if config.input_bounds is not None and len(config.input_bounds[0]) != d:
             raise ShapeError(
-                f"config.input_bounds has {len(config.input_bounds[0])} columns; train_Z has d = {d}."
+                f"config.input_bounds has {len(config.input_bounds[0])} columns; train_Z has "
+                f"d = {d}."
             )
         self.config = config
         norm = self._normalisation_for(z, r)
@@ -555,7 +559,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
         saved = self._get_vector()
         k = self.dim if self.config.ard else 1
         ls = self._median_lengthscale() * torch.exp(
-            (torch.rand(k, generator=g, dtype=_DTYPE) * 3.0 - 1.5))
+            torch.rand(k, generator=g, dtype=_DTYPE) * 3.0 - 1.5)
         noise = 10.0 ** float(torch.rand((), generator=g, dtype=_DTYPE) * 3.5 - 4.0)
         os_ = 10.0 ** float(torch.rand((), generator=g, dtype=_DTYPE) - 0.5)
         self._set_natural(ls, os_, noise, 0.0)
@@ -761,8 +765,9 @@ class ReturnGP(ExactGP, GPyTorchModel):
             best = min(good, key=lambda r: r.loss)
             self._set_vector(best.x)
             self._fitted = True
+            self._loss_at(best.x)  # records the jitter at the accepted optimum
             report = FitReport(True, used, nit, nfev, float(best.loss), self.n_train,
-                               best.message)
+                               best.message, self._jitter)
         except Exception as exc:  # a bad fit must never stop a learning run
             self._set_vector(previous)
             report = FitReport(False, "kept", nit, nfev, self._loss_at(previous), self.n_train,
@@ -837,11 +842,16 @@ class ReturnGP(ExactGP, GPyTorchModel):
         x = as_float_tensor(X, "X")
         check_last_dim(x, self.dim, "X", min_ndim=2)
         check_finite(x, "X")
+        if isinstance(observation_noise, Tensor):
+            raise InputError(
+                "ReturnGP has a homoscedastic noise model: pass observation_noise=True/False, "
+                "not a tensor of noise levels."
+            )
         self.eval()
         xn = self.transform_inputs(x.to(_DTYPE))
         with gpt_posterior_settings():
             mvn = self(xn)
-            if observation_noise is not False:
+            if observation_noise:
                 mvn = self.likelihood(mvn, xn)
         ys = self.y_std
         mean = mvn.mean * ys + self.y_mean

@@ -53,7 +53,9 @@ CovarianceLike = Tensor | Callable[[Tensor], Tensor]
 
 
 def theta_block_covariance(sigma_theta: Tensor, d: int, start: int = 0) -> Tensor:
-    """Embeds a policy covariance into the GP input space: ``blockdiag(0, Sigma_theta, 0)`` (eq. 14).
+    """Embeds a policy covariance into the GP input space, ``blockdiag(0, Sigma_theta, 0)``.
+
+    This is Sigma_z of eq. 14 (the context s is known exactly).
 
     Args:
         sigma_theta: ``... x k x k`` covariance of theta.
@@ -158,7 +160,7 @@ class UncertainInputModel(Model):
         return self._cov if self._cov is not None else self._cov_fn
 
     def _covariance_for(self, X: Tensor) -> Tensor:
-        """Raw-space covariance for inputs ``X: batch x q x d``: ``d x d`` (shared) or ``batch x q x d x d``."""
+        """Raw covariance for ``X: batch x q x d``: ``d x d`` (shared) or ``batch x q x d x d``."""
         d = self.dim
         if self._cov_fn is not None:
             cov = as_float_tensor(self._cov_fn(X), "input_covariance(X)")
@@ -346,7 +348,7 @@ class GraspTypeReturnModel(Model):
     def moments(
         self, X: Tensor, observation_noise: bool | None = None
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """Mean ``batch x q``, covariance ``batch x q x q`` and variance ``batch x q`` at rows ``X``."""
+        """Mean ``batch x q``, covariance ``batch x q x q``, variance ``batch x q`` at ``X``."""
         x = as_float_tensor(X, "X")
         check_last_dim(x, self.dim, "X", min_ndim=2)
         check_finite(x, "X")
