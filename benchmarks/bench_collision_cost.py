@@ -12,6 +12,7 @@ Run: ``python benchmarks/bench_collision_cost.py``.
 from __future__ import annotations
 
 import math
+import os
 import statistics
 import time
 
@@ -109,6 +110,11 @@ def main() -> None:
     print(
         f"collision cost: {N_CAND} candidates x {T} time steps x "
         f"{len(model.body_point_links)} body points, float64, one torch thread"
+    )
+    load = os.getloadavg()[0]
+    print(
+        f"  (load average {load:.1f} on {os.cpu_count()} cores: timings scale with it; the "
+        f"PyBullet peer below is measured in the same run)"
     )
 
     t_task, m_task, path = _timeit(lambda: plan_grasp_motion(theta, T), 20)

@@ -203,7 +203,9 @@ class PointCloudSDF:
         bandwidth: Gaussian width for ``k > 1`` (m).
         far: distance from the bounding box beyond which no neighbour search is done
             (``None``: always search).
-        chunk: query points per ``cdist`` block (memory bound).
+        chunk: query points per block of the dense search (memory bound).
+        use_kdtree: find the neighbours with scipy's ``cKDTree`` (default) instead of a dense
+            torch search; either way the distances are computed in torch (differentiable).
     """
 
     def __init__(
@@ -214,6 +216,7 @@ class PointCloudSDF:
         bandwidth: float | None = None,
         far: float | None = None,
         chunk: int = 8192,
+        use_kdtree: bool = True,
     ) -> None:
         p = _as(points)
         n = _as(normals, p)
@@ -241,29 +244,43 @@ class PointCloudSDF:
         self.far = far
         self.chunk = int(chunk)
         self.lo, self.hi = p.amin(0), p.amax(0)
+        self._tree = None
+        if use_kdtree:
+            try:
+                from scipy.spatial import cKDTree
+            except ImportError:  # scipy is a dependency; fall back to dense search anyway
+                cKDTree = None  # noqa: N806
+            if cKDTree is not None:
+                self._tree = cKDTree(p.detach().cpu().numpy())
+
+    def _neighbours(self, x: Tensor) -> Tensor:
+        """Indices of the ``k`` nearest cloud points: ``m x 3`` -> ``m x k`` (not differentiable;
+        the distances are recomputed from them in torch, so gradients flow through x)."""
+        if self._tree is not None:
+            _, idx = self._tree.query(x.detach().cpu().numpy(), k=self.k)
+            return torch.as_tensor(idx, device=x.device).reshape(x.shape[0], self.k)
+        pts = self.points.to(x)
+        outs = []
+        for s in range(0, x.shape[0], self.chunk):
+            xc = x[s : s + self.chunk].detach()
+            d2 = xc.square().sum(-1, keepdim=True) - 2 * xc @ pts.T + pts.square().sum(-1)
+            outs.append(d2.topk(self.k, dim=-1, largest=False).indices)
+        return torch.cat(outs) if outs else torch.zeros(0, self.k, dtype=torch.long)
 
     def _nearest(self, x: Tensor) -> Tensor:
         pts, nrm = self.points.to(x), self.normals.to(x)
-        outs = []
-        for s in range(0, x.shape[0], self.chunk):
-            xc = x[s : s + self.chunk]
-            d2 = (
-                xc.square().sum(-1, keepdim=True) - 2 * xc @ pts.T + pts.square().sum(-1)
-            ).clamp_min(0)
-            if self.k == 1:
-                idx = d2.argmin(-1)
-                diff = xc - pts[idx]
-                dist = torch.linalg.vector_norm(diff, dim=-1)
-                sign = torch.where((diff * nrm[idx]).sum(-1) >= 0, 1.0, -1.0).to(x)
-                outs.append(sign * dist)
-            else:
-                d2k, idx = d2.topk(self.k, dim=-1, largest=False)
-                diff = xc.unsqueeze(-2) - pts[idx]  # m x k x 3
-                plane = (diff * nrm[idx]).sum(-1)
-                d2k = diff.square().sum(-1)
-                w = torch.softmax(-d2k / (2 * self.bandwidth**2), dim=-1)
-                outs.append((w * plane).sum(-1))
-        return torch.cat(outs) if outs else x.new_zeros(0)
+        if x.shape[0] == 0:
+            return x.new_zeros(0)
+        idx = self._neighbours(x)  # m x k
+        diff = x.unsqueeze(-2) - pts[idx]  # m x k x 3
+        if self.k == 1:
+            diff = diff[:, 0]
+            dist = torch.linalg.vector_norm(diff, dim=-1)
+            sign = torch.where((diff * nrm[idx[:, 0]]).sum(-1) >= 0, 1.0, -1.0).to(x)
+            return sign * dist
+        plane = (diff * nrm[idx]).sum(-1)
+        w = torch.softmax(-diff.square().sum(-1) / (2 * self.bandwidth**2), dim=-1)
+        return (w * plane).sum(-1)
 
     def box_distance(self, x: Tensor) -> Tensor:
         """``... x 3`` -> ``...`` distance to the cloud's axis-aligned bounding box (0 inside)."""

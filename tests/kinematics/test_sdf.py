@@ -180,3 +180,15 @@ def test_point_cloud_bad_inputs():
         BoxSDF([[0.0, 0.0, 0.0]], [[0.1, -0.1, 0.1]])
     with pytest.raises(ShapeError):
         table_sdf()(torch.zeros(4, 2))
+
+
+@pytest.mark.parametrize("k", [1, 6])
+def test_point_cloud_kdtree_equals_dense_search_and_is_differentiable(k):
+    pts, nrm = _cylinder_cloud([0.0, 0.0, 0.0], 0.03, 0.1, 600)
+    g = torch.Generator().manual_seed(7)
+    x = 0.1 * (2 * torch.rand(500, 3, generator=g, dtype=DT) - 1)
+    tree = PointCloudSDF(pts, nrm, k=k)
+    dense = PointCloudSDF(pts, nrm, k=k, use_kdtree=False, chunk=77)
+    assert torch.allclose(tree(x), dense(x), atol=1e-12)
+    xg = x[:6].clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(tree, (xg,), eps=1e-7, atol=1e-5)
