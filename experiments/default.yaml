@@ -34,6 +34,7 @@ gp:
 env:
   objects: training     # training | unseen | [list of URDF or mesh paths]
   obstacles: false
+  num_obstacles: 2
   robot: ""
   gui: false
   time_step: 0.0
@@ -43,7 +44,7 @@ demos:
 record:
   rerun: true
   trace: true
-  trace_stride: 8
+  trace_stride: 1
 eval:
   objects: unseen
   poses: 5

@@ -184,6 +184,7 @@ class EnvConfig:
         objects: ``"training"`` (the six objects of Fig. 3), ``"unseen"`` (the ten of
             Table 1), or a list of URDF / mesh paths.
         obstacles: place obstacles near the object (the Fig. 5 experiment).
+        num_obstacles: how many boxes when ``obstacles`` is on.
         robot: robot description name or path (empty: the simulator's default).
         gui: open PyBullet's GUI instead of DIRECT mode.
         time_step: physics step (s); 0 uses the simulator's default.
@@ -191,6 +192,7 @@ class EnvConfig:
 
     objects: str | tuple[str, ...] = "training"
     obstacles: bool = False
+    num_obstacles: int = field(default=2, metadata=_range(1, None))
     robot: str = ""
     gui: bool = False
     time_step: float = field(default=0.0, metadata=_range(0.0, None))
@@ -216,12 +218,13 @@ class RecordConfig:
     Attributes:
         rerun: write the Rerun recording ``RUN/run.rrd``.
         trace: ask the environment for link traces (robot animation in Rerun).
-        trace_stride: keep every n-th trace sample in the recording.
+        trace_stride: keep every n-th trace sample in the recording (the simulator samples
+            its trace at 30 Hz).
     """
 
     rerun: bool = True
     trace: bool = True
-    trace_stride: int = field(default=8, metadata=_range(1, None))
+    trace_stride: int = field(default=1, metadata=_range(1, None))
 
 
 @dataclass(frozen=True)

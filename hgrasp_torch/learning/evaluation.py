@@ -154,7 +154,7 @@ def evaluate_run(run: str | os.PathLike[str], *, objects: str | Sequence[str] | 
     env = make_environment(cfg, seed=seed, objects=objs)
     try:
         learner = HierarchicalLearner.from_state_dict(env, cfg, state)
-        names = list(getattr(env, "object_names", None) or [])
+        names = list(getattr(env, "object_names", None) or sorted(getattr(env, "objects", {})))
         if not names:
             raise RunStoreError("the evaluation environment lists no objects (object_names)")
         rows, records = evaluate_learner(learner, names, k, seed)

@@ -197,6 +197,8 @@ class HierarchicalLearner:
         self._search = _make_policy_search(config)
         #: compute the planned path and body points of each trial for observers (review)
         self.review_geometry = bool(config.record.rerun)
+        #: ask the environment for link traces (robot animation in review), when it can
+        self.record_trace = bool(config.record.rerun and config.record.trace)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -448,7 +450,10 @@ class HierarchicalLearner:
             theta_world = normalise_theta_quaternion(torch.as_tensor(theta_world)).numpy()
             fields["theta_local"] = tuple(float(v) for v in theta_local)
             fields["theta"] = tuple(float(v) for v in theta_world)
-            result = self.env.execute(theta_world, GraspType(g))
+            if self.record_trace and _accepts_record_trace(self.env):
+                result = self.env.execute(theta_world, GraspType(g), record_trace=True)
+            else:
+                result = self.env.execute(theta_world, GraspType(g))
         except Exception as exc:  # noqa: BLE001
             times["execution"] = time.perf_counter() - t0
             return finish("execution", exc)
@@ -649,7 +654,7 @@ def _default_collision_cost(env: Environment, config: LearnConfig) -> CollisionC
     from hgrasp_torch.kinematics.sdf import BoxSDF
 
     cc = config.collision
-    model = getattr(env, "robot_model", None)
+    model = _robot_model(env)
     if model is None:
         model = RobotModel(config.env.robot or DEFAULT_ROBOT)
     body = None if cc.body == "auto" else cc.body
@@ -669,6 +674,26 @@ def _default_collision_cost(env: Environment, config: LearnConfig) -> CollisionC
 
 #: Collision cost of a candidate whose approach cannot be planned (returns are O(1)).
 UNREACHABLE_COST = 10.0
+
+
+def _robot_model(env: Environment) -> Any:
+    """The environment's kinematic model (``robot_model`` or ``model``), if it has one."""
+    from hgrasp_torch.kinematics import RobotModel
+
+    for name in ("robot_model", "model"):
+        m = getattr(env, name, None)
+        if isinstance(m, RobotModel):
+            return m
+    return None
+
+
+def _accepts_record_trace(env: Environment) -> bool:
+    import inspect
+
+    try:
+        return "record_trace" in inspect.signature(env.execute).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def _single_frame(cands: CandidateSet, i: int, fingers: Sequence[str]) -> Any:
@@ -733,15 +758,16 @@ def _body_points(env: Environment, joint_path: np.ndarray | None, samples: int =
                  ) -> np.ndarray | None:
     """Body points (``S x B x 3``) along the executed joint path, when the robot exposes its
     kinematic model (``env.robot_model``, a :class:`hgrasp_torch.kinematics.RobotModel`)."""
-    model = getattr(env, "robot_model", None)
+    model = _robot_model(env)
     if model is None or joint_path is None or len(joint_path) == 0:
         return None
-    q = torch.as_tensor(np.asarray(joint_path, dtype=float))
+    q = torch.as_tensor(np.asarray(joint_path, dtype=float), dtype=torch.float64)
     idx = torch.linspace(0, len(q) - 1, min(samples, len(q))).round().long()
-    base = getattr(env, "robot_base_pose", None)
     with torch.no_grad():
-        pts = model.body_points(q[idx].to(torch.float64),
-                                None if base is None else torch.as_tensor(base))
+        if q.shape[-1] == getattr(model, "n_arm", -1):  # arm joints only, hand at rest
+            pts = model.arm_body_points(q[idx])
+        else:
+            pts = model.body_points(q[idx])
     return pts.detach().numpy()
 
 

@@ -52,23 +52,65 @@ Observer = Callable[[TrialArtifacts], None]
 METRIC_WINDOW = 20
 
 
+def resolve_objects(objects: str | Sequence[str]) -> list[Any] | None:
+    """Object specs for ``env.objects``: ``"training"`` (None: the simulator's default
+    six), ``"unseen"`` (the ten transfer objects), or a list of built-in names and URDF /
+    mesh (``.obj``) paths.
+
+    Raises:
+        ConfigError: an unknown set name or built-in object name.
+        AssetError: a path that does not exist.
+    """
+    from hgrasp_torch.exceptions import AssetError, ConfigError
+    from hgrasp_torch.sim import TRANSFER_OBJECTS, ObjectSpec, get_object
+
+    if isinstance(objects, str):
+        if objects == "training":
+            return None
+        if objects == "unseen":
+            return list(TRANSFER_OBJECTS)
+        objects = (objects,)
+    out: list[Any] = []
+    for item in objects:
+        path = pathlib.Path(item).expanduser()
+        suffix = path.suffix.lower()
+        if suffix == ".urdf":
+            out.append(ObjectSpec.from_urdf(path))
+        elif suffix in (".obj", ".stl", ".dae"):
+            if not path.is_file():
+                raise AssetError(f"object mesh {str(path)!r} does not exist")
+            out.append(ObjectSpec.from_mesh(path, mass=USER_MESH_MASS))
+        elif suffix:
+            raise ConfigError(f"env.objects: {item!r} is neither a URDF nor a mesh (.obj) file")
+        else:
+            try:
+                out.append(get_object(item))
+            except ConfigError:
+                raise ConfigError(f"env.objects: {item!r} is not 'training', 'unseen', a "
+                                  "built-in object name or a URDF / mesh path") from None
+    return out
+
+
+#: Mass (kg) given to objects loaded from a bare mesh file (URDFs carry their own).
+USER_MESH_MASS = 0.1
+
+
 def make_environment(config: LearnConfig, *, seed: int | None = None,
                      objects: str | Sequence[str] | None = None) -> Environment:
     """The PyBullet simulator configured by ``config.env`` (objects overridable)."""
-    from hgrasp_torch.sim import GraspSimulator
+    from hgrasp_torch.sim import GraspSimulator, PhysicsConfig, SceneConfig, SimConfig
 
     ec = config.env
+    physics = PhysicsConfig() if ec.time_step <= 0 else PhysicsConfig(time_step=ec.time_step)
+    scene = SceneConfig(num_obstacles=ec.num_obstacles if ec.obstacles else 0)
     kwargs: dict[str, Any] = {
-        "objects": ec.objects if objects is None else objects,
-        "obstacles": ec.obstacles,
-        "gui": ec.gui,
+        "objects": resolve_objects(ec.objects if objects is None else objects),
+        "config": SimConfig(physics=physics, scene=scene),
         "seed": config.seed if seed is None else seed,
-        "record_trace": config.record.rerun and config.record.trace,
+        "gui": ec.gui,
     }
     if ec.robot:
         kwargs["robot"] = ec.robot
-    if ec.time_step > 0:
-        kwargs["time_step"] = ec.time_step
     return GraspSimulator(**kwargs)
 
 
