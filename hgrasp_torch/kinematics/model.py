@@ -356,8 +356,7 @@ class RobotModel:
         batch = q.shape[:-1]
         idx = torch.tensor([self._frame(lk) for lk in links], device=self.device)
         th = q.reshape(-1, self.n_joints)[:, self._pk_perm]
-        # pk's analytical backward returns zero for fixed frames' rotation-only paths correctly;
-        # autograd through it is what makes this differentiable.
+        # differentiable: pytorch-kinematics attaches its analytical Jacobian as the backward
         all_t = self.chain.forward_kinematics_tensor(th)  # F x N x 4 x 4
         t = all_t[idx].transpose(0, 1).reshape(*batch, len(links), 4, 4)
         base = self._base_matrix(base_pose, batch)
@@ -870,7 +869,7 @@ class RobotModel:
 
         seeds = [seed]
         rng = hi - lo
-        n_pert = (restarts - 1 + 1) // 2
+        n_pert = restarts // 2  # seeds 1..n_pert perturb q_init, the rest are uniform
         for k in range(1, restarts):
             u = torch.rand(b, na, generator=generator, dtype=self.dtype).to(self.device)
             if k <= n_pert:
