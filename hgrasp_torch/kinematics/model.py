@@ -265,6 +265,10 @@ class RobotModel:
 
         self._arm_chain = self._build_arm_chain() if self.n_arm else None
 
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # rebuilt from its description in the receiving process (worker pools, Ray)
+        return (RobotModel, (self.description, self.dtype, str(self.device)))
+
     # ------------------------------------------------------------------------ helpers
     def _exact_offsets(self, root: ET.Element) -> None:
         """Re-derives the chain's joint origins from the URDF text in the model's dtype.

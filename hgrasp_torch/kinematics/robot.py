@@ -291,6 +291,14 @@ class RobotDescription:
             )
         return _parse(data, path)
 
+    def __hash__(self) -> int:
+        return hash((self.name, str(self.source)))
+
+    def __reduce__(self) -> tuple[Any, tuple[str]]:
+        # read-only mappings do not pickle: a description travels (to worker processes) as its
+        # file and is loaded again there
+        return (RobotDescription.load, (str(self.source),))
+
     # ---------------------------------------------------------------------------- queries
     @property
     def has_arm(self) -> bool:

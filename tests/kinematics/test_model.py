@@ -207,3 +207,14 @@ def test_ik_with_one_hand_posture_per_target(arm_model):
     # each target was solved with its own posture: swapping postures breaks the fit
     wrong, _ = arm_model.tool_pose(arm_model.full_q(res.q, qh.roll(1, 0)))
     assert float((wrong - pos).norm(dim=-1).min()) > 1e-3
+
+
+def test_model_and_description_pickle_for_worker_processes(arm_model):
+    import pickle
+
+    clone = pickle.loads(pickle.dumps(arm_model))
+    assert clone.joint_names == arm_model.joint_names
+    q = random_q(arm_model, 3, seed=10)
+    assert torch.allclose(clone.tool_pose(q)[0], arm_model.tool_pose(q)[0], atol=0)
+    d = pickle.loads(pickle.dumps(arm_model.description))
+    assert d == arm_model.description and hash(d) == hash(arm_model.description)
