@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("--out", metavar="RUN", help="new run directory (default runs/<time>)")
     learn.add_argument("--resume", metavar="RUN", help="continue the run in RUN to its "
                        "configured number of trials (--trials raises the target)")
+    learn.add_argument("--demos-from", metavar="RUN", help="reuse the demonstrations of "
+                       "another run (RUN/demonstrations.pt) instead of generating them")
     learn.add_argument("--no-rerun", action="store_true", help="do not write RUN/run.rrd")
     learn.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -84,9 +86,14 @@ def _cmd_learn(args: argparse.Namespace) -> int:
     from hgrasp_torch.learning.config import load_config
     from hgrasp_torch.learning.run import RunOptions, run_learning
 
-    if args.resume and (args.config or args.overrides or args.seed is not None or args.out):
+    if args.resume and (args.config or args.overrides or args.seed is not None or args.out
+                        or args.demos_from):
         raise ConfigError("--resume continues a run with its own configuration; only --trials "
-                          "may be given with it (not --config, --set, --seed or --out)")
+                          "may be given with it (not --config, --set, --seed, --out or "
+                          "--demos-from)")
+    if args.demos_from and not (pathlib.Path(args.demos_from) / "demonstrations.pt").is_file() \
+            and not pathlib.Path(args.demos_from).is_file():
+        raise RunStoreError(f"--demos-from {args.demos_from!r}: no RUN/demonstrations.pt there")
     if args.trials is not None and args.trials < 0:
         raise ConfigError(f"--trials: expected a number >= 0, got {args.trials}")
     if args.resume:
@@ -120,6 +127,7 @@ def _cmd_learn(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         trials=args.trials if args.resume else None,
         observer_factory=recorder,
+        demos_from=args.demos_from,
     )
     try:
         summary = run_learning(out, config=config, resume=bool(args.resume), options=opts,

@@ -36,6 +36,9 @@ from hgrasp_torch.learning.seeding import INIT_TRIAL, trial_seeds
 from hgrasp_torch.learning.store import PHASES, RunStore, TrialRecord
 
 __all__ = [
+    "save_demonstrations",
+    "load_demonstrations",
+    "resolve_objects",
     "RunOptions",
     "RunSummary",
     "PhaseBreakdown",
@@ -112,6 +115,38 @@ def make_environment(config: LearnConfig, *, seed: int | None = None,
     if ec.robot:
         kwargs["robot"] = ec.robot
     return GraspSimulator(**kwargs)
+
+
+def save_demonstrations(path: pathlib.Path, demos: Sequence[Any]) -> None:
+    """Writes demonstrations (``torch.save``, atomically) for reuse by other runs."""
+    import io
+
+    from hgrasp_torch.learning.store import _atomic_write_bytes
+
+    buf = io.BytesIO()
+    torch.save(list(demos), buf)
+    _atomic_write_bytes(pathlib.Path(path), buf.getvalue())
+
+
+def load_demonstrations(run: str | os.PathLike[str]) -> list[Any]:
+    """The demonstrations saved by run ``run`` (a run directory or the ``.pt`` file).
+
+    Raises:
+        RunStoreError: no such file, or unreadable.
+    """
+    from hgrasp_torch.exceptions import RunStoreError
+
+    p = pathlib.Path(run)
+    if p.is_dir():
+        p = p / "demonstrations.pt"
+    if not p.is_file():
+        raise RunStoreError(f"no saved demonstrations at {str(p)!r} (runs save theirs as "
+                            "RUN/demonstrations.pt)")
+    try:
+        demos = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001
+        raise RunStoreError(f"demonstrations {str(p)!r} are unreadable: {exc}") from None
+    return list(demos)
 
 
 def make_demonstrations(env: Environment, config: LearnConfig) -> list[Any]:
@@ -229,6 +264,9 @@ class RunOptions:
         observer_factory: ``(store, config, env) -> observers`` called once the store is
             open (the CLI builds its Rerun logger here).
         stop_after: stop after this many trials in this call (tests, benchmarks).
+        demos_from: reuse the demonstrations saved by another run (its
+            ``RUN/demonstrations.pt``) instead of generating them: runs that should start
+            from the same demonstrations (a sweep, a comparison) share them this way.
     """
 
     progress: bool = True
@@ -237,6 +275,7 @@ class RunOptions:
     demo_factory: Callable[[Environment, LearnConfig], Sequence[Any]] | None = None
     observer_factory: Callable[[RunStore, LearnConfig, Environment], Sequence[Observer]] | None = None
     stop_after: int | None = None
+    demos_from: str | os.PathLike[str] | None = None
     extra_meta: Mapping[str, str] = field(default_factory=dict)
 
 
@@ -288,7 +327,11 @@ def run_learning(
             n_done, state = store.resume_state()
             learner = HierarchicalLearner.from_state_dict(env, config, state)
         else:  # a new run, or one killed before its initial checkpoint: (re)initialise
-            demos = (options.demo_factory or make_demonstrations)(env, config)
+            if options.demos_from is not None:
+                demos = load_demonstrations(options.demos_from)
+            else:
+                demos = (options.demo_factory or make_demonstrations)(env, config)
+            save_demonstrations(store.root / "demonstrations.pt", demos)
             store.add_demonstrations([
                 {"object": d.object_name, "g": int(GraspType.parse(d.grasp_type)),
                  "theta": np.asarray(d.theta, float), "ret": d.result.ret,
