@@ -119,6 +119,9 @@ class RerunTrialLogger:
         self.slot = float(sim_time_slot)
         self.link_box = float(link_box)
         self._links_logged: set[str] = set()
+        #: flush the sink after every trial, so a killed run's recording holds every trial
+        #: the database committed (up to the one being logged)
+        self.flush_each_trial = True
 
     # ------------------------------------------------------------------ static
     def log_setup(self, grasp_types: Iterable[GraspType | int] = tuple(GraspType),
@@ -141,6 +144,8 @@ class RerunTrialLogger:
     # ------------------------------------------------------------------ per trial
     def __call__(self, art: TrialArtifacts) -> None:
         self.log_trial(art)
+        if self.flush_each_trial:
+            self.rec.flush(timeout_sec=5.0)
 
     def log_trial(self, art: TrialArtifacts) -> None:
         """Logs one trial (see the module docstring for the entities)."""
