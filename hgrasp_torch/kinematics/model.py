@@ -135,6 +135,7 @@ class RobotModel:
         arm_joint_names: ``J_arm`` (empty for a free hand).
         hand_joint_names: ``J_hand``.
         hand_link_names: the links of the hand's URDF.
+        finger_joint_names: finger -> its actuated joints from the palm to the tip.
         link_names: every link (frame) of the chain.
         lower, upper: ``J`` joint limits (rad) from the URDFs.
         effort, velocity: ``J`` effort (N m) and velocity (rad/s) limits from the URDFs.
@@ -264,6 +265,21 @@ class RobotModel:
         )
 
         self._arm_chain = self._build_arm_chain() if self.n_arm else None
+
+        # finger -> the actuated joints between the hand's root and the finger's tip
+        by_child = {j.find("child").get("link"): j for j in self._xml_joints.values()}  # type: ignore[union-attr]
+        fj: dict[str, tuple[str, ...]] = {}
+        palm = {description.tool.link}  # the palm the tool frame is fixed to
+        for name, spec in description.fingers.items():
+            joints, link = [], spec.tip
+            while link in by_child and link not in palm and link != description.hand.root_link:
+                j = by_child[link]
+                if j.get("name") in self.hand_joint_names:
+                    joints.append(j.get("name", ""))
+                link = j.find("parent").get("link")  # type: ignore[union-attr]
+            fj[name] = tuple(reversed(joints))
+        #: finger name -> its joints (knuckle to tip), e.g. ``index: (rh_FFJ4, ..., rh_FFJ1)``
+        self.finger_joint_names: dict[str, tuple[str, ...]] = fj
 
     def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
         # rebuilt from its description in the receiving process (worker pools, Ray)

@@ -218,3 +218,21 @@ def test_model_and_description_pickle_for_worker_processes(arm_model):
     assert torch.allclose(clone.tool_pose(q)[0], arm_model.tool_pose(q)[0], atol=0)
     d = pickle.loads(pickle.dumps(arm_model.description))
     assert d == arm_model.description and hash(d) == hash(arm_model.description)
+
+
+def test_finger_joints_move_only_their_finger(arm_model):
+    fj = arm_model.finger_joint_names
+    assert fj["index"] == ("rh_FFJ4", "rh_FFJ3", "rh_FFJ2", "rh_FFJ1")
+    assert fj["little"][0] == "rh_LFJ5" and len(fj["thumb"]) == 5
+    assert set(arm_model.hand_joint_names) - set(sum(fj.values(), ())) == {"rh_WRJ1", "rh_WRJ2"}
+    tips = {f: s.tip for f, s in arm_model.description.fingers.items()}
+    q0 = arm_model.home.clone()
+    base = arm_model.fk(q0, links=list(tips.values()))
+    for finger, joints in fj.items():
+        q = q0.clone()
+        for jn in joints:
+            q[arm_model.joint_names.index(jn)] += 0.2
+        moved = arm_model.fk(q, links=list(tips.values()))
+        for other, tip in tips.items():
+            dist = float((moved[tip][0] - base[tip][0]).norm())
+            assert (dist > 1e-3) if other == finger else (dist < 1e-12)
