@@ -79,18 +79,6 @@ def _check_finite(name: str, x: Tensor) -> None:
         )
 
 
-def _axis_angle_matrix(axis: Tensor, angle: Tensor) -> Tensor:
-    """Rodrigues: ``K x 3`` unit axes, ``... x K`` angles -> ``... x K x 3 x 3``."""
-    kx, ky, kz = axis.unbind(-1)
-    zero = torch.zeros_like(kx)
-    k = torch.stack([zero, -kz, ky, kz, zero, -kx, -ky, kx, zero], -1).reshape(-1, 3, 3)
-    k2 = k @ k
-    s = torch.sin(angle)[..., None, None]
-    c = torch.cos(angle)[..., None, None]
-    eye = torch.eye(3, dtype=angle.dtype, device=angle.device)
-    return eye + s * k + (1 - c) * k2
-
-
 def _origin_matrix(el: ET.Element | None, dtype: torch.dtype) -> Tensor:
     xyz = [0.0, 0.0, 0.0]
     rpy = [0.0, 0.0, 0.0]

@@ -146,6 +146,9 @@ def test_ik_reaches_targets_generated_by_fk(arm_model):
     assert float((got_pos - pos).norm(dim=-1).max()) < 1e-3
     assert float(quat_angle(got_quat, quat).max()) < 1e-2
     assert bool(((res.q >= arm_model.lower[:7]) & (res.q <= arm_model.upper[:7])).all())
+    ep, er = arm_model.tool_errors(res.q, pos, quat)
+    assert torch.allclose(ep, res.position_error, atol=1e-12)
+    assert torch.allclose(er, res.rotation_error, atol=1e-9)
 
 
 def test_ik_flags_unreachable_targets(arm_model):
