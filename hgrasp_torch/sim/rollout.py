@@ -55,7 +55,7 @@ from hgrasp_torch.sim.scene import Scene
 __all__ = ["RolloutEngine", "PlannedPath", "finger_of_link"]
 
 #: Physics steps between motor-target updates.
-CONTROL_EVERY = 2
+CONTROL_EVERY = 1
 
 
 class _Stop(Exception):
@@ -220,6 +220,7 @@ class RolloutEngine:
         if self.reward.require_success and outcome is not Outcome.SUCCESS:
             ret = 0.0
         timings["physics"] = self._phys
+        timings["simulated"] = self._sim_t  # simulated seconds (not wall time)
         timings["total"] = time.perf_counter() - t_start
         trace = self._build_trace() if record_trace else None
         return RolloutResult(

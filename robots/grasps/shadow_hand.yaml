@@ -24,7 +24,7 @@ precision:
   # Thumb and fingers start 0.75 cm from the surface on either side and close together
   # (ramped targets), so the object is not pushed over before both sides touch.
   wrist: {rh_WRJ2: 0.0, rh_WRJ1: -0.6}
-  efforts: {default: 4.5, WR: 30.0}
+  efforts: {default: 6.0, WR: 30.0}
   preshape:
     {rh_THJ5: 0.6, rh_THJ4: 1.22, rh_THJ3: 0.0, rh_THJ2: -0.4, rh_THJ1: 0.3,
      rh_FFJ3: 0.6, rh_FFJ2: 0.6, rh_FFJ1: 0.6, rh_MFJ3: 0.6, rh_MFJ2: 0.6, rh_MFJ1: 0.6}
@@ -38,7 +38,7 @@ precision:
     rule: pinch_from_above
     finger_direction: [0.0, -1.0, 0.0]  # world direction of palm +z (reachable: +-y)
     pinch_point: [0.023, -0.08, 0.107]   # palm frame: where the object's axis goes
-    above_center: 0.008                  # pinch this far above the object's centre
+    above_center: 0.0                    # pinch at the height of the object's centre
     via_offset: [0.0, 0.0, 0.06]         # via point minus grasp point (world)
     jitter: {position: 0.003, yaw: 0.03}
 
