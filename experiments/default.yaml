@@ -29,6 +29,8 @@ collision:
 perception:
   num_candidates: 10    # per grasp type
   fingers: [thumb, index]
+  patch_radius: 0.012   # contact patch radius (m)
+  contact_snap: 0.04    # unseen contacts move to the nearest observed point within this (m)
 gp:
   ard: false
 env:

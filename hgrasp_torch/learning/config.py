@@ -159,10 +159,17 @@ class PerceptionConfig:
     Attributes:
         num_candidates: N, candidates searched per grasp type each trial.
         fingers: fingers whose contact centre and normal make the context s (eq. 9).
+        patch_radius: object points within this distance of a finger's contacts form its
+            contact patch in the database (m).
+        contact_snap: a contact the camera did not see (no observed point within
+            ``patch_radius``) is moved to its nearest observed point if that is within this
+            distance (m), else dropped (0: drop every unseen contact).
     """
 
     num_candidates: int = field(default=10, metadata=_range(1, None))
     fingers: tuple[str, ...] = ("thumb", "index")
+    patch_radius: float = field(default=0.012, metadata=_range(0.0, None, lo_open=True))
+    contact_snap: float = field(default=0.04, metadata=_range(0.0, None))
 
 
 @dataclass(frozen=True)

@@ -232,7 +232,7 @@ class HierarchicalLearner:
 
         fingers = tuple(config.perception.fingers)
         seeds = trial_seeds(config.seed, INIT_TRIAL)
-        database = ContactDatabase()
+        database = ContactDatabase(radius=config.perception.patch_radius)
         per: dict[int, list[tuple[torch.Tensor, torch.Tensor, float, bool]]] = {}
         counts: dict[int, int] = {}
         successes: dict[int, int] = {}
@@ -244,7 +244,8 @@ class HierarchicalLearner:
             obs: Observation = demo.observation
             if res.success:
                 successes[g] = successes.get(g, 0) + 1
-            contacts = _finger_contacts(res)
+            contacts = _visible_contacts(obs, _finger_contacts(res), database.radius,
+                                         config.perception.contact_snap)
             if any(f not in contacts for f in fingers):
                 continue
             try:  # the demo's context, computed as perception computes a candidate's
@@ -590,7 +591,8 @@ class HierarchicalLearner:
             if upd.converged:
                 m.policy = upd.policy
         if result.success:
-            contacts = _finger_contacts(result)
+            contacts = _visible_contacts(obs, _finger_contacts(result), self.database.radius,
+                                         self.config.perception.contact_snap)
             if all(f in contacts for f in self.fingers):
                 try:
                     self.database.add(GraspType(g), obs.points, contacts,
@@ -711,6 +713,47 @@ def _finger_contacts(result: RolloutResult) -> dict[str, np.ndarray]:
         return {}
     return {f: np.asarray(p, dtype=float) for f, p in result.contacts.by_finger().items()
             if f in FINGERS and len(p)}
+
+
+def _visible_contacts(obs: Observation, contacts: Mapping[str, np.ndarray], radius: float,
+                      snap: float) -> dict[str, np.ndarray]:
+    """Contacts moved onto the observed cloud where the camera did not see them.
+
+    A finger that touched the object on its unseen side (a power grasp wraps below a
+    sphere's equator, out of the camera's view) has no observed points near its contacts, so
+    no contact patch or context can be computed there. Each such contact (no cloud point
+    within ``radius``) is replaced by its nearest cloud point if that is within ``snap``
+    (the patch then describes the visible surface next to where the finger touched);
+    contacts farther than ``snap`` from the cloud are dropped, and a finger left with none,
+    or with fewer than 3 observed points within ``radius`` of its contacts, is dropped.
+    """
+    pts = np.asarray(obs.points, dtype=float)
+    out = {}
+    for f, c in contacts.items():
+        c = np.asarray(c, dtype=float).reshape(-1, 3)
+        d2 = ((c[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
+        j = d2.argmin(axis=1)
+        d = np.sqrt(d2[np.arange(len(c)), j])
+        moved = np.where((d > radius)[:, None], pts[j], c)
+        keep = d <= snap
+        if not keep.any():
+            continue
+        out[f] = moved[keep]
+    # The database gives each observed point to its nearest finger (within radius) and needs
+    # 3 points per finger region: drop fingers that end up with fewer, until none do.
+    while out:
+        names = list(out)
+        dmin = np.stack([np.sqrt(((pts[:, None, :] - out[f][None]) ** 2).sum(-1)).min(1)
+                         for f in names], 1)
+        label = dmin.argmin(1)
+        inside = dmin.min(1) <= radius
+        counts = np.bincount(label[inside], minlength=len(names))
+        bad = [names[i] for i in range(len(names)) if counts[i] < 3]
+        if not bad:
+            break
+        for f in bad:
+            del out[f]
+    return out
 
 
 def _context_from_patch(patch: Any, fingers: Sequence[str]) -> np.ndarray:
