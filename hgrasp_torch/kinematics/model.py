@@ -449,20 +449,49 @@ class RobotModel:
         return torch.cat([w[..., :3, 3], matrix_to_quat(w[..., :3, :3])], -1)
 
     # ------------------------------------------------------------------------ PyBullet
-    def pybullet_base_com_pose(self) -> tuple[list[float], list[float]]:
+    def _root_com(self) -> Tensor:
+        """``4 x 4`` root URDF frame -> root centre-of-mass (inertial) frame."""
+        if "_root_com_t" not in self.__dict__:
+            root = ET.parse(self.urdf_path).getroot()
+            link = root.find(f"link[@name='{self.description.root_link}']")
+            org = None if link is None else link.find("inertial/origin")
+            self._root_com_t = _origin_matrix(org, self.dtype).to(self.device)
+        return self._root_com_t
+
+    def pybullet_base_com_pose(
+        self, base_pose: Tensor | None = None
+    ) -> tuple[list[float], list[float]]:
         """The root's centre-of-mass pose PyBullet uses for the base (xyz, xyzw quaternion).
 
-        ``resetBasePositionAndOrientation`` and ``getBasePositionAndOrientation`` use the base's
-        inertial frame, not its URDF frame (FACTS: the iiwa's is offset (-0.1, 0, 0.07)). This
-        returns the pose to give PyBullet so the URDF frame lands on the description's base.
+        ``resetBasePositionAndOrientation``, ``getBasePositionAndOrientation`` and base
+        constraints use the base's inertial frame, not its URDF frame (FACTS: the iiwa's is
+        offset (-0.1, 0, 0.07), the Shadow forearm's (0, 0, 0.09)). This returns the pose to
+        give PyBullet so that the URDF frame lands on ``base_pose`` (``7``: ``[x, y, z, qw,
+        qx, qy, qz]``, e.g. from :meth:`base_pose_for_tool`), or on the description's base.
         """
-        root = ET.parse(self.urdf_path).getroot()
-        link = root.find(f"link[@name='{self.description.root_link}']")
-        org = None if link is None else link.find("inertial/origin")
-        com = _origin_matrix(org, self.dtype).to(self.device)
-        w = self._base @ com
+        if base_pose is None:
+            base = self._base
+        else:
+            bp = self._as_tensor("base_pose", base_pose, 7)
+            if bp.dim() != 1:
+                raise ShapeError(f"base_pose: expected 7 values, got {tuple(bp.shape)}")
+            base = pose_to_matrix(bp[:3], bp[3:])
+        w = base @ self._root_com()
         q = matrix_to_quat(w[:3, :3])
         return w[:3, 3].tolist(), [q[1].item(), q[2].item(), q[3].item(), q[0].item()]
+
+    def base_pose_from_pybullet(
+        self, com_position: Sequence[float], com_orientation_xyzw: Sequence[float]
+    ) -> Tensor:
+        """Inverse of :meth:`pybullet_base_com_pose`: PyBullet's base COM pose -> ``7`` root
+        URDF-frame pose ``[x, y, z, qw, qx, qy, qz]`` (what :meth:`fk` takes as base_pose)."""
+        x, y, z, w = (float(v) for v in com_orientation_xyzw)
+        com = pose_to_matrix(
+            torch.tensor([float(v) for v in com_position], dtype=self.dtype, device=self.device),
+            torch.tensor([w, x, y, z], dtype=self.dtype, device=self.device),
+        )
+        t = com @ torch.linalg.inv(self._root_com())
+        return torch.cat([t[:3, 3], matrix_to_quat(t[:3, :3])])
 
     def load_in_pybullet(self, client_id: int = 0, flags: int | None = None, **kwargs: Any) -> int:
         """Loads the combined URDF into a PyBullet client at the description's base pose.

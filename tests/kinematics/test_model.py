@@ -83,6 +83,12 @@ def test_free_hand_fk_matches_pybullet_with_a_moved_base(free_model, bullet):
     p.resetBasePositionAndOrientation(body, com, orn, physicsClientId=bullet)
     root_pos, root_quat = _root_frame(bullet, body, free_model)
     base = torch.tensor([*root_pos, *root_quat], dtype=torch.float64).expand(len(qs), 7)
+    # the model's own conversions agree with PyBullet's inertial-frame bookkeeping
+    got = free_model.base_pose_from_pybullet(com, orn)
+    assert torch.allclose(got[:3], base[0, :3], atol=1e-9)
+    assert float(quat_angle(got[3:], base[0, 3:])) < 1e-6  # PyBullet reports float32
+    back_pos, back_orn = free_model.pybullet_base_com_pose(got)
+    assert np.allclose(back_pos, com, atol=1e-9) and np.allclose(np.abs(np.dot(back_orn, orn)), 1)
     max_pos, max_rot, _ = _compare_fk(free_model, bullet, body, qs, base=base)
     assert max_pos < 1e-5 and max_rot < 1e-5
 
