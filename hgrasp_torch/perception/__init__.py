@@ -38,6 +38,7 @@ from hgrasp_torch.perception.icp import (
     TargetIndex,
     build_target_index,
     icp,
+    nearest_neighbors,
     transform_points,
 )
 
@@ -55,6 +56,7 @@ __all__ = [
     "TargetIndex",
     "build_target_index",
     "icp",
+    "nearest_neighbors",
     "transform_points",
     "AddResult",
     "ContactDatabase",

@@ -6,15 +6,25 @@ patches of the grasp type (distance from a patch's centroid to its farthest poin
 subsets are "neighbourhoods sized like the patches". Every patch ``C_j`` is aligned onto
 every subset ``P_i`` by :func:`~hgrasp_torch.perception.icp.icp` in one batched call (the
 subsets are the shared targets), from ``yaw_hypotheses`` initial rotations about the world
-z axis with the patch centroid moved onto the subset centroid. The residual of a pair is the
-truncated RMSE ``sqrt(fitness * rmse^2 + (1 - fitness) * gate^2)`` (outliers count as the
-gate distance, so a patch that only half overlaps does not look good), and
-``j* = argmin_j`` over patches and hypotheses. The estimated contact region of each finger
+z axis with the patch centroid moved onto the subset centroid. The residual of a pair is a
+truncated point-to-plane RMSE at the ICP result: each moved patch point contributes its
+squared distance to the tangent plane of its nearest cloud point, or ``gate^2`` when that
+point is farther than the gate (so a patch that only half overlaps does not look good).
+Point-to-plane distances make the ranking reflect shape, not the sampling noise of two
+independently sampled clouds (point-to-point residuals of a correct and a wrong placement
+on a smooth object differ by less than that noise). ``j* = argmin_j`` over patches and
+hypotheses. With ``refine=True`` (default) each subset's winner is then polished by point-to-plane
+ICP against the whole cloud (no subset boundary to slide against, no bias from the two
+clouds' different sampling) and re-scored there. The estimated contact region of each finger
 is the set of cloud points within ``region_radius`` of the moved finger patch (a point near
 two fingers' patches goes to the nearer), and the context of eq. 9 is, for each configured
 finger, the region's centre (mean of its points) and normal (normalised mean of the cloud
 normals there, pointing out of the object): ``s = [x_f1, n_f1, x_f2, n_f2, ...]``, 6 numbers
 per finger (12 for the paper's thumb and index).
+
+The cloud is put in a canonical (lexicographic) order before seeds are drawn, so the
+result does not depend on the order of the input points (``seeds`` and ``region_masks``
+refer to the caller's order).
 
 Degenerate candidates, where a configured finger's region has no points (the moved patch
 lies off the observed surface, e.g. behind a partial view), are dropped;
@@ -37,7 +47,12 @@ from hgrasp_torch.environment import FINGERS, GraspType
 from hgrasp_torch.exceptions import InputError
 from hgrasp_torch.perception.cloud import as_cloud, estimate_normals, knn
 from hgrasp_torch.perception.database import ContactDatabase, ContactPatch
-from hgrasp_torch.perception.icp import build_target_index, icp, transform_points
+from hgrasp_torch.perception.icp import (
+    build_target_index,
+    icp,
+    nearest_neighbors,
+    transform_points,
+)
 
 __all__ = ["GraspCandidates", "find_grasp_candidates", "context_dim"]
 
@@ -53,7 +68,7 @@ class GraspCandidates:
 
     Attributes:
         contexts: ``N x 6F`` contexts of eq. 9, world frame.
-        residuals: ``N`` truncated ICP residual of the best patch.
+        residuals: ``N`` truncated point-to-plane residual of the best patch (metres).
         patch_index: ``N`` long, j* (index into ``database.patches(grasp_type)``).
         rotation: ``N x 3 x 3`` and translation ``N x 3``: ``R @ x + t`` moves patch j*
             (its stored frame) onto the cloud.
@@ -90,6 +105,13 @@ class GraspCandidates:
         return cloud[self.region_masks[i, self.fingers.index(finger)]]
 
 
+def _lexsort(p: Tensor) -> Tensor:
+    """Permutation sorting ``n x 3`` points by x, then y, then z."""
+    idx = torch.argsort(p[:, 2], stable=True)
+    idx = idx[torch.argsort(p[idx, 1], stable=True)]
+    return idx[torch.argsort(p[idx, 0], stable=True)]
+
+
 def _yaw(angles: Tensor) -> Tensor:
     c, s = angles.cos(), angles.sin()
     z, o = torch.zeros_like(c), torch.ones_like(c)
@@ -97,6 +119,35 @@ def _yaw(angles: Tensor) -> Tensor:
         [torch.stack([c, -s, z], -1), torch.stack([s, c, z], -1), torch.stack([z, z, o], -1)],
         -2,
     )
+
+
+def _plane_score(
+    src: Tensor,
+    valid: Tensor,
+    lengths: Tensor,
+    rot: Tensor,
+    trans: Tensor,
+    index: Any,
+    tid: Tensor,
+    targets: Tensor,
+    target_normals: Tensor,
+    gate: float,
+) -> Tensor:
+    """Truncated point-to-plane RMSE of moved sources, ``B``.
+
+    ``src``: ``B x P x 3`` (``valid``, ``lengths``), moved by ``rot`` / ``trans``; each
+    point's nearest point in target ``tid`` (``targets``, ``target_normals``: ``T x m x 3``)
+    gives its distance to that point's tangent plane, or ``gate`` beyond the gate.
+    """
+    moved = transform_points(src, rot, trans)
+    nn_idx, nn_d2 = nearest_neighbors(index, moved, tid)
+    n_at = target_normals[tid[:, None], nn_idx]
+    p_at = targets[tid[:, None], nn_idx]
+    plane = ((moved - p_at) * n_at).sum(-1)
+    g2 = torch.full((), gate**2, dtype=moved.dtype, device=moved.device)
+    sq = torch.where(valid & (nn_d2 <= gate**2), plane.square(), g2)
+    sq = torch.where(valid, sq, torch.zeros_like(g2))
+    return (sq.sum(1) / lengths.to(moved.dtype)).sqrt()
 
 
 def _empty(cloud: Tensor, fingers: tuple[str, ...], g: GraspType, dropped: int) -> GraspCandidates:
@@ -128,6 +179,7 @@ def find_grasp_candidates(
     yaw_hypotheses: int = 4,
     max_iterations: int = 30,
     tolerance: float = 1e-6,
+    refine: bool = True,
 ) -> GraspCandidates:
     """Finds potential grasp locations of one grasp type in a cloud (Algorithm 1).
 
@@ -149,6 +201,8 @@ def find_grasp_candidates(
         max_subset_points: larger subsets are thinned at random.
         yaw_hypotheses: initial rotations about world z per pair (evenly spaced).
         max_iterations, tolerance: passed to :func:`icp`.
+        refine: polish each subset's winner by point-to-plane ICP against the whole cloud
+            (one extra batched call of ``N`` pairs) and score it there.
 
     Returns:
         :class:`GraspCandidates` (possibly with 0 rows; see the module docstring).
@@ -172,17 +226,22 @@ def find_grasp_candidates(
             "expected yaw_hypotheses >= 1, max_subset_points >= 3 and subset_scale > 0, got "
             f"{yaw_hypotheses}, {max_subset_points}, {subset_scale}"
         )
-    pts = as_cloud(cloud, "cloud", min_points=10)
-    dev, dt = pts.device, pts.dtype
+    pts_in = as_cloud(cloud, "cloud", min_points=10)
+    dev, dt = pts_in.device, pts_in.dtype
+    if normals is not None:
+        nrm_in = as_cloud(normals, "normals", dtype=dt, device=dev)
+        if nrm_in.shape != pts_in.shape:
+            raise InputError(
+                f"normals: expected shape {tuple(pts_in.shape)} like cloud, got "
+                f"{tuple(nrm_in.shape)}"
+            )
+    # canonical (lexicographic) point order, so results do not depend on the input order
+    order = _lexsort(pts_in)
+    pts = pts_in[order]
     if normals is None:
         nrm = estimate_normals(pts, camera_position=camera_position)
     else:
-        nrm = as_cloud(normals, "normals", dtype=dt, device=dev)
-        if nrm.shape != pts.shape:
-            raise InputError(
-                f"normals: expected shape {tuple(pts.shape)} like cloud, got {tuple(nrm.shape)}"
-            )
-        nrm = torch.nn.functional.normalize(nrm, dim=1)
+        nrm = torch.nn.functional.normalize(nrm_in[order], dim=1)
     patches: list[tuple[int, ContactPatch]] = [
         (j, p) for j, p in enumerate(database.patches(g)) if all(f in p.fingers for f in fingers)
     ]
@@ -225,11 +284,11 @@ def find_grasp_candidates(
     keys = torch.rand(n_c, n, generator=generator, device="cpu").to(dev, dt)
     keys = torch.where(inside, keys, torch.full((), 2.0, dtype=dt, device=dev))
     kk = min(max_subset_points, n)
-    order = keys.argsort(dim=1)[:, :kk]
+    sub_order = keys.argsort(dim=1)[:, :kk]
     s_len = inside.sum(1).clamp_max(kk)
     ok_subset = s_len >= 3
     s_len = s_len.clamp_min(3)
-    tgt = pts[order]  # N x kk x 3 (first s_len valid)
+    tgt = pts[sub_order]  # N x kk x 3 (first s_len valid)
     index = build_target_index(tgt, s_len)
 
     # all pairs (subset i, patch k, yaw h)
@@ -244,13 +303,31 @@ def find_grasp_candidates(
         max_correspondence_distance=gate, source_lengths=p_len[kk_idx], target_ids=ii,
         init_rotation=r0, init_translation=t0,
     )
-    score = (res.fitness * res.rmse.square() + (1 - res.fitness) * gate**2).clamp_min(0).sqrt()
-    score = score.reshape(n_c, m_count * h_count)
+    score = _plane_score(
+        src[kk_idx], p_valid[kk_idx], p_len[kk_idx], res.rotation, res.translation, index, ii,
+        tgt, nrm[sub_order], gate,
+    ).reshape(n_c, m_count * h_count)
     best_score, best = score.min(dim=1)
     pair = torch.arange(n_c, device=dev) * (m_count * h_count) + best
     kbest = kk_idx[pair]
     rot, trans = res.rotation[pair], res.translation[pair]
     fit = res.fitness[pair]
+    if refine:
+        # polish each winner against the whole cloud (no subset boundary to slide against)
+        full = build_target_index(
+            pts[None].to(torch.float32), target_normals=nrm[None].to(torch.float32)
+        )
+        zeros = torch.zeros(n_c, dtype=torch.long, device=dev)
+        res2 = icp(
+            src[kbest], full, max_iterations=max_iterations, tolerance=tolerance,
+            max_correspondence_distance=gate, source_lengths=p_len[kbest], target_ids=zeros,
+            init_rotation=rot, init_translation=trans, method="point_to_plane",
+        )
+        rot, trans, fit = res2.rotation, res2.translation, res2.fitness
+        best_score = _plane_score(
+            src[kbest], p_valid[kbest], p_len[kbest], rot, trans, full, zeros, pts[None],
+            nrm[None], gate,
+        )
 
     # finger regions: nearest moved patch point of each cloud point, within r_region
     moved = transform_points(src[kbest], rot, trans)  # N x P x 3
@@ -276,6 +353,9 @@ def find_grasp_candidates(
     if not bool(keep.any()):
         return _empty(pts, fingers, g, dropped)
     ctx = torch.cat([centers, normals_c], dim=-1).reshape(n_c, 6 * f_count)
+    masks_in = torch.zeros_like(masks)
+    masks_in[:, :, order] = masks  # back to the caller's point order
+    masks, seeds = masks_in, order[seeds]
     orig_j = torch.tensor([j for j, _ in patches], device=dev)[kbest]
     return GraspCandidates(
         contexts=ctx[keep],

@@ -50,7 +50,14 @@ from torch import Tensor
 from hgrasp_torch.exceptions import InputError, PointCloudError, ShapeError
 from hgrasp_torch.perception.cloud import pad_clouds
 
-__all__ = ["ICPResult", "TargetIndex", "build_target_index", "icp", "transform_points"]
+__all__ = [
+    "ICPResult",
+    "TargetIndex",
+    "build_target_index",
+    "icp",
+    "nearest_neighbors",
+    "transform_points",
+]
 
 _K_LOCAL = 16  # neighbours considered when filling a point's local grid
 _K_GRAPH = 16  # neighbours per greedy-descent step ("exact" matching)
@@ -123,6 +130,7 @@ class TargetIndex:
         coarse_inv_cell: ``T x 3`` inverse coarse cell sizes.
         coarse_table: ``(T * G0^3)`` flat index of the nearest point to each coarse cell.
         spacing: ``T`` median nearest-neighbour distance of each target.
+        normals: ``(T * m) x 3`` unit target normals (for point-to-plane ICP), or ``None``.
     """
 
     points: Tensor
@@ -137,6 +145,7 @@ class TargetIndex:
     coarse_inv_cell: Tensor
     coarse_table: Tensor
     spacing: Tensor
+    normals: Tensor | None = None
 
     @property
     def num_targets(self) -> int:
@@ -158,7 +167,9 @@ def _grid_offsets(g: int, device: torch.device, dtype: torch.dtype) -> Tensor:
 
 
 def build_target_index(
-    target: Tensor | Sequence[Any], target_lengths: Tensor | Sequence[int] | None = None
+    target: Tensor | Sequence[Any],
+    target_lengths: Tensor | Sequence[int] | None = None,
+    target_normals: Tensor | Sequence[Any] | None = None,
 ) -> TargetIndex:
     """Builds the spatial index :func:`icp` uses, once per set of targets.
 
@@ -166,6 +177,7 @@ def build_target_index(
         target: ``T x m x 3`` padded targets (with ``target_lengths``) or a sequence of
             ``m_t x 3`` clouds. Each needs at least 3 points.
         target_lengths: ``T`` valid points per padded target, or ``None`` for full.
+        target_normals: normals laid out like ``target`` (needed for point-to-plane ICP).
 
     Returns:
         A :class:`TargetIndex` on the targets' device and dtype.
@@ -203,6 +215,17 @@ def build_target_index(
     flat = pc.reshape(-1, 3).contiguous()
     neighbors = cand[..., : 1 + min(_K_GRAPH, kk)].reshape(t_count * m, -1).contiguous()
     neighbors_near = cand[..., : 1 + min(_K_NEAR, kk)].reshape(t_count * m, -1).contiguous()
+
+    nflat = None
+    if target_normals is not None:
+        nrm, _ = pad_clouds(target_normals, lens if isinstance(target_normals, Tensor) else None,
+                            name="target_normals")
+        if nrm.shape != pts.shape:
+            raise ShapeError(
+                f"target_normals: expected the layout of target {tuple(pts.shape)}, got "
+                f"{tuple(nrm.shape)}"
+            )
+        nflat = torch.nn.functional.normalize(nrm.to(dt), dim=-1).reshape(-1, 3).contiguous()
 
     # Local grids: for each point, the nearest of (itself + its neighbours) to each cell centre.
     cell = _LOCAL_CELL * spacing  # T
@@ -243,6 +266,7 @@ def build_target_index(
         coarse_inv_cell=1.0 / csize,
         coarse_table=coarse_table,
         spacing=spacing,
+        normals=nflat,
     )
 
 
@@ -298,6 +322,29 @@ def _greedy(
     return cur
 
 
+def nearest_neighbors(
+    index: TargetIndex, points: Tensor, target_ids: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """Nearest target point of each query point, by the index's graph search.
+
+    Args:
+        index: a :class:`TargetIndex` over ``T`` targets.
+        points: ``b x n x 3`` query points (original coordinates).
+        target_ids: ``b`` target of each row (default ``arange(b)``).
+
+    Returns:
+        ``(idx, sq_dist)``: ``b x n`` indices into each target's points (``0 <= idx <
+        lengths[t]``) and squared distances.
+    """
+    b, n, _ = points.shape
+    tid = torch.arange(b, device=points.device) if target_ids is None else target_ids
+    q = points.to(index.flat.dtype) - index.centroid.to(index.flat.dtype)[tid][:, None, :]
+    cur = _coarse_lookup(index, q, tid)
+    cur = _greedy(index, q.reshape(-1, 3), cur.reshape(-1), 4 * _REFINE_STEPS).reshape(b, n)
+    d2 = _sqdist(q, index.flat[cur]).to(points.dtype)
+    return cur - (tid * index.points.shape[1])[:, None], d2
+
+
 def _brute(index: TargetIndex, q: Tensor, tid: Tensor) -> Tensor:
     """Exact nearest neighbours by brute force. ``q``: ``b x n x 3``; ``tid``: ``b``."""
     m = index.points.shape[1]
@@ -349,6 +396,34 @@ def _kabsch(x: Tensor, p: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
     return r, t
 
 
+def _rodrigues(w: Tensor) -> Tensor:
+    """Rotation matrices of rotation vectors ``b x 3``."""
+    ang = w.norm(dim=1, keepdim=True)
+    axis = w / ang.clamp_min(1e-12)
+    x, y, z = axis.unbind(1)
+    o = torch.zeros_like(x)
+    k = torch.stack([o, -z, y, z, o, -x, -y, x, o], 1).reshape(-1, 3, 3)
+    s, c = ang.sin()[..., None], ang.cos()[..., None]
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(k)
+    return eye + s * k + (1 - c) * (k @ k)
+
+
+def _plane_step(
+    y: Tensor, p: Tensor, nq: Tensor, w: Tensor, r: Tensor, t: Tensor
+) -> tuple[Tensor, Tensor]:
+    """One linearised point-to-plane update of ``(r, t)`` given moved points ``y``."""
+    res = ((y - p) * nq).sum(-1) * w  # b x n
+    jac = torch.cat([torch.linalg.cross(y, nq), nq], -1)  # b x n x 6
+    jw = jac * w[..., None]
+    a = (jw.transpose(1, 2) @ jac).to(torch.float64)
+    b = (jw * res[..., None]).sum(1).to(torch.float64)
+    lam = 1e-9 * a.diagonal(dim1=1, dim2=2).sum(-1).clamp_min(1e-18)
+    a = a + lam[:, None, None] * torch.eye(6, dtype=torch.float64, device=y.device)
+    x = -torch.linalg.solve(a, b).to(y.dtype)
+    dr = _rodrigues(x[:, :3])
+    return dr @ r, (dr @ t[..., None])[..., 0] + x[:, 3:]
+
+
 def icp(
     source: Tensor | Sequence[Any],
     target: Tensor | Sequence[Any] | TargetIndex,
@@ -364,6 +439,7 @@ def icp(
     exact: bool = False,
     dtype: torch.dtype | None = torch.float32,
     matching: str = "exact",
+    method: str = "point_to_point",
 ) -> ICPResult:
     """Aligns each source cloud onto its target by point-to-point ICP, all pairs at once.
 
@@ -392,6 +468,10 @@ def icp(
             brute-force search, residuals with Open3D's) or ``"fast"`` (the 8-NN graph: about
             twice as fast, occasionally stuck at a near neighbour, residuals a few percent
             higher).
+        method: ``"point_to_point"`` (Kabsch fit) or ``"point_to_plane"`` (one linearised
+            Gauss-Newton step per iteration on the distances to the matched points'
+            tangent planes; needs a :class:`TargetIndex` built with ``target_normals``).
+            ``rmse`` is the point-to-point inlier RMSE either way.
         dtype: working precision (float32 by default: coordinates are centred per cloud,
             so float32 resolves nanometres on objects of centimetres); ``None`` uses the
             inputs' dtype. Results come back in the source's dtype.
@@ -416,10 +496,20 @@ def icp(
     if matching not in ("exact", "fast"):
         raise InputError(f"icp: expected matching 'exact' or 'fast', got {matching!r}")
     near = matching == "fast"
+    if method not in ("point_to_point", "point_to_plane"):
+        raise InputError(
+            f"icp: expected method 'point_to_point' or 'point_to_plane', got {method!r}"
+        )
     x_pad, xl = pad_clouds(source, source_lengths, name="source", min_points=3)
     index = (
         target if isinstance(target, TargetIndex) else build_target_index(target, target_lengths)
     )
+    plane = method == "point_to_plane"
+    if plane and index.normals is None:
+        raise InputError(
+            "icp: point_to_plane needs target normals; pass a TargetIndex built with "
+            "build_target_index(target, lengths, target_normals)"
+        )
     if index.device != x_pad.device:
         raise InputError(
             f"icp: source is on {x_pad.device} but target on {index.device}; move both to "
@@ -500,7 +590,11 @@ def icp(
     for k in range(1, int(max_iterations) + 1):
         failed = cnt < 3
         ok = ~failed
-        r_new, t_new = _kabsch(xa, p, w)
+        if plane:
+            nq = index.normals.to(wdt).index_select(0, cur.reshape(-1)).reshape(-1, n, 3)
+            r_new, t_new = _plane_step(transform_points(xa, ra, tra), p, nq, w, ra, tra)
+        else:
+            r_new, t_new = _kabsch(xa, p, w)
         ra = torch.where(ok[:, None, None], r_new, ra)
         tra = torch.where(ok[:, None], t_new, tra)
         it = it + ok.to(torch.long)

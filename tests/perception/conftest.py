@@ -19,10 +19,13 @@ def blob_directions(n: int) -> Tensor:
 
 
 def blob_radius(v: Tensor) -> Tensor:
-    """Radius of an asymmetric bumpy object (about 2-3 cm) in unit direction ``v``."""
+    """Radius of an asymmetric bumpy object (about 2-3 cm) in unit direction ``v``.
+
+    Egg-shaped along x and bumped so that no rotation maps a region onto another one.
+    """
     x, y, z = v.unbind(-1)
-    return 0.025 * (1 + 0.25 * torch.sin(2.0 * x + 0.5) * torch.cos(1.5 * y) + 0.15 * z**3
-                    + 0.1 * x * y)
+    return 0.025 * (1 + 0.2 * torch.sin(2.0 * x + 0.5) * torch.cos(1.5 * y) + 0.12 * z**3
+                    + 0.15 * x + 0.1 * torch.sin(3.0 * y + 1.0) * x)
 
 
 def blob(n: int = 2000, base_z: float = 0.03) -> tuple[Tensor, Tensor]:
@@ -71,3 +74,13 @@ def shapes() -> SimpleNamespace:
         blob=blob, blob_radius=blob_radius, blob_directions=blob_directions, yaw_matrix=yaw_matrix,
         random_rotation=random_rotation,
     )
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Perception tests run many small tensor ops: on a shared 2-core machine two intra-op
+    threads made them about 5x slower (OpenMP synchronisation), so use one and restore."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -85,7 +85,9 @@ def test_local_contexts_and_thetas_are_invariant_to_planar_motion():
         assert torch.allclose(f2.context_to_local(s2), f.context_to_local(s), atol=1e-12)
         a, b = f2.theta_to_local(th2), f.theta_to_local(theta)
         assert torch.allclose(a[:, :6], b[:, :6], atol=1e-12)
-        same = torch.minimum((a[:, 6:] - b[:, 6:]).abs().amax(1), (a[:, 6:] + b[:, 6:]).abs().amax(1))
+        dq_minus = (a[:, 6:] - b[:, 6:]).abs().amax(1)
+        dq_plus = (a[:, 6:] + b[:, 6:]).abs().amax(1)
+        same = torch.minimum(dq_minus, dq_plus)  # q and -q are one rotation
         assert bool((same < 1e-12).all())
 
 

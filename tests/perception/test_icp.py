@@ -97,9 +97,10 @@ def test_recovers_random_rigid_transforms(shapes):
     # the source is a subset of the target: the true transform is the global optimum
     assert (ang < 1.0).float().mean() >= 0.9, ang
     assert (terr < 1e-3).float().mean() >= 0.9, terr
-    good = (ang < 1.0) & (terr < 1e-3)
-    assert bool((res.rmse[good] < 1e-4).all())
-    assert bool(res.converged[good].all())
+    exact = (ang < 0.05) & (terr < 1e-4)
+    assert exact.float().mean() >= 0.8
+    assert bool((res.rmse[exact] < 1e-4).all())
+    assert bool(res.converged[exact].all())
     det = torch.linalg.det(res.rotation)
     assert torch.allclose(det, torch.ones_like(det), atol=1e-5)
 

@@ -1,0 +1,155 @@
+"""Algorithm 1 on a moved object: finds the demonstrated contact regions."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from hgrasp_torch.environment import GraspType
+from hgrasp_torch.exceptions import InputError, PointCloudError
+from hgrasp_torch.perception.candidates import context_dim, find_grasp_candidates
+from hgrasp_torch.perception.database import ContactDatabase
+from hgrasp_torch.perception.frames import CandidateFrame
+
+CENTRE = torch.tensor([0.0, 0.0, 0.03], dtype=torch.float64)
+PSI, SHIFT = 0.9, torch.tensor([0.30, -0.20, 0.0], dtype=torch.float64)
+
+
+def _yaw(psi: float) -> torch.Tensor:
+    c, s = math.cos(psi), math.sin(psi)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def _sample(shapes, n: int, seed: int):
+    """An independent random sampling of the object surface (points, outward normals)."""
+    g = torch.Generator().manual_seed(seed)
+    v = torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=torch.float64), dim=1)
+    p = (v * shapes.blob_radius(v)[:, None]).requires_grad_(True)
+    f = p.norm(dim=1) - shapes.blob_radius(p / p.norm(dim=1, keepdim=True))
+    (grad,) = torch.autograd.grad(f.sum(), p)
+    return p.detach() + CENTRE, torch.nn.functional.normalize(grad, dim=1)
+
+
+def _demo(shapes):
+    """Database from a demonstrated pinch on the object at the origin (object frame = world)."""
+    pts, nrm = shapes.blob(2500)
+    def at(d):
+        d = torch.nn.functional.normalize(torch.tensor(d, dtype=torch.float64), dim=0)
+        return pts[(torch.nn.functional.normalize(pts - CENTRE, dim=1) @ d).argmax()]
+    contacts = {"thumb": at([1.0, 0.2, 0.3])[None], "index": at([-0.2, -1.0, 0.5])[None]}
+    db = ContactDatabase(radius=0.01)
+    pose = torch.tensor([0, 0, 0, 1, 0, 0, 0], dtype=torch.float64)
+    db.add(GraspType.PRECISION, pts, contacts, object_pose=pose, object_normals=nrm)
+    return db
+
+
+def _expected(db, rot, shift):
+    """Oracle: the demonstrated regions' centres / normals moved with the object."""
+    (patch,) = db[GraspType.PRECISION]
+    ctx = []
+    for f in ("thumb", "index"):
+        c = patch.finger_points(f).mean(0) @ rot.T + shift
+        ctx += [c, patch.normal(f) @ rot.T]
+    return torch.cat(ctx)
+
+
+def _check_best(cands, expected, pos_tol=2.5e-3, deg_tol=10.0):
+    i = int(cands.residuals.argmin())
+    s = cands.contexts[i].reshape(2, 2, 3)
+    e = expected.reshape(2, 2, 3)
+    pos_err = (s[:, 0] - e[:, 0]).norm(dim=1).max()
+    ang = torch.rad2deg(torch.acos((s[:, 1] * e[:, 1]).sum(1).clamp(-1, 1))).max()
+    assert pos_err < pos_tol, (pos_err, cands.residuals)
+    assert ang < deg_tol, ang
+    return i
+
+
+def test_finds_demonstrated_regions_on_a_moved_object(shapes):
+    db = _demo(shapes)
+    rot = _yaw(PSI)
+    pts, nrm = _sample(shapes, 2200, seed=1)
+    pts, nrm = (pts - CENTRE) @ rot.T + CENTRE + SHIFT, nrm @ rot.T
+    shift = SHIFT + CENTRE - rot @ CENTRE  # object pose: x -> rot x + shift
+    g = torch.Generator().manual_seed(0)
+    cands = find_grasp_candidates(pts, db, 24, generator=g, normals=nrm, yaw_hypotheses=8)
+    assert len(cands) + cands.num_dropped == 24
+    assert cands.contexts.shape == (len(cands), context_dim(("thumb", "index"))) == (
+        len(cands), 12)
+    assert cands.region_masks.shape == (len(cands), 2, pts.shape[0])
+    i = _check_best(cands, _expected(db, rot, shift))
+    # the transform of the best candidate is the object's motion (patch frame = object frame)
+    r_err = torch.rad2deg(torch.acos(((cands.rotation[i].T @ rot).trace() - 1).clamp(-2, 2) / 2))
+    assert r_err < 3.0
+    assert (cands.translation[i] - shift).norm() < 2e-3
+    # the regions are where the contexts say, and every kept candidate has both regions
+    assert bool((cands.region_masks.sum(2) > 0).all())
+    thumb_pts = cands.region(i, "thumb", pts)
+    assert torch.allclose(thumb_pts.mean(0), cands.centers[i, 0])
+    # in the candidate frame, the context matches the demonstration's (planar invariance)
+    demo_ctx = _expected(db, torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
+    f_demo = CandidateFrame.from_context(demo_ctx)
+    f_cand = CandidateFrame.from_context(cands.contexts[i])
+    loc_err = f_cand.context_to_local(cands.contexts[i]) - f_demo.context_to_local(demo_ctx)
+    assert loc_err.reshape(2, 2, 3)[:, 0].norm(dim=1).max() < 3e-3
+
+
+def test_results_do_not_depend_on_point_order(shapes):
+    db = _demo(shapes)
+    pts, nrm = _sample(shapes, 1500, seed=2)
+    perm = torch.randperm(pts.shape[0], generator=torch.Generator().manual_seed(5))
+    a = find_grasp_candidates(pts, db, 10, generator=torch.Generator().manual_seed(3),
+                              normals=nrm, yaw_hypotheses=4)
+    b = find_grasp_candidates(pts[perm], db, 10, generator=torch.Generator().manual_seed(3),
+                              normals=nrm[perm], yaw_hypotheses=4)
+    assert len(a) == len(b)
+    assert torch.allclose(a.contexts, b.contexts, atol=1e-9)
+    assert torch.allclose(a.residuals, b.residuals, atol=1e-9)
+    assert torch.equal(a.region_masks[:, :, perm], b.region_masks)
+    assert torch.equal(perm[b.seeds], a.seeds)
+
+
+def test_partial_view_with_estimated_normals(shapes):
+    db = _demo(shapes)
+    rot = _yaw(-0.6)
+    shift_t = torch.tensor([-0.1, 0.25, 0.0], dtype=torch.float64)
+    pts, nrm = _sample(shapes, 3000, seed=4)
+    pts, nrm = (pts - CENTRE) @ rot.T + CENTRE + shift_t, nrm @ rot.T
+    cam = CENTRE + shift_t + rot @ torch.tensor([0.25, -0.25, 0.3], dtype=torch.float64)
+    visible = ((cam - pts) * nrm).sum(1) > 0  # only the camera-facing side
+    assert 0.3 < float(visible.float().mean()) < 0.7
+    cands = find_grasp_candidates(pts[visible], db, 24, generator=torch.Generator().manual_seed(1),
+                                  camera_position=cam, yaw_hypotheses=8)
+    shift = shift_t + CENTRE - rot @ CENTRE
+    _check_best(cands, _expected(db, rot, shift))
+
+
+def test_degenerate_regions_are_dropped_and_missing_patches_give_empty(shapes):
+    db = _demo(shapes)
+    # a flat 3 x 3 cm square: the two finger patches (about 4 cm apart) never both land on it
+    g = torch.Generator().manual_seed(6)
+    sq = torch.cat([torch.rand(900, 2, generator=g, dtype=torch.float64) * 0.03,
+                    torch.zeros(900, 1, dtype=torch.float64)], 1)
+    out = find_grasp_candidates(sq, db, 8, generator=g, camera_position=[0, 0, 1.0],
+                                yaw_hypotheses=2)
+    assert len(out) + out.num_dropped == 8
+    assert bool((out.region_masks.sum(2) > 0).all())
+    empty = find_grasp_candidates(sq, db, 8, grasp_type=GraspType.POWER, generator=g)
+    assert len(empty) == 0 and empty.contexts.shape == (0, 12)
+    few = find_grasp_candidates(sq, db, 8, fingers=("thumb", "little"), generator=g)
+    assert len(few) == 0
+
+
+def test_bad_inputs_raise_typed_errors(shapes):
+    db = _demo(shapes)
+    with pytest.raises(PointCloudError, match="at least 10"):
+        find_grasp_candidates(torch.rand(5, 3), db, 4)
+    bad = torch.rand(50, 3)
+    bad[3] = float("nan")
+    with pytest.raises(PointCloudError, match="finite"):
+        find_grasp_candidates(bad, db, 4)
+    with pytest.raises(InputError, match="fingers"):
+        find_grasp_candidates(torch.rand(50, 3), db, 4, fingers=("thumb", "toe"))
+    with pytest.raises(InputError, match="num_candidates"):
+        find_grasp_candidates(torch.rand(50, 3), db, 0)
