@@ -82,13 +82,14 @@ def bench_botorch(z, r, repeats: int):
                              outcome_transform=Standardize(1))
         mll = ExactMarginalLogLikelihood(model.likelihood, model)
         count = [0]
+        forward = mll.forward
 
-        def tick(*_args, count=count):
-            count[0] += 1
+        def counted(*args, count=count, forward=forward, **kwargs):
+            count[0] += 1  # GPyTorch's Module.__call__ skips nn.Module hooks
+            return forward(*args, **kwargs)
 
-        hook = mll.register_forward_hook(tick)
+        mll.forward = counted
         fit_gpytorch_mll(mll)
-        hook.remove()
         times.append(time.perf_counter() - t0)
         evals.append(count[0])
     return statistics.median(times), statistics.median(evals)

@@ -263,6 +263,7 @@ class _OptResult:
     nfev: int
     ok: bool
     message: str
+    jitter: float = 0.0
 
 
 @dataclass
@@ -686,7 +687,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
 
     def _optimize(self, x0: np.ndarray, maxiter: int, ftol: float = 2.2e-9) -> _OptResult:
         params = self._opt_params()
-        best = {"loss": math.inf, "x": x0.copy()}
+        best = {"loss": math.inf, "x": x0.copy(), "jitter": 0.0}
 
         def fun(vec: np.ndarray) -> tuple[float, np.ndarray]:
             self._set_vector(vec)
@@ -697,7 +698,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
             if not (math.isfinite(val) and np.all(np.isfinite(grad))):
                 return 1e10, np.zeros_like(vec)
             if val < best["loss"]:
-                best["loss"], best["x"] = val, vec.copy()
+                best["loss"], best["x"], best["jitter"] = val, vec.copy(), self._jitter
             return val, grad
 
         try:
@@ -712,7 +713,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
                 p.grad = None
         ok = math.isfinite(best["loss"]) and best["loss"] < 1e9
         self._set_vector(best["x"])
-        return _OptResult(best["x"], best["loss"], nit, nfev, ok, msg)
+        return _OptResult(best["x"], best["loss"], nit, nfev, ok, msg, best["jitter"])
 
     # ------------------------------------------------------------------ fitting
     def fit(self, mode: Literal["auto", "warm", "cold"] = "auto") -> FitReport:
@@ -765,9 +766,8 @@ class ReturnGP(ExactGP, GPyTorchModel):
             best = min(good, key=lambda r: r.loss)
             self._set_vector(best.x)
             self._fitted = True
-            self._loss_at(best.x)  # records the jitter at the accepted optimum
             report = FitReport(True, used, nit, nfev, float(best.loss), self.n_train,
-                               best.message, self._jitter)
+                               best.message, best.jitter)
         except Exception as exc:  # a bad fit must never stop a learning run
             self._set_vector(previous)
             report = FitReport(False, "kept", nit, nfev, self._loss_at(previous), self.n_train,

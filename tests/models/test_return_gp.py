@@ -216,3 +216,21 @@ def test_bad_training_data_and_options():
         gp.posterior(torch.rand(4, 3, dtype=D64))
     with pytest.raises(ConfigError):
         gp.fit("hot")
+
+
+def test_jitter_escalation_recovers_indefinite_matrices():
+    from hgrasp_torch.models.return_gp import _CholeskyFailure
+
+    a = torch.ones(6, 6, dtype=D64) - 1e-10 * torch.eye(6, dtype=D64)  # slightly indefinite
+    with pytest.raises(RuntimeError):
+        torch.linalg.cholesky(a)
+    chol, jitter = ReturnGP._cholesky(a)
+    assert jitter > 0 and torch.isfinite(chol).all()
+    assert torch.allclose(chol @ chol.T, a + jitter * torch.eye(6, dtype=D64), atol=1e-12)
+    with pytest.raises(_CholeskyFailure):
+        ReturnGP._cholesky(-torch.eye(3, dtype=D64))
+    # a fit on duplicated inputs with a vanishing noise floor reports the jitter it needed
+    z = torch.full((12, 2), 0.5, dtype=D64)
+    r = torch.linspace(0, 1, 12, dtype=D64)
+    rep = ReturnGP(z, r, noise_floor=1e-14, priors=False).fit()
+    assert rep.success and rep.jitter >= 0.0
