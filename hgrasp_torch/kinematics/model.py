@@ -761,9 +761,10 @@ class RobotModel:
     ) -> Tensor:
         """Damped-least-squares iterations on ``N`` problems; returns ``N x J_arm``.
 
-        ``target``: ``N x 4 x 4``. With ``tol``, stops early once every problem has a member of
-        its group (``groups`` consecutive blocks of ``N / groups`` rows: the restarts) within
-        tolerance (checked every 5 iterations).
+        ``target``: ``N x 4 x 4``. With ``tol`` (checked every 5 iterations), a problem whose
+        group has a member within tolerance (``groups`` consecutive blocks of ``N / groups``
+        rows: the restarts of one target) is frozen and dropped from the batch, so that the
+        remaining (hard or unreachable) targets do not keep the whole batch iterating.
         """
         if self._arm_chain is None:
             raise KinematicsError(f"robot {self.description.name!r} has no arm joints")
@@ -778,14 +779,32 @@ class RobotModel:
         m_r, m_p = self._tool_post(root_tool)
         t_r, t_p = target[:, :3, :3], target[:, :3, 3]
         n_switch = int(round(0.6 * iterations)) if len(damping) > 1 else iterations
+        n_rows = q.shape[0]
+        per_group = n_rows // groups
+        out = q  # rows frozen by the early stop are written here
+        rows: Tensor | None = None  # active rows (None: all)
         for it in range(iterations):
             r, p, jac = self._arm_kin(q, m_r, m_p)
             ep = t_p - p
             er, ang = rotation_error(t_r, r)
             if tol is not None and it % 5 == 0:
                 ok = (ep.norm(dim=-1) < tol[0]) & (ang < tol[1])
-                if bool(ok.reshape(groups, -1).any(0).all()):
-                    break
+                idx = torch.arange(n_rows, device=q.device) if rows is None else rows
+                target_id = idx % per_group
+                done = torch.zeros(per_group, dtype=torch.bool, device=q.device)
+                done[target_id[ok]] = True
+                keep = ~done[target_id]
+                if not bool(keep.all()):
+                    if rows is None:
+                        out = q.clone()
+                    out[idx] = q
+                    if not bool(keep.any()):
+                        return out
+                    rows = idx[keep]
+                    q, q_null, t_r, t_p = q[keep], q_null[keep], t_r[keep], t_p[keep]
+                    if m_r.dim() == 3:
+                        m_r, m_p = m_r[keep], m_p[keep]
+                    r, p, jac, ep, er = r[keep], p[keep], jac[keep], ep[keep], er[keep]
             e = torch.cat([ep, er], -1) * w
             if it < n_switch and lam0 != lam1:
                 # per problem: the large damping while the weighted error exceeds 1 cm, then
@@ -806,7 +825,10 @@ class RobotModel:
             mx = dq.abs().amax(-1, keepdim=True)
             dq = dq * torch.clamp(max_step / mx.clamp_min(1e-12), max=1.0)
             q = torch.minimum(torch.maximum(q + dq, lo), hi)
-        return q
+        if rows is None:
+            return q
+        out[rows] = q
+        return out
 
     def tool_errors(
         self, q_arm: Tensor, target_pos: Tensor, target_quat: Tensor, q_hand: Tensor | None = None
