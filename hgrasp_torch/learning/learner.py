@@ -42,8 +42,9 @@ Randomness
 
 from __future__ import annotations
 
+import contextlib
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -452,7 +453,8 @@ class HierarchicalLearner:
             fields["theta_local"] = tuple(float(v) for v in theta_local)
             fields["theta"] = tuple(float(v) for v in theta_world)
             if self.record_trace and _accepts_record_trace(self.env):
-                result = self.env.execute(theta_world, GraspType(g), record_trace=True)
+                with _base_safe_link_states():
+                    result = self.env.execute(theta_world, GraspType(g), record_trace=True)
             else:
                 result = self.env.execute(theta_world, GraspType(g))
         except Exception as exc:  # noqa: BLE001
@@ -687,6 +689,39 @@ def _robot_model(env: Environment) -> Any:
         if isinstance(m, RobotModel):
             return m
     return None
+
+
+@contextlib.contextmanager
+def _base_safe_link_states() -> Iterator[None]:
+    """Works around a crash: PyBullet 3.2.7's ``getLinkStates`` segfaults when the index
+    list holds -1 (the base), which ``hgrasp_torch.sim``'s trace recorder passes. Within the
+    block, ``pybullet.getLinkStates`` answers the base from ``getBasePositionAndOrientation``
+    (centre-of-mass frame) and the links from the original call. Restored on exit.
+    """
+    try:
+        import pybullet
+    except ImportError:  # not the simulator: nothing to guard
+        yield
+        return
+    original = pybullet.getLinkStates
+
+    def safe(body_id, link_indices, *args, **kwargs):  # noqa: ANN001 - pybullet's signature
+        idx = [int(i) for i in link_indices]
+        if all(i >= 0 for i in idx):
+            return original(body_id, idx, *args, **kwargs)
+        client = kwargs.get("physicsClientId", 0)
+        links = [i for i in idx if i >= 0]
+        states = dict(zip(links, original(body_id, links, *args, **kwargs) if links else (),
+                          strict=True))
+        pos, orn = pybullet.getBasePositionAndOrientation(body_id, physicsClientId=client)
+        base = (pos, orn, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), pos, orn)
+        return tuple(states[i] if i >= 0 else base for i in idx)
+
+    pybullet.getLinkStates = safe
+    try:
+        yield
+    finally:
+        pybullet.getLinkStates = original
 
 
 def _accepts_record_trace(env: Environment) -> bool:
