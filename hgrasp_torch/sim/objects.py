@@ -23,7 +23,7 @@ Friction values are the object's; Bullet multiplies them with the hand's and the
 (both 1.0), so an object's friction acts against hand and table alike.
 
 The ten transfer objects (paper Table 1) are different shapes and sizes: boxes, cylinders,
-spheres, a lying capsule and two ``pybullet_data`` meshes (duck, mug).
+spheres, a flat box and two ``pybullet_data`` meshes (duck, mug).
 """
 
 from __future__ import annotations
@@ -200,38 +200,38 @@ class ObjectSpec:
             he = he[[2, 1, 0]]
         return he
 
-    def surface_distance(self, points_local: np.ndarray) -> np.ndarray:
-        """Unsigned distance of points (object frame) to the primitive's surface.
+    def signed_distance(self, points_local: np.ndarray) -> np.ndarray:
+        """Signed distance of points (object frame) to the primitive (negative inside).
 
         Args:
             points_local: ``n x 3`` points in the object's frame (centre of the primitive).
 
         Returns:
-            ``n`` distances (m).
+            ``n`` signed distances (m).
         """
         p = np.asarray(points_local, dtype=np.float64).reshape(-1, 3)
         if self.lying:  # rotate the lying axis (x) back onto z
             p = p[:, [2, 1, 0]]
         s = self.size
         if self.shape == "sphere":
-            return np.abs(np.linalg.norm(p, axis=1) - s[0])
+            return np.linalg.norm(p, axis=1) - s[0]
         if self.shape == "box":
             q = np.abs(p) - np.array(s)
-            outside = np.linalg.norm(np.maximum(q, 0), axis=1)
-            inside = np.minimum(q.max(axis=1), 0)
-            return np.abs(outside + inside)
+            return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
         if self.shape == "cylinder":
             r, h = s
             d = np.stack([np.linalg.norm(p[:, :2], axis=1) - r, np.abs(p[:, 2]) - h / 2], 1)
-            outside = np.linalg.norm(np.maximum(d, 0), axis=1)
-            inside = np.minimum(d.max(axis=1), 0)
-            return np.abs(outside + inside)
+            return np.linalg.norm(np.maximum(d, 0), axis=1) + np.minimum(d.max(axis=1), 0)
         if self.shape == "capsule":
             r, h = s
             z = np.clip(p[:, 2], -h / 2, h / 2)
             seg = np.stack([np.zeros_like(z), np.zeros_like(z), z], 1)
-            return np.abs(np.linalg.norm(p - seg, axis=1) - r)
-        raise ConfigError(f"object {self.name!r}: surface distance is known for primitives only")
+            return np.linalg.norm(p - seg, axis=1) - r
+        raise ConfigError(f"object {self.name!r}: distances are known for primitives only")
+
+    def surface_distance(self, points_local: np.ndarray) -> np.ndarray:
+        """Unsigned distance of points (object frame) to the primitive's surface: ``n``."""
+        return np.abs(self.signed_distance(points_local))
 
 
 def _pb_data(rel: str) -> Path:
@@ -266,7 +266,7 @@ def _transfer() -> tuple[ObjectSpec, ...]:
         ObjectSpec("T_rod_thick", "cylinder", (0.017, 0.14), 0.8, 0.5, color=gray),
         ObjectSpec("T_ball_small", "sphere", (0.033,), 0.6, 0.8, pedestal=_PED, color=gray),
         ObjectSpec("T_ball_large", "sphere", (0.04,), 0.7, 0.8, pedestal=_PED, color=gray),
-        ObjectSpec("T_capsule_lying", "capsule", (0.02, 0.06), 0.3, 0.8, lying=True, color=gray),
+        ObjectSpec("T_box_flat", "box", (0.03, 0.02, 0.015), 0.15, 0.8, color=gray),
     ]
     for name, rel, kw in (
         ("T_duck", "duck_vhacd.urdf", {"mass": 0.1, "friction": 1.0}),

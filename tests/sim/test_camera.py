@@ -14,7 +14,7 @@ def _local(obs, spec_pose):
     return (obs.points - spec_pose[:3]) @ r
 
 
-@pytest.mark.parametrize("name", ["P1", "M2", "W1", "T_box_small", "T_capsule_lying"])
+@pytest.mark.parametrize("name", ["P1", "M2", "W1", "T_box_small", "T_box_flat", "T_rod"])
 def test_cloud_on_surface_and_facing_camera(sim, name: str) -> None:
     obs = sim.reset(name, seed=3)
     spec = sim.scene.obj.spec
@@ -22,15 +22,21 @@ def test_cloud_on_surface_and_facing_camera(sim, name: str) -> None:
     assert obs.normals is not None and obs.normals.shape == obs.points.shape
     np.testing.assert_allclose(np.linalg.norm(obs.normals, axis=1), 1.0, atol=1e-9)
     d = spec.surface_distance(_local(obs, obs.object_pose))
-    # TinyRenderer's depth is 24-bit over [near, far]: a few mm at 0.6 m
-    assert np.percentile(d, 95) < 0.003 and d.max() < 0.01
+    # the renderer draws tessellated visual meshes of spheres and cylinders and quantises
+    # depth: a few mm at 0.6-0.8 m
+    assert np.median(d) < 0.002 and np.percentile(d, 95) < 0.005 and d.max() < 0.012
     cam = obs.camera_position
     # normals point out of the object, towards the camera
     assert np.mean(np.sum(obs.normals * (cam - obs.points), axis=1) > 0) == 1.0
-    # only the camera-facing side: the points sit on the camera's half of the object
-    c = obs.object_pose[:3]
-    toward = (cam - c) / np.linalg.norm(cam - c)
-    assert np.mean((obs.points - c) @ toward > -0.004) > 0.97
+    # only the camera-facing side: the ray from each point to the camera never re-enters
+    # the object (points on the far side would have the object in between)
+    r = quat_to_matrix(obs.object_pose[3:])
+    ray = (cam - obs.points) / np.linalg.norm(cam - obs.points, axis=1, keepdims=True)
+    outside = np.ones(len(obs.points), dtype=bool)
+    for t in (0.02, 0.04, 0.08):  # a far-side point's ray runs through the object
+        q = (obs.points + t * ray - obs.object_pose[:3]) @ r
+        outside &= spec.signed_distance(q) > -0.003  # tessellation tolerance
+    assert outside.mean() > 0.97
 
 
 def test_depth_noise_moves_points_off_the_surface() -> None:
