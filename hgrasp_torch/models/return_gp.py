@@ -148,7 +148,7 @@ class ReturnGPConfig:
     input_bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None
     noise_floor: float = 1e-6
     warm_maxiter: int = 40
-    warm_ftol: float = 1e-6
+    warm_ftol: float = 1e-5
     cold_maxiter: int = 300
     restarts: int = 3
     poor_fit_tol: float = 0.05
