@@ -27,7 +27,8 @@ collision:
   margin: 0.02
   body: auto            # auto | full (arm + hand, solved joint path) | hand (no IK)
 perception:
-  num_candidates: 10    # per grasp type
+  num_candidates: 5     # per grasp type
+  frame: translation    # translation | yaw (candidate frame of policies and GPs)
   fingers: [thumb, index]
   patch_radius: 0.012   # contact patch radius (m)
   contact_snap: 0.04    # unseen contacts move to the nearest observed point within this (m)

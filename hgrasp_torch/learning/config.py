@@ -159,6 +159,8 @@ class PerceptionConfig:
     Attributes:
         num_candidates: N, candidates searched per grasp type each trial.
         fingers: fingers whose contact centre and normal make the context s (eq. 9).
+        frame: ``"translation"`` (candidate frame with the world's axes) or ``"yaw"`` (also
+            rotated to thumb -> index); see :func:`hgrasp_torch.learning.learner.make_frames`.
         patch_radius: object points within this distance of a finger's contacts form its
             contact patch in the database (m).
         contact_snap: a contact the camera did not see (no observed point within
@@ -166,8 +168,9 @@ class PerceptionConfig:
             distance (m), else dropped (0: drop every unseen contact).
     """
 
-    num_candidates: int = field(default=10, metadata=_range(1, None))
+    num_candidates: int = field(default=5, metadata=_range(1, None))
     fingers: tuple[str, ...] = ("thumb", "index")
+    frame: str = field(default="translation", metadata=_choices("translation", "yaw"))
     patch_radius: float = field(default=0.012, metadata=_range(0.0, None, lo_open=True))
     contact_snap: float = field(default=0.04, metadata=_range(0.0, None))
 

@@ -8,12 +8,14 @@ window of its last ``K`` rollouts; and one contact database over all types
 :class:`~hgrasp_torch.environment.Environment` protocol.
 
 Frames
-    Policies and GPs live in the candidate frame of
+    Policies and GPs live in a candidate frame built by
     :class:`hgrasp_torch.perception.frames.CandidateFrame`: origin under the contact
-    centroid of the context fingers at table height, x along thumb -> index projected on
-    the horizontal plane, z up. ``s`` and ``theta`` are converted to that frame before they
-    reach a policy or a GP, and ``theta`` back to the world frame before execution, so what
-    is learned generalises over object position and yaw. The database stores both.
+    centroid of the context fingers at table height, z up; its x axis is the world's
+    (``perception.frame = "translation"``, the default, see :func:`make_frames` for why) or
+    thumb -> index projected on the horizontal plane (``"yaw"``). ``s`` and ``theta`` are
+    converted to that frame before they reach a policy or a GP, and ``theta`` back to the
+    world frame before execution, so what is learned generalises over object position (and
+    yaw, with ``"yaw"``). The database stores both.
 
 One trial (:meth:`HierarchicalLearner.run_trial`)
     1. observe: ``env.reset(seed=...)`` places an object and returns its point cloud;
@@ -72,6 +74,7 @@ __all__ = [
     "CandidateSet",
     "normalise_theta_quaternion",
     "CollisionCostFactory",
+    "make_frames",
 ]
 
 #: ``(thetas_world N x 10, grasp_types N, observation) -> N`` collision costs (eq. 24).
@@ -224,7 +227,6 @@ class HierarchicalLearner:
         """
         from hgrasp_torch.models import ReturnGP
         from hgrasp_torch.perception import ContactDatabase
-        from hgrasp_torch.perception.frames import CandidateFrame
         from hgrasp_torch.policies import (
             ContextualGaussianPolicy,
             RolloutWindow,
@@ -258,7 +260,8 @@ class HierarchicalLearner:
             s_world = _context_from_patch(patch, fingers)
             if not np.all(np.isfinite(s_world)):
                 continue
-            frame = CandidateFrame.from_context(torch.as_tensor(s_world).reshape(1, -1), fingers)
+            frame = make_frames(torch.as_tensor(s_world).reshape(1, -1), fingers,
+                                config.perception.frame)
             s_local = _t(frame.context_to_local(torch.as_tensor(s_world).reshape(1, -1)))
             th_local = _t(frame.theta_to_local(
                 torch.as_tensor(np.asarray(demo.theta, dtype=float)).reshape(1, -1)))
@@ -438,7 +441,8 @@ class HierarchicalLearner:
         # 4. execution
         t0 = time.perf_counter()
         model = self.models[g]
-        frame = _single_frame(cands, i, self.fingers)
+        frame = make_frames(torch.as_tensor(cands.contexts_world[i:i + 1]), self.fingers,
+                            self.config.perception.frame)
         s_local = torch.as_tensor(cands.contexts_local[i], dtype=torch.float64)
         try:
             if greedy:
@@ -492,7 +496,6 @@ class HierarchicalLearner:
     # ------------------------------------------------------------------ phases
     def _candidates(self, obs: Observation, seed: int) -> CandidateSet:
         from hgrasp_torch.perception import find_grasp_candidates
-        from hgrasp_torch.perception.frames import CandidateFrame
 
         cloud = torch.as_tensor(np.asarray(obs.points, dtype=float))
         normals = None if obs.normals is None else torch.as_tensor(
@@ -520,7 +523,8 @@ class HierarchicalLearner:
             raise _NoCandidates("; ".join(errors))
         ctx_w_arr = np.concatenate(ctx_w).reshape(-1, ds) if ctx_w else np.zeros((0, ds))
         if len(ctx_w_arr):
-            frames = CandidateFrame.from_context(torch.as_tensor(ctx_w_arr), self.fingers)
+            frames = make_frames(torch.as_tensor(ctx_w_arr), self.fingers,
+                                 self.config.perception.frame)
             ctx_l = _np(frames.context_to_local(torch.as_tensor(ctx_w_arr))).reshape(-1, ds)
         else:
             frames, ctx_l = None, np.zeros((0, ds))
@@ -733,11 +737,25 @@ def _accepts_record_trace(env: Environment) -> bool:
         return False
 
 
-def _single_frame(cands: CandidateSet, i: int, fingers: Sequence[str]) -> Any:
-    """The frame of candidate ``i`` alone (N = 1)."""
+def make_frames(contexts_world: torch.Tensor, fingers: Sequence[str], mode: str) -> Any:
+    """Candidate frames of ``N x 6F`` world contexts (perception.frames.CandidateFrame).
+
+    ``mode="yaw"``: the perception module's frame (translation + yaw from thumb -> index).
+    ``mode="translation"``: the same origin with the world's axes (yaw 0): policies and GPs
+    generalise over object position but keep world orientations. This is the default
+    because the arm reaches only a narrow range of approach azimuths, and on rotationally
+    symmetric objects (spheres, cylinders) the thumb -> index direction of a candidate is
+    arbitrary (measured: candidate yaws spread over +-2 rad on the W and M objects while the
+    demonstrations' were consistent), so rotating theta by it turns most approaches
+    unreachable.
+    """
     from hgrasp_torch.perception.frames import CandidateFrame
 
-    return CandidateFrame.from_context(torch.as_tensor(cands.contexts_world[i:i + 1]), fingers)
+    frames = CandidateFrame.from_context(contexts_world, fingers)
+    if mode == "translation":
+        frames = CandidateFrame(origin=frames.origin, yaw=torch.zeros_like(frames.yaw),
+                                fingers=frames.fingers)
+    return frames
 
 
 def _finger_contacts(result: RolloutResult) -> dict[str, np.ndarray]:
