@@ -13,12 +13,16 @@ Printed: pairs per second of both, the ratio, and the residuals of both on the s
 (inlier RMSE, fitness, and the truncated RMSE sqrt(fit * rmse^2 + (1 - fit) * gate^2)
 that Algorithm 1 ranks by), and how often ours is worse than Open3D by more than 0.1 mm.
 
+Both wall-clock and CPU (process) time are reported; on a shared machine the CPU time of
+a single-threaded run is the steadier measure.
+
 Threads: both sides run with the same thread count (``--threads``, default 1: the machine
 is shared; OMP_NUM_THREADS is set before Open3D is imported and torch.set_num_threads is
 called). Timings are noisy on a shared machine: each side is timed ``--repeats`` times,
 interleaved, and the best (lowest) time of each is compared.
 
 Usage: python benchmarks/bench_icp.py [--subsets 20] [--patches 60] [--threads 1]
+       [--matching exact|fast]
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ def main() -> int:
     ap.add_argument("--tolerance", type=float, default=1e-6)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--matching", default="exact", choices=("exact", "fast"))
     args = ap.parse_args()
 
     os.environ["OMP_NUM_THREADS"] = str(args.threads)
@@ -117,7 +122,8 @@ def main() -> int:
         f"workload: {len(subsets)} subsets x {len(patches)} patches = {b} pairs; patch sizes "
         f"{int(src_len.min())}-{int(src_len.max())}, subset sizes {int(tgt_len.min())}-"
         f"{int(tgt_len.max())}; gate {args.gate} m, max {args.iterations} iterations, "
-        f"tolerance {args.tolerance}; threads {args.threads} (torch {torch.__version__}, "
+        f"tolerance {args.tolerance}; matching {args.matching!r}; threads {args.threads} "
+        f"(torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads)"
     )
 
@@ -129,6 +135,7 @@ def main() -> int:
         return icp(
             src32, index, args.iterations, args.tolerance, args.gate,
             source_lengths=src_len, target_ids=tid, init_rotation=r032, init_translation=t032,
+            matching=args.matching,
         )
 
     if have_o3d:
@@ -164,15 +171,17 @@ def main() -> int:
 
         peer_name = "reference (labelled): our ICP with brute-force final correspondences"
 
-    t_ours, t_peer = [], []
+    t_ours, t_peer, c_ours, c_peer = [], [], [], []
     res = peer = None
     for _ in range(args.repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         res = run_ours()
         t_ours.append(time.perf_counter() - t)
-        t = time.perf_counter()
+        c_ours.append(time.process_time() - c)
+        t, c = time.perf_counter(), time.process_time()
         peer = run_peer()
         t_peer.append(time.perf_counter() - t)
+        c_peer.append(time.process_time() - c)
     assert res is not None and peer is not None
 
     # residuals of ours, re-measured exactly (brute force) at our final transform
@@ -201,7 +210,10 @@ def main() -> int:
           f"{', '.join(f'{x:.3f}' for x in t_ours)} s)")
     print(f"peer : {b / best_p:9.0f} pairs/s  ({best_p / b * 1e3:.3f} ms/pair; all runs "
           f"{', '.join(f'{x:.3f}' for x in t_peer)} s)")
-    print(f"throughput ratio ours / peer: {best_p / best_o:.2f}x")
+    print(f"throughput ratio ours / peer: {best_p / best_o:.2f}x (wall clock)")
+    co, cp = min(c_ours), min(c_peer)
+    print(f"CPU time (process_time, steadier on a shared machine): ours {co / b * 1e3:.3f} "
+          f"ms/pair, peer {cp / b * 1e3:.3f} ms/pair, ratio ours / peer {cp / co:.2f}x")
     print(f"inlier RMSE   mean  ours {ours_rmse.mean() * 1e3:.4f} mm, peer "
           f"{peer_rmse.mean() * 1e3:.4f} mm; median ours {ours_rmse.median() * 1e3:.4f}, "
           f"peer {peer_rmse.median() * 1e3:.4f}")

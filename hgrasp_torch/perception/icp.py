@@ -8,24 +8,28 @@ the moved source point and ``w_i`` rejects correspondences farther than
 stored contact patch against each of a few target subsets, so a batch may name a small set
 of ``T`` targets shared by ``B`` pairs through ``target_ids``.
 
-What makes it fast (measured in ``benchmarks/bench_icp.py``): a dense ``n x m`` distance
-matrix per pair and iteration is bandwidth-bound and about 25x too slow on a CPU. Instead
-:func:`build_target_index` prepares, once per target,
+How the nearest neighbours are found (measured in ``benchmarks/bench_icp.py``): a dense
+``n x m`` distance matrix per pair and iteration is bandwidth-bound and about 25x too slow
+on a CPU. Instead :func:`build_target_index` prepares, once per target (and Algorithm 1
+shares each target among all patches),
 
-* a k-nearest-neighbour graph over the target points (``m x k``),
+* a 16-nearest-neighbour graph over the target points, with each point's neighbour list
+  stored as one contiguous row ``[-2x, -2y, -2z, |p|^2]`` so a greedy step is one row gather
+  and three fused multiply-adds,
 * a small local lookup grid around every target point (``5 x 5 x 5`` cells of half the
-  target's point spacing, each holding the nearest of that point's neighbours to the cell
-  centre), and
-* a coarse grid over the target's bounding box for the very first correspondence.
+  target's point spacing; each cell holds the two points nearest to its centre), and
+* a coarse grid over the target's bounding box for the very first matches.
 
-Each ICP iteration then updates every correspondence from the previous one (warm start):
-one cell lookup in the local grid of the current match (two small gathers per source point,
-no distance matrix). When a pair meets the stopping rule on these correspondences, it is
-switched to exact greedy descent on the k-NN graph (every step moves to the nearest of
-the current match's neighbours until none is nearer) and must meet the rule again; the
-reported ``rmse`` and ``fitness`` are always measured with these refined correspondences.
-Pairs that have stopped leave the working set (their rows are compacted away), so they cost
-nothing further. There are no per-pair Python loops.
+Each iteration starts every correspondence from the previous one (warm start): one cell
+lookup in the local grid of the current match; queries that moved beyond that grid take
+one more greedy step on the graph; and, once a pair's RMSE changes by less than 5% of the
+point spacing per iteration ("settled"), every match takes one greedy step (move to the
+nearest of the current match and its neighbours), which makes the matches those of a
+brute-force search in practice (the tests and the benchmark check this against brute
+force and Open3D). The stopping rule only counts on such checked matches. Pairs that have
+stopped leave the working set (their rows are compacted away), so they cost nothing
+further; there are no per-pair Python loops. ``matching="fast"`` uses an 8-NN graph
+instead (fewer candidates, occasionally a near neighbour instead of the nearest).
 
 The stopping rule is Open3D's: stop when both the inlier fraction (fitness) and the inlier
 RMSE change by less than ``tolerance`` between iterations; ``converged`` is ``False`` for
@@ -34,8 +38,11 @@ pairs that hit ``max_iterations`` or had fewer than 3 inliers.
 Greedy descent on a k-NN graph finds the exact nearest neighbour for query points close to
 a surface sampled without large holes; for points far from the target (outliers beyond the
 correspondence gate) it may stop at a local minimum, which only affects correspondences
-that are rejected anyway. Pass ``exact=True`` to replace the final correspondence pass by
-a brute-force search (for checking; slow).
+that are rejected anyway. Pass ``exact=True`` to re-measure the final ``rmse`` and
+``fitness`` by brute force (for checking; slow).
+
+``method="point_to_plane"`` replaces the Kabsch fit by one linearised Gauss-Newton step on
+the distances to the matched points' tangent planes (target normals required).
 """
 
 from __future__ import annotations
@@ -65,8 +72,9 @@ _K_NEAR = 8  # neighbours per greedy-descent step ("fast" matching)
 _G = 5  # local grid cells per axis
 _LOCAL_CELL = 0.5  # local cell edge in units of the target's median point spacing
 _G0 = 12  # coarse grid cells per axis (first correspondence only)
-_FAR_STEPS = 3  # greedy steps for queries outside their match's local grid
-_KEEP_STEPS = 1  # greedy steps per iteration for every match
+_FAR_STEPS = 1  # extra greedy steps for queries outside their match's local grid
+_KEEP_STEPS = 1  # greedy steps per iteration for every match of a settled pair
+_SETTLE = 0.05  # a pair settles when its RMSE changes by less than this x point spacing
 _REFINE_STEPS = 8  # the most greedy steps for the first matches
 _CHUNK = 1024
 
@@ -122,7 +130,10 @@ class TargetIndex:
         flat: ``(T * m) x 3`` centred points; row ``t * m + j`` is point ``j`` of target ``t``.
         neighbors: ``(T * m) x (1 + k)`` flat indices of each point and its k nearest
             neighbours (self first; padded with self), ``k = 16``.
-        neighbors_near: the first ``1 + 8`` columns of ``neighbors`` (per-iteration check).
+        neighbors_near: the first ``1 + 8`` columns of ``neighbors`` ("fast" matching).
+        rows: ``(T * m) x 4 x (1 + k)``: for the points of each ``neighbors`` row,
+            ``-2x, -2y, -2z`` and ``|p|^2`` (centred coordinates), for greedy descent.
+        rows_near: the same for ``neighbors_near``.
         local_table: ``(T * m * G^3) x 2`` flat indices of the two points nearest to each
             local cell's centre.
         local_inv_cell: ``T`` inverse local cell size.
@@ -139,6 +150,8 @@ class TargetIndex:
     flat: Tensor
     neighbors: Tensor
     neighbors_near: Tensor
+    rows: Tensor
+    rows_near: Tensor
     local_table: Tensor
     local_inv_cell: Tensor
     coarse_lo: Tensor
@@ -158,6 +171,12 @@ class TargetIndex:
     @property
     def dtype(self) -> torch.dtype:
         return self.points.dtype
+
+
+def _rows(flat: Tensor, nbr: Tensor) -> Tensor:
+    """``[-2x, -2y, -2z, |p|^2]`` of each neighbour list, ``r x 4 x k`` (contiguous)."""
+    p = flat[nbr]  # r x k x 3
+    return torch.cat([-2.0 * p, p.square().sum(-1, keepdim=True)], -1).transpose(1, 2).contiguous()
 
 
 def _grid_offsets(g: int, device: torch.device, dtype: torch.dtype) -> Tensor:
@@ -215,6 +234,8 @@ def build_target_index(
     flat = pc.reshape(-1, 3).contiguous()
     neighbors = cand[..., : 1 + min(_K_GRAPH, kk)].reshape(t_count * m, -1).contiguous()
     neighbors_near = cand[..., : 1 + min(_K_NEAR, kk)].reshape(t_count * m, -1).contiguous()
+    rows = _rows(flat, neighbors)
+    rows_near = _rows(flat, neighbors_near)
 
     nflat = None
     if target_normals is not None:
@@ -238,7 +259,9 @@ def build_target_index(
         centres = flat[s : s + _CHUNK, None, :] + offs[None] * cell_flat[s : s + _CHUNK, None, None]
         cp = flat[c]  # c x K x 3
         d = torch.cdist(centres, cp)  # c x G^3 x K
-        two = d.topk(2, dim=2, largest=False).indices  # c x G^3 x 2
+        a1 = d.argmin(dim=2, keepdim=True)
+        a2 = d.scatter(2, a1, float("inf")).argmin(dim=2, keepdim=True)
+        two = torch.cat([a1, a2], 2)  # c x G^3 x 2: nearest and second nearest
         local[s : s + _CHUNK] = c[:, None, :].expand(-1, _G**3, -1).gather(2, two)
     local_table = local.reshape(-1, 2)
 
@@ -260,6 +283,8 @@ def build_target_index(
         flat=flat,
         neighbors=neighbors,
         neighbors_near=neighbors_near,
+        rows=rows,
+        rows_near=rows_near,
         local_table=local_table,
         local_inv_cell=1.0 / cell,
         coarse_lo=lo,
@@ -308,14 +333,23 @@ def _local_step(
 def _greedy(
     index: TargetIndex, q: Tensor, cur: Tensor, steps: int, near: bool = False
 ) -> Tensor:
-    """Greedy descent on the k-NN graph. ``q``: ``r x 3``; ``cur``: ``r``."""
+    """Greedy descent on the k-NN graph. ``q``: ``r x 3``; ``cur``: ``r``.
+
+    Each step gathers one precomputed row per query, ``[-2x, -2y, -2z, |p|^2]`` of the
+    current point and its neighbours (structure of arrays), and ranks them by
+    ``|p|^2 - 2 p.q`` (the squared distance less ``|q|^2``): three fused multiply-adds,
+    no ``r x k x 3`` difference tensor.
+    """
     table = index.neighbors_near if near else index.neighbors
+    rows = index.rows_near if near else index.rows
     k1 = table.shape[1]
+    flat_nbr = table.reshape(-1)
+    qx, qy, qz = (c[:, None] for c in q.to(rows.dtype).unbind(1))
     for s in range(steps):
-        cand = table.index_select(0, cur)  # r x (1 + k)
-        pts = index.flat.index_select(0, cand.reshape(-1)).reshape(-1, k1, 3)
-        d = _sqdist(pts, q[:, None, :])
-        new = cand.gather(1, d.argmin(dim=1, keepdim=True)).squeeze(1)
+        blk = rows.index_select(0, cur)  # r x 4 x (1 + k)
+        score = blk[:, 3].addcmul(blk[:, 0], qx).addcmul_(blk[:, 1], qy).addcmul_(blk[:, 2], qz)
+        a = score.argmin(dim=1)
+        new = flat_nbr.index_select(0, cur * k1 + a)
         if s + 1 < steps and bool((new == cur).all()):
             return new
         cur = new
@@ -563,7 +597,14 @@ def icp(
     ct = index.centroid.to(wdt)[tid]
     flat = index.flat.to(wdt)
     if flat.dtype != index.flat.dtype:
-        index = TargetIndex(**{**index.__dict__, "flat": flat})
+        index = TargetIndex(
+            **{
+                **index.__dict__,
+                "flat": flat,
+                "rows": index.rows.to(wdt),
+                "rows_near": index.rows_near.to(wdt),
+            }
+        )
     # internal transform maps centred source to centred target: y - ct = R (x - cx) + ti
     ti0 = t0 - ct + (r0 @ cx[..., None])[..., 0]
 
@@ -587,6 +628,8 @@ def icp(
     p = flat[cur]
     w, cnt, rmse, fit = _metrics(_sqdist(y, p), va, la, gate2)
 
+    settled = torch.zeros(b, dtype=torch.bool, device=dev)
+    spacing_a = index.spacing.to(wdt)[tid]
     for k in range(1, int(max_iterations) + 1):
         failed = cnt < 3
         ok = ~failed
@@ -607,14 +650,23 @@ def icp(
             qf = y.reshape(-1, 3).index_select(0, rows)
             cf = _greedy(index, qf, cur.reshape(-1).index_select(0, rows), _FAR_STEPS, near)
             cur = cur.reshape(-1).index_copy(0, rows, cf).reshape(cur.shape)
-        # ... and every match is checked against its graph neighbours
-        cur = _greedy(index, y.reshape(-1, 3), cur.reshape(-1), _KEEP_STEPS, near).reshape(
-            cur.shape
-        )
+        # ... and, once the pair has settled, every match is checked against its graph
+        # neighbours (early on, while the residual still drops fast, the lookup suffices)
+        if bool(settled.all()):
+            cur = _greedy(index, y.reshape(-1, 3), cur.reshape(-1), _KEEP_STEPS, near)
+            cur = cur.reshape(-1, n)
+        elif bool(settled.any()):
+            rows = settled.nonzero().squeeze(1)
+            sub = _greedy(
+                index, y[rows].reshape(-1, 3), cur[rows].reshape(-1), _KEEP_STEPS, near
+            )
+            cur = cur.index_copy(0, rows, sub.reshape(-1, n))
         p = flat.index_select(0, cur.reshape(-1)).reshape(cur.shape[0], n, 3)
         prev_rmse, prev_fit = rmse, fit
         w, cnt, rmse, fit = _metrics(_sqdist(y, p), va, la, gate2)
         crit = ((rmse - prev_rmse).abs() < tolerance) & ((fit - prev_fit).abs() < tolerance)
+        crit = crit & settled  # the rule counts only on checked matches
+        settled = settled | ((rmse - prev_rmse).abs() < _SETTLE * spacing_a)
         done_conv = crit & ok
         done = done_conv | failed | (ok if k == int(max_iterations) else torch.zeros_like(ok))
         if bool(done.any()):
@@ -630,6 +682,7 @@ def icp(
             ids, xa, va, la, ta = ids[keep], xa[keep], va[keep], la[keep], ta[keep]
             ra, tra, cur, p, w, cnt = ra[keep], tra[keep], cur[keep], p[keep], w[keep], cnt[keep]
             rmse, fit, it, inv_cell = rmse[keep], fit[keep], it[keep], inv_cell[keep]
+            settled, spacing_a = settled[keep], spacing_a[keep]
 
     rot = out_r
     # back to original coordinates: t = ti + ct - R cx

@@ -12,6 +12,7 @@ from hgrasp_torch.perception.icp import (
     ICPResult,
     build_target_index,
     icp,
+    nearest_neighbors,
     transform_points,
 )
 
@@ -237,3 +238,53 @@ def test_runs_on_gpu_and_matches_cpu(shapes):
     gpu = icp(src.cuda(), tgt.cuda(), max_correspondence_distance=0.02, dtype=torch.float64)
     assert gpu.rotation.device.type == "cuda"
     assert torch.allclose(gpu.rotation.cpu(), cpu.rotation, atol=1e-6)
+
+
+def test_point_to_plane_recovers_transforms_between_different_samplings(shapes):
+    g = torch.Generator().manual_seed(11)
+    srcs, tgts, nrms, rs, ts = [], [], [], [], []
+    for _ in range(6):
+        # two independent samplings of the object: point-to-point has a noise floor,
+        # point-to-plane does not
+        def sample(n):
+            v = torch.nn.functional.normalize(torch.randn(n, 3, generator=g,
+                                                          dtype=torch.float64), dim=1)
+            p = (v * shapes.blob_radius(v)[:, None]).requires_grad_(True)
+            f = p.norm(dim=1) - shapes.blob_radius(p / p.norm(dim=1, keepdim=True))
+            (gr,) = torch.autograd.grad(f.sum(), p)
+            return p.detach(), torch.nn.functional.normalize(gr, dim=1)
+        tp, tn = sample(600)
+        sp, _ = sample(250)
+        r = shapes.random_rotation(g, math.radians(10.0))
+        t = (torch.rand(3, generator=g, dtype=torch.float64) - 0.5) * 0.006
+        srcs.append((sp - t) @ r)
+        tgts.append(tp)
+        nrms.append(tn)
+        rs.append(r)
+        ts.append(t)
+    src, tgt = torch.stack(srcs), torch.stack(tgts)
+    index = build_target_index(tgt, target_normals=torch.stack(nrms))
+    plane = icp(src, index, max_iterations=40, max_correspondence_distance=0.01,
+                method="point_to_plane", dtype=torch.float64)
+    point = icp(src, index, max_iterations=40, max_correspondence_distance=0.01,
+                dtype=torch.float64)
+    r_true, t_true = torch.stack(rs), torch.stack(ts)
+    ang_plane = _angle_deg(plane.rotation, r_true)
+    assert bool((ang_plane < 1.0).all()), ang_plane
+    assert bool(((plane.translation - t_true).norm(dim=1) < 1e-3).all())
+    # and it is closer to the truth than point-to-point on these clouds
+    assert float(ang_plane.mean()) < float(_angle_deg(point.rotation, r_true).mean())
+    with pytest.raises(InputError, match="normals"):
+        icp(src, tgt, method="point_to_plane")
+
+
+def test_nearest_neighbors_match_brute_force(shapes):
+    _, tgt, _, _ = _pairs(shapes, 3, seed=12)
+    g = torch.Generator().manual_seed(0)
+    q = tgt[:, :200] + torch.randn(3, 200, 3, generator=g, dtype=torch.float64) * 0.002
+    idx, d2 = nearest_neighbors(build_target_index(tgt), q)
+    ref_d, ref_i = torch.cdist(q, tgt).min(2)
+    assert (idx == ref_i).float().mean() >= 0.995
+    assert torch.allclose(d2.clamp_min(0).sqrt(), torch.cdist(q, tgt).gather(2, idx[..., None])[
+        ..., 0], atol=1e-7)
+    assert float((d2.clamp_min(0).sqrt() - ref_d).max()) < 5e-4
