@@ -403,6 +403,21 @@ class ReturnGP(ExactGP, GPyTorchModel):
         self.to(_DTYPE)
         self._set_vector(self._default_start())
 
+    def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> ReturnGP:
+        """Honours device moves and casts to float64, ignores casts to any other float dtype.
+
+        BoTorch acquisitions call ``self.to(X)`` on their model; a float32 ``X`` would
+        otherwise round the GP's data and hyperparameters to float32 for good.
+        """
+
+        def keep_dtype(t: Tensor) -> Tensor:
+            out = fn(t)
+            if t.is_floating_point() and out.dtype not in (t.dtype, _DTYPE):
+                return t.to(device=out.device, dtype=_DTYPE)
+            return out
+
+        return super()._apply(keep_dtype, *args, **kwargs)
+
     # ------------------------------------------------------------------ basic properties
     @property
     def dim(self) -> int:

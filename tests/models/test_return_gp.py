@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+from botorch.acquisition import UpperConfidenceBound
 from gpytorch.mlls import ExactMarginalLogLikelihood
 
 from hgrasp_torch.exceptions import ConfigError, InputError, NonFiniteError, ShapeError
@@ -191,6 +192,12 @@ def test_posterior_shapes_and_dtypes(dtype, batch):
     ref = gp.posterior(x.double())
     assert torch.allclose(p.mean.double(), ref.mean, atol=1e-5)
     assert gp.num_outputs == 1
+    # a BoTorch acquisition casts its model to X's dtype: the GP stays float64
+    ucb = UpperConfidenceBound(gp, beta=1.0)(x.reshape(-1, 1, 2))
+    assert ucb.dtype == dtype
+    gp.float()
+    assert gp.train_Z_raw.dtype == D64 and gp.covar_module.outputscale.dtype == D64
+    assert gp.train_inputs[0].dtype == D64
 
 
 def test_bad_training_data_and_options():
