@@ -57,6 +57,9 @@ __all__ = ["RolloutEngine", "PlannedPath", "finger_of_link"]
 #: Physics steps between motor-target updates.
 CONTROL_EVERY = 1
 
+#: IK attempts (each with fresh restarts from the trial's generator) before UNREACHABLE.
+PLAN_ATTEMPTS = 3
+
 
 class _Stop(Exception):
     """Internal: a phase decided the outcome."""
@@ -165,6 +168,21 @@ class RolloutEngine:
         return PlannedPath(q=jp.q[0].detach().cpu().numpy().astype(np.float64), n_approach=n_app,
                            dt=dt)
 
+    def _plan_with_retries(
+        self, theta: np.ndarray, recipe: GraspRecipe, generator: torch.Generator
+    ) -> PlannedPath:
+        """Plans; when the IK's random restarts miss a reachable first pose (it happens for
+        some generator states), retries with ``PLAN_ATTEMPTS - 1`` further restart streams
+        drawn from the same generator (deterministic for a seed)."""
+        last: _Stop | None = None
+        for _ in range(PLAN_ATTEMPTS):
+            try:
+                return self.plan(theta, recipe, generator)
+            except _Stop as stop:
+                last = stop
+        assert last is not None
+        raise _Stop(last.outcome, f"{last.reason} (after {PLAN_ATTEMPTS} IK attempts)")
+
     # ================================================================== execution
     def execute(
         self,
@@ -191,7 +209,7 @@ class RolloutEngine:
             theta = self._check_theta(theta)
             t0 = time.perf_counter()
             try:
-                plan = self.plan(theta, recipe, generator)
+                plan = self._plan_with_retries(theta, recipe, generator)
             except _Stop:
                 raise
             except HGraspError as exc:
@@ -472,7 +490,7 @@ class RolloutEngine:
         if self._trace and self._sim_t - self._trace[-1][0] < 1.0 / 30.0 - 1e-9:
             return
         sc, c = self.scene, self.scene.client
-        idx = sorted(sc.index_link)
+        idx = [i for i in sorted(sc.index_link) if i >= 0]
         states = p.getLinkStates(sc.robot, idx, physicsClientId=c)
         pos = np.array([s[4] for s in states])
         quat = np.array([[s[5][3], s[5][0], s[5][1], s[5][2]] for s in states])
@@ -485,7 +503,7 @@ class RolloutEngine:
         if not tr:
             return None
         sc = self.scene
-        names = tuple(sc.index_link[i] for i in sorted(sc.index_link))
+        names = tuple(sc.index_link[i] for i in sorted(sc.index_link) if i >= 0)
         return RolloutTrace(
             times=np.array([t[0] for t in tr]), link_names=names,
             positions=np.stack([t[1] for t in tr]), quaternions=np.stack([t[2] for t in tr]),

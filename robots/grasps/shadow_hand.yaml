@@ -43,10 +43,12 @@ precision:
     jitter: {position: 0.003, yaw: 0.03}
 
 power:
-  # Palm on top of the object, then staged closing: thumb under, proximal joints, then the
-  # distal joints wrap below the equator (probe 2's recipe, shortened stages).
+  # Palm on top of the object, then staged closing: thumb under, proximal joints (to their
+  # limit under the force limit), then the distal joints wrap below the equator (probe 2's
+  # recipe with shorter stages, stronger motors and deeper proximal flexion: 8/8 on the
+  # 650 g, mu 0.8 spheres, where probe 2's 1.3 rad at 6 N m held 6/8).
   wrist: {rh_WRJ2: 0.0, rh_WRJ1: -0.6}
-  efforts: {default: 6.0, WR: 30.0}
+  efforts: {default: 9.0, WR: 30.0}  # 4.5x the URDF's finger efforts: the 650 g spheres
   preshape: {}
   stages:
     - duration: 0.25
@@ -54,7 +56,7 @@ power:
       targets: {rh_THJ5: 0.6, rh_THJ4: 1.22, rh_THJ3: 0.2, rh_THJ2: 0.6, rh_THJ1: 0.8}
     - duration: 0.25
       ramp: 0.7
-      targets: {rh_FFJ3: 1.3, rh_MFJ3: 1.3, rh_RFJ3: 1.3, rh_LFJ3: 1.3, rh_LFJ5: 0.4}
+      targets: {rh_FFJ3: 1.5, rh_MFJ3: 1.5, rh_RFJ3: 1.5, rh_LFJ3: 1.5, rh_LFJ5: 0.4}
     - duration: 0.3
       ramp: 0.7
       targets:
