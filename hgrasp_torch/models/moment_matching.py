@@ -101,8 +101,9 @@ __all__ = [
     "moment_match",
 ]
 
-#: Largest number of ``n x n`` elements held at once for per-candidate covariances.
-_CHUNK_ELEMENTS = 8_000_000
+#: Largest number of ``n x n`` elements held at once for per-candidate covariances (small
+#: chunks keep the per-candidate ``G`` matrices in cache).
+_CHUNK_ELEMENTS = 1_000_000
 
 
 class UncertainPrediction(NamedTuple):
@@ -294,16 +295,23 @@ def _per_candidate_quads(
             x = x.index_select(-1, idx)
             t = t.index_select(-2, idx).index_select(-1, idx)
     step = max(1, _CHUNK_ELEMENTS // max(1, n * n))
+    inplace = not (torch.is_grad_enabled() and (cov_w.requires_grad or e.requires_grad))
+    xT = x.transpose(-2, -1)
     out_m, out_k = [], []
     for lo in range(0, c, step):
         tc = t[lo:lo + step]
         xt = x.unsqueeze(0) @ tc  # k x n x d'
         xtx = (xt * x).sum(-1)  # k x n
-        dist = xtx.unsqueeze(-1) + xtx.unsqueeze(-2) - 2.0 * xt @ x.transpose(-2, -1)
-        g = torch.exp(-0.5 * dist.clamp_min(0.0))  # k x n x n
+        base = xtx.unsqueeze(-1) + xtx.unsqueeze(-2)
+        if inplace:  # small chunks, in place: this path is bound by memory traffic
+            g = torch.baddbmm(base, xt, xT.expand(xt.shape[0], -1, -1), alpha=-2.0)
+            g.clamp_min_(0.0).mul_(-0.5).exp_()
+        else:
+            g = torch.exp(-0.5 * (base - 2.0 * xt @ xT).clamp_min(0.0))  # k x n x n
         wbc, ec = wb[lo:lo + step], e[lo:lo + step]
         out_m.append(((wbc.unsqueeze(-2) @ g).squeeze(-2) * wbc).sum(-1))
-        out_k.append(((ec.unsqueeze(-2) @ (g * kinv)).squeeze(-2) * ec).sum(-1))
+        gk = g.mul_(kinv) if inplace else g * kinv
+        out_k.append(((ec.unsqueeze(-2) @ gk).squeeze(-2) * ec).sum(-1))
     return torch.cat(out_m), torch.cat(out_k)
 
 
