@@ -19,7 +19,8 @@ std), errors of the std relative to the std.
 Fairness: one torch thread for both sides (``torch.set_num_threads(1)``), median of
 ``--repeats`` runs measured in the same process; the analytic time is a cold call (the
 shared n x n factors recomputed) and, separately, a warm call (factors cached, as in a
-learning run that scores several candidate sets with one policy covariance).
+learning run that scores several candidate sets with one policy covariance), plus the
+general path with one covariance per candidate.
 Target: >= 20x faster than 1,000-sample MC at <= 1% relative error. Exits 0.
 
 Run: ``python benchmarks/bench_uncertain_gp.py [--quick]``.
@@ -160,6 +161,10 @@ def main() -> None:
         return p.mean.reshape(-1), p.variance.reshape(-1)
 
     pred, t_cold, t_cold_min = timed(analytic_cold, repeats)
+    # per-candidate covariances (60 distinct ones: the general, slower path)
+    scales = torch.linspace(0.5, 1.5, c, dtype=D64).view(c, 1, 1)
+    covs = cov * scales
+    _, t_per, _ = timed(lambda: gp.predict_uncertain(mu, covs), repeats)
     _, t_warm, _ = timed(analytic_warm, repeats)
     bt = botorch_perturbation_model(gp, cov, s_mc, seed=1)
     (mc_m, mc_v), t_mc, t_mc_min = timed(lambda: mc_botorch(bt, gp, mu, s_mc), repeats)
@@ -188,10 +193,12 @@ def main() -> None:
     print(f"  analytic, cold (n x n factors)    {1e3 * t_cold:9.2f} ms"
           f"  (min {1e3 * t_cold_min:.2f})")
     print(f"  analytic, cached factors          {1e3 * t_warm:9.2f} ms")
+    print(f"  analytic, 60 distinct covariances {1e3 * t_per:9.2f} ms")
     print(f"  BoTorch InputPerturbation, 1,000  {1e3 * t_mc:9.2f} ms"
           f"  (min {1e3 * t_mc_min:.2f})")
     print(f"ratio BoTorch MC / analytic cold:   {t_mc / t_cold:8.1f}x  (target >= 20x)")
     print(f"ratio BoTorch MC / analytic cached: {t_mc / t_warm:8.1f}x")
+    print(f"ratio BoTorch MC / analytic with per-candidate covariances: {t_mc / t_per:8.1f}x")
     ok_speed = t_mc / t_cold >= 20
     ok_acc = max(a_err[0], a_err[2]) <= 0.01 + 5 * max(ref_rel_se_mean, ref_rel_se_std)
     print(f"\nspeed target {'met' if ok_speed else 'NOT met'}; analytic within 1% of the "
