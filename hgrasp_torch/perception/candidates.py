@@ -289,7 +289,7 @@ def find_grasp_candidates(
     ok_subset = s_len >= 3
     s_len = s_len.clamp_min(3)
     tgt = pts[sub_order]  # N x kk x 3 (first s_len valid)
-    index = build_target_index(tgt, s_len)
+    index = build_target_index(tgt.to(torch.float32), s_len)  # ICP works in float32
 
     # all pairs (subset i, patch k, yaw h)
     h_count = int(yaw_hypotheses)

@@ -108,7 +108,8 @@ def test_recovers_random_rigid_transforms(shapes):
 
 def test_residuals_match_an_independent_dense_implementation(shapes):
     src, tgt, _, _ = _pairs(shapes, 16, seed=1, max_angle=15.0)
-    ours = icp(src, tgt, max_iterations=30, tolerance=1e-7, max_correspondence_distance=0.01)
+    ours = icp(src, tgt, max_iterations=30, tolerance=1e-7, max_correspondence_distance=0.01,
+               acceleration=1.0)
     r_ref, t_ref, rmse_ref, _ = _dense_reference(src, tgt, 30, 1e-7, 0.01)
     # exact re-measure of ours at its final transform
     moved = transform_points(src, ours.rotation, ours.translation)
@@ -116,9 +117,12 @@ def test_residuals_match_an_independent_dense_implementation(shapes):
     inl = d <= 0.01
     rmse_exact = ((d.square() * inl).sum(1) / inl.sum(1)).sqrt()
     assert torch.allclose(ours.rmse, rmse_exact, atol=2e-5)
-    # ours ends at the same optimum as the dense reference on (nearly) every pair
+    # plain ICP: ours ends at the same optimum as the dense reference on (nearly) every pair
     close = (ours.rmse - rmse_ref).abs() < 1e-4
     assert close.float().mean() >= 0.85
+    # over-relaxed (default): no worse on average
+    fast = icp(src, tgt, max_iterations=30, tolerance=1e-7, max_correspondence_distance=0.01)
+    assert float(fast.rmse.mean()) <= float(rmse_ref.mean()) + 1e-5
 
 
 def test_batch_equals_loop(shapes):
