@@ -68,6 +68,7 @@ from botorch.models.gpytorch import GPyTorchModel
 from botorch.models.utils.assorted import gpt_posterior_settings
 from botorch.posteriors.gpytorch import GPyTorchPosterior
 from botorch.posteriors.posterior import Posterior
+from gpytorch import settings as gpytorch_settings
 from gpytorch.constraints import GreaterThan
 from gpytorch.distributions import MultivariateNormal
 from gpytorch.kernels import RBFKernel, ScaleKernel
@@ -75,6 +76,7 @@ from gpytorch.likelihoods import GaussianLikelihood
 from gpytorch.means import ConstantMean, ZeroMean
 from gpytorch.models import ExactGP
 from gpytorch.priors import GammaPrior, LogNormalPrior
+from linear_operator.utils.errors import NotPSDError as LinearOperatorNotPSDError
 from scipy.optimize import minimize
 from torch import Tensor
 
@@ -864,10 +866,14 @@ class ReturnGP(ExactGP, GPyTorchModel):
             )
         self.eval()
         xn = self.transform_inputs(x.to(_DTYPE))
-        with gpt_posterior_settings():
-            mvn = self(xn)
-            if observation_noise:
-                mvn = self.likelihood(mvn, xn)
+        try:
+            mvn = self._predict(xn, bool(observation_noise))
+        except LinearOperatorNotPSDError:
+            # GPyTorch's own jitter ladder failed: retry with a larger one.
+            self._clear_cache()
+            with gpytorch_settings.cholesky_jitter(double_value=1e-6), \
+                    gpytorch_settings.cholesky_max_tries(8):
+                mvn = self._predict(xn, bool(observation_noise))
         ys = self.y_std
         mean = mvn.mean * ys + self.y_mean
         cov = mvn.lazy_covariance_matrix * ys.square()
@@ -879,6 +885,13 @@ class ReturnGP(ExactGP, GPyTorchModel):
         if posterior_transform is not None:
             return posterior_transform(post)
         return post
+
+    def _predict(self, xn: Tensor, observation_noise: bool) -> MultivariateNormal:
+        with gpt_posterior_settings():
+            mvn = self(xn)
+            if observation_noise:
+                mvn = self.likelihood(mvn, xn)
+        return mvn
 
     def condition_on_observations(self, X: Tensor, Y: Tensor, **kwargs: Any) -> ReturnGP:
         """BoTorch fantasy conditioning: a copy with the data added, no refit (raw units).

@@ -241,3 +241,25 @@ def test_jitter_escalation_recovers_indefinite_matrices():
     r = torch.linspace(0, 1, 12, dtype=D64)
     rep = ReturnGP(z, r, noise_floor=1e-14, priors=False).fit()
     assert rep.success and rep.jitter >= 0.0
+
+
+def test_posterior_recovers_from_linear_operator_not_psd(monkeypatch):
+    from linear_operator.utils.errors import NotPSDError as LONotPSD
+
+    z, r = _data(10, 2, seed=8)
+    gp = ReturnGP(z, r)
+    x = torch.rand(3, 1, 2, dtype=D64)
+    expected = gp.posterior(x).mean
+    original = ReturnGP._predict
+    calls = []
+
+    def flaky(self, xn, noise):
+        calls.append(1)
+        if len(calls) == 1:
+            raise LONotPSD("simulated failure of GPyTorch's Cholesky")
+        return original(self, xn, noise)
+
+    monkeypatch.setattr(ReturnGP, "_predict", flaky)
+    p = gp.posterior(x)
+    assert len(calls) == 2
+    assert torch.allclose(p.mean, expected, atol=1e-6)
