@@ -22,14 +22,15 @@ shares each target among all patches),
 
 Each iteration starts every correspondence from the previous one (warm start): one cell
 lookup in the local grid of the current match; queries that moved beyond that grid take
-one more greedy step on the graph; and, once a pair's RMSE changes by less than 5% of the
+one greedy step on the 8-NN graph; and, once a pair's RMSE changes by less than 5% of the
 point spacing per iteration ("settled"), every match takes one greedy step (move to the
 nearest of the current match and its neighbours), which makes the matches those of a
 brute-force search in practice (the tests and the benchmark check this against brute
 force and Open3D). The stopping rule only counts on such checked matches. Pairs that have
 stopped leave the working set (their rows are compacted away), so they cost nothing
-further; there are no per-pair Python loops. ``matching="fast"`` uses an 8-NN graph
-instead (fewer candidates, occasionally a near neighbour instead of the nearest).
+further; there are no per-pair Python loops. ``matching="fast"`` uses the 8-NN graph for
+the check as well (fewer candidates, occasionally a near neighbour instead of the
+nearest).
 
 Over-relaxation (after Besl & McKay's accelerated ICP): a rigid update that points the
 same way as the previous one is applied ``acceleration`` times (rotation vector and
@@ -77,7 +78,7 @@ _K_NEAR = 8  # neighbours per greedy-descent step ("fast" matching)
 _G = 5  # local grid cells per axis
 _LOCAL_CELL = 0.5  # local cell edge in units of the target's median point spacing
 _G0 = 12  # coarse grid cells per axis (first correspondence only)
-_FAR_STEPS = 1  # extra greedy steps for queries outside their match's local grid
+_FAR_STEPS = 1  # extra greedy steps (8-NN graph) for queries outside their match's local grid
 _ACCEL_COS = 0.9  # updates this aligned with the previous one are over-relaxed
 _KEEP_STEPS = 1  # greedy steps per iteration for every match of a settled pair
 _SETTLE = 0.05  # a pair settles when its RMSE changes by less than this x point spacing
@@ -691,7 +692,7 @@ def icp(
             # ... queries that moved beyond it continue by greedy descent ...
             rows = far.reshape(-1).nonzero().squeeze(1)
             qf = y.reshape(-1, 3).index_select(0, rows)
-            cf = _greedy(index, qf, cur.reshape(-1).index_select(0, rows), _FAR_STEPS, near)
+            cf = _greedy(index, qf, cur.reshape(-1).index_select(0, rows), _FAR_STEPS, True)
             cur = cur.reshape(-1).index_copy(0, rows, cf).reshape(cur.shape)
         # ... and, once the pair has settled, every match is checked against its graph
         # neighbours (early on, while the residual still drops fast, the lookup suffices)
