@@ -45,6 +45,7 @@ Randomness
 from __future__ import annotations
 
 import contextlib
+import copy
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -326,6 +327,22 @@ class HierarchicalLearner:
                 entry["gp_restart_gen"] = gen.get_state()
             types[int(g)] = entry
         return {"version": 1, "types": types, "database": _database_state(self.database)}
+
+    def checkpoint(self) -> dict[str, Any]:
+        """:meth:`state_dict`, after which the learner continues *from that state*.
+
+        The live objects are replaced by ones rebuilt from the returned state, so a run
+        that continues in this process and one resumed from this checkpoint in another
+        process compute bit for bit the same (a freshly rebuilt GP or policy can differ from
+        the live one in the last bits of cached factorisations, and physics amplifies any
+        difference). The run driver calls this at every commit.
+        """
+        state = self.state_dict()
+        fresh = type(self).from_state_dict(self.env, self.config, copy.deepcopy(state),
+                                           collision_cost=self._collision_cost)
+        self.models = fresh.models
+        self.database = fresh.database
+        return state
 
     @classmethod
     def from_state_dict(cls, env: Environment, config: LearnConfig, state: Mapping[str, Any],

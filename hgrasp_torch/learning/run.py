@@ -340,7 +340,7 @@ def run_learning(
                 for d in demos])
             learner, report = HierarchicalLearner.from_demonstrations(env, config, demos)
             store.set_meta("init_report", repr(report))
-            store.save_checkpoint(None, learner.state_dict())
+            store.save_checkpoint(None, learner.checkpoint())
             n_done = 0
         all_obs = list(observers)
         if options.observer_factory is not None:
@@ -357,7 +357,7 @@ def run_learning(
         i = n_done
         while i < target and (options.stop_after is None or len(this) < options.stop_after):
             outcome = learner.run_trial(i)
-            store.commit_trial(outcome.record, learner.state_dict())
+            store.commit_trial(outcome.record, learner.checkpoint())
             rec = outcome.record
             this.append(rec)
             successes += rec.success

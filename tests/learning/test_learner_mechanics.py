@@ -9,6 +9,7 @@ learning works is the simulator test in test_end_to_end.py.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import pathlib
@@ -92,11 +93,18 @@ def test_failed_phases_are_failed_trials_and_change_nothing(demos):
 def test_checkpoint_restores_the_learner_exactly(demos):
     env_a = ToyEnvironment()
     a, _ = HierarchicalLearner.from_demonstrations(env_a, CFG, demos)
-    recs_a = [a.run_trial(i).record for i in range(3)]
-    state = a.state_dict()
-    recs_a += [a.run_trial(i).record for i in range(3, 6)]
+    a.checkpoint()
+    recs_a = []
+    for i in range(6):  # as the run driver does: every trial continues from its checkpoint
+        recs_a.append(a.run_trial(i).record)
+        state_i = a.checkpoint()
+        if i == 2:
+            state = copy.deepcopy(state_i)  # as written to disk at that commit
     b = HierarchicalLearner.from_state_dict(ToyEnvironment(), CFG, state)
-    recs_b = [b.run_trial(i).record for i in range(3, 6)]
+    recs_b = []
+    for i in range(3, 6):
+        recs_b.append(b.run_trial(i).record)
+        b.checkpoint()
     for x, y in zip(recs_a[3:], recs_b, strict=True):
         assert _same(x, y), (x, y)
 
@@ -106,7 +114,11 @@ def test_same_seed_same_trials_other_seed_other_trials(demos):
     for seed in (0, 0, 1):
         cfg = dataclasses.replace(CFG, seed=seed)
         lrn, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), cfg, demos)
-        runs.append([lrn.run_trial(i).record for i in range(3)])
+        recs = []
+        for i in range(3):
+            recs.append(lrn.run_trial(i).record)
+            lrn.checkpoint()
+        runs.append(recs)
     assert all(_same(x, y) for x, y in zip(runs[0], runs[1], strict=True))
     assert any(x.theta != y.theta or x.object != y.object for x, y in zip(runs[0], runs[2],
                                                                             strict=True))
