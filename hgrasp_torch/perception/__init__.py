@@ -8,6 +8,18 @@ tensors (``n x 3``, world frame unless stated) and follows their device.
 - :mod:`~hgrasp_torch.perception.database`    the contact database D_contact per grasp type
 - :mod:`~hgrasp_torch.perception.candidates`  Algorithm 1 and the contexts s of eq. 9
 - :mod:`~hgrasp_torch.perception.frames`      the candidate-local frame of s and theta
+
+Typical use in a trial::
+
+    db = ContactDatabase(radius=0.01)            # or ContactDatabase.load(run / "contacts.npz")
+    # after a successful grasp (and for each demonstration):
+    db.add(g, obs.points, result.contacts.by_finger(), object_pose=obs.object_pose)
+    cands = find_grasp_candidates(obs.points, db, 30, grasp_type=g,
+                                  camera_position=obs.camera_position, generator=gen)
+    frame = CandidateFrame.from_context(cands.contexts)      # N frames
+    s_local = frame.context_to_local(cands.contexts)         # N x 12, what the policy sees
+    theta_world = frame.theta_to_world(theta_local)          # N x 10, what execute() takes
+    db.save(run / "contacts.npz")
 """
 
 from hgrasp_torch.perception.candidates import (

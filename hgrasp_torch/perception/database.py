@@ -216,14 +216,17 @@ class ContactDatabase:
         pts = as_cloud(object_points, "object_points", min_points=3, dtype=torch.float64)
         pts = pts.cpu()
         names = [f for f in FINGERS if f in finger_contacts]
-        unknown = set(finger_contacts) - set(FINGERS)
+        unknown = set(finger_contacts) - set(FINGERS) - {"palm"}
         if unknown:
             raise InputError(
                 f"finger_contacts: unknown finger name(s) {sorted(unknown)}; expected names "
-                f"from {FINGERS} (palm contacts are not stored)"
+                f"from {FINGERS} (a 'palm' entry is accepted and ignored)"
             )
         if not names:
-            raise InputError("finger_contacts: expected contacts of at least one finger, got none")
+            raise InputError(
+                f"finger_contacts: expected contacts of at least one finger of {FINGERS}, got "
+                f"{sorted(finger_contacts)}"
+            )
         contacts = [
             as_cloud(finger_contacts[f], f"finger_contacts[{f!r}]", dtype=torch.float64).cpu()
             for f in names
@@ -310,7 +313,7 @@ class ContactDatabase:
             grasp_type: the grasp type that succeeded.
             object_points: ``n x 3`` object cloud in the world frame (as observed).
             finger_contacts: finger name -> ``k_f x 3`` contact points (world frame), e.g.
-                ``ContactSet.by_finger()`` without ``"palm"``.
+                ``ContactSet.by_finger()`` (a ``"palm"`` entry is ignored).
             object_pose: ``7`` pose ``[x, y, z, qw, qx, qy, qz]`` or ``4 x 4`` matrix of the
                 object; when given the patch is stored in the object's frame.
             object_normals: ``n x 3`` outward normals of ``object_points`` (else PCA).

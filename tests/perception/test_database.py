@@ -133,6 +133,8 @@ def test_bad_inputs_raise_typed_errors(shapes):
     pts, _ = shapes.blob(500)
     db = ContactDatabase(radius=0.005)
     with pytest.raises(InputError, match="unknown finger"):
+        db.add(GraspType.PRECISION, pts, {"pinky": pts[:1]})
+    with pytest.raises(InputError, match="at least one finger"):
         db.add(GraspType.PRECISION, pts, {"palm": pts[:1]})
     with pytest.raises(PointCloudError, match="within radius"):
         db.add(GraspType.PRECISION, pts, {"thumb": torch.tensor([[1.0, 1.0, 1.0]])})
