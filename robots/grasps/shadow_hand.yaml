@@ -71,7 +71,7 @@ power:
     jitter: {position: 0.003, yaw: 0.03}
 
 medium_wrap:
-  # Side approach, thumb up, fingers horizontal; the palm stays 9.5 cm above the table so no
+  # Side approach, thumb up, fingers horizontal; the palm stays 9 cm above the table so no
   # part of the hand touches it (probe 4's recipe leaned on the table and failed at 200
   # iterations), the object's axis lies 8 cm along the palm, 1.2 cm from the palm surface,
   # and every finger wraps to its limit under the force limit.
@@ -88,8 +88,8 @@ medium_wrap:
   approach:
     rule: side_wrap
     finger_direction: [0.0, -1.0, 0.0]
-    palm_height: 0.095      # palm-frame origin above the table (m)
+    palm_height: 0.09       # palm-frame origin above the table (m)
     gap: 0.012              # object surface to the palm plane (m)
     along: 0.08             # object axis along palm +z (m)
     via_offset_palm: [0.0, 0.05, -0.03]  # via minus grasp, palm frame: back off and out
-    jitter: {position: 0.003, yaw: 0.03}
+    jitter: {position: 0.002, yaw: 0.03}  # the 1.2 cm gap tolerates less
