@@ -66,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
         share = sum(phys) / sum(walls)
         print(f"| {g.label} | {a.rollouts} | {succ}/{a.rollouts} | {statistics.mean(walls):.2f} "
               f"[{min(walls):.2f}, {max(walls):.2f}] | {100 * share:.0f}% | "
-              f"{statistics.mean(plans):.3f} | {statistics.mean(simt):.2f} | {statistics.mean(resets):.3f} |")
+              f"{statistics.mean(plans):.3f} | {statistics.mean(simt):.2f} | "
+              f"{statistics.mean(resets):.3f} |")
     print(f"\nall: {statistics.mean(all_wall):.2f} s per rollout, physics "
           f"{100 * sum(all_phys) / sum(all_wall):.0f}% of it "
           f"(target <= 1 s, >= 80%; the machine's other load is in these numbers)")
@@ -78,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     t = time.perf_counter()
     for _ in range(n):
         p.stepSimulation(physicsClientId=sim.scene.client)
-    print(f"bare stepSimulation (robot + object, no grasp): {1e3 * (time.perf_counter() - t) / n:.2f}"
+    ms = 1e3 * (time.perf_counter() - t) / n
+    print(f"bare stepSimulation (robot + object, no grasp): {ms:.2f}"
           f" ms per step")
     sim.close()
     return 0

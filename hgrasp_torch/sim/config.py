@@ -67,7 +67,9 @@ class PhysicsConfig:
     def __post_init__(self) -> None:
         _positive("time_step", self.time_step)
         if not isinstance(self.solver_iterations, int) or self.solver_iterations < 1:
-            raise ConfigError(f"solver_iterations must be an int >= 1, got {self.solver_iterations!r}")
+            raise ConfigError(
+                f"solver_iterations must be an int >= 1, got {self.solver_iterations!r}"
+            )
         for n in ("hand_friction", "table_friction", "spinning_friction", "gravity"):
             _non_negative(n, getattr(self, n))
         for n in ("arm_force", "arm_position_gain", "wrist_force", "finger_position_gain",
@@ -102,7 +104,9 @@ class CameraConfig:
     def __post_init__(self) -> None:
         if not (isinstance(self.width, int) and isinstance(self.height, int)
                 and self.width >= 8 and self.height >= 8):
-            raise ConfigError(f"camera width/height must be ints >= 8, got {self.width}x{self.height}")
+            raise ConfigError(
+                f"camera width/height must be ints >= 8, got {self.width}x{self.height}"
+            )
         if not 1.0 <= self.fov <= 170.0:
             raise ConfigError(f"camera fov must be in [1, 170] degrees, got {self.fov}")
         if not 0 < self.near < self.far:
@@ -147,7 +151,9 @@ class SceneConfig:
             raise ConfigError(f"num_obstacles must be an int >= 0, got {self.num_obstacles!r}")
         lo, hi = self.obstacle_distance
         if not 0 < lo <= hi:
-            raise ConfigError(f"obstacle_distance must be 0 < min <= max, got {self.obstacle_distance}")
+            raise ConfigError(
+                f"obstacle_distance must be 0 < min <= max, got {self.obstacle_distance}"
+            )
 
 
 @dataclass(frozen=True)

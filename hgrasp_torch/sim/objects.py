@@ -103,7 +103,9 @@ class ObjectSpec:
 
     def __post_init__(self) -> None:
         if self.shape not in _SHAPES:
-            raise ConfigError(f"object {self.name!r}: shape must be one of {_SHAPES}, got {self.shape!r}")
+            raise ConfigError(
+                f"object {self.name!r}: shape must be one of {_SHAPES}, got {self.shape!r}"
+            )
         need = {"box": 3, "cylinder": 2, "capsule": 2, "sphere": 1}
         if self.shape in need:
             if len(self.size) != need[self.shape] or not all(
@@ -245,8 +247,10 @@ _P, _M, _W = GraspType.PRECISION, GraspType.MEDIUM_WRAP, GraspType.POWER
 
 #: The six training objects, two per grasp type (paper Fig. 3); see the module docstring.
 TRAINING_OBJECTS: tuple[ObjectSpec, ...] = (
-    ObjectSpec("P1", "cylinder", (0.0125, 0.04), 0.04, 1.0, grasp_type=_P, color=(0.9, 0.3, 0.3, 1)),
-    ObjectSpec("P2", "cylinder", (0.0125, 0.05), 0.05, 1.0, grasp_type=_P, color=(0.9, 0.5, 0.3, 1)),
+    ObjectSpec("P1", "cylinder", (0.0125, 0.04), 0.04, 1.0, grasp_type=_P,
+               color=(0.9, 0.3, 0.3, 1)),
+    ObjectSpec("P2", "cylinder", (0.0125, 0.05), 0.05, 1.0, grasp_type=_P,
+               color=(0.9, 0.5, 0.3, 1)),
     ObjectSpec("M1", "cylinder", (0.015, 0.12), 0.7, 0.5, grasp_type=_M, color=(0.3, 0.6, 0.9, 1)),
     ObjectSpec("M2", "cylinder", (0.015, 0.15), 0.8, 0.5, grasp_type=_M, color=(0.3, 0.4, 0.9, 1)),
     ObjectSpec("W1", "sphere", (0.035,), 0.65, 0.8, pedestal=_PED, grasp_type=_W,

@@ -132,7 +132,9 @@ class RolloutEngine:
                                                   if n in scene.link_index}
 
     # ================================================================== planning
-    def plan(self, theta: np.ndarray, recipe: GraspRecipe, generator: torch.Generator) -> PlannedPath:
+    def plan(
+        self, theta: np.ndarray, recipe: GraspRecipe, generator: torch.Generator
+    ) -> PlannedPath:
         """Solves the approach + lift joint path.
 
         Raises:
@@ -260,7 +262,8 @@ class RolloutEngine:
             raise _Stop(Outcome.ERROR, f"theta holds NaN or infinite values: {th.tolist()}")
         qn = np.linalg.norm(th[6:])
         if qn < 1e-6:
-            raise _Stop(Outcome.ERROR, "theta's quaternion q_grasp is zero; give a unit (w, x, y, z)")
+            raise _Stop(Outcome.ERROR,
+                        "theta's quaternion q_grasp is zero; give a unit (w, x, y, z)")
         th[6:] /= qn
         return th
 
@@ -276,7 +279,6 @@ class RolloutEngine:
             self._record()
 
     def _command(self, q_arm: np.ndarray, v_arm: np.ndarray, q_hand: np.ndarray) -> None:
-        ph = self.physics
         p.setJointMotorControlArray(
             self.scene.robot, self._all_j, p.POSITION_CONTROL,
             targetPositions=np.concatenate([q_arm, q_hand]).tolist(),
@@ -410,8 +412,9 @@ class RolloutEngine:
             hand_rise = self._palm_z() - palm0
             self._lift = float(pos[2] - z0)
             if hand_rise - self._lift > 0.05:
-                raise _Stop(Outcome.SLIPPED, f"the object slipped during the lift (risen "
-                                             f"{self._lift * 100:.1f} cm, hand {hand_rise * 100:.1f} cm)")
+                raise _Stop(Outcome.SLIPPED,
+                            f"the object slipped during the lift (risen "
+                            f"{self._lift * 100:.1f} cm, hand {hand_rise * 100:.1f} cm)")
 
         follow(na - 1, len(q) - 1, qh, lift_check)
         lift_check()

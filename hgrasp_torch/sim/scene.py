@@ -68,7 +68,9 @@ class Scene:
         AssetError: the robot's URDF could not be loaded.
     """
 
-    def __init__(self, model, physics: PhysicsConfig, scene: SceneConfig, gui: bool = False) -> None:
+    def __init__(
+        self, model, physics: PhysicsConfig, scene: SceneConfig, gui: bool = False
+    ) -> None:
         self.model = model
         self.physics = physics
         self.config = scene

@@ -1,4 +1,4 @@
-"""``GraspSimulator``: the PyBullet implementation of :class:`~hgrasp_torch.environment.Environment`.
+"""``GraspSimulator``: the PyBullet :class:`~hgrasp_torch.environment.Environment`.
 
 Example::
 

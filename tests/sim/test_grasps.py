@@ -95,7 +95,7 @@ def test_scripted_rules_place_the_palm_as_documented() -> None:
     rec = load_recipes(data, names)
     geo = ObjectGeometry(center=np.array([0.6, 0.0, 0.06]), top=0.12, half_width=0.015, yaw=0.3)
     tool_p, tool_q = np.zeros(3), np.array([1.0, 0, 0, 0])  # tool = palm frame
-    for g, r in rec.items():
+    for r in rec.values():
         th = scripted_theta(r, geo, tool_p, tool_q)
         assert th.shape == (10,)
         rot = quat_to_matrix(th[6:])
