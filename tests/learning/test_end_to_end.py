@@ -1,0 +1,238 @@
+"""End to end on the real simulator (PyBullet, iiwa + Shadow Hand, the six training objects).
+
+One short learning run (``BASE``) is made once per session through the ``hgrasp`` CLI; the
+tests read it:
+
+- learning: the learned state beats the demonstrations-only state on the same held-out
+  scenes (greedy evaluation, no learning, identical scene seeds for both);
+- kill -9 / resume: a second run with the same seed, configuration and demonstrations
+  is killed twice with SIGKILL while it learns and resumed each time; its committed rows
+  are never lost or duplicated, indices stay contiguous, and it ends with exactly the
+  trials of the uninterrupted base run (same seed -> same sequence of trials);
+- the Rerun recording holds the expected entities, read back with Rerun's own reader, and
+  its logged returns equal the database's.
+
+Sizes are small (tens of trials) to keep the suite within a few minutes on two cores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("hgrasp_torch.sim")
+
+from hgrasp_torch.cli import main as hgrasp  # noqa: E402
+from hgrasp_torch.learning.config import config_from_dict  # noqa: E402
+from hgrasp_torch.learning.store import RunStore  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+#: the base run's size and settings (shared by every test here)
+BASE_TRIALS = 30
+SETTINGS = ["demos.per_type=4", "seed=0"]
+KILL_TRIALS = 6
+
+
+def _rows(run) -> list[tuple]:
+    conn = sqlite3.connect(f"file:{run}/trials.db?mode=ro", uri=True)
+    try:
+        rows = conn.execute("SELECT * FROM trials ORDER BY trial").fetchall()
+    finally:
+        conn.close()
+    return rows
+
+
+def _without_times(row: tuple, names: list[str]) -> tuple:
+    return tuple(v for v, n in zip(row, names, strict=True)
+                 if not (n.startswith("t_") or n in ("env_timings", "committed_at")))
+
+
+def _columns(run) -> list[str]:
+    conn = sqlite3.connect(f"file:{run}/trials.db?mode=ro", uri=True)
+    try:
+        return [r[1] for r in conn.execute("PRAGMA table_info(trials)")]
+    finally:
+        conn.close()
+
+
+@pytest.fixture(scope="session")
+def base_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("e2e") / "base"
+    argv = ["learn", "--out", str(run), "--trials", str(BASE_TRIALS), "--no-progress"]
+    for s in SETTINGS:
+        argv += ["--set", s]
+    assert hgrasp(argv) == 0
+    return run
+
+
+def test_base_run_is_complete(base_run):
+    with RunStore.open(base_run) as store:
+        recs = store.trials()
+        demos = store.demonstrations()
+    assert [r.trial for r in recs] == list(range(BASE_TRIALS))
+    assert len(demos) == 12
+    for r in recs:
+        assert r.outcome in {"success", "slipped", "no_contact", "collision", "unreachable",
+                             "physics_blowup", "error"}
+        assert set(r.timings) >= {"observe", "perception", "selection", "execution", "physics",
+                                  "update", "total"}
+        if r.failed_phase == "":
+            assert r.grasp_type in (0, 1, 2) and len(r.theta) == 10
+            assert abs(np.linalg.norm(r.theta[6:]) - 1.0) < 1e-9
+            assert r.num_candidates == len(r.acq_values) >= 1
+    assert (base_run / "contact_db.npz").is_file()
+
+
+def test_learning_beats_the_demonstration_start(base_run):
+    """Greedy evaluation of the state after the demonstrations (init.pt) and after the run
+    (last checkpoint) on the same held-out scenes (scene seeds unused by the run): every
+    training object at 2 poses, no learning, the expected-return-greedy selection and the
+    policy mean (so exploration luck does not enter).
+
+    Statistic: paired successes on 12 scenes; the learned state must win at least 3 more
+    scenes than it loses (the exact one-sided sign-test p-value of the discordant pairs is
+    printed). Measured on an 80-trial run of this configuration: demonstrations only 1/12,
+    learned 6/12 (it learned to pick precision on P and medium wrap on M objects)."""
+    from hgrasp_torch.learning.evaluation import evaluate_learner
+    from hgrasp_torch.learning.learner import HierarchicalLearner
+    from hgrasp_torch.learning.run import make_environment
+
+    import yaml
+
+    with RunStore.open(base_run) as store:
+        cfg = config_from_dict(yaml.safe_load(store.config_yaml))
+        init_state = store.load_checkpoint(None)
+        last_state = store.load_checkpoint(store.num_committed() - 1)
+    cfg = dataclasses.replace(cfg, record=dataclasses.replace(cfg.record, rerun=False))
+    env = make_environment(cfg)
+    try:
+        names = sorted(env.objects)
+        out = {}
+        for label, state in (("demos only", init_state), ("learned", last_state)):
+            learner = HierarchicalLearner.from_state_dict(env, cfg, state)
+            rows, recs = evaluate_learner(learner, names, poses=2, seed=987)
+            out[label] = np.array([r.success for r in recs])
+    finally:
+        env.close()
+    a, b = out["demos only"], out["learned"]
+    wins, losses = int((b & ~a).sum()), int((a & ~b).sum())
+    n = wins + losses
+    p = sum(math.comb(n, k) for k in range(wins, n + 1)) / 2**n if n else 1.0
+    print(f"held-out scenes: demos only {a.sum()}/{len(a)}, learned {b.sum()}/{len(b)}; "
+          f"learned wins {wins}, loses {losses} (sign test p = {p:.3f})")
+    assert wins - losses >= 3, (a, b)
+
+
+def _learn_cmd(run, demos_from) -> list[str]:
+    cmd = [sys.executable, "-m", "hgrasp_torch.cli", "learn", "--out", str(run),
+           "--trials", str(KILL_TRIALS), "--demos-from", str(demos_from), "--no-progress"]
+    for s in SETTINGS:
+        cmd += ["--set", s]
+    return cmd
+
+
+def _wait_for_rows(run, n: int, proc: subprocess.Popen, timeout: float = 300.0) -> None:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if (run / "trials.db").exists():
+            try:
+                if len(_rows(run)) >= n:
+                    return
+            except sqlite3.Error:
+                pass
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended (exit {proc.returncode}) before {n} rows")
+        time.sleep(0.1)
+    raise AssertionError(f"no {n} committed rows within {timeout} s")
+
+
+def test_kill9_and_resume_lose_and_duplicate_nothing(base_run, tmp_path):
+    run = tmp_path / "killed"
+    env = dict(os.environ, RERUN_ANALYTICS="off")
+    names = None
+    seen: dict[int, tuple] = {}
+    # two kills at different instants: just after a commit, and in the middle of a rollout
+    for k, (after_rows, delay) in enumerate(((1, 0.2), (3, 1.5))):
+        cmd = _learn_cmd(run, base_run) if k == 0 else [
+            sys.executable, "-m", "hgrasp_torch.cli", "learn", "--resume", str(run),
+            "--no-progress"]
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, start_new_session=True)
+        try:
+            _wait_for_rows(run, after_rows, proc)
+            time.sleep(delay)
+        finally:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=30)
+        names = names or _columns(run)
+        rows = _rows(run)
+        assert [r[0] for r in rows] == list(range(len(rows)))  # contiguous, no duplicates
+        for r in rows:  # committed rows never change
+            if r[0] in seen:
+                assert r == seen[r[0]]
+            seen[r[0]] = r
+        assert len(rows) < KILL_TRIALS, "the run finished before it was killed"
+    done = subprocess.run([sys.executable, "-m", "hgrasp_torch.cli", "learn", "--resume",
+                           str(run), "--no-progress"], env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = _rows(run)
+    assert [r[0] for r in rows] == list(range(KILL_TRIALS))
+    for r in rows:
+        if r[0] in seen:
+            assert r == seen[r[0]]
+    # same seed, same configuration, same demonstrations -> the uninterrupted base run's
+    # first trials, exactly (objects, poses, grasp types, theta, R, acquisition values)
+    base = _rows(base_run)[:KILL_TRIALS]
+    assert [_without_times(r, names) for r in rows] == [_without_times(r, names) for r in base]
+    # three recording segments, one per process; together they hold every trial
+    with RunStore.open(run) as store:
+        segments = store.recording_paths()
+    assert [p.name for p in segments] == ["run.rrd", "run.1.rrd", "run.2.rrd"]
+    from hgrasp_torch.viz.readback import read_recording
+
+    logged = {t for t, _ in read_recording(segments).values("/metrics/R", "Scalars:scalars")}
+    assert logged == set(range(KILL_TRIALS))
+
+
+def test_recording_holds_the_trials(base_run):
+    from hgrasp_torch.viz.readback import read_recording
+
+    with RunStore.open(base_run) as store:
+        recs = store.trials()
+        segments = store.recording_paths()
+    assert [p.name for p in segments] == ["run.rrd"]
+    rec = read_recording(segments)
+    for ent in ("/world/table", "/world/object/cloud", "/world/chosen", "/world/plan/path",
+                "/trial/outcome", "/metrics/R", "/metrics/Q", "/metrics/success_rate",
+                "/metrics/gp_error", "/world/object/body"):
+        assert ent in rec.rows, ent
+    assert any(e.startswith("/world/candidates/") for e in rec.rows)
+    links = [e for e in rec.rows if e.startswith("/world/robot/") and not e.endswith("/shape")]
+    assert len(links) >= 20  # arm and hand links animated on sim_time
+    assert "sim_time" in rec.timelines[links[0]]
+    logged = rec.values("/metrics/R", "Scalars:scalars")
+    assert [t for t, _ in logged] == [r.trial for r in recs]
+    assert np.allclose([v[0] for _, v in logged], [r.ret for r in recs])
+    texts = [v[0] for _, v in rec.values("/trial/outcome", "TextLog:text")]
+    assert all(t.startswith(f"trial {r.trial}: {r.object}") for t, r in zip(texts, recs,
+                                                                           strict=True))
+    if any(r.outcome in ("success", "slipped") for r in recs):
+        assert "/world/contacts" in rec.rows
+
+
+def test_report_and_review_of_the_base_run(base_run, capsys, tmp_path):
+    assert hgrasp(["report", str(base_run), "--out", str(tmp_path / "rep"), "--window", "8"]) == 0
+    assert (tmp_path / "rep" / "success_rate.png").stat().st_size > 1000
+    assert hgrasp(["review", str(base_run), "--print-only"]) == 0
+    assert capsys.readouterr().out.strip().endswith("run.rrd")
