@@ -8,7 +8,7 @@ pytest.importorskip("hgrasp_torch.sim")
 @pytest.mark.slow
 def test_swap_acquisition_notebook(run_notebook):
     nb = run_notebook("02_swap_acquisition.ipynb", timeout=900, HGRASP_NB_TRIALS=3,
-                      HGRASP_NB_DEMOS=3, HGRASP_NB_CANDIDATES=4, HGRASP_NB_SEED=0)
+                      HGRASP_NB_DEMOS=4, HGRASP_NB_CANDIDATES=3, HGRASP_NB_SEED=0)
     text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
                    for o in c.get("outputs", []))
     for label in ("UCB", "EI", "epsilon-greedy"):
