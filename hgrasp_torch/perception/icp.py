@@ -338,28 +338,59 @@ def _local_step(
 
 
 def _greedy(
-    index: TargetIndex, q: Tensor, cur: Tensor, steps: int, near: bool = False
-) -> Tensor:
+    index: TargetIndex,
+    q: Tensor,
+    cur: Tensor,
+    steps: int,
+    near: bool = False,
+    margin: bool = False,
+) -> Tensor | tuple[Tensor, Tensor]:
     """Greedy descent on the k-NN graph. ``q``: ``r x 3``; ``cur``: ``r``.
 
     Each step gathers one precomputed row per query, ``[-2x, -2y, -2z, |p|^2]`` of the
     current point and its neighbours (structure of arrays), and ranks them by
     ``|p|^2 - 2 p.q`` (the squared distance less ``|q|^2``): three fused multiply-adds,
-    no ``r x k x 3`` difference tensor.
+    no ``r x k x 3`` difference tensor. After the first step only the queries whose match
+    moved take further steps (the others are at a local minimum already).
+
+    With ``margin=True`` (one step only) also returns, per query, how much nearer the
+    returned match is than the nearest other candidate of that step (distance units; 0
+    where the match moved, so it is not known to be a local minimum yet).
     """
     table = index.neighbors_near if near else index.neighbors
     rows = index.rows_near if near else index.rows
     k1 = table.shape[1]
     flat_nbr = table.reshape(-1)
-    qx, qy, qz = (c[:, None] for c in q.to(rows.dtype).unbind(1))
-    for s in range(steps):
-        blk = rows.index_select(0, cur)  # r x 4 x (1 + k)
+    q = q.to(rows.dtype)
+
+    def step(qq: Tensor, cc: Tensor, want_margin: bool = False):
+        blk = rows.index_select(0, cc)  # r x 4 x (1 + k)
+        qx, qy, qz = (c[:, None] for c in qq.unbind(1))
         score = blk[:, 3].addcmul(blk[:, 0], qx).addcmul_(blk[:, 1], qy).addcmul_(blk[:, 2], qz)
-        a = score.argmin(dim=1)
-        new = flat_nbr.index_select(0, cur * k1 + a)
-        if s + 1 < steps and bool((new == cur).all()):
-            return new
-        cur = new
+        if not want_margin:
+            return flat_nbr.index_select(0, cc * k1 + score.argmin(dim=1)), None
+        s1, a = score.min(dim=1)
+        score.scatter_(1, a[:, None], float("inf"))
+        s2 = score.amin(dim=1)
+        qn = qq.square().sum(1)
+        gap = (s2 + qn).clamp_min_(0).sqrt_() - (s1 + qn).clamp_min_(0).sqrt_()
+        gap.masked_fill_(a != 0, 0.0)  # column 0 is the current point itself
+        return flat_nbr.index_select(0, cc * k1 + a), gap
+
+    new, gap = step(q, cur, margin and steps == 1)
+    if margin:
+        return new, gap if gap is not None else torch.zeros_like(q[:, 0])
+    if steps == 1:
+        return new
+    act = (new != cur).nonzero().squeeze(1)
+    cur = new
+    for _ in range(1, steps):
+        if act.numel() == 0:
+            break
+        c = cur.index_select(0, act)
+        na, _ = step(q.index_select(0, act), c)
+        cur.index_copy_(0, act, na)
+        act = act[na != c]
     return cur
 
 
