@@ -82,7 +82,8 @@ _FAR_STEPS = 1  # extra greedy steps (8-NN graph) for queries outside their matc
 _ACCEL_COS = 0.9  # updates this aligned with the previous one are over-relaxed
 _KEEP_STEPS = 1  # greedy steps per iteration for every match of a settled pair
 _SETTLE = 0.05  # a pair settles when its RMSE changes by less than this x point spacing
-_REFINE_STEPS = 8  # the most greedy steps for the first matches
+_REFINE_STEPS = 8
+_MARGIN_EPS = 2e-3  # x point spacing, subtracted from each match's margin (rounding)  # the most greedy steps for the first matches
 _CHUNK = 1024
 
 
@@ -690,6 +691,9 @@ def icp(
     prev_delta = torch.zeros(b, 6, dtype=wdt, device=dev)
     accel_ok = torch.ones(b, dtype=torch.bool, device=dev)
     radius_a = (xa.norm(dim=-1) * va).amax(1)  # rotation-to-length scale per source
+    # per point: how far it may move before its match must be checked again (settled pairs)
+    slack = torch.full((b, n), float("-inf"), dtype=wdt, device=dev)
+    eps_a = _MARGIN_EPS * spacing_a  # float32 rounding allowance on the margins
     for k in range(1, int(max_iterations) + 1):
         failed = cnt < 3
         ok = ~failed
@@ -713,29 +717,46 @@ def icp(
             r_new = torch.where(boost[:, None, None], r_acc, r_new)
             t_new = torch.where(boost[:, None], t_acc, t_new)
             prev_delta = torch.where(ok[:, None], delta, prev_delta)
+        y_prev = y
         ra = torch.where(ok[:, None, None], r_new, ra)
         tra = torch.where(ok[:, None], t_new, tra)
         it = it + ok.to(torch.long)
         y = transform_points(xa, ra, tra)
-        # warm start: one lookup in the local grid of the previous match ...
-        cur, far = _local_step(index, y, cur, p, inv_cell)
-        if bool(far.any()):
-            # ... queries that moved beyond it continue by greedy descent ...
-            rows = far.reshape(-1).nonzero().squeeze(1)
-            qf = y.reshape(-1, 3).index_select(0, rows)
-            cf = _greedy(index, qf, cur.reshape(-1).index_select(0, rows), _FAR_STEPS, True)
-            cur = cur.reshape(-1).index_copy(0, rows, cf).reshape(cur.shape)
-        # ... and, once the pair has settled, every match is checked against its graph
-        # neighbours (early on, while the residual still drops fast, the lookup suffices)
-        if bool(settled.all()):
-            cur = _greedy(index, y.reshape(-1, 3), cur.reshape(-1), _KEEP_STEPS, near)
-            cur = cur.reshape(-1, n)
-        elif bool(settled.any()):
-            rows = settled.nonzero().squeeze(1)
-            sub = _greedy(
-                index, y[rows].reshape(-1, 3), cur[rows].reshape(-1), _KEEP_STEPS, near
+        all_settled = bool(settled.all())
+        if not all_settled:
+            # unsettled pairs: one lookup in the local grid of the previous match ...
+            uns = None if not bool(settled.any()) else (~settled).nonzero().squeeze(1)
+            yu, cu, pu, iu = (
+                (y, cur, p, inv_cell) if uns is None
+                else (y[uns], cur[uns], p[uns], inv_cell[uns])
             )
-            cur = cur.index_copy(0, rows, sub.reshape(-1, n))
+            cu, far = _local_step(index, yu, cu, pu, iu)
+            if bool(far.any()):
+                # ... queries that moved beyond it continue by greedy descent
+                rows = far.reshape(-1).nonzero().squeeze(1)
+                qf = yu.reshape(-1, 3).index_select(0, rows)
+                cf = _greedy(index, qf, cu.reshape(-1).index_select(0, rows), _FAR_STEPS, True)
+                cu = cu.reshape(-1).index_copy(0, rows, cf).reshape(cu.shape)
+            cur = cu if uns is None else cur.index_copy(0, uns, cu)
+        if all_settled or bool(settled.any()):
+            # settled pairs: every match is checked against its graph neighbours (early on,
+            # while the residual still drops fast, the lookup suffices), except where the
+            # point has moved, since its last check, by less than half the margin by which
+            # its match beat the other candidates: that check would keep the match.
+            slack = slack - _sqdist(y, y_prev).sqrt_()
+            need = slack < 0
+            need &= va
+            if not all_settled:
+                need &= settled[:, None]
+            rows = need.reshape(-1).nonzero().squeeze(1)
+            if rows.numel():
+                cn, gap = _greedy(
+                    index, y.reshape(-1, 3).index_select(0, rows),
+                    cur.reshape(-1).index_select(0, rows), _KEEP_STEPS, near, margin=True,
+                )
+                cur = cur.reshape(-1).index_copy(0, rows, cn).reshape(cur.shape)
+                gap = gap.mul_(0.5).sub_(eps_a.repeat_interleave(n).index_select(0, rows))
+                slack = slack.reshape(-1).index_copy(0, rows, gap).reshape(slack.shape)
         p = flat.index_select(0, cur.reshape(-1)).reshape(cur.shape[0], n, 3)
         prev_rmse, prev_fit = rmse, fit
         w, cnt, rmse, fit = _metrics(_sqdist(y, p), va, la, gate2)
@@ -760,8 +781,9 @@ def icp(
             ra, tra, cur, p, w, cnt = ra[keep], tra[keep], cur[keep], p[keep], w[keep], cnt[keep]
             rmse, fit, it, inv_cell = rmse[keep], fit[keep], it[keep], inv_cell[keep]
             settled, spacing_a = settled[keep], spacing_a[keep]
+            slack, eps_a, radius_a, y = slack[keep], eps_a[keep], radius_a[keep], y[keep]
             if accel > 1.0:
-                prev_delta, accel_ok, radius_a = prev_delta[keep], accel_ok[keep], radius_a[keep]
+                prev_delta, accel_ok = prev_delta[keep], accel_ok[keep]
 
     rot = out_r
     # back to original coordinates: t = ti + ct - R cx
