@@ -236,3 +236,14 @@ def test_report_and_review_of_the_base_run(base_run, capsys, tmp_path):
     assert (tmp_path / "rep" / "success_rate.png").stat().st_size > 1000
     assert hgrasp(["review", str(base_run), "--print-only"]) == 0
     assert capsys.readouterr().out.strip().endswith("run.rrd")
+
+
+def test_eval_of_the_base_run_on_a_user_object(base_run, capsys):
+    import pybullet_data
+
+    duck = os.path.join(pybullet_data.getDataPath(), "duck_vhacd.urdf")
+    assert hgrasp(["eval", str(base_run), "--object", duck, "--poses", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "duck_vhacd" in out and "overall" in out and "90%" in out
+    line = next(ln for ln in out.splitlines() if ln.startswith("duck_vhacd"))
+    assert "/1" in line
