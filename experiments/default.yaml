@@ -26,6 +26,7 @@ collision:
   weight: 1.0
   margin: 0.02
   body: auto            # auto | full (arm + hand, solved joint path) | hand (no IK)
+  reduction: mean       # mean | sum over body points (eq. 24)
 perception:
   num_candidates: 5     # per grasp type
   frame: translation    # translation | yaw (candidate frame of policies and GPs)

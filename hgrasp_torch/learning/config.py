@@ -144,12 +144,18 @@ class CollisionConfig:
         body: ``"full"`` (arm and hand body points along the solved joint path), ``"hand"``
             (hand body points carried rigidly along the task path: no IK, cheaper), or
             ``"auto"`` (full for a robot with an arm).
+        reduction: integral over the body points of eq. 24: their ``"mean"`` (the body
+            measure normalised to 1) or ``"sum"``. Eq. 24 weights each point's cost by its
+            speed, so a point that ends the approach inside an obstacle (where the min-jerk
+            path is slow) costs little: measured ~1e-4 with "mean" for 1.5 cm penetration,
+            so raise ``weight`` (or use "sum") to make the cost matter.
     """
 
     enabled: bool = False
     weight: float = field(default=1.0, metadata=_range(0.0, None))
     margin: float = field(default=0.02, metadata=_range(0.0, None, lo_open=True))
     body: str = field(default="auto", metadata=_choices("auto", "full", "hand"))
+    reduction: str = field(default="mean", metadata=_choices("mean", "sum"))
 
 
 @dataclass(frozen=True)

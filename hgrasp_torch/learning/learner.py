@@ -690,7 +690,8 @@ def _default_collision_cost(env: Environment, config: LearnConfig) -> CollisionC
             return np.zeros(len(thetas_world))
         fn = TrajectoryCollisionCost(model, BoxSDF.from_obstacles(torch.as_tensor(boxes)),
                                      epsilon=cc.margin, body=body,
-                                     unreachable_cost=UNREACHABLE_COST)
+                                     unreachable_cost=UNREACHABLE_COST,
+                                     reduction=cc.reduction)
         with torch.no_grad():
             return fn(torch.as_tensor(thetas_world, dtype=torch.float64)).numpy()
 
