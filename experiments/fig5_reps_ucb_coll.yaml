@@ -8,7 +8,11 @@ acquisition:
   name: ucb
 collision:
   enabled: true
-  weight: 1.0
+  # eq. 24 weights penetration by body-point speed, and the approach ends slowly, so the raw
+  # cost of a grasp that ends 1.5 cm inside an obstacle is ~1e-4 per body point: sum over the
+  # body points and weight it to the scale of R (~2-4). Not tuned beyond that estimate.
+  weight: 100.0
+  reduction: sum
   margin: 0.02
 env:
   objects: training
