@@ -178,13 +178,13 @@ class RolloutConfig:
         knock_tilt: object tilted more than this (rad) before closure: a collision.
     """
 
-    settle: float = 0.05
+    settle: float = 0.02
     approach_duration: float = 0.5
     start_height: float = 0.10
     path_rate: float = 60.0
     lift_height: float = 0.15
     lift_duration: float = 0.5
-    hold_duration: float = 0.2
+    hold_duration: float = 0.1
     shake_duration: float = 0.4
     shake_amplitudes: tuple[float, float] = (0.05, 0.15)
     shake_frequency: float = 2.0

@@ -440,11 +440,15 @@ class RolloutEngine:
                 if k >= check_steps:
                     k = 0
                     lift_check()
-            # settle back to the centre
+            # settle back to the centre: an object flung loose by the shake falls meanwhile
             self._command(q_end, zero, qh)
-            self._step(check_steps)
+            for _ in range(3):
+                self._step(check_steps)
+                lift_check()
         lift_check()
-        touching = len(p.getContactPoints(sc.robot, sc.obj.body, physicsClientId=sc.client)) > 0
+        # still held: within 5 mm of the hand (exact contact flickers between steps)
+        touching = len(p.getClosestPoints(sc.robot, sc.obj.body, 0.005,
+                                          physicsClientId=sc.client)) > 0
         need = cfg.success_fraction * cfg.lift_height
         if self._lift < need or not touching:
             raise _Stop(Outcome.SLIPPED, f"the object is risen {self._lift * 100:.1f} cm after "
