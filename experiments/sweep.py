@@ -57,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             import ray
         except ImportError:
-            print("sweep: error: --ray needs ray (pip install -e '.[distributed]')", file=sys.stderr)
+            print("sweep: error: --ray needs ray (pip install -e '.[distributed]')",
+                  file=sys.stderr)
             return 2
         ray.init(num_cpus=args.jobs, include_dashboard=False)
         remote = ray.remote(num_cpus=1)(_job)
@@ -70,8 +71,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{results[-1][0]}: exit {results[-1][1]}\n{results[-1][2]}", flush=True)
     failed = [r for r in results if r[1] != 0]
     for c in args.configs:
-        runs = [r[0] for r in results if pathlib.Path(r[0]).name.startswith(pathlib.Path(c).stem + "_s")
-                and r[1] == 0]
+        prefix = pathlib.Path(c).stem + "_s"
+        runs = [r[0] for r in results
+                if pathlib.Path(r[0]).name.startswith(prefix) and r[1] == 0]
         if runs:
             subprocess.run(["hgrasp", "report", *runs, "--out",
                             str(pathlib.Path(args.out) / f"report_{pathlib.Path(c).stem}")])

@@ -360,7 +360,8 @@ def _check_metadata(key: str, value: Any, metadata: Mapping[str, Any]) -> None:
             right = ")" if hi_open else "]"
             lo_s = "-inf" if lo is None else f"{lo:g}"
             hi_s = "inf" if hi is None else f"{hi:g}"
-            raise ConfigError(f"{key}: expected a value in {left}{lo_s}, {hi_s}{right}, got {value!r}")
+            raise ConfigError(
+                f"{key}: expected a value in {left}{lo_s}, {hi_s}{right}, got {value!r}")
 
 
 def _from_mapping(cls: type, data: Mapping[str, Any], prefix: str = "") -> Any:
@@ -506,7 +507,8 @@ def load_config(
             where = f" at line {mark.line + 1}" if mark is not None else ""
             raise ConfigError(f"configuration file {str(p)!r} is not valid YAML{where}") from None
         except OSError as exc:
-            raise ConfigError(f"configuration file {str(p)!r} cannot be read: {exc.strerror}") from None
+            raise ConfigError(
+                f"configuration file {str(p)!r} cannot be read: {exc.strerror}") from None
         if not isinstance(data, Mapping):
             raise ConfigError(
                 f"configuration file {str(p)!r}: expected a mapping at the top level, got "

@@ -551,8 +551,11 @@ class HierarchicalLearner:
     def _select(self, cands: CandidateSet, obs: Observation, seed: int, *,
                 greedy: bool) -> _Selection:
         from hgrasp_torch.acquisition import CostPenalizedAcquisition, TabulatedCost, select
-        from hgrasp_torch.models import GraspTypeReturnModel, UncertainInputModel, \
-            theta_block_covariance
+        from hgrasp_torch.models import (
+            GraspTypeReturnModel,
+            UncertainInputModel,
+            theta_block_covariance,
+        )
 
         s_local = torch.as_tensor(cands.contexts_local, dtype=torch.float64)
         n, ds = s_local.shape

@@ -236,7 +236,9 @@ class RunSummary:
     wall_time: float
 
     def format(self) -> str:
-        pct = (lambda x: "n/a" if not math.isfinite(x) else f"{100 * x:.1f}%")
+        def pct(x: float) -> str:
+            return "n/a" if not math.isfinite(x) else f"{100 * x:.1f}%"
+
         lines = [
             f"run {self.run_dir} ({self.name}): {self.trials} trials committed, "
             f"{self.trials_this_process} run now in {self.wall_time:.1f} s",
@@ -273,7 +275,8 @@ class RunOptions:
     trials: int | None = None
     env_factory: Callable[[LearnConfig], Environment] | None = None
     demo_factory: Callable[[Environment, LearnConfig], Sequence[Any]] | None = None
-    observer_factory: Callable[[RunStore, LearnConfig, Environment], Sequence[Observer]] | None = None
+    observer_factory: Callable[[RunStore, LearnConfig, Environment],
+                               Sequence[Observer]] | None = None
     stop_after: int | None = None
     demos_from: str | os.PathLike[str] | None = None
     extra_meta: Mapping[str, str] = field(default_factory=dict)

@@ -274,7 +274,8 @@ class RunStore:
             root.mkdir(parents=True, exist_ok=True)
             (root / "checkpoints").mkdir(exist_ok=True)
         except OSError as exc:
-            raise RunStoreError(f"cannot create run directory {str(root)!r}: {exc.strerror}") from None
+            raise RunStoreError(
+                f"cannot create run directory {str(root)!r}: {exc.strerror}") from None
         lock = cls._acquire_lock(root)
         _atomic_write_bytes(root / "config.yaml", config_yaml.encode())
         conn = cls._connect(root / "trials.db")
@@ -387,7 +388,8 @@ class RunStore:
 
     def check_contiguous(self) -> None:
         """Raises RunStoreError unless the committed trial indices are exactly 0 .. n-1."""
-        n, lo, hi = self._conn.execute("SELECT COUNT(*), MIN(trial), MAX(trial) FROM trials").fetchone()
+        n, lo, hi = self._conn.execute(
+            "SELECT COUNT(*), MIN(trial), MAX(trial) FROM trials").fetchone()
         if n and (lo != 0 or hi != n - 1):
             raise RunStoreError(
                 f"run {str(self.root)!r}: trial indices are not contiguous ({n} rows from "
@@ -415,7 +417,8 @@ class RunStore:
             self.save_checkpoint(record.trial, checkpoint)
         placeholders = ", ".join("?" for _ in _COLUMNS)
         with self._conn:
-            self._conn.execute(f"INSERT INTO trials VALUES ({placeholders})", _record_to_row(record))
+            self._conn.execute(f"INSERT INTO trials VALUES ({placeholders})",
+                               _record_to_row(record))
         if checkpoint is not None:
             self.prune_checkpoints(keep_from=record.trial - 1)
 

@@ -106,7 +106,8 @@ def learning_curves(records: Sequence[TrialRecord], window: int = 20) -> Learnin
     )
 
 
-def plot_curves(curves: Mapping[str, LearningCurves], which: str, ax=None, paper: float | None = None):
+def plot_curves(curves: Mapping[str, LearningCurves], which: str, ax=None,
+                paper: float | None = None):
     """Draws ``which`` (``"success_rate"`` or ``"gp_error"``) of several runs on ``ax``."""
     import matplotlib.pyplot as plt
 

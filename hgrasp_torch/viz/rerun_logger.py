@@ -223,7 +223,8 @@ class RerunTrialLogger:
             rec.log("world/plan/path", rr.Clear(recursive=False))
         if art.body_points is not None and np.size(art.body_points):
             pts = np.asarray(art.body_points, float).reshape(-1, 3)
-            rec.log("world/plan/body_points", rr.Points3D(pts, colors=[(250, 120, 30)], radii=0.003))
+            rec.log("world/plan/body_points",
+                    rr.Points3D(pts, colors=[(250, 120, 30)], radii=0.003))
         else:
             rec.log("world/plan/body_points", rr.Clear(recursive=False))
 
@@ -243,9 +244,8 @@ class RerunTrialLogger:
             pts = np.asarray(cs.points, float)
             rec.log("world/contacts", rr.Points3D(pts, colors=cols, radii=0.004,
                                                   labels=list(cs.fingers), show_labels=False))
-            rec.log("world/contacts/normals", rr.Arrows3D(origins=pts,
-                                                          vectors=0.02 * np.asarray(cs.normals, float),
-                                                          colors=cols))
+            rec.log("world/contacts/normals", rr.Arrows3D(
+                origins=pts, vectors=0.02 * np.asarray(cs.normals, float), colors=cols))
         else:
             rec.log("world/contacts", rr.Clear(recursive=True))
         if res is not None and res.trace is not None:

@@ -103,11 +103,11 @@ def test_learning_beats_the_demonstration_start(base_run):
     scenes than it loses (the exact one-sided sign-test p-value of the discordant pairs is
     printed). Measured on an 80-trial run of this configuration: demonstrations only 1/12,
     learned 6/12 (it learned to pick precision on P and medium wrap on M objects)."""
+    import yaml
+
     from hgrasp_torch.learning.evaluation import evaluate_learner
     from hgrasp_torch.learning.learner import HierarchicalLearner
     from hgrasp_torch.learning.run import make_environment
-
-    import yaml
 
     with RunStore.open(base_run) as store:
         cfg = config_from_dict(yaml.safe_load(store.config_yaml))

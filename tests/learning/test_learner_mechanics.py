@@ -66,7 +66,8 @@ def test_quaternion_normalisation_and_hemisphere():
     th[1, 6:] = torch.tensor([-1.0, -1.0, 0, 0])
     out = normalise_theta_quaternion(th, torch.tensor([1.0, 0, 0, 0], dtype=torch.float64))
     assert torch.allclose(out[:, 6:].norm(dim=1), torch.ones(3, dtype=torch.float64))
-    assert out[1, 6] > 0 and torch.equal(out[2, 6:], torch.tensor([1.0, 0, 0, 0], dtype=torch.float64))
+    ident = torch.tensor([1.0, 0, 0, 0], dtype=torch.float64)
+    assert out[1, 6] > 0 and torch.equal(out[2, 6:], ident)
 
 
 def test_failed_phases_are_failed_trials_and_change_nothing(demos):
