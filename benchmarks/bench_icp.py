@@ -45,6 +45,8 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--matching", default="exact", choices=("exact", "fast"))
+    ap.add_argument("--coarse", type=int, default=-1,
+                    help="icp's coarse_points (-1: its default; 0: every iteration on all points)")
     args = ap.parse_args()
 
     os.environ["OMP_NUM_THREADS"] = str(args.threads)
@@ -122,7 +124,7 @@ def main() -> int:
         f"workload: {len(subsets)} subsets x {len(patches)} patches = {b} pairs; patch sizes "
         f"{int(src_len.min())}-{int(src_len.max())}, subset sizes {int(tgt_len.min())}-"
         f"{int(tgt_len.max())}; gate {args.gate} m, max {args.iterations} iterations, "
-        f"tolerance {args.tolerance}; matching {args.matching!r}; threads {args.threads} "
+        f"tolerance {args.tolerance}; matching {args.matching!r}; coarse {args.coarse}; threads {args.threads} "
         f"(torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads)"
     )
@@ -130,12 +132,14 @@ def main() -> int:
     src32, tgt32 = src.float(), tgt.float()
     r032, t032 = r0.float(), t0.float()
 
+    coarse_kw = {} if args.coarse < 0 else {"coarse_points": args.coarse}
+
     def run_ours():
         index = build_target_index(tgt32, tgt_len)  # built once per call, timed
         return icp(
             src32, index, args.iterations, args.tolerance, args.gate,
             source_lengths=src_len, target_ids=tid, init_rotation=r032, init_translation=t032,
-            matching=args.matching,
+            matching=args.matching, **coarse_kw,
         )
 
     if have_o3d:

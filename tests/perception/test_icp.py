@@ -292,3 +292,60 @@ def test_nearest_neighbors_match_brute_force(shapes):
     assert torch.allclose(d2.clamp_min(0).sqrt(), torch.cdist(q, tgt).gather(2, idx[..., None])[
         ..., 0], atol=1e-7)
     assert float((d2.clamp_min(0).sqrt() - ref_d).max()) < 5e-4
+
+
+def test_coarse_to_fine_recovers_the_transforms_of_full_icp(shapes):
+    # inside the basin of convergence both must land on the same optimum (1 mm, 1 degree)
+    src, tgt, r_true, t_true = _pairs(shapes, 16, seed=11, max_angle=15.0)
+    kw = dict(max_iterations=50, max_correspondence_distance=0.02)
+    full = icp(src, tgt, coarse_points=0, **kw)
+    c2f = icp(src, tgt, coarse_points=96, **kw)
+    ang = _angle_deg(c2f.rotation, full.rotation)
+    dt = (c2f.translation - full.translation).norm(dim=1)
+    assert (ang < 1.0).float().mean() >= 15 / 16, ang
+    assert (dt < 1e-3).float().mean() >= 15 / 16, dt
+    assert (_angle_deg(c2f.rotation, r_true) < 1.0).float().mean() >= 15 / 16
+    # the residual is that of all points at the final transform, not of the subsample
+    moved = transform_points(src, c2f.rotation, c2f.translation)
+    d = torch.cdist(moved, tgt).min(2).values
+    inl = d <= 0.02
+    assert torch.allclose(c2f.rmse, ((d.square() * inl).sum(1) / inl.sum(1)).sqrt(), atol=2e-5)
+    assert torch.allclose(c2f.fitness, inl.double().mean(1), atol=1e-9)
+    assert bool((c2f.iterations <= 50).all()) and bool((c2f.iterations >= 2).all())
+    # the iteration cap counts both stages
+    capped = icp(src, tgt, max_iterations=6, max_correspondence_distance=0.02, tolerance=0.0,
+                 coarse_points=96)
+    assert bool((capped.iterations == 6).all()) and not bool(capped.converged.any())
+
+
+def test_coarse_to_fine_batch_equals_loop_and_ignores_point_order(shapes):
+    src, tgt, _, _ = _pairs(shapes, 5, seed=12)
+    lens = [220, 60, 200, 150, 220]  # one source below coarse_points: all points throughout
+    kw = dict(max_correspondence_distance=0.02, dtype=torch.float64, coarse_points=96)
+    batch = icp(src, tgt, source_lengths=lens, **kw)
+    for i in range(5):
+        one = icp(src[i : i + 1, : lens[i]], tgt[i : i + 1], **kw)
+        assert torch.allclose(one.rotation[0], batch.rotation[i], atol=1e-9)
+        assert torch.allclose(one.translation[0], batch.translation[i], atol=1e-9)
+        assert torch.allclose(one.rmse[0], batch.rmse[i], atol=1e-9)
+        assert int(one.iterations[0]) == int(batch.iterations[i])
+    assert torch.equal(
+        icp(src[1:2, :60], tgt[1:2], **kw).rotation,
+        icp(src[1:2, :60], tgt[1:2], **{**kw, "coarse_points": 0}).rotation,
+    )
+    g = torch.Generator().manual_seed(1)
+    perm = icp(src[:, torch.randperm(220, generator=g)], tgt, **kw)
+    full = icp(src, tgt, **kw)
+    assert torch.allclose(perm.rotation, full.rotation, atol=1e-6)
+    assert torch.allclose(perm.rmse, full.rmse, atol=1e-6)
+
+
+def test_coarse_points_is_validated(shapes):
+    src, tgt, _, _ = _pairs(shapes, 2, seed=13)
+    for bad in (-1, 2, 1.5):
+        with pytest.raises(InputError, match="coarse_points"):
+            icp(src, tgt, coarse_points=bad)
+    with pytest.raises(InputError, match="tolerance"):
+        icp(src, tgt, tolerance=-1.0, coarse_points=96)
+    with pytest.raises(ShapeError, match="targets"):
+        icp(src, tgt[:1], coarse_points=96)
