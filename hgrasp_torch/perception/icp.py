@@ -276,8 +276,8 @@ def build_target_index(
         centres = flat[s : s + _CHUNK, None, :] + offs[None] * cell_flat[s : s + _CHUNK, None, None]
         cp = flat[c]  # c x K x 3
         d = torch.cdist(centres, cp)  # c x G^3 x K
-        a1 = d.argmin(dim=2, keepdim=True)
-        a2 = d.scatter(2, a1, float("inf")).argmin(dim=2, keepdim=True)
+        a1 = d.min(dim=2, keepdim=True).indices  # (min is faster than argmin here)
+        a2 = d.scatter_(2, a1, float("inf")).min(dim=2, keepdim=True).indices
         two = torch.cat([a1, a2], 2)  # c x G^3 x 2: nearest and second nearest
         local[s : s + _CHUNK] = c[:, None, :].expand(-1, _G**3, -1).gather(2, two)
     local_table = local.reshape(-1, 2)
@@ -292,7 +292,7 @@ def build_target_index(
     centres = lo[:, None, :] + goffs[None] * csize[:, None, :]  # T x G0^3 x 3
     d = torch.cdist(centres, pc)  # T x G0^3 x m
     d.masked_fill_(~valid[:, None, :], inf)
-    coarse_table = (d.argmin(dim=2) + base[:, :, 0]).reshape(-1)
+    coarse_table = (d.min(dim=2).indices + base[:, :, 0]).reshape(-1)
     return TargetIndex(
         points=pts,
         lengths=lens,
