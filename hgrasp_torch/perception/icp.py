@@ -378,7 +378,7 @@ def _greedy(
         qx, qy, qz = (c[:, None] for c in qq.unbind(1))
         score = blk[:, 3].addcmul(blk[:, 0], qx).addcmul_(blk[:, 1], qy).addcmul_(blk[:, 2], qz)
         if not want_margin:
-            return flat_nbr.index_select(0, cc * k1 + score.argmin(dim=1)), None
+            return flat_nbr.index_select(0, cc * k1 + score.min(dim=1).indices), None
         s1, a = score.min(dim=1)
         score.scatter_(1, a[:, None], float("inf"))
         s2 = score.amin(dim=1)
