@@ -19,7 +19,7 @@ a single-threaded run is the steadier measure.
 Threads: both sides run with the same thread count (``--threads``, default 1: the machine
 is shared; OMP_NUM_THREADS is set before Open3D is imported and torch.set_num_threads is
 called). Timings are noisy on a shared machine: each side is timed ``--repeats`` times,
-interleaved, and the best (lowest) time of each is compared.
+interleaved; the best (lowest) time of each is compared, and the medians are printed too.
 
 Usage: python benchmarks/bench_icp.py [--subsets 20] [--patches 60] [--threads 1]
        [--matching exact|fast]
@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import statistics
 import sys
 import time
 
@@ -218,6 +219,11 @@ def main() -> int:
     co, cp = min(c_ours), min(c_peer)
     print(f"CPU time (process_time, steadier on a shared machine): ours {co / b * 1e3:.3f} "
           f"ms/pair, peer {cp / b * 1e3:.3f} ms/pair, ratio ours / peer {cp / co:.2f}x")
+    med = statistics.median
+    print(f"medians of {args.repeats} runs: wall ours {med(t_ours) / b * 1e3:.3f}, peer "
+          f"{med(t_peer) / b * 1e3:.3f} ms/pair ({med(t_peer) / med(t_ours):.2f}x); CPU ours "
+          f"{med(c_ours) / b * 1e3:.3f}, peer {med(c_peer) / b * 1e3:.3f} ms/pair "
+          f"({med(c_peer) / med(c_ours):.2f}x)")
     print(f"inlier RMSE   mean  ours {ours_rmse.mean() * 1e3:.4f} mm, peer "
           f"{peer_rmse.mean() * 1e3:.4f} mm; median ours {ours_rmse.median() * 1e3:.4f}, "
           f"peer {peer_rmse.median() * 1e3:.4f}")
