@@ -125,7 +125,8 @@ def main() -> int:
         f"workload: {len(subsets)} subsets x {len(patches)} patches = {b} pairs; patch sizes "
         f"{int(src_len.min())}-{int(src_len.max())}, subset sizes {int(tgt_len.min())}-"
         f"{int(tgt_len.max())}; gate {args.gate} m, max {args.iterations} iterations, "
-        f"tolerance {args.tolerance}; matching {args.matching!r}; coarse {args.coarse}; threads {args.threads} "
+        f"tolerance {args.tolerance}; matching {args.matching!r}; coarse {args.coarse}; "
+        f"threads {args.threads} "
         f"(torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads)"
     )

@@ -89,10 +89,10 @@ _FAR_STEPS = 1  # extra greedy steps (8-NN graph) for queries outside their matc
 _ACCEL_COS = 0.9  # updates this aligned with the previous one are over-relaxed
 _KEEP_STEPS = 1  # greedy steps per iteration for every match of a settled pair
 _SETTLE = 0.05  # a pair settles when its RMSE changes by less than this x point spacing
-_REFINE_STEPS = 8
+_REFINE_STEPS = 8  # the most greedy steps for the first matches
 _COARSE_POINTS = 96  # default coarse-to-fine source size of icp()
 _COARSE_TOL = 10.0  # the coarse stage stops at this x tolerance (the fine stage polishes)
-_MARGIN_EPS = 2e-3  # x point spacing, subtracted from each match's margin (rounding)  # the most greedy steps for the first matches
+_MARGIN_EPS = 2e-3  # x point spacing, subtracted from each match's margin (rounding)
 _CHUNK = 1024
 
 
@@ -664,7 +664,7 @@ def icp(
     hi, lo = big.nonzero().squeeze(1), (~big).nonzero().squeeze(1)
     res_hi, res_lo = part(hi, True), part(lo, False)
     merged = []
-    for a_hi, a_lo in zip(res_hi, res_lo):
+    for a_hi, a_lo in zip(res_hi, res_lo, strict=True):
         out = a_hi.new_empty((bsz, *a_hi.shape[1:]))
         out[hi], out[lo] = a_hi, a_lo
         merged.append(out)
@@ -833,7 +833,7 @@ def _icp_core(
         torch.full((b,), int(max_iterations), dtype=torch.long, device=dev)
         if _caps is None else _caps.to(dev).clamp(1, int(max_iterations))
     )
-    for k in range(1, int(max_iterations) + 1):
+    for _ in range(int(max_iterations)):
         failed = cnt < 3
         ok = ~failed
         if plane:
