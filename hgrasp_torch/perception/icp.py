@@ -51,8 +51,8 @@ Coarse-to-fine (``coarse_points``, default 96): the iterations first run on a fi
 subsample of each source until its stopping rule (at 10x ``tolerance``) is met, then on
 all points until the rule is met again; only the final stage's residuals are reported.
 Settled pairs skip the check of a match while its point has moved, since its last check,
-by less than half the margin by which the match beat the other candidates (the check would
-keep it).
+by less than its distance then to the nearest bisector plane between the match and one of
+the match's graph neighbours (the check would keep the match).
 
 ``method="point_to_plane"`` replaces the Kabsch fit by one linearised Gauss-Newton step on
 the distances to the matched points' tangent planes (target normals required).
@@ -159,6 +159,11 @@ class TargetIndex:
         coarse_table: ``(T * G0^3)`` flat index of the nearest point to each coarse cell.
         spacing: ``T`` median nearest-neighbour distance of each target.
         normals: ``(T * m) x 3`` unit target normals (for point-to-plane ICP), or ``None``.
+        inv_sep: ``(T * m) x (1 + k)``: ``1 / (2 |p_j - p_i|)`` for the points ``p_j`` of
+            each ``neighbors`` row ``i`` (0 for the point itself, padding and duplicates):
+            a query's distance to the bisector plane of ``p_i`` and ``p_j`` is its squared
+            distance difference times this (how far it may move with ``p_i`` staying
+            nearer).
     """
 
     points: Tensor
@@ -176,6 +181,7 @@ class TargetIndex:
     coarse_table: Tensor
     spacing: Tensor
     normals: Tensor | None = None
+    inv_sep: Tensor | None = None
 
     @property
     def num_targets(self) -> int:
@@ -253,6 +259,8 @@ def build_target_index(
     neighbors_near = cand[..., : 1 + min(_K_NEAR, kk)].reshape(t_count * m, -1).contiguous()
     rows = _rows(flat, neighbors)
     rows_near = _rows(flat, neighbors_near)
+    sep = (flat[neighbors] - flat[:, None, :]).norm(dim=-1)  # (T * m) x (1 + k)
+    inv_sep = torch.where(sep > 0, 0.5 / sep.clamp_min(1e-30), torch.zeros((), dtype=dt))
 
     nflat = None
     if target_normals is not None:
@@ -309,6 +317,7 @@ def build_target_index(
         coarse_table=coarse_table,
         spacing=spacing,
         normals=nflat,
+        inv_sep=inv_sep,
     )
 
 
@@ -363,9 +372,10 @@ def _greedy(
     no ``r x k x 3`` difference tensor. After the first step only the queries whose match
     moved take further steps (the others are at a local minimum already).
 
-    With ``margin=True`` (one step only) also returns, per query, how much nearer the
-    returned match is than the nearest other candidate of that step (distance units; 0
-    where the match moved, so it is not known to be a local minimum yet).
+    With ``margin=True`` (one step only) also returns, per query, how far it may move with
+    the returned match staying nearer than every other candidate of that step (its
+    distance to the nearest bisector plane; 0 where the match moved, so it is not known to
+    be a local minimum yet).
     """
     table = index.neighbors_near if near else index.neighbors
     rows = index.rows_near if near else index.rows
@@ -379,11 +389,18 @@ def _greedy(
         score = blk[:, 3].addcmul(blk[:, 0], qx).addcmul_(blk[:, 1], qy).addcmul_(blk[:, 2], qz)
         if not want_margin:
             return flat_nbr.index_select(0, cc * k1 + score.min(dim=1).indices), None
-        s1, a = score.min(dim=1)
-        score.scatter_(1, a[:, None], float("inf"))
-        s2 = score.amin(dim=1)
-        qn = qq.square().sum(1)
-        gap = (s2 + qn).clamp_min_(0).sqrt_() - (s1 + qn).clamp_min_(0).sqrt_()
+        a = score.min(dim=1).indices
+        if index.inv_sep is not None:
+            # distance to the nearest bisector plane between the match and a neighbour
+            inv = index.inv_sep.index_select(0, cc)[:, 1:k1]
+            gap = (score[:, 1:] - score[:, :1]).mul_(inv).amin(dim=1)
+        else:
+            # half the distance difference to the runner-up (a weaker bound)
+            s1 = score[:, 0].clone()
+            score[:, 0] = float("inf")
+            qn = qq.square().sum(1)
+            gap = (score.amin(dim=1) + qn).clamp_min_(0).sqrt_()
+            gap = gap.sub_((s1 + qn).clamp_min_(0).sqrt_()).mul_(0.5)
         gap.masked_fill_(a != 0, 0.0)  # column 0 is the current point itself
         return flat_nbr.index_select(0, cc * k1 + a), gap
 
@@ -796,6 +813,7 @@ def _icp_core(
                 "flat": flat,
                 "rows": index.rows.to(wdt),
                 "rows_near": index.rows_near.to(wdt),
+                "inv_sep": None if index.inv_sep is None else index.inv_sep.to(wdt),
             }
         )
     # internal transform maps centred source to centred target: y - ct = R (x - cx) + ti
@@ -880,8 +898,8 @@ def _icp_core(
         if all_settled or bool(settled.any()):
             # settled pairs: every match is checked against its graph neighbours (early on,
             # while the residual still drops fast, the lookup suffices), except where the
-            # point has moved, since its last check, by less than half the margin by which
-            # its match beat the other candidates: that check would keep the match.
+            # point has moved, since its last check, by less than its distance then to the
+            # nearest bisector plane of its match and a neighbour: the check would keep it.
             slack = slack - _sqdist(y, y_prev).sqrt_()
             need = slack < 0
             need &= va
@@ -894,7 +912,7 @@ def _icp_core(
                     cur.reshape(-1).index_select(0, rows), _KEEP_STEPS, near, margin=True,
                 )
                 cur = cur.reshape(-1).index_copy(0, rows, cn).reshape(cur.shape)
-                gap = gap.mul_(0.5).sub_(eps_a.repeat_interleave(n).index_select(0, rows))
+                gap = gap.sub_(eps_a.repeat_interleave(n).index_select(0, rows))
                 slack = slack.reshape(-1).index_copy(0, rows, gap).reshape(slack.shape)
         p = flat.index_select(0, cur.reshape(-1)).reshape(cur.shape[0], n, 3)
         prev_rmse, prev_fit = rmse, fit
