@@ -349,3 +349,39 @@ def test_coarse_points_is_validated(shapes):
         icp(src, tgt, tolerance=-1.0, coarse_points=96)
     with pytest.raises(ShapeError, match="targets"):
         icp(src, tgt[:1], coarse_points=96)
+
+
+def test_match_margin_is_a_safe_move_bound(shapes):
+    # a query that moves by less than the margin keeps its match nearer than all of the
+    # match's graph neighbours (so the skipped check would have kept it); a move just
+    # beyond it, towards the nearest bisector plane's neighbour, may not
+    import importlib
+
+    icp_mod = importlib.import_module("hgrasp_torch.perception.icp")
+    _, tgt, _, _ = _pairs(shapes, 2, seed=14)
+    index = build_target_index(tgt.float())
+    g = torch.Generator().manual_seed(2)
+    q = tgt.float()[:, :200] + 0.003 * torch.randn(2, 200, 3, generator=g)
+    qc = (q - index.centroid[:, None, :]).reshape(-1, 3)
+    cur, _ = nearest_neighbors(index, q)
+    cur = (cur + torch.tensor([0, 300])[:, None]).reshape(-1)
+    new, gap = icp_mod._greedy(index, qc, cur, 1, margin=True)
+    kept = new == cur
+    assert kept.float().mean() > 0.95 and bool((gap[~kept] == 0).all())
+    assert bool((gap[kept] > 0).all())
+    nbr = index.neighbors[cur]  # r x 17, the point itself first
+    for scale in (0.98, 0.5):
+        step = torch.randn(qc.shape, generator=g)
+        step = step / step.norm(dim=1, keepdim=True) * (scale * gap)[:, None]
+        d = (qc + step)[:, None, :] - index.flat[nbr]
+        d2 = d.square().sum(-1)
+        assert bool((d2[kept, 0] <= d2[kept, 1:].min(1).values + 1e-12).all())
+    # towards the plane that bounds it, 1.05 x the margin crosses it
+    p_i, p_n = index.flat[nbr[:, :1]], index.flat[nbr[:, 1:]]
+    s_ = (qc[:, None] - p_n).square().sum(-1) - (qc[:, None] - p_i).square().sum(-1)
+    j = (s_ / (2 * (p_n - p_i).norm(dim=-1)).clamp_min(1e-12)).argmin(1)
+    u = p_n[torch.arange(len(j)), j] - p_i[:, 0]
+    u = u / u.norm(dim=1, keepdim=True)
+    moved = qc + 1.05 * gap[:, None] * u
+    d2 = (moved[:, None, :] - index.flat[nbr]).square().sum(-1)
+    assert bool((d2[kept, 0] > d2[kept, 1:].min(1).values).all())
