@@ -575,9 +575,9 @@ def icp(
         init_translation: ``B x 3`` (or ``3``) initial translation; zero by default.
         exact: measure the final correspondences by brute force instead of graph descent.
         matching: ``"exact"`` (greedy descent on the 16-NN graph: matches agree with a
-            brute-force search, residuals with Open3D's) or ``"fast"`` (the 8-NN graph: about
-            twice as fast, occasionally stuck at a near neighbour, residuals a few percent
-            higher).
+            brute-force search, residuals with Open3D's) or ``"fast"`` (the 8-NN graph:
+            occasionally stuck at a near neighbour; in the benchmark, since matches are
+            re-checked only after a move, about 10% faster at a 3.7% higher residual).
         method: ``"point_to_point"`` (Kabsch fit) or ``"point_to_plane"`` (one linearised
             Gauss-Newton step per iteration on the distances to the matched points'
             tangent planes; needs a :class:`TargetIndex` built with ``target_normals``).
