@@ -184,8 +184,8 @@ class RolloutConfig:
     path_rate: float = 60.0
     lift_height: float = 0.15
     lift_duration: float = 0.5
-    hold_duration: float = 0.1
-    shake_duration: float = 0.4
+    hold_duration: float = 0.05
+    shake_duration: float = 0.3
     shake_amplitudes: tuple[float, float] = (0.05, 0.15)
     shake_frequency: float = 2.0
     success_fraction: float = 0.8

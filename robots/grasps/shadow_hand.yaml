@@ -29,7 +29,7 @@ precision:
     {rh_THJ5: 0.6, rh_THJ4: 1.22, rh_THJ3: 0.0, rh_THJ2: -0.4, rh_THJ1: 0.3,
      rh_FFJ3: 0.6, rh_FFJ2: 0.6, rh_FFJ1: 0.6, rh_MFJ3: 0.6, rh_MFJ2: 0.6, rh_MFJ1: 0.6}
   stages:
-    - duration: 0.4
+    - duration: 0.3
       ramp: 0.7
       targets:
         {rh_FFJ3: 1.0, rh_FFJ2: 0.8, rh_FFJ1: 0.8, rh_MFJ3: 1.0, rh_MFJ2: 0.8, rh_MFJ1: 0.8,
