@@ -8,6 +8,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from hgrasp_torch.geometry import quat_multiply
+
 __all__ = [
     "quat_normalize",
     "quat_conjugate",
@@ -31,21 +33,6 @@ def quat_normalize(q: Tensor, eps: float = 1e-12) -> Tensor:
 def quat_conjugate(q: Tensor) -> Tensor:
     """``... x 4`` -> the conjugate (the inverse rotation for unit quaternions)."""
     return torch.cat([q[..., :1], -q[..., 1:]], dim=-1)
-
-
-def quat_multiply(a: Tensor, b: Tensor) -> Tensor:
-    """Hamilton product ``a * b`` of ``... x 4`` quaternions (rotation b first, then a)."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        dim=-1,
-    )
 
 
 def quat_to_matrix(q: Tensor) -> Tensor:

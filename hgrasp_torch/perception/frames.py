@@ -37,25 +37,11 @@ from torch import Tensor
 
 from hgrasp_torch.environment import FINGERS, THETA_DIM
 from hgrasp_torch.exceptions import InputError, NonFiniteError, ShapeError
+from hgrasp_torch.geometry import quat_multiply as quaternion_multiply
 
 __all__ = ["CandidateFrame", "quaternion_multiply"]
 
 _EPS = 1e-6
-
-
-def quaternion_multiply(a: Tensor, b: Tensor) -> Tensor:
-    """Hamilton product of (w, x, y, z) quaternions, ``... x 4``."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        dim=-1,
-    )
 
 
 @dataclass(frozen=True, eq=False)
