@@ -172,6 +172,9 @@ class PerceptionConfig:
         contact_snap: a contact the camera did not see (no observed point within
             ``patch_radius``) is moved to its nearest observed point if that is within this
             distance (m), else dropped (0: drop every unseen contact).
+        max_patches_per_type: cap on the contact database's patches per grasp type (the
+            least supported go first). The search's cost grows with it: 32 patches a type
+            took about 1.5x the time of the 7-11 after the demonstrations, 64 about 2.3x.
     """
 
     num_candidates: int = field(default=5, metadata=_range(1, None))
@@ -179,6 +182,7 @@ class PerceptionConfig:
     frame: str = field(default="translation", metadata=_choices("translation", "yaw"))
     patch_radius: float = field(default=0.012, metadata=_range(0.0, None, lo_open=True))
     contact_snap: float = field(default=0.04, metadata=_range(0.0, None))
+    max_patches_per_type: int = field(default=32, metadata=_range(1, None))
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,8 @@ Frames
 
 One trial (:meth:`HierarchicalLearner.run_trial`)
     1. observe: ``env.reset(seed=...)`` places an object and returns its point cloud;
-    2. perception: Algorithm 1 per grasp type (``find_grasp_candidates``) -> contexts;
+    2. perception: Algorithm 1 for all grasp types at once (``find_candidates_by_type``)
+       -> contexts;
     3. selection: for every candidate ``(s, g)``, ``mu_z = [mu^g(s_local), s_local]`` and
        ``Sigma_z = blockdiag(Sigma^g, 0)`` (eq. 14); the acquisition (UCB, epsilon-greedy
        or any BoTorch analytic one, optionally minus the collision cost, eq. 23) is
@@ -236,7 +237,8 @@ class HierarchicalLearner:
 
         fingers = tuple(config.perception.fingers)
         seeds = trial_seeds(config.seed, INIT_TRIAL)
-        database = ContactDatabase(radius=config.perception.patch_radius)
+        database = ContactDatabase(radius=config.perception.patch_radius,
+                                   max_patches_per_type=config.perception.max_patches_per_type)
         per: dict[int, list[tuple[torch.Tensor, torch.Tensor, float, bool]]] = {}
         counts: dict[int, int] = {}
         successes: dict[int, int] = {}
@@ -512,7 +514,7 @@ class HierarchicalLearner:
 
     # ------------------------------------------------------------------ phases
     def _candidates(self, obs: Observation, seed: int) -> CandidateSet:
-        from hgrasp_torch.perception import find_grasp_candidates
+        from hgrasp_torch.perception import find_candidates_by_type
 
         cloud = torch.as_tensor(np.asarray(obs.points, dtype=float))
         normals = None if obs.normals is None else torch.as_tensor(
@@ -520,16 +522,19 @@ class HierarchicalLearner:
         ds = 6 * len(self.fingers)
         types, ctx_w, resid = [], [], []
         errors = []
+        try:  # all grasp types in one search (shared seeds, one batched ICP)
+            found_all = find_candidates_by_type(
+                cloud, self.database, self.config.perception.num_candidates,
+                [GraspType(g) for g in self.models], fingers=self.fingers,
+                generator=torch_generator(seed), normals=normals,
+                camera_position=obs.camera_position)
+        except HGraspError as exc:  # e.g. a cloud too small to search
+            errors.append(_one_line(exc))
+            found_all = {}
         for g in self.models:
-            gen = torch_generator(seed + 7919 * g)
-            try:
-                found = find_grasp_candidates(
-                    cloud, self.database, self.config.perception.num_candidates,
-                    grasp_type=GraspType(g), fingers=self.fingers, generator=gen,
-                    normals=normals, camera_position=obs.camera_position)
-            except HGraspError as exc:  # e.g. too few points for this type's search
-                errors.append(f"{GraspType(g).label}: {_one_line(exc)}")
+            if GraspType(g) not in found_all:
                 continue
+            found = found_all[GraspType(g)]
             contexts = np.asarray(_np(found.contexts), dtype=float).reshape(-1, ds)
             res = np.asarray(_np(found.residuals), dtype=float).reshape(-1)
             keep = np.all(np.isfinite(contexts), axis=1)

@@ -25,6 +25,7 @@ Typical use in a trial::
 from hgrasp_torch.perception.candidates import (
     GraspCandidates,
     context_dim,
+    find_candidates_by_type,
     find_grasp_candidates,
 )
 from hgrasp_torch.perception.cloud import (
@@ -76,6 +77,7 @@ __all__ = [
     "pose_to_matrix",
     "GraspCandidates",
     "context_dim",
+    "find_candidates_by_type",
     "find_grasp_candidates",
     "CandidateFrame",
     "quaternion_multiply",

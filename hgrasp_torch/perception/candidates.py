@@ -1,26 +1,35 @@
 """Algorithm 1: potential grasp locations by ICP against the contact database (eq. 4, 5, 9).
 
 For ``N`` random seed points of the target cloud, the subset ``P_i`` is the cloud's points
-within ``subset_scale * r`` of the seed, where ``r`` is the largest radius of the stored
-patches of the grasp type (distance from a patch's centroid to its farthest point): the
-subsets are "neighbourhoods sized like the patches". Every patch ``C_j`` is aligned onto
-every subset ``P_i`` by :func:`~hgrasp_torch.perception.icp.icp` in one batched call (the
-subsets are the shared targets), from ``yaw_hypotheses`` initial rotations about the world
-z axis with the patch centroid moved onto the subset centroid. The residual of a pair is a
-truncated point-to-plane RMSE at the ICP result: each moved patch point contributes its
-squared distance to the tangent plane of its nearest cloud point, or ``gate^2`` when that
-point is farther than the gate (so a patch that only half overlaps does not look good).
-Point-to-plane distances make the ranking reflect shape, not the sampling noise of two
-independently sampled clouds (point-to-point residuals of a correct and a wrong placement
-on a smooth object differ by less than that noise). ``j* = argmin_j`` over patches and
-hypotheses. With ``refine=True`` (default) each subset's winner is then polished by point-to-plane
-ICP against the whole cloud (no subset boundary to slide against, no bias from the two
-clouds' different sampling) and re-scored there. The estimated contact region of each finger
-is the set of cloud points within ``region_radius`` of the moved finger patch (a point near
-two fingers' patches goes to the nearer), and the context of eq. 9 is, for each configured
-finger, the region's centre (mean of its points) and normal (normalised mean of the cloud
-normals there, pointing out of the object): ``s = [x_f1, n_f1, x_f2, n_f2, ...]``, 6 numbers
-per finger (12 for the paper's thumb and index).
+within ``subset_scale * r`` of the seed, where ``r`` is the largest radius of the grasp
+type's stored patches (distance from a patch's centroid to its farthest point): the subsets
+are "neighbourhoods sized like the patches". Every patch ``C_j`` is aligned near every
+subset from ``yaw_hypotheses`` initial rotations about the world z axis, with the patch
+centroid moved onto the subset centroid, by :func:`~hgrasp_torch.perception.icp.icp`
+against the whole cloud: the correspondence gate (``database.radius``) keeps the matches in
+the patch's neighbourhood, and there is no subset boundary for a patch to slide against
+(an earlier version fitted against the subset, then polished against the whole cloud;
+fitting against the cloud from the start needs one spatial index per cloud instead of one
+per subset, and one ICP stage less). The residual of a pair is a truncated point-to-plane
+RMSE: each moved patch point contributes its squared distance to the tangent plane of its
+nearest cloud point, or ``gate^2`` when that point is farther than the gate (so a patch
+that only half overlaps the surface does not look good). Point-to-plane distances make the
+ranking reflect shape, not the sampling noise of two independently sampled clouds.
+``j* = argmin_j`` over patches and hypotheses.
+
+The search is two-stage, so its cost grows with the database only through the cheap
+stage: every (patch, yaw) hypothesis first runs a few point-to-point ICP iterations on a
+small fixed subsample of the patch (``screen_points``, ``screen_iterations``) and is scored
+there; each subset's ``screen_keep`` best continue with point-to-plane ICP on all their
+points from the screened pose and are scored again. All grasp types are searched in one
+call (:func:`find_candidates_by_type`) with shared seeds and one batched ICP per stage.
+
+The estimated contact region of each finger is the set of cloud points within
+``region_radius`` of the moved finger patch (a point near two fingers' patches goes to the
+nearer), and the context of eq. 9 is, for each configured finger, the region's centre
+(mean of its points) and normal (normalised mean of the cloud normals there, pointing out
+of the object): ``s = [x_f1, n_f1, x_f2, n_f2, ...]``, 6 numbers per finger (12 for the
+paper's thumb and index).
 
 The cloud is put in a canonical (lexicographic) order before seeds are drawn, so the
 result does not depend on the order of the input points (``seeds`` and ``region_masks``
@@ -48,13 +57,14 @@ from hgrasp_torch.exceptions import InputError
 from hgrasp_torch.perception.cloud import as_cloud, estimate_normals, knn
 from hgrasp_torch.perception.database import ContactDatabase, ContactPatch
 from hgrasp_torch.perception.icp import (
+    _subsample,
     build_target_index,
     icp,
     nearest_neighbors,
     transform_points,
 )
 
-__all__ = ["GraspCandidates", "find_grasp_candidates", "context_dim"]
+__all__ = ["GraspCandidates", "find_grasp_candidates", "find_candidates_by_type", "context_dim"]
 
 
 def context_dim(fingers: Sequence[str]) -> int:
@@ -169,40 +179,12 @@ def find_grasp_candidates(
     grasp_type: GraspType | int | str = GraspType.PRECISION,
     fingers: Sequence[str] = ("thumb", "index"),
     generator: torch.Generator | None = None,
-    *,
-    normals: Any | None = None,
-    camera_position: Any | None = None,
-    max_correspondence_distance: float | None = None,
-    region_radius: float | None = None,
-    subset_scale: float = 1.2,
-    max_subset_points: int = 400,
-    yaw_hypotheses: int = 4,
-    max_iterations: int = 30,
-    tolerance: float = 1e-6,
-    refine: bool = True,
+    **options: Any,
 ) -> GraspCandidates:
     """Finds potential grasp locations of one grasp type in a cloud (Algorithm 1).
 
-    Args:
-        cloud: ``n x 3`` target object cloud, world frame (a partial view is fine).
-        database: the contact database; patches stored in an object frame are used as shape
-            templates (their pose is what ICP estimates).
-        num_candidates: ``N`` random subsets (seeds drawn without replacement when possible).
-        grasp_type: which patch list to search.
-        fingers: the fingers whose centre and normal form the context, in this order.
-        generator: random source for seeds and subset thinning (seed it for repeatability).
-        normals: ``n x 3`` outward normals of ``cloud``; estimated by PCA otherwise
-            (oriented towards ``camera_position`` if given, else away from the centroid).
-        camera_position: ``3`` viewpoint for orienting estimated normals.
-        max_correspondence_distance: ICP gate; default ``database.radius``.
-        region_radius: cloud points this close to the moved finger patch form the finger's
-            region; default 1.5 x the cloud's median point spacing.
-        subset_scale: subset radius in units of the largest patch radius.
-        max_subset_points: larger subsets are thinned at random.
-        yaw_hypotheses: initial rotations about world z per pair (evenly spaced).
-        max_iterations, tolerance: passed to :func:`icp`.
-        refine: polish each subset's winner by point-to-plane ICP against the whole cloud
-            (one extra batched call of ``N`` pairs) and score it there.
+    The one-type form of :func:`find_candidates_by_type` (same arguments and options, see
+    there); a learner that searches several grasp types should call that once instead.
 
     Returns:
         :class:`GraspCandidates` (possibly with 0 rows; see the module docstring).
@@ -212,6 +194,75 @@ def find_grasp_candidates(
         InputError: unknown finger names or bad counts.
     """
     g = GraspType.parse(grasp_type)
+    return find_candidates_by_type(
+        cloud, database, num_candidates, (g,), fingers, generator, **options
+    )[g]
+
+
+def find_candidates_by_type(
+    cloud: Any,
+    database: ContactDatabase,
+    num_candidates: int,
+    grasp_types: Sequence[GraspType | int | str] | None = None,
+    fingers: Sequence[str] = ("thumb", "index"),
+    generator: torch.Generator | None = None,
+    *,
+    normals: Any | None = None,
+    camera_position: Any | None = None,
+    max_correspondence_distance: float | None = None,
+    region_radius: float | None = None,
+    subset_scale: float = 1.2,
+    yaw_hypotheses: int = 4,
+    max_iterations: int = 15,
+    tolerance: float = 1e-6,
+    screen_keep: int | None = 3,
+    screen_points: int = 16,
+    screen_iterations: int = 6,
+) -> dict[GraspType, GraspCandidates]:
+    """Algorithm 1 for several grasp types at once: ``N`` candidates per type.
+
+    The ``N`` seed points are shared by all types; each type's subsets are sized by its own
+    patches. All types' (subset, patch, yaw) hypotheses run in one batched ICP call per
+    stage against one index of the whole cloud (see the module docstring), so index
+    building and per-call costs are paid once, not per type.
+
+    Screening (``screen_keep``): when a subset has more than ``screen_keep`` (patch, yaw)
+    hypotheses, all of them first run ``screen_iterations`` point-to-point ICP iterations
+    on a fixed ``screen_points``-point subsample of each patch and are scored there; only
+    each subset's ``screen_keep`` best continue. ``None`` (or 0) runs the final stage on
+    every hypothesis (``benchmarks/bench_candidates.py`` compares the two).
+
+    Args:
+        cloud: ``n x 3`` target object cloud, world frame (a partial view is fine).
+        database: the contact database; patches stored in an object frame are used as shape
+            templates (their pose is what ICP estimates).
+        num_candidates: ``N`` random subsets (seeds drawn without replacement when possible).
+        grasp_types: which patch lists to search (default: every grasp type), distinct.
+        fingers: the fingers whose centre and normal form the context, in this order.
+        generator: random source for the seeds (seed it for repeatability).
+        normals: ``n x 3`` outward normals of ``cloud``; estimated by PCA otherwise
+            (oriented towards ``camera_position`` if given, else away from the centroid).
+        camera_position: ``3`` viewpoint for orienting estimated normals.
+        max_correspondence_distance: ICP gate; default ``database.radius``.
+        region_radius: cloud points this close to the moved finger patch form the finger's
+            region; default 1.5 x the cloud's median point spacing.
+        subset_scale: subset radius in units of the type's largest patch radius.
+        yaw_hypotheses: initial rotations about world z per pair (evenly spaced).
+        max_iterations, tolerance: of the final point-to-plane ICP stage (:func:`icp`).
+        screen_keep, screen_points, screen_iterations: the screening stage (above).
+
+    Returns:
+        ``{grasp type: GraspCandidates}`` in the order of ``grasp_types`` (a type without
+        usable patches gets 0 rows).
+
+    Raises:
+        PointCloudError: an empty, non-finite or too small cloud (fewer than 10 points).
+        InputError: unknown finger names, repeated grasp types or bad counts.
+    """
+    types = [GraspType.parse(t) for t in (tuple(GraspType) if grasp_types is None
+                                          else grasp_types)]
+    if len(set(types)) != len(types):
+        raise InputError(f"grasp_types: expected distinct grasp types, got {types}")
     fingers = tuple(fingers)
     bad = [f for f in fingers if f not in FINGERS]
     if bad or not fingers or len(set(fingers)) != len(fingers):
@@ -221,10 +272,16 @@ def find_grasp_candidates(
         )
     if int(num_candidates) != num_candidates or num_candidates < 1:
         raise InputError(f"num_candidates: expected an integer >= 1, got {num_candidates}")
-    if yaw_hypotheses < 1 or max_subset_points < 3 or not subset_scale > 0:
+    if yaw_hypotheses < 1 or not subset_scale > 0:
         raise InputError(
-            "expected yaw_hypotheses >= 1, max_subset_points >= 3 and subset_scale > 0, got "
-            f"{yaw_hypotheses}, {max_subset_points}, {subset_scale}"
+            f"expected yaw_hypotheses >= 1 and subset_scale > 0, got {yaw_hypotheses}, "
+            f"{subset_scale}"
+        )
+    screen = int(screen_keep or 0)
+    if screen < 0 or (screen and (screen_points < 3 or screen_iterations < 1)):
+        raise InputError(
+            "expected screen_keep >= 0 (or None), screen_points >= 3 and "
+            f"screen_iterations >= 1, got {screen_keep}, {screen_points}, {screen_iterations}"
         )
     pts_in = as_cloud(cloud, "cloud", min_points=10)
     dev, dt = pts_in.device, pts_in.dtype
@@ -242,11 +299,14 @@ def find_grasp_candidates(
         nrm = estimate_normals(pts, camera_position=camera_position)
     else:
         nrm = torch.nn.functional.normalize(nrm_in[order], dim=1)
-    patches: list[tuple[int, ContactPatch]] = [
-        (j, p) for j, p in enumerate(database.patches(g)) if all(f in p.fingers for f in fingers)
-    ]
-    if not patches:
-        return _empty(pts, fingers, g, 0)
+    found: dict[GraspType, list[tuple[int, ContactPatch]]] = {
+        g: [(j, p) for j, p in enumerate(database.patches(g))
+            if all(f in p.fingers for f in fingers)]
+        for g in types
+    }
+    active = [g for g in types if found[g]]
+    if not active:
+        return {g: _empty(pts, fingers, g, 0) for g in types}
     n = pts.shape[0]
     gate = float(
         database.radius if max_correspondence_distance is None else max_correspondence_distance
@@ -255,13 +315,15 @@ def find_grasp_candidates(
     spacing = float(d2nn[:, 1].clamp_min(0).sqrt().median())
     r_region = 1.5 * spacing if region_radius is None else float(region_radius)
 
-    # sources: the patches, padded; finger label of each point mapped to the configured order
+    # sources: every active type's patches, padded; finger labels in the configured order
+    patches = [(t, j, p) for t, g in enumerate(active) for j, p in found[g]]
     m_count = len(patches)
-    p_len = torch.tensor([p.points.shape[0] for _, p in patches], device=dev)
+    p_type = torch.tensor([t for t, _, _ in patches], device=dev)
+    p_len = torch.tensor([p.points.shape[0] for _, _, p in patches], device=dev)
     p_max = int(p_len.max())
     src = torch.zeros(m_count, p_max, 3, dtype=dt, device=dev)
     lab = torch.full((m_count, p_max), -1, dtype=torch.long, device=dev)
-    for k, (_, p) in enumerate(patches):
+    for k, (_, _, p) in enumerate(patches):
         src[k, : p.points.shape[0]] = p.points.to(device=dev, dtype=dt)
         remap = torch.tensor(
             [fingers.index(f) if f in fingers else -1 for f in p.fingers], device=dev
@@ -270,105 +332,134 @@ def find_grasp_candidates(
     p_valid = torch.arange(p_max, device=dev)[None, :] < p_len[:, None]
     p_cent = (src * p_valid[..., None]).sum(1) / p_len[:, None].to(dt)
     p_rad = torch.where(p_valid, (src - p_cent[:, None]).norm(dim=-1), torch.zeros((), dtype=dt))
-    radius = subset_scale * float(p_rad.max())
 
-    # subsets around random seeds
-    n_c = int(num_candidates)
+    # subsets around random seeds shared by all types, sized per type: group q = t * N + i;
+    # a subset fixes where its pairs start (their patch centroid on the subset's centroid)
+    n_c, t_count = int(num_candidates), len(active)
     if n_c <= n:
         seeds = torch.randperm(n, generator=generator, device="cpu")[:n_c].to(dev)
     else:
         seeds = torch.randint(n, (n_c,), generator=generator, device="cpu").to(dev)
     d_seed = torch.cdist(pts[seeds], pts)  # N x n
-    inside = d_seed <= radius
-    # random thinning: keep the max_subset_points inside points with the smallest random key
-    keys = torch.rand(n_c, n, generator=generator, device="cpu").to(dev, dt)
-    keys = torch.where(inside, keys, torch.full((), 2.0, dtype=dt, device=dev))
-    kk = min(max_subset_points, n)
-    sub_order = keys.argsort(dim=1)[:, :kk]
-    s_len = inside.sum(1).clamp_max(kk)
-    ok_subset = s_len >= 3
-    s_len = s_len.clamp_min(3)
-    tgt = pts[sub_order]  # N x kk x 3 (first s_len valid)
-    index = build_target_index(tgt.to(torch.float32), s_len)  # ICP works in float32
+    sub_cent, sub_len = [], []
+    for t in range(t_count):
+        inside = (d_seed <= subset_scale * float(p_rad[p_type == t].max())).to(dt)
+        cnt = inside.sum(1)
+        sub_cent.append((inside @ pts) / cnt.clamp_min(1)[:, None])
+        sub_len.append(cnt)
+    sub_cent, ok_subset = torch.cat(sub_cent), torch.cat(sub_len) >= 3
+    # one index of the whole cloud serves every stage: the gate keeps correspondences in
+    # the patch's neighbourhood, and no subset boundary biases the fit
+    full = build_target_index(pts[None].to(torch.float32),
+                              target_normals=nrm[None].to(torch.float32))
 
-    # all pairs (subset i, patch k, yaw h)
+    # all pairs (subset i, patch k, yaw h), grouped by q = t * N + i (groups contiguous)
     h_count = int(yaw_hypotheses)
-    ii = torch.arange(n_c, device=dev).repeat_interleave(m_count * h_count)
-    kk_idx = torch.arange(m_count, device=dev).repeat_interleave(h_count).repeat(n_c)
-    hh = torch.arange(h_count, device=dev).repeat(n_c * m_count)
+    qq, kk_idx, hh, group = [], [], [], []
+    for t in range(t_count):
+        ks = (p_type == t).nonzero().squeeze(1)
+        per = ks.numel() * h_count
+        qq.append(torch.arange(n_c, device=dev).repeat_interleave(per) + t * n_c)
+        kk_idx.append(ks.repeat_interleave(h_count).repeat(n_c))
+        hh.append(torch.arange(h_count, device=dev).repeat(n_c * ks.numel()))
+        group.append(per)
+    qq, kk_idx, hh = torch.cat(qq), torch.cat(kk_idx), torch.cat(hh)
     r0 = _yaw(hh.to(dt) * (2 * math.pi / h_count))
-    t0 = index.centroid.to(dt)[ii] - (r0 @ p_cent[kk_idx][..., None])[..., 0]
+    t0 = sub_cent[qq] - (r0 @ p_cent[kk_idx][..., None])[..., 0]
+
+    def best_of(score: Tensor, sizes: list[int], k: int) -> Tensor:
+        """Indices of the ``k`` lowest scores in each group (groups contiguous, in order)."""
+        out, off = [], 0
+        for size in sizes:
+            block = score[off : off + n_c * size].reshape(n_c, size)
+            top = block.topk(min(k, size), dim=1, largest=False).indices
+            out.append((top + off + torch.arange(n_c, device=dev)[:, None] * size).reshape(-1))
+            off += n_c * size
+        return torch.cat(out)
+
+    def score_of(source: Tensor, lengths: Tensor, rot: Tensor, trans: Tensor) -> Tensor:
+        valid = torch.arange(source.shape[1], device=dev)[None, :] < lengths[:, None]
+        zeros = torch.zeros(source.shape[0], dtype=torch.long, device=dev)
+        return _plane_score(source, valid, lengths, rot, trans, full, zeros, pts[None],
+                            nrm[None], gate)
+
+    zeros = torch.zeros(qq.numel(), dtype=torch.long, device=dev)
+    if screen and max(group) > screen:
+        sub_src, sub_len = _subsample(src, p_len, min(int(screen_points), p_max))
+        res0 = icp(
+            sub_src[kk_idx], full, max_iterations=int(screen_iterations), tolerance=tolerance,
+            max_correspondence_distance=gate, source_lengths=sub_len[kk_idx], target_ids=zeros,
+            init_rotation=r0, init_translation=t0, coarse_points=None,
+        )
+        keep_pairs = best_of(
+            score_of(sub_src[kk_idx], sub_len[kk_idx], res0.rotation, res0.translation),
+            group, screen,
+        )
+        kk_idx = kk_idx[keep_pairs]
+        r0, t0 = res0.rotation[keep_pairs], res0.translation[keep_pairs]
+        group = [min(screen, size) for size in group]
     res = icp(
-        src[kk_idx], index, max_iterations=max_iterations, tolerance=tolerance,
-        max_correspondence_distance=gate, source_lengths=p_len[kk_idx], target_ids=ii,
-        init_rotation=r0, init_translation=t0,
+        src[kk_idx], full, max_iterations=max_iterations, tolerance=tolerance,
+        max_correspondence_distance=gate, source_lengths=p_len[kk_idx],
+        target_ids=zeros[: kk_idx.numel()], init_rotation=r0, init_translation=t0,
+        method="point_to_plane", coarse_points=None,
     )
-    score = _plane_score(
-        src[kk_idx], p_valid[kk_idx], p_len[kk_idx], res.rotation, res.translation, index, ii,
-        tgt, nrm[sub_order], gate,
-    ).reshape(n_c, m_count * h_count)
-    best_score, best = score.min(dim=1)
-    pair = torch.arange(n_c, device=dev) * (m_count * h_count) + best
+    score = score_of(src[kk_idx], p_len[kk_idx], res.rotation, res.translation)
+    pair = best_of(score, group, 1)  # T*N, in group order
+    best_score = score[pair]
     kbest = kk_idx[pair]
     rot, trans = res.rotation[pair], res.translation[pair]
     fit = res.fitness[pair]
-    if refine:
-        # polish each winner against the whole cloud (no subset boundary to slide against)
-        full = build_target_index(
-            pts[None].to(torch.float32), target_normals=nrm[None].to(torch.float32)
-        )
-        zeros = torch.zeros(n_c, dtype=torch.long, device=dev)
-        res2 = icp(
-            src[kbest], full, max_iterations=max_iterations, tolerance=tolerance,
-            max_correspondence_distance=gate, source_lengths=p_len[kbest], target_ids=zeros,
-            init_rotation=rot, init_translation=trans, method="point_to_plane",
-        )
-        rot, trans, fit = res2.rotation, res2.translation, res2.fitness
-        best_score = _plane_score(
-            src[kbest], p_valid[kbest], p_len[kbest], rot, trans, full, zeros, pts[None],
-            nrm[None], gate,
-        )
 
     # finger regions: nearest moved patch point of each cloud point, within r_region
-    moved = transform_points(src[kbest], rot, trans)  # N x P x 3
+    moved = transform_points(src[kbest], rot, trans)  # T*N x P x 3
     mlab = lab[kbest]
     usable = p_valid[kbest] & (mlab >= 0)
-    f_count = len(fingers)
-    masks = torch.zeros(n_c, f_count, n, dtype=torch.bool, device=dev)
-    for s in range(0, n_c, 16):
-        d = torch.cdist(pts[None].expand(min(16, n_c - s), n, 3), moved[s : s + 16])
+    f_count, c_all = len(fingers), kbest.numel()
+    masks = torch.zeros(c_all, f_count, n, dtype=torch.bool, device=dev)
+    for s in range(0, c_all, 16):
+        d = torch.cdist(pts[None].expand(min(16, c_all - s), n, 3), moved[s : s + 16])
         d = d.masked_fill(~usable[s : s + 16, None, :], float("inf"))
         dmin, arg = d.min(dim=2)  # c x n
         near_lab = mlab[s : s + 16].gather(1, arg)
         close = dmin <= r_region
         for f in range(f_count):
             masks[s : s + 16, f] = close & (near_lab == f)
-    counts = masks.sum(2)  # N x F
+    counts = masks.sum(2)  # T*N x F
     w = masks.to(dt)
     centers = (w @ pts) / counts.clamp_min(1)[..., None].to(dt)
-    nsum = w @ nrm
-    normals_c = torch.nn.functional.normalize(nsum, dim=-1)
+    normals_c = torch.nn.functional.normalize(w @ nrm, dim=-1)
     keep = (counts > 0).all(1) & ok_subset
-    dropped = int((~keep).sum())
-    if not bool(keep.any()):
-        return _empty(pts, fingers, g, dropped)
-    ctx = torch.cat([centers, normals_c], dim=-1).reshape(n_c, 6 * f_count)
+    ctx = torch.cat([centers, normals_c], dim=-1).reshape(c_all, 6 * f_count)
     masks_in = torch.zeros_like(masks)
     masks_in[:, :, order] = masks  # back to the caller's point order
-    masks, seeds = masks_in, order[seeds]
-    orig_j = torch.tensor([j for j, _ in patches], device=dev)[kbest]
-    return GraspCandidates(
-        contexts=ctx[keep],
-        residuals=best_score[keep],
-        patch_index=orig_j[keep],
-        rotation=rot[keep],
-        translation=trans[keep],
-        centers=centers[keep],
-        normals=normals_c[keep],
-        region_masks=masks[keep],
-        seeds=seeds[keep],
-        fitness=fit[keep],
-        fingers=fingers,
-        grasp_type=g,
-        num_dropped=dropped,
-    )
+    seeds_in = order[seeds]
+    orig_j = torch.tensor([j for _, j, _ in patches], device=dev)[kbest]
+
+    out: dict[GraspType, GraspCandidates] = {}
+    for g in types:
+        if g not in active:
+            out[g] = _empty(pts, fingers, g, 0)
+            continue
+        rows = slice(active.index(g) * n_c, (active.index(g) + 1) * n_c)
+        kr = keep[rows]
+        dropped = int((~kr).sum())
+        if not bool(kr.any()):
+            out[g] = _empty(pts, fingers, g, dropped)
+            continue
+        out[g] = GraspCandidates(
+            contexts=ctx[rows][kr],
+            residuals=best_score[rows][kr],
+            patch_index=orig_j[rows][kr],
+            rotation=rot[rows][kr],
+            translation=trans[rows][kr],
+            centers=centers[rows][kr],
+            normals=normals_c[rows][kr],
+            region_masks=masks_in[rows][kr],
+            seeds=seeds_in[kr],
+            fitness=fit[rows][kr],
+            fingers=fingers,
+            grasp_type=g,
+            num_dropped=dropped,
+        )
+    return out

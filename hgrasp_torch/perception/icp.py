@@ -278,16 +278,22 @@ def build_target_index(
     offs = (_grid_offsets(_G, dev, dt) - (_G - 1) / 2.0)  # G^3 x 3, in cells
     cand_flat = cand.reshape(t_count * m, -1)
     cell_flat = cell[:, None].expand(t_count, m).reshape(-1)
-    local = torch.empty(t_count * m, _G**3, 2, dtype=torch.long, device=dev)
-    for s in range(0, t_count * m, _CHUNK):
-        c = cand_flat[s : s + _CHUNK]  # c x K
-        centres = flat[s : s + _CHUNK, None, :] + offs[None] * cell_flat[s : s + _CHUNK, None, None]
-        cp = flat[c]  # c x K x 3
-        d = torch.cdist(centres, cp)  # c x G^3 x K
-        a1 = d.min(dim=2, keepdim=True).indices  # (min is faster than argmin here)
-        a2 = d.scatter_(2, a1, float("inf")).min(dim=2, keepdim=True).indices
-        two = torch.cat([a1, a2], 2)  # c x G^3 x 2: nearest and second nearest
-        local[s : s + _CHUNK] = c[:, None, :].expand(-1, _G**3, -1).gather(2, two)
+    # Padding rows point at themselves (they are never a match); only valid rows are filled.
+    # For a point p, a cell centre p + o * cell and a candidate q (d = p - q):
+    # |p + o cell - q|^2 = |d|^2 + 2 cell o.d + cell^2 |o|^2, and the last term is the same
+    # for every candidate, so one small matmul per chunk ranks them (no cdist of centres).
+    local = torch.arange(t_count * m, device=dev)[:, None, None].expand(-1, _G**3, 2).clone()
+    rows_valid = valid.reshape(-1).nonzero().squeeze(1)
+    for s in range(0, rows_valid.numel(), _CHUNK):
+        r = rows_valid[s : s + _CHUNK]
+        c = cand_flat[r]  # c x K
+        dvec = flat[r, None, :] - flat[c]  # c x K x 3
+        score = (dvec.square().sum(-1)[..., None]
+                 + (2.0 * cell_flat[r, None, None]) * (dvec @ offs.T))  # c x K x G^3
+        a1 = score.min(dim=1, keepdim=True).indices  # (min is faster than argmin here)
+        a2 = score.scatter_(1, a1, float("inf")).min(dim=1, keepdim=True).indices
+        two = torch.cat([a1, a2], 1).transpose(1, 2)  # c x G^3 x 2: nearest, second nearest
+        local[r] = c[:, None, :].expand(-1, _G**3, -1).gather(2, two)
     local_table = local.reshape(-1, 2)
 
     # Coarse grid over each target's bounding box.

@@ -153,3 +153,85 @@ def test_bad_inputs_raise_typed_errors(shapes):
         find_grasp_candidates(torch.rand(50, 3), db, 4, fingers=("thumb", "toe"))
     with pytest.raises(InputError, match="num_candidates"):
         find_grasp_candidates(torch.rand(50, 3), db, 0)
+
+
+def _many(shapes, directions):
+    """Database of pinches on the object at the origin: one patch per (thumb, index) pair."""
+    pts, nrm = shapes.blob(2500)
+    db = ContactDatabase(radius=0.01, merge_tolerance=0.0)  # similar pinches stay apart
+    pose = torch.tensor([0, 0, 0, 1, 0, 0, 0], dtype=torch.float64)
+
+    def at(d):
+        d = torch.nn.functional.normalize(torch.tensor(d, dtype=torch.float64), dim=0)
+        return pts[(torch.nn.functional.normalize(pts - CENTRE, dim=1) @ d).argmax()]
+
+    for g, (a, b) in directions:
+        db.add(g, pts, {"thumb": at(a)[None], "index": at(b)[None]}, object_pose=pose,
+               object_normals=nrm)
+    return db
+
+
+def _expected_of(patch, rot, shift):
+    ctx = []
+    for f in ("thumb", "index"):
+        ctx += [patch.finger_points(f).mean(0) @ rot.T + shift, patch.normal(f) @ rot.T]
+    return torch.cat(ctx)
+
+
+PINCHES = [
+    ([1.0, 0.2, 0.3], [-0.2, -1.0, 0.5]), ([0.0, 1.0, 0.2], [0.3, -1.0, -0.2]),
+    ([-1.0, 0.1, 0.0], [1.0, 0.3, 0.4]), ([0.5, 0.5, 1.0], [-0.5, -0.5, -0.4]),
+    ([0.2, -1.0, 0.8], [-0.3, 1.0, -0.6]), ([-0.7, 0.7, 0.3], [0.7, -0.7, 0.1]),
+]
+
+
+def test_screened_search_matches_every_patch_where_it_belongs(shapes):
+    """Screening keeps 3 of 6 x 8 hypotheses per subset; whatever patch wins a subset, a
+    good fit must put that patch's regions where the object's motion moved them, and the
+    screened residuals must be about as low as those of the exhaustive search."""
+    db = _many(shapes, [(GraspType.PRECISION, d) for d in PINCHES])
+    assert len(db[GraspType.PRECISION]) == len(PINCHES)
+    rot = _yaw(PSI)
+    pts, nrm = _sample(shapes, 2200, seed=1)
+    pts, nrm = (pts - CENTRE) @ rot.T + CENTRE + SHIFT, nrm @ rot.T
+    shift = SHIFT + CENTRE - rot @ CENTRE
+    kw = dict(normals=nrm, yaw_hypotheses=8)
+    scr = find_grasp_candidates(pts, db, 24, generator=torch.Generator().manual_seed(0), **kw)
+    full = find_grasp_candidates(pts, db, 24, generator=torch.Generator().manual_seed(0),
+                                 screen_keep=None, **kw)
+    good = scr.residuals < 1e-3
+    assert int(good.sum()) >= 4
+    patches = db[GraspType.PRECISION]
+    for i in good.nonzero().squeeze(1).tolist():
+        e = _expected_of(patches[int(scr.patch_index[i])], rot, shift).reshape(2, 2, 3)
+        s = scr.contexts[i].reshape(2, 2, 3)
+        assert (s[:, 0] - e[:, 0]).norm(dim=1).max() < 2.5e-3, i
+    # same seeds: subset by subset, screening loses little against trying everything
+    assert len(scr) == len(full) and torch.equal(scr.seeds, full.seeds)
+    assert float(scr.residuals.median()) <= 1.25 * float(full.residuals.median()) + 2e-4
+    assert float(scr.residuals.min()) <= float(full.residuals.min()) + 2e-4
+
+
+def test_all_types_in_one_call_equal_one_type_at_a_time(shapes):
+    """The joint search shares seeds and batches; each type's result is its own search's."""
+    from hgrasp_torch.perception.candidates import find_candidates_by_type
+
+    db = _many(shapes, [(GraspType.PRECISION, d) for d in PINCHES[:3]]
+               + [(GraspType.POWER, d) for d in PINCHES[3:]])
+    pts, nrm = _sample(shapes, 1500, seed=3)
+    kw = dict(normals=nrm, yaw_hypotheses=4)
+    both = find_candidates_by_type(pts, db, 10, [GraspType.POWER, GraspType.PRECISION],
+                                   generator=torch.Generator().manual_seed(4), **kw)
+    assert list(both) == [GraspType.POWER, GraspType.PRECISION]
+    for g in (GraspType.PRECISION, GraspType.POWER, GraspType.MEDIUM_WRAP):
+        one = find_grasp_candidates(pts, db, 10, grasp_type=g,
+                                    generator=torch.Generator().manual_seed(4), **kw)
+        if g not in both:
+            assert len(one) == 0  # no medium-wrap patches
+            continue
+        j = both[g]
+        assert len(j) == len(one) and torch.equal(j.patch_index, one.patch_index)
+        assert torch.allclose(j.contexts, one.contexts, atol=1e-5)
+        assert torch.allclose(j.residuals, one.residuals, atol=1e-6)
+    with pytest.raises(InputError, match="distinct"):
+        find_candidates_by_type(pts, db, 4, [GraspType.POWER, "power"])
