@@ -16,8 +16,16 @@ entity                          what
 ``world/chosen``                the chosen candidate's finger contact centres and normals
 ``world/plan/path``             the planned tool path (start -> via -> grasp)
 ``world/plan/body_points``      body points along the planned path
-``world/robot/<link>``          link transforms through the rollout on ``sim_time``,
-                                each link drawn as a small static box (logged once)
+``world/robot/<link>``          link transforms (URDF link frames, world) through the
+                                rollout on ``sim_time``; the root link (not in the trace)
+                                at the robot's (fixed) base pose on the same samples
+``world/robot/<link>/shape``    the link's visual geometry from the robot's URDF, a static
+                                ``Mesh3D`` in the link frame (logged once per recording
+                                segment, by :meth:`RerunTrialLogger.log_robot` at setup or
+                                else at the first trace), so it moves with the link;
+                                a small static box for a link whose visual could not be
+                                read (warned once), and for every link when the logger was
+                                given no robot
 ``world/object/body``           the object's pose through the rollout (its cloud moves
                                 with it)
 ``world/contacts``              contacts at closure and their normals, coloured by finger
@@ -32,12 +40,24 @@ Timelines: ``trial`` (sequence) for everything; the rollout animation also sits 
 (``slot`` = 20 s by default, longer than any rollout) so rollouts never overlap there.
 Per-rollout link poses are sent as columns (one ``send_columns`` per link) so a trial costs a
 few dozen calls, not thousands.
+
+Robot geometry: ``robot=`` takes a :class:`~hgrasp_torch.viz.robot_meshes.RobotVisuals`, a
+robot description (or its name/path), or a URDF path; it is read by ``log_robot()`` (the
+run's session calls it at setup) or else at the first trace (see
+:mod:`hgrasp_torch.viz.robot_meshes`: meshes merged per link, simplified to at most
+``max_triangles`` triangles per link). Rerun's own URDF loader (``rr.urdf.UrdfTree``) is not
+used: it logs COLLADA meshes as ``Asset3D`` blobs the viewer does not draw, logs collision
+geometry too, and animates links through joint frames, whereas the rollout trace holds
+world poses per link.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import warnings
 from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
 import rerun as rr
@@ -45,7 +65,13 @@ import rerun as rr
 from hgrasp_torch.environment import GraspType
 from hgrasp_torch.learning.artifacts import TrialArtifacts
 
-__all__ = ["RerunTrialLogger", "open_run_recording", "TYPE_COLORS", "FINGER_COLORS"]
+__all__ = ["RerunTrialLogger", "open_run_recording", "TYPE_COLORS", "FINGER_COLORS",
+           "RobotMeshWarning"]
+
+
+class RobotMeshWarning(RuntimeWarning):
+    """The robot's visual geometry (or part of it) could not be read: boxes are drawn."""
+
 
 #: RGB per grasp type value.
 TYPE_COLORS: dict[int, tuple[int, int, int]] = {
@@ -101,7 +127,12 @@ class RerunTrialLogger:
             :func:`open_run_recording`).
         trace_stride: keep every n-th sample of a rollout trace.
         sim_time_slot: seconds of ``sim_time`` reserved per trial.
-        link_box: half size (m) of the box drawn for each robot link.
+        link_box: half size (m) of the box drawn for a link without readable geometry.
+        robot: the robot whose links to draw: a
+            :class:`~hgrasp_torch.viz.robot_meshes.RobotVisuals`, a
+            :class:`~hgrasp_torch.kinematics.RobotDescription` or its name/path (a ``.yaml``),
+            or a URDF path (``.urdf``, root at the world origin). ``None``: a box per link.
+        max_triangles: triangle budget per link mesh (more are simplified).
 
     Example::
 
@@ -113,11 +144,15 @@ class RerunTrialLogger:
     """
 
     def __init__(self, recording: rr.RecordingStream, *, trace_stride: int = 8,
-                 sim_time_slot: float = 20.0, link_box: float = 0.012) -> None:
+                 sim_time_slot: float = 20.0, link_box: float = 0.012, robot: Any = None,
+                 max_triangles: int | None = None) -> None:
         self.rec = recording
         self.trace_stride = max(1, int(trace_stride))
         self.slot = float(sim_time_slot)
         self.link_box = float(link_box)
+        self.max_triangles = max_triangles
+        self._robot_src = robot
+        self._visuals: Any = None  # RobotVisuals once read; False when unreadable
         self._links_logged: set[str] = set()
         #: flush the sink after every trial, so a killed run's recording holds every trial
         #: the database committed (up to the one being logged)
@@ -264,15 +299,22 @@ class RerunTrialLogger:
                  rr.TimeColumn("sim_time", duration=t_abs)]
         pos = np.asarray(tr.positions, float)[k]
         quat = np.asarray(tr.quaternions, float)[k]
+        vis = self.robot_visuals()
         for j, name in enumerate(tr.link_names):
-            path = f"world/robot/{_safe(name)}"
-            if path not in self._links_logged:
-                b = self.link_box
-                rec.log(path + "/shape", rr.Boxes3D(half_sizes=[[b, b, b]],
-                                                    colors=[(200, 200, 210)]), static=True)
-                self._links_logged.add(path)
-            rec.send_columns(path, indexes=index, columns=rr.Transform3D.columns(
-                translation=pos[:, j], quaternion=_xyzw(quat[:, j])))
+            self._log_link_shape(name, vis)
+            rec.send_columns(f"world/robot/{_safe(name)}", indexes=index,
+                             columns=rr.Transform3D.columns(translation=pos[:, j],
+                                                            quaternion=_xyzw(quat[:, j])))
+        if vis and vis.root_link and vis.root_fixed and vis.root_link not in tr.link_names:
+            # the root link is not in the trace (PyBullet's base): a fixed base stays at the
+            # description's base pose
+            n = len(times)
+            self._log_link_shape(vis.root_link, vis)
+            rec.send_columns(
+                f"world/robot/{_safe(vis.root_link)}", indexes=index,
+                columns=rr.Transform3D.columns(
+                    translation=np.tile(vis.root_position, (n, 1)),
+                    quaternion=_xyzw(np.tile(vis.root_quaternion, (n, 1)))))
         obs = art.observation
         opos = np.asarray(tr.object_positions, float)[k]
         oq = np.asarray(tr.object_quaternions, float)[k]
@@ -287,6 +329,66 @@ class RerunTrialLogger:
             rec.log("world/object/body/cloud", rr.Points3D(local, colors=[(230, 200, 80)],
                                                            radii=0.0025))
 
+    # ------------------------------------------------------------------ robot geometry
+    def robot_visuals(self) -> Any:
+        """The robot's :class:`~hgrasp_torch.viz.robot_meshes.RobotVisuals` (read on first
+        use), or ``None`` when there is no robot or it could not be read (warned once)."""
+        if self._visuals is None:
+            self._visuals = False
+            if self._robot_src is not None:
+                try:
+                    self._visuals = _read_visuals(self._robot_src, self.max_triangles)
+                except Exception as exc:  # never stop a learning run for its review
+                    warnings.warn(f"robot meshes: cannot read the robot's visual geometry "
+                                  f"({type(exc).__name__}: {exc}); drawing a box per link",
+                                  RobotMeshWarning, stacklevel=2)
+                if self._visuals and self._visuals.failures:
+                    bad = "; ".join(f"{k}: {v}" for k, v in
+                                    sorted(self._visuals.failures.items()))
+                    warnings.warn(f"robot meshes: {len(self._visuals.failures)} link(s) drawn "
+                                  f"as boxes, their visuals could not be read ({bad})",
+                                  RobotMeshWarning, stacklevel=2)
+        return self._visuals or None
+
+    def log_robot(self) -> None:
+        """Reads the robot's geometry and logs it (static) now, for every URDF link with a
+        visual (a free root link excepted: no trace holds its poses), and flushes: done at
+        setup, so the first trial's logging stays as cheap as the others (a run killed
+        right after committing it still has it in its recording). Without this call the
+        geometry is logged at the first trace."""
+        vis = self.robot_visuals()
+        if vis is None:
+            return
+        for name in vis.link_names:
+            if name not in vis.links and name not in vis.failures:
+                continue
+            if name == vis.root_link and not vis.root_fixed:
+                continue
+            self._log_link_shape(name, vis)
+        self.rec.flush(timeout_sec=30.0)
+
+    def _log_link_shape(self, name: str, vis: Any) -> None:
+        """Logs link ``name``'s static geometry at ``world/robot/<link>/shape``, once."""
+        path = f"world/robot/{_safe(name)}"
+        if path in self._links_logged:
+            return
+        self._links_logged.add(path)
+        mesh = vis.links.get(name) if vis else None
+        if mesh is not None:
+            kw: dict[str, Any] = {}
+            if mesh.vertex_colors is not None:
+                kw["vertex_colors"] = mesh.vertex_colors
+            else:
+                kw["albedo_factor"] = mesh.color
+            self.rec.log(path + "/shape", rr.Mesh3D(
+                vertex_positions=mesh.vertices, triangle_indices=mesh.triangles,
+                vertex_normals=mesh.normals, **kw), static=True)
+        elif vis is None or name in vis.failures or name not in vis.link_names:
+            b = self.link_box
+            self.rec.log(path + "/shape", rr.Boxes3D(half_sizes=[[b, b, b]],
+                                                     colors=[(200, 200, 210)]), static=True)
+        # else: a URDF link without any <visual> (a tip or sensor frame) draws nothing
+
     def _log_metrics(self, art: TrialArtifacts) -> None:
         rec = self.rec
         r = art.record
@@ -296,6 +398,27 @@ class RerunTrialLogger:
             rec.log("metrics/success_rate", rr.Scalars(float(art.success_rate)))
         if math.isfinite(art.gp_error):
             rec.log("metrics/gp_error", rr.Scalars(float(art.gp_error)))
+
+
+def _read_visuals(src: Any, max_triangles: int | None) -> Any:
+    from hgrasp_torch.viz.robot_meshes import (
+        DEFAULT_MAX_TRIANGLES,
+        RobotVisuals,
+        load_robot_visuals,
+    )
+
+    mt = DEFAULT_MAX_TRIANGLES if max_triangles is None else int(max_triangles)
+    if isinstance(src, RobotVisuals):
+        return src
+    model_desc = getattr(src, "description", None)  # a RobotModel (or the simulator's model)
+    if model_desc is not None and hasattr(model_desc, "urdf_path"):
+        src = model_desc
+    if hasattr(src, "urdf_path") and hasattr(src, "base_position"):
+        return RobotVisuals.from_description(src, max_triangles=mt)
+    s = os.fspath(src)
+    if s.endswith(".urdf"):
+        return load_robot_visuals(s, max_triangles=mt)
+    return RobotVisuals.from_description(s, max_triangles=mt)
 
 
 def _safe(name: str) -> str:

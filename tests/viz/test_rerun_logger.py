@@ -96,3 +96,209 @@ def test_every_grasp_type_has_a_colour(g):
     from hgrasp_torch.viz.rerun_logger import TYPE_COLORS
 
     assert int(g) in TYPE_COLORS
+
+
+# ---------------------------------------------------------------------------------- robot
+
+
+def _trace(names, positions, quaternions, times) -> RolloutTrace:
+    t = len(times)
+    return RolloutTrace(times=np.asarray(times, float), link_names=tuple(names),
+                        positions=np.asarray(positions, float),
+                        quaternions=np.asarray(quaternions, float),
+                        object_positions=np.zeros((t, 3)),
+                        object_quaternions=np.tile([1.0, 0, 0, 0], (t, 1)))
+
+
+def _with_trace(art: TrialArtifacts, trace: RolloutTrace) -> TrialArtifacts:
+    import dataclasses
+
+    return dataclasses.replace(art, result=dataclasses.replace(art.result, trace=trace))
+
+
+def _static_value(c, entity: str, column: str) -> np.ndarray:
+    """The one static row of ``column`` on ``entity``."""
+    [value] = [v for rb in c.chunks[entity] if column in rb.schema.names
+               for v in rb.column(column).to_pylist()]
+    return np.asarray(value, float)
+
+
+def _entity_columns(c, entity: str) -> set[str]:
+    return {n for rb in c.chunks.get(entity, []) for n in rb.schema.names}
+
+
+def test_robot_meshes_are_logged_once_in_the_link_frames(toy_robot, tmp_path):
+    """The toy robot's visuals: one static mesh per link under its link entity, logged once
+    over three trials, with the files' vertices; a box for the unreadable one (one warning),
+    nothing for the link without a visual; the root link (not in the trace) at its base
+    pose; the link transforms at each sim_time sample equal the trace."""
+    from hgrasp_torch.viz.rerun_logger import RobotMeshWarning
+    from hgrasp_torch.viz.robot_meshes import load_robot_visuals
+
+    path = tmp_path / "run.rrd"
+    rec = open_run_recording(str(path), "rec-robot")
+    logger = RerunTrialLogger(rec, trace_stride=1, robot=toy_robot.urdf)
+    logger.log_setup()
+    rng = np.random.default_rng(1)
+    names = toy_robot.links[1:]  # the root ("base") is not in a trace, as in PyBullet's
+    T = 6
+    traces = []
+    with pytest.warns(RobotMeshWarning) as caught:
+        for i in range(3):
+            q = rng.normal(size=(T, len(names), 4))
+            q /= np.linalg.norm(q, axis=-1, keepdims=True)
+            tr = _trace(names, rng.normal(size=(T, len(names), 3)), q, np.arange(T) / 30.0)
+            traces.append(tr)
+            logger(_with_trace(_artifacts(i, rng), tr))
+    rec.flush()
+    rec.disconnect()
+    assert len([w for w in caught if issubclass(w.category, RobotMeshWarning)]) == 1
+    assert "broken" in str(caught[0].message)
+    c = read_recording(path)
+    vis = load_robot_visuals(toy_robot.urdf)
+    expected_counts = {"arm": len(toy_robot.cube_v), "stl": len(toy_robot.tetra_v),
+                       "dae": len(toy_robot.dae_positions)}
+    for link in ("base", "arm", "stl", "dae", "combo"):
+        shape = f"/world/robot/{link}/shape"
+        assert shape in c.static and c.rows[shape] == 1, shape  # static, logged once
+        cols = _entity_columns(c, shape)
+        assert "Mesh3D:vertex_positions" in cols and "Mesh3D:triangle_indices" in cols
+        assert not any(n.startswith("Transform3D:") for n in cols)  # drawn in the link frame
+        verts = _static_value(c, shape, "Mesh3D:vertex_positions")
+        if link in expected_counts:
+            assert len(verts) == expected_counts[link], link
+        np.testing.assert_allclose(verts, vis.links[link].vertices, atol=1e-7)
+    assert "Boxes3D:half_sizes" in _entity_columns(c, "/world/robot/broken/shape")
+    assert "/world/robot/tip/shape" not in c.rows
+    # transforms: per sample of every trial, for every traced link and for the root link
+    for j, link in enumerate(names):
+        got = c.values(f"/world/robot/{link}", "Transform3D:translation", index="sim_time")
+        assert len(got) == 3 * T
+        want = np.concatenate([tr.positions[:, j] for tr in traces])
+        np.testing.assert_allclose([v[0] for _, v in got], want, atol=1e-6)
+        gq = c.values(f"/world/robot/{link}", "Transform3D:quaternion", index="sim_time")
+        wq = np.concatenate([tr.quaternions[:, j] for tr in traces])[:, [1, 2, 3, 0]]
+        np.testing.assert_allclose(np.abs(np.sum(np.asarray([v[0] for _, v in gq]) * wq, 1)),
+                                   1.0, atol=1e-6)
+    base = c.values("/world/robot/base", "Transform3D:translation", index="sim_time")
+    assert len(base) == 3 * T and np.allclose([v[0] for _, v in base], 0.0)
+    assert {"trial", "sim_time"} <= c.timelines["/world/robot/base"]
+
+
+def test_an_unreadable_robot_falls_back_to_boxes(tmp_path):
+    from hgrasp_torch.viz.rerun_logger import RobotMeshWarning
+
+    path = tmp_path / "run.rrd"
+    rec = open_run_recording(str(path), "rec-bad")
+    logger = RerunTrialLogger(rec, robot=tmp_path / "no_such_robot.urdf")
+    rng = np.random.default_rng(2)
+    with pytest.warns(RobotMeshWarning, match="box per link"):
+        logger(_artifacts(0, rng))
+        logger(_artifacts(1, rng))
+    rec.flush()
+    rec.disconnect()
+    c = read_recording(path)
+    assert "Boxes3D:half_sizes" in _entity_columns(c, "/world/robot/link_0/shape")
+    assert c.rows["/world/robot/link_0/shape"] == 1
+
+
+def test_iiwa_shadow_links_at_their_fk_poses(tmp_path):
+    """The default robot, animated through two samples built from forward kinematics (home
+    and rest): each link's logged transform equals its FK pose, the root link sits at the
+    base pose, every link with a URDF visual has one static mesh, and the meshes are in the
+    link frames: each fingertip frame (a fixed frame at the end of the distal phalanx) lies
+    on its distal mesh as placed by the logged transform, and the hand's forearm frame on
+    the flange (link 7) mesh."""
+    torch = pytest.importorskip("torch")
+    from hgrasp_torch.kinematics import RobotModel
+
+    torch.set_num_threads(1)
+    model = RobotModel("iiwa_shadow")
+    q = torch.stack([model.home, model.rest])
+    fk = model.fk(q)
+    root = model.description.arm.base_link
+    names = [n for n in model.link_names if n != root]
+    pos = np.stack([fk[n][0].numpy() for n in names], axis=1)  # 2 x L x 3
+    quat = np.stack([fk[n][1].numpy() for n in names], axis=1)
+    path = tmp_path / "run.rrd"
+    rec = open_run_recording(str(path), "rec-iiwa")
+    logger = RerunTrialLogger(rec, trace_stride=1, robot=model)
+    rng = np.random.default_rng(3)
+    for i in range(2):
+        logger(_with_trace(_artifacts(i, rng), _trace(names, pos, quat, [0.0, 0.5])))
+    rec.flush()
+    rec.disconnect()
+    c = read_recording(path)
+    vis = logger.robot_visuals()
+    assert vis is not None and vis.failures == {}
+    for link in vis.links:
+        shape = f"/world/robot/{link}/shape"
+        assert c.rows[shape] == 1 and shape in c.static
+
+    def pose(link: str, k: int) -> tuple[np.ndarray, np.ndarray]:
+        t = c.values(f"/world/robot/{link}", "Transform3D:translation", index="sim_time")
+        r = c.values(f"/world/robot/{link}", "Transform3D:quaternion", index="sim_time")
+        assert len(t) == len(r) == 4  # 2 samples x 2 trials
+        return np.asarray(t[k][1][0]), np.asarray(r[k][1][0])  # (x, y, z, w)
+
+    def world(link: str, k: int) -> np.ndarray:
+        from scipy.spatial.transform import Rotation
+
+        t, r = pose(link, k)
+        v = _static_value(c, f"/world/robot/{link}/shape", "Mesh3D:vertex_positions")
+        return Rotation.from_quat(r).apply(v) + t
+
+    for k in range(2):
+        for j, link in enumerate(names):
+            t, r = pose(link, k)
+            np.testing.assert_allclose(t, pos[k, j], atol=1e-6)
+            assert abs(abs(np.dot(r, quat[k, j][[1, 2, 3, 0]])) - 1.0) < 1e-6, link
+        t, r = pose(root, k)
+        np.testing.assert_allclose(t, model.description.base_position, atol=1e-9)
+        for f in ("ff", "mf", "rf", "lf", "th"):
+            tip = fk[f"rh_{f}tip"][0][k].numpy()
+            d = np.linalg.norm(world(f"rh_{f}distal", k) - tip, axis=1).min()
+            assert d < 0.006, (f, d)
+        # the hand's root frame (the mount) on the centre of link 7's flange face: in the
+        # frame the logged transform gives link 7, the top of its mesh, on its axis
+        from scipy.spatial.transform import Rotation
+
+        t, r = pose("lbr_iiwa_link_7", k)
+        local = Rotation.from_quat(r).inv().apply(fk["rh_forearm"][0][k].numpy() - t)
+        v = _static_value(c, "/world/robot/lbr_iiwa_link_7/shape", "Mesh3D:vertex_positions")
+        centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
+        np.testing.assert_allclose(local[:2], centre[:2], atol=1e-3)
+        assert abs(local[2] - v[:, 2].max()) < 1e-3
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # read while still open
+def test_log_robot_logs_the_meshes_at_setup_once(toy_robot, tmp_path):
+    """``log_robot`` (what a run's session calls at setup) logs every link's geometry before
+    any trial, so the first trial logs no mesh; the free-root case skips the root."""
+    import dataclasses
+
+    from hgrasp_torch.viz.rerun_logger import RobotMeshWarning
+    from hgrasp_torch.viz.robot_meshes import load_robot_visuals
+
+    vis = load_robot_visuals(toy_robot.urdf)
+    for fixed in (True, False):
+        path = tmp_path / f"run-{fixed}.rrd"
+        rec = open_run_recording(str(path), f"rec-setup-{fixed}")
+        logger = RerunTrialLogger(rec, robot=dataclasses.replace(vis, root_fixed=fixed))
+        logger.log_setup()
+        with pytest.warns(RobotMeshWarning, match="broken"):
+            logger.log_robot()  # flushed: on disk before any trial
+        shapes = {e for e in read_recording(path).entity_paths if e.endswith("/shape")}
+        assert shapes == {f"/world/robot/{n}/shape" for n in
+                          ("base", "arm", "stl", "dae", "combo", "broken")
+                          if fixed or n != "base"}
+        names = toy_robot.links[1:]
+        T = 3
+        tr = _trace(names, np.zeros((T, len(names), 3)),
+                    np.tile([1.0, 0, 0, 0], (T, len(names), 1)), np.arange(T) / 30.0)
+        logger(_with_trace(_artifacts(0, np.random.default_rng(4)), tr))
+        rec.flush()
+        rec.disconnect()
+        c = read_recording(path)
+        assert all(c.rows[s] == 1 for s in shapes)
+        assert ("/world/robot/base" in c.rows) == fixed
