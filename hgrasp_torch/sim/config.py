@@ -1,8 +1,9 @@
 """Frozen configuration of the simulated grasping world: physics, scene, camera, rollout, reward.
 
 ONE physics setting serves every grasp type (:class:`PhysicsConfig`'s defaults): a 1/480 s
-step, 100 solver iterations, cone friction, hand/table friction 1.0, spinning friction
-0.005, no self-collision. The recipes in ``robots/grasps/shadow_hand.yaml`` were designed and
+step, 100 solver iterations (30 while the open hand moves through free space, the same
+schedule for every type), cone friction, hand/table friction 1.0, spinning friction 0.005,
+no self-collision. The recipes in ``robots/grasps/shadow_hand.yaml`` were designed and
 measured at this setting (``experiments/exclusivity_matrix.py``); changing it changes what
 grasps work.
 """
@@ -33,7 +34,14 @@ class PhysicsConfig:
 
     Attributes:
         time_step: simulation step (s). 1/480 s: at 1/240 s pinches and wraps fail (FACTS).
-        solver_iterations: PyBullet ``numSolverIterations``.
+        solver_iterations: PyBullet ``numSolverIterations`` whenever the hand may touch
+            something: the closing, lift, hold, shake and settle-back, and the last
+            ``RolloutConfig.approach_contact_window`` seconds of the approach.
+        free_space_solver_iterations: ``numSolverIterations`` while the arm carries the open
+            hand through free space (the settle at the start pose and the approach up to its
+            last ``approach_contact_window``), the same schedule for every grasp type. The
+            31 joint motors, not contacts, are what the solver's iterations cost there:
+            0.65 ms a step at 100 iterations, 0.26 ms at 20, 0.20 ms with the motors off.
         cone_friction: exact friction cones (``enableConeFriction``).
         hand_friction: lateral friction of every robot link (Bullet multiplies it with the
             object's, so an object's friction acts against hand and table alike).
@@ -51,6 +59,7 @@ class PhysicsConfig:
 
     time_step: float = 1.0 / 480.0
     solver_iterations: int = 100
+    free_space_solver_iterations: int = 30
     cone_friction: bool = True
     hand_friction: float = 1.0
     table_friction: float = 1.0
@@ -66,9 +75,14 @@ class PhysicsConfig:
 
     def __post_init__(self) -> None:
         _positive("time_step", self.time_step)
-        if not isinstance(self.solver_iterations, int) or self.solver_iterations < 1:
+        for n in ("solver_iterations", "free_space_solver_iterations"):
+            v = getattr(self, n)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ConfigError(f"{n} must be an int >= 1, got {v!r}")
+        if self.free_space_solver_iterations > self.solver_iterations:
             raise ConfigError(
-                f"solver_iterations must be an int >= 1, got {self.solver_iterations!r}"
+                f"free_space_solver_iterations ({self.free_space_solver_iterations}) must not "
+                f"exceed solver_iterations ({self.solver_iterations})"
             )
         for n in ("hand_friction", "table_friction", "spinning_friction", "gravity"):
             _non_negative(n, getattr(self, n))
@@ -163,16 +177,28 @@ class RolloutConfig:
     Attributes:
         settle: seconds the pre-shaped robot rests at the start pose.
         approach_duration: seconds from the start (above the via point) to the grasp pose.
+        approach_contact_window: the last seconds of the approach, where the hand nears the
+            object, run at ``PhysicsConfig.solver_iterations``; the approach before it at
+            ``free_space_solver_iterations``. ``>= approach_duration``: the whole approach at
+            full iterations.
         start_height: the start lies this far above the via point (m).
         path_rate: task-path samples per second solved by IK (interpolated in between).
         lift_height: how far the hand lifts the object (m).
         lift_duration: seconds of the lift.
         hold_duration: seconds of holding still after the lift.
-        shake_duration: seconds of shaking (0: none).
+        shake_duration: seconds of shaking (0: none). The shake is a sinusoid of
+            ``shake_frequency`` under a ``sin^2`` window of this length, so it starts and
+            ends at rest at the lift's end pose (no velocity step, no position step).
         shake_amplitudes: ``(joint 6, joint 7)`` shake amplitudes of the last two arm joints (rad).
         shake_frequency: Hz.
+        settle_back_duration: seconds held still after the shake, so an object the shake
+            loosened falls away before the success check (a free object falls the
+            ``slip_margin`` of 3 cm in 0.08 s).
         success_fraction: success needs the object risen by this fraction of ``lift_height``
-            after the shake, and still touching the hand.
+            after the shake, and still touching the hand. From the lift on, a trial ends as
+            ``SLIPPED`` as soon as the object lags the hand by more than ``slip_margin``
+            (``(1 - success_fraction) * lift_height``): it can no longer be held at the
+            success height.
         check_interval: seconds between outcome checks (early termination).
         knock_distance: object displaced more than this (m) before closure: a collision.
         knock_tilt: object tilted more than this (rad) before closure: a collision.
@@ -180,14 +206,16 @@ class RolloutConfig:
 
     settle: float = 0.02
     approach_duration: float = 0.5
+    approach_contact_window: float = 0.1
     start_height: float = 0.10
     path_rate: float = 60.0
     lift_height: float = 0.15
-    lift_duration: float = 0.5
-    hold_duration: float = 0.05
-    shake_duration: float = 0.3
+    lift_duration: float = 0.4
+    hold_duration: float = 0.0
+    shake_duration: float = 0.25
     shake_amplitudes: tuple[float, float] = (0.05, 0.15)
     shake_frequency: float = 2.0
+    settle_back_duration: float = 0.08
     success_fraction: float = 0.8
     check_interval: float = 0.05
     knock_distance: float = 0.03
@@ -197,10 +225,20 @@ class RolloutConfig:
         for n in ("approach_duration", "path_rate", "lift_height", "lift_duration",
                   "check_interval", "knock_distance", "knock_tilt"):
             _positive(n, getattr(self, n))
-        for n in ("settle", "start_height", "hold_duration", "shake_duration", "shake_frequency"):
+        for n in ("settle", "start_height", "hold_duration", "shake_duration", "shake_frequency",
+                  "settle_back_duration", "approach_contact_window"):
             _non_negative(n, getattr(self, n))
         if not 0 < self.success_fraction <= 1:
             raise ConfigError(f"success_fraction must be in (0, 1], got {self.success_fraction}")
+        if self.success_fraction == 1:
+            raise ConfigError("success_fraction must be < 1: it leaves the slip margin "
+                              "(1 - success_fraction) * lift_height")
+
+    @property
+    def slip_margin(self) -> float:
+        """How far (m) the object may lag the hand from the lift on before the trial ends as
+        ``SLIPPED``: the most it may lag and still be at the success height."""
+        return (1.0 - self.success_fraction) * self.lift_height
 
 
 @dataclass(frozen=True)

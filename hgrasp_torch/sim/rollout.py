@@ -15,9 +15,14 @@ Phases (durations from :class:`~hgrasp_torch.sim.config.RolloutConfig` and the r
    the fingers stop where contact and their force limits balance. Contacts are read and
    labelled by finger; no contact ends it as ``NO_CONTACT``. The quality (L1 epsilon, force
    closure) is computed from these contacts.
-4. **lift, hold, shake** -- the arm follows the lift; the trial ends early as ``SLIPPED``
-   as soon as the object lags the hand by 5 cm. Success: the object is risen by
-   ``success_fraction * lift_height`` after the shake and still touches the hand.
+4. **lift, hold, shake, settle back** -- the arm follows the lift, holds, shakes (a windowed
+   sinusoid that starts and ends at rest) and holds still again; from the lift on the trial
+   ends early as ``SLIPPED`` as soon as the object lags the hand by more than
+   ``RolloutConfig.slip_margin`` (3 cm: it can no longer be at the success height), checked
+   every ``check_interval``. Success: the object is risen by
+   ``success_fraction * lift_height`` after the settle-back and still touches the hand.
+   ``timings`` reports physics wall time and simulated time per phase
+   (``physics.<phase>``, ``simulated.<phase>``).
 
 Non-finite or exploding states end the trial as ``PHYSICS_BLOWUP``; any other exception
 as ``ERROR``. Nothing raises to the caller.
@@ -52,13 +57,29 @@ from hgrasp_torch.sim.grasps import GraspRecipe
 from hgrasp_torch.sim.quality import grasp_quality
 from hgrasp_torch.sim.scene import Scene
 
-__all__ = ["RolloutEngine", "PlannedPath", "finger_of_link"]
+__all__ = ["RolloutEngine", "PlannedPath", "finger_of_link", "shake_profile"]
 
 #: Physics steps between motor-target updates.
 CONTROL_EVERY = 1
 
 #: IK attempts (each with fresh restarts from the trial's generator) before UNREACHABLE.
 PLAN_ATTEMPTS = 3
+
+
+def shake_profile(t: float, duration: float, frequency: float) -> tuple[float, float]:
+    """The shake's unit-amplitude joint offset and its rate at time ``t`` of ``duration``:
+    ``sin(2 pi f t) * sin(pi t / duration)^2``, a sinusoid under a ``sin^2`` window. It
+    starts and ends at rest at the lift's end pose: no velocity step when the shake begins
+    and no position step when it ends (the unwindowed sinusoid's steps, 1.9 rad/s and
+    0.09 rad on joint 7, flung pinched objects loose).
+
+    Returns:
+        ``(u, du/dt)``; ``|u| <= 1``.
+    """
+    w, wn = 2 * math.pi * frequency, math.pi / duration
+    env, denv = math.sin(wn * t) ** 2, 2 * wn * math.sin(wn * t) * math.cos(wn * t)
+    sn, cs = math.sin(w * t), math.cos(w * t)
+    return sn * env, w * cs * env + sn * denv
 
 
 class _Stop(Exception):
@@ -199,6 +220,9 @@ class RolloutEngine:
         self._phys = 0.0
         self._trace: list | None = [] if record_trace else None
         self._sim_t = 0.0
+        self._phase = "settle"
+        self._phase_wall: dict[str, float] = {}
+        self._phase_sim: dict[str, float] = {}
         joint_path = None
         contacts: ContactSet | None = None
         quality, fc, lift = 0.0, False, 0.0
@@ -231,6 +255,12 @@ class RolloutEngine:
         except Exception as exc:  # noqa: BLE001 - the contract: never raise for a trial
             outcome, reason = Outcome.ERROR, f"{type(exc).__name__}: {exc}"
         finally:
+            # the world outside a rollout (reset's settling, other callers) steps at the
+            # configured full solver iterations, whatever phase a trial ended in
+            try:
+                self._iterations(self.physics.solver_iterations)
+            except p.error:
+                pass
             for k in ("_contacts", "_q", "_lift"):
                 if hasattr(self, k):
                     delattr(self, k)
@@ -241,6 +271,9 @@ class RolloutEngine:
             ret = 0.0
         timings["physics"] = self._phys
         timings["simulated"] = self._sim_t  # simulated seconds (not wall time)
+        for ph, w in self._phase_wall.items():  # physics wall / simulated seconds per phase
+            timings[f"physics.{ph}"] = w
+            timings[f"simulated.{ph}"] = self._phase_sim[ph]
         timings["total"] = time.perf_counter() - t_start
         trace = self._build_trace() if record_trace else None
         return RolloutResult(
@@ -273,8 +306,12 @@ class RolloutEngine:
         t0 = time.perf_counter()
         for _ in range(n):
             p.stepSimulation(physicsClientId=c)
-        self._phys += time.perf_counter() - t0
+        w = time.perf_counter() - t0
+        self._phys += w
         self._sim_t += n * self.physics.time_step
+        ph = self._phase
+        self._phase_wall[ph] = self._phase_wall.get(ph, 0.0) + w
+        self._phase_sim[ph] = self._phase_sim.get(ph, 0.0) + n * self.physics.time_step
         if self._trace is not None:
             self._record()
 
@@ -286,6 +323,9 @@ class RolloutEngine:
             forces=self._forces, positionGains=self._kp, velocityGains=self._kd,
             physicsClientId=self.scene.client,
         )
+
+    def _iterations(self, n: int) -> None:
+        p.setPhysicsEngineParameter(numSolverIterations=int(n), physicsClientId=self.scene.client)
 
     def _object_state(self) -> tuple[np.ndarray, np.ndarray, float]:
         c, b = self.scene.client, self.scene.obj.body
@@ -346,7 +386,8 @@ class RolloutEngine:
         check_steps = max(CONTROL_EVERY, int(round(cfg.check_interval / dt)))
         sub = max(1, int(round(plan.dt / dt)))
 
-        # settle at the start
+        # settle at the start (free space: fewer solver iterations, see PhysicsConfig)
+        self._iterations(ph.free_space_solver_iterations)
         self._command(q[0], np.zeros(self.n_arm), qh)
         self._step(max(1, int(round(cfg.settle / dt))))
 
@@ -373,14 +414,20 @@ class RolloutEngine:
             self._collision_check()
 
         na = plan.n_approach
-        follow(0, na - 1, qh, approach_check)
+        self._phase = "approach"
+        # the approach's last approach_contact_window seconds at full iterations
+        i_near = max(0, min(na - 1, na - 1 - int(round(cfg.approach_contact_window / plan.dt))))
+        follow(0, i_near, qh, approach_check)
+        self._iterations(ph.solver_iterations)
+        follow(i_near, na - 1, qh, approach_check)
         approach_check()
 
         # close
         qg = q[na - 1]
         zero = np.zeros(self.n_arm)
         targets = recipe.stage_targets()
-        for st, q_to in zip(recipe.stages, targets, strict=True):
+        for i_st, (st, q_to) in enumerate(zip(recipe.stages, targets, strict=True)):
+            self._phase = f"close{i_st + 1}"
             q_from = qh
             nr = max(1, int(round(st.duration * st.ramp / dt)))
             nt = max(nr, int(round(st.duration / dt)))
@@ -411,16 +458,18 @@ class RolloutEngine:
             pos, _, _ = self._object_state()
             hand_rise = self._palm_z() - palm0
             self._lift = float(pos[2] - z0)
-            if hand_rise - self._lift > 0.05:
+            if hand_rise - self._lift > cfg.slip_margin:
                 raise _Stop(Outcome.SLIPPED,
-                            f"the object slipped during the lift (risen "
+                            f"the object slipped during the {self._phase.replace('_', ' ')} (risen "
                             f"{self._lift * 100:.1f} cm, hand {hand_rise * 100:.1f} cm)")
 
+        self._phase = "lift"
         follow(na - 1, len(q) - 1, qh, lift_check)
         lift_check()
         # hold
         q_end = q[-1]
         self._command(q_end, zero, qh)
+        self._phase = "hold"
         n_hold = int(round(cfg.hold_duration / dt))
         for s in range(0, n_hold, check_steps):
             self._step(min(check_steps, n_hold - s))
@@ -428,22 +477,26 @@ class RolloutEngine:
         # shake: sinusoids on the last two arm joints, velocity feed-forward
         n_shake = int(round(cfg.shake_duration / dt))
         if n_shake > 0 and self.n_arm >= 2:
-            w = 2 * math.pi * cfg.shake_frequency
+            self._phase = "shake"
             amp = np.zeros(self.n_arm)
             amp[-2], amp[-1] = cfg.shake_amplitudes
             k = 0
+            big_t = n_shake * dt
             for s in range(0, n_shake, CONTROL_EVERY):
                 t = (s + CONTROL_EVERY) * dt
-                self._command(q_end + amp * math.sin(w * t), amp * w * math.cos(w * t), qh)
+                u, du = shake_profile(t, big_t, cfg.shake_frequency)
+                self._command(q_end + amp * u, amp * du, qh)
                 self._step(min(CONTROL_EVERY, n_shake - s))
                 k += CONTROL_EVERY
                 if k >= check_steps:
                     k = 0
                     lift_check()
             # settle back to the centre: an object flung loose by the shake falls meanwhile
+            self._phase = "settle_back"
             self._command(q_end, zero, qh)
-            for _ in range(3):
-                self._step(check_steps)
+            n_back = int(round(cfg.settle_back_duration / dt))
+            for s in range(0, n_back, check_steps):
+                self._step(min(check_steps, n_back - s))
                 lift_check()
         lift_check()
         # still held: within 5 mm of the hand (exact contact flickers between steps)

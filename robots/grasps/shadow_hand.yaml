@@ -22,7 +22,12 @@
 precision:
   # Fingertip pinch from above: thumb against index and middle; ring and little straight.
   # Thumb and fingers start 0.75 cm from the surface on either side and close together
-  # (ramped targets), so the object is not pushed over before both sides touch.
+  # (ramped targets), so the object is not pushed over before both sides touch. Index and
+  # middle close by their knuckles (J3) only, J2/J1 stay at the pre-shape: flexing J2/J1 as
+  # well curled the tips upwards along the object and tipped it 18-22 deg in the pinch on
+  # average (the tipped ones lost the index contact in the lift and fell in the shake);
+  # knuckles only: 9-12 deg. The pinch sits 3 mm above the object's centre (P1's tips
+  # otherwise slid up off the 4 cm cylinder in 3 of 20).
   wrist: {rh_WRJ2: 0.0, rh_WRJ1: -0.6}
   efforts: {default: 6.0, WR: 30.0}
   preshape:
@@ -32,13 +37,12 @@ precision:
     - duration: 0.3
       ramp: 0.7
       targets:
-        {rh_FFJ3: 1.0, rh_FFJ2: 0.8, rh_FFJ1: 0.8, rh_MFJ3: 1.0, rh_MFJ2: 0.8, rh_MFJ1: 0.8,
-         rh_THJ3: -0.2, rh_THJ2: 0.4, rh_THJ1: 0.0}
+        {rh_FFJ3: 1.0, rh_MFJ3: 1.0, rh_THJ3: -0.2, rh_THJ2: 0.4, rh_THJ1: 0.0}
   approach:
     rule: pinch_from_above
     finger_direction: [0.0, -1.0, 0.0]  # world direction of palm +z (reachable: +-y)
     pinch_point: [0.023, -0.08, 0.107]   # palm frame: where the object's axis goes
-    above_center: 0.0                    # pinch at the height of the object's centre
+    above_center: 0.003                  # pinch 3 mm above the object's centre
     via_offset: [0.0, 0.0, 0.06]         # via point minus grasp point (world)
     jitter: {position: 0.003, yaw: 0.03}
 
