@@ -3,7 +3,9 @@
 Each rollout is one ``GraspSimulator.execute`` (plan + physics + contacts/quality) of the
 scripted theta on the type's own training objects, after a ``reset`` (placement + camera,
 reported separately). The target: one rollout in 1 s or less at the settings that grasp
-reliably, physics >= 80% of it. Prints the figures; exits 0.
+reliably, physics >= 80% of it. Prints the figures, a per-phase breakdown (simulated
+seconds, physics wall seconds and cost per step of each phase) and the machine's load
+average (the machine is shared: other processes' load is in the wall times); exits 0.
 
 Usage::
 
@@ -39,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     ph = sim.config.physics
     print(f"physics: step {ph.time_step:.5f} s, {ph.solver_iterations} solver iterations, "
           f"cone friction {ph.cone_friction}")
+    load0 = os.getloadavg()[0]
     rng = np.random.default_rng(a.seed)
     # warm-up (first IK call builds caches)
     sim.reset("P1", seed=0)
@@ -47,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
           "physics share | plan (s) | sim time (s) | reset+camera (s) |")
     print("|---|---|---|---|---|---|---|---|")
     all_wall, all_phys = [], []
+    phases: dict = {}
     for g in GraspType:
         objs = [o.name for o in training_objects(g)]
         walls, phys, plans, resets, succ, simt = [], [], [], [], 0, []
@@ -61,6 +65,12 @@ def main(argv: list[str] | None = None) -> int:
             plans.append(r.timings["plan"])
             succ += r.success
             simt.append(r.timings.get("simulated", 0.0))
+            ph_g = phases.setdefault(g.label, {})
+            for k, v in r.timings.items():
+                if k.startswith("simulated."):
+                    e = ph_g.setdefault(k[10:], [0.0, 0.0])
+                    e[0] += v / a.rollouts
+                    e[1] += r.timings.get("physics." + k[10:], 0.0) / a.rollouts
         all_wall += walls
         all_phys += phys
         share = sum(phys) / sum(walls)
@@ -71,6 +81,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nall: {statistics.mean(all_wall):.2f} s per rollout, physics "
           f"{100 * sum(all_phys) / sum(all_wall):.0f}% of it "
           f"(target <= 1 s, >= 80%; the machine's other load is in these numbers)")
+    print(f"load average (1 min) at start {load0:.2f}, at end {os.getloadavg()[0]:.2f} "
+          f"({os.cpu_count()} cores)")
+    print("\nper phase, mean per rollout: simulated s / physics wall s / ms per step")
+    for g, ph_g in phases.items():
+        print(f"- {g}: " + ", ".join(
+            f"{k} {v[0]:.3f} / {v[1]:.3f} / {1e3 * v[1] / max(v[0] / ph.time_step, 1):.2f}"
+            for k, v in ph_g.items()))
     # the cost of one physics step with the hand closed on an object, for reference
     sim.reset("W1", seed=1)
     import pybullet as p

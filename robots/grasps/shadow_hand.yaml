@@ -54,11 +54,13 @@ power:
   wrist: {rh_WRJ2: 0.0, rh_WRJ1: -0.6}
   efforts: {default: 9.0, WR: 30.0}  # 4.5x the URDF's finger efforts: the 650 g spheres
   preshape: {}
+  # Thumb and proximal stages 0.15 s each (were 0.25 s: same matrix cells within 1 of 20,
+  # W1/W2 20/20 of 20 in the probe), the distal wrap keeps its 0.3 s.
   stages:
-    - duration: 0.25
+    - duration: 0.15
       ramp: 0.7
       targets: {rh_THJ5: 0.6, rh_THJ4: 1.22, rh_THJ3: 0.2, rh_THJ2: 0.6, rh_THJ1: 0.8}
-    - duration: 0.25
+    - duration: 0.15
       ramp: 0.7
       targets: {rh_FFJ3: 1.5, rh_MFJ3: 1.5, rh_RFJ3: 1.5, rh_LFJ3: 1.5, rh_LFJ5: 0.4}
     - duration: 0.3
