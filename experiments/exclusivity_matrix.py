@@ -8,6 +8,7 @@ objects) and <= 30% elsewhere (paper Fig. 3: each object is grasped by one type 
 Usage::
 
     python experiments/exclusivity_matrix.py --trials 20 [--seed 0] [--workers 2]
+        [--robot iiwa_shadow | shadow_hand_free]
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
-def run_cell(args: tuple[str, str, int, int]) -> tuple[str, str, list[str], float, float]:
+def run_cell(args: tuple) -> tuple[str, str, list[str], float, float]:
     import numpy as np
     import torch
 
@@ -29,9 +30,9 @@ def run_cell(args: tuple[str, str, int, int]) -> tuple[str, str, list[str], floa
     from hgrasp_torch.environment import GraspType
     from hgrasp_torch.sim import GraspSimulator
 
-    gname, obj, trials, seed = args
+    gname, obj, trials, seed, robot = args
     g = GraspType.parse(gname)
-    sim = GraspSimulator(seed=seed)
+    sim = GraspSimulator(robot=robot, seed=seed)
     rng = np.random.default_rng([seed, int(g), sum(map(ord, obj))])
     outcomes, wall, phys = [], 0.0, 0.0
     for _ in range(trials):
@@ -52,10 +53,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--types", default="precision,medium_wrap,power")
     ap.add_argument("--objects", default="P1,P2,M1,M2,W1,W2")
+    ap.add_argument("--robot", default="iiwa_shadow", help="robot description name or path")
     a = ap.parse_args(argv)
     types = a.types.split(",")
     objects = a.objects.split(",")
-    jobs = [(g, o, a.trials, a.seed) for g in types for o in objects]
+    jobs = [(g, o, a.trials, a.seed, a.robot) for g in types for o in objects]
     t0 = time.perf_counter()
     if a.workers > 1:
         import multiprocessing as mp
@@ -73,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     wall = sum(r[3] for r in results)
     phys = sum(r[4] for r in results)
     n = sum(len(r[2]) for r in results)
-    print(f"Exclusivity matrix: successes out of {a.trials} trials per cell (seed {a.seed})\n")
+    print(f"Exclusivity matrix ({a.robot}): successes out of {a.trials} trials per cell "
+          f"(seed {a.seed})\n")
     print("| grasp \\ object | " + " | ".join(objects) + " |")
     print("|---|" + "---|" * len(objects))
     for g in types:

@@ -49,6 +49,9 @@ class PhysicsConfig:
         spinning_friction: spinning friction of robot, table and objects.
         gravity: m/s^2 (negative z).
         arm_force: force limit of the arm's position motors (N m).
+        base_force: force limit (N) of the JOINT_FIXED constraint that carries a free hand's
+            root (robots without an arm, e.g. ``robots/shadow_hand_free.yaml``; FACTS: 800 N
+            moved the free hand cleanly, without sag).
         arm_position_gain: arm motors' position gain.
         arm_velocity_gain: arm motors' velocity gain (with velocity feed-forward).
         wrist_force: force limit of the wrist joints (N m).
@@ -66,6 +69,7 @@ class PhysicsConfig:
     spinning_friction: float = 0.005
     gravity: float = 9.81
     arm_force: float = 300.0
+    base_force: float = 800.0
     arm_position_gain: float = 0.3
     arm_velocity_gain: float = 1.0
     wrist_force: float = 30.0
@@ -86,8 +90,8 @@ class PhysicsConfig:
             )
         for n in ("hand_friction", "table_friction", "spinning_friction", "gravity"):
             _non_negative(n, getattr(self, n))
-        for n in ("arm_force", "arm_position_gain", "wrist_force", "finger_position_gain",
-                  "blowup_speed"):
+        for n in ("arm_force", "base_force", "arm_position_gain", "wrist_force",
+                  "finger_position_gain", "blowup_speed"):
             _positive(n, getattr(self, n))
 
 

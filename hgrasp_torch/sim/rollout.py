@@ -9,7 +9,12 @@ Phases (durations from :class:`~hgrasp_torch.sim.config.RolloutConfig` and the r
    unsolvable path ends the trial as ``UNREACHABLE`` before any physics.
 2. **approach** -- the robot is placed at the path's start with the pre-shape and tracks the
    path with position motors (force limits, velocity feed-forward, targets interpolated
-   between path samples). The object being displaced or tipped, or an arm/palm link touching
+   between path samples). A free hand (no arm: ``robots/shadow_hand_free.yaml``) has no
+   IK: its root poses follow exactly from the tool path
+   (:meth:`~hgrasp_torch.kinematics.RobotModel.base_pose_for_tool`) and a JOINT_FIXED
+   constraint (``PhysicsConfig.base_force``) carries the root along them; its shake turns
+   the base about the tool origin (world x and z axes) on the same windowed profile. The
+   object being displaced or tipped, or an arm/palm link touching
    the table, or any link touching an obstacle, ends it as ``COLLISION``.
 3. **close** -- the recipe's stages ramp the finger targets (the arm holds the grasp pose);
    the fingers stop where contact and their force limits balance. Contacts are read and
@@ -53,7 +58,7 @@ from hgrasp_torch.environment import (
 from hgrasp_torch.exceptions import HGraspError
 from hgrasp_torch.kinematics import TaskPath, plan_grasp_motion, solve_joint_path
 from hgrasp_torch.sim.config import PhysicsConfig, RewardConfig, RolloutConfig
-from hgrasp_torch.sim.grasps import GraspRecipe
+from hgrasp_torch.sim.grasps import GraspRecipe, matrix_to_quat, quat_to_matrix
 from hgrasp_torch.sim.quality import grasp_quality
 from hgrasp_torch.sim.scene import Scene
 
@@ -95,7 +100,8 @@ class PlannedPath:
     """A solved joint path for one rollout.
 
     Attributes:
-        q: ``T x J_arm`` arm joint path (approach then lift).
+        q: ``T x J_arm`` arm joint path (approach then lift); for a free hand (no arm)
+            ``T x 7`` base COM poses ``[x, y, z, qx, qy, qz, qw]`` (PyBullet's order).
         n_approach: number of samples of the approach part (the last is the grasp pose).
         dt: seconds between samples.
     """
@@ -179,6 +185,13 @@ class RolloutEngine:
         path = TaskPath(times=times_s / times_s[-1], times_s=times_s, positions=pos,
                         quaternions=quat, via_times=tp.via_times)
         q_hand = torch.as_tensor(recipe.preshape, dtype=self.model.dtype)
+        if self.n_arm == 0:
+            # a free hand: the root poses that put the tool on the path (exact, no IK), as
+            # PyBullet base COM poses [x, y, z, qx, qy, qz, qw] for the base constraint
+            with torch.no_grad():
+                roots = self.model.base_pose_for_tool(pos[0], quat[0], q_hand)
+            com = np.array([sum(self.model.pybullet_base_com_pose(r), []) for r in roots])
+            return PlannedPath(q=com, n_approach=n_app, dt=dt)
         jp = solve_joint_path(self.model, path, q_hand=q_hand, generator=generator)
         if not bool(jp.success[0]):
             raise _Stop(
@@ -242,7 +255,7 @@ class RolloutEngine:
                 raise _Stop(Outcome.UNREACHABLE, f"IK failed: {exc}") from None
             finally:
                 timings["plan"] = time.perf_counter() - t0
-            joint_path = plan.q
+            joint_path = plan.q if self.n_arm else None
             contacts, quality, fc, lift = self._physics(plan, recipe, timings)
             outcome, reason = Outcome.SUCCESS, ""
         except _Stop as stop:
@@ -316,6 +329,10 @@ class RolloutEngine:
             self._record()
 
     def _command(self, q_arm: np.ndarray, v_arm: np.ndarray, q_hand: np.ndarray) -> None:
+        if self.n_arm == 0:  # a free hand: q_arm is the base COM pose, carried by its constraint
+            qn = q_arm[3:] / np.linalg.norm(q_arm[3:])
+            self.scene.move_base(q_arm[:3].tolist(), qn.tolist())
+            q_arm, v_arm = q_arm[:0], v_arm[:0]
         p.setJointMotorControlArray(
             self.scene.robot, self._all_j, p.POSITION_CONTROL,
             targetPositions=np.concatenate([q_arm, q_hand]).tolist(),
@@ -323,6 +340,36 @@ class RolloutEngine:
             forces=self._forces, positionGains=self._kp, velocityGains=self._kd,
             physicsClientId=self.scene.client,
         )
+
+    def _shake_free_base(self, q_end: np.ndarray, qh: np.ndarray, n_shake: int,
+                         check_steps: int, check) -> None:
+        """A free hand's shake: the base rotates about the tool frame's origin, by
+        ``shake_amplitudes[0]`` about the world x axis and ``[1]`` about the world z axis
+        (the arm's shake turns joints 6 and 7), on the same windowed profile."""
+        cfg, dt = self.cfg, self.physics.time_step
+        pal = p.getLinkState(self.scene.robot, self.palm_link, physicsClientId=self.scene.client)
+        tool = self.model.description.tool
+        r_palm = quat_to_matrix([pal[5][3], pal[5][0], pal[5][1], pal[5][2]])
+        centre = np.asarray(pal[4]) + r_palm @ np.asarray(tool.position, dtype=np.float64)
+        c0 = q_end[:3]
+        r0 = quat_to_matrix([q_end[6], q_end[3], q_end[4], q_end[5]])
+        ax, az = cfg.shake_amplitudes
+        k = 0
+        for s in range(0, n_shake, CONTROL_EVERY):
+            u, _ = shake_profile((s + CONTROL_EVERY) * dt, n_shake * dt, cfg.shake_frequency)
+            a, b = ax * u, az * u
+            ca, sa, cb, sb = math.cos(a), math.sin(a), math.cos(b), math.sin(b)
+            rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
+            rz = np.array([[cb, -sb, 0], [sb, cb, 0], [0, 0, 1]])
+            rr = rz @ rx
+            w, x, y, z = matrix_to_quat(rr @ r0)
+            pose = np.concatenate([centre + rr @ (c0 - centre), [x, y, z, w]])
+            self._command(pose, np.zeros(7), qh)
+            self._step(min(CONTROL_EVERY, n_shake - s))
+            k += CONTROL_EVERY
+            if k >= check_steps:
+                k = 0
+                check()
 
     def _iterations(self, n: int) -> None:
         p.setPhysicsEngineParameter(numSolverIterations=int(n), physicsClientId=self.scene.client)
@@ -381,14 +428,18 @@ class RolloutEngine:
         self._kd = [ph.arm_velocity_gain] * self.n_arm + [ph.finger_velocity_gain] * self.n_hand
         q = plan.q
         qh = recipe.preshape.copy()
-        sc.set_robot(np.concatenate([q[0], qh]))
+        if self.n_arm:
+            sc.set_robot(np.concatenate([q[0], qh]))
+        else:
+            sc.set_robot(qh)
+            sc.set_base(q[0][:3].tolist(), q[0][3:].tolist())
         obj0, _, _ = self._object_state()
         check_steps = max(CONTROL_EVERY, int(round(cfg.check_interval / dt)))
         sub = max(1, int(round(plan.dt / dt)))
 
         # settle at the start (free space: fewer solver iterations, see PhysicsConfig)
         self._iterations(ph.free_space_solver_iterations)
-        self._command(q[0], np.zeros(self.n_arm), qh)
+        self._command(q[0], np.zeros(q.shape[1]), qh)
         self._step(max(1, int(round(cfg.settle / dt))))
 
         def follow(i0: int, i1: int, qhand: np.ndarray, check) -> None:
@@ -424,7 +475,7 @@ class RolloutEngine:
 
         # close
         qg = q[na - 1]
-        zero = np.zeros(self.n_arm)
+        zero = np.zeros(q.shape[1])
         targets = recipe.stage_targets()
         for i_st, (st, q_to) in enumerate(zip(recipe.stages, targets, strict=True)):
             self._phase = f"close{i_st + 1}"
@@ -476,7 +527,16 @@ class RolloutEngine:
             lift_check()
         # shake: sinusoids on the last two arm joints, velocity feed-forward
         n_shake = int(round(cfg.shake_duration / dt))
-        if n_shake > 0 and self.n_arm >= 2:
+        if n_shake > 0 and self.n_arm == 0:
+            self._phase = "shake"
+            self._shake_free_base(q_end, qh, n_shake, check_steps, lift_check)
+            self._phase = "settle_back"
+            self._command(q_end, zero, qh)
+            n_back = int(round(cfg.settle_back_duration / dt))
+            for s in range(0, n_back, check_steps):
+                self._step(min(check_steps, n_back - s))
+                lift_check()
+        elif n_shake > 0 and self.n_arm >= 2:
             self._phase = "shake"
             amp = np.zeros(self.n_arm)
             amp[-2], amp[-1] = cfg.shake_amplitudes

@@ -122,6 +122,16 @@ class Scene:
         self.n_arm = self.model.n_arm
         self.arm_links = {self.link_index[n] for n in self.link_index
                           if n.startswith("lbr_")} | ({-1} if self.n_arm else set())
+        # a free hand (no arm, base not fixed): its root is carried by a JOINT_FIXED
+        # constraint to the world, moved with changeConstraint (set_base / move_base)
+        self.base_constraint = -1
+        if not self.model.description.fixed_base:
+            pos, orn = self.model.pybullet_base_com_pose()
+            self.base_constraint = p.createConstraint(
+                self.robot, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos,
+                childFrameOrientation=orn, physicsClientId=c)
+            p.changeConstraint(self.base_constraint, pos, orn, maxForce=ph.base_force,
+                               physicsClientId=c)
         self._clean_state = p.saveState(physicsClientId=c)
 
     def _filter(self, body: int) -> None:
@@ -141,12 +151,31 @@ class Scene:
         self.obj, self.obstacles = None, []
         self.obstacle_boxes = np.zeros((0, 10))
         p.restoreState(self._clean_state, physicsClientId=c)
+        if self.base_constraint >= 0:  # restoreState leaves constraint targets alone
+            self.move_base(*self.model.pybullet_base_com_pose())
 
     def set_robot(self, q: np.ndarray) -> None:
         """Teleports all actuated joints (``J``, model order) with zero velocity."""
         c = self.client
         for j, v in zip(self.joint_indices, q, strict=True):
             p.resetJointState(self.robot, j, float(v), 0.0, physicsClientId=c)
+
+    def move_base(self, com_position: Sequence[float], com_orientation_xyzw: Sequence[float]
+                  ) -> None:
+        """A free hand: the base constraint's target (PyBullet's base COM pose)."""
+        if self.base_constraint < 0:
+            raise SimulationError("move_base: this robot's base is fixed (it has no free base)")
+        p.changeConstraint(self.base_constraint, list(com_position), list(com_orientation_xyzw),
+                           maxForce=self.physics.base_force, physicsClientId=self.client)
+
+    def set_base(self, com_position: Sequence[float], com_orientation_xyzw: Sequence[float]
+                 ) -> None:
+        """A free hand: teleports the base (COM pose) at rest and holds it there."""
+        c = self.client
+        p.resetBasePositionAndOrientation(self.robot, list(com_position),
+                                          list(com_orientation_xyzw), physicsClientId=c)
+        p.resetBaseVelocity(self.robot, [0, 0, 0], [0, 0, 0], physicsClientId=c)
+        self.move_base(com_position, com_orientation_xyzw)
 
     def place_object(self, spec: ObjectSpec, xy: Sequence[float], yaw: float) -> PlacedObject:
         """Loads ``spec`` resting on the table (or its pedestal) at ``xy`` with ``yaw``.
