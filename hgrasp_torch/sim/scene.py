@@ -160,6 +160,25 @@ class Scene:
         for j, v in zip(self.joint_indices, q, strict=True):
             p.resetJointState(self.robot, j, float(v), 0.0, physicsClientId=c)
 
+    def release_motors(self, q: np.ndarray) -> None:
+        """Puts every joint motor in one canonical state: hold ``q`` (position control at
+        the arm's force and gains).
+
+        ``restoreState`` and ``resetJointState`` leave the motors as the last rollout
+        commanded them (targets, forces, gains of its grasp type), so without this the
+        steps between rollouts, and through them the next rollout, depend on which
+        rollout ran before: a trial re-run in a fresh process (a resumed run) differed.
+        """
+        n = len(self.joint_indices)
+        ph = self.physics
+        p.setJointMotorControlArray(self.robot, list(self.joint_indices), p.POSITION_CONTROL,
+                                    targetPositions=[float(v) for v in q],
+                                    targetVelocities=[0.0] * n,
+                                    forces=[ph.arm_force] * n,
+                                    positionGains=[ph.arm_position_gain] * n,
+                                    velocityGains=[ph.arm_velocity_gain] * n,
+                                    physicsClientId=self.client)
+
     def move_base(self, com_position: Sequence[float], com_orientation_xyzw: Sequence[float]
                   ) -> None:
         """A free hand: the base constraint's target (PyBullet's base COM pose)."""

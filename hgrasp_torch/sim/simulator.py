@@ -94,7 +94,8 @@ class GraspSimulator:
                                     self.config.rollout, self.config.reward)
         self._rng = np.random.default_rng(seed)
         self._trial_rng: np.random.Generator | None = None
-        self._reset_state: int | None = None
+        self._placed: tuple[str | None, int] | None = None  # (object, seed) of the last reset
+        self._executed = False
         self._obs: Observation | None = None
         self._ik_seed = 0
         self.last_reset_seconds = 0.0
@@ -112,8 +113,18 @@ class GraspSimulator:
             PointCloudError: the object is out of the camera's view.
         """
         t0 = time.perf_counter()
-        rng = np.random.default_rng(seed) if seed is not None else np.random.default_rng(
-            self._rng.integers(2**63))
+        if seed is None:
+            seed = int(self._rng.integers(2**63))
+        self._place(object_name, int(seed))
+        self._obs = None
+        self._obs = self.observe()
+        self.last_reset_seconds = time.perf_counter() - t0
+        return self._obs
+
+    def _place(self, object_name: str | None, seed: int) -> None:
+        """The scene of ``reset(object_name, seed)``: the object placed and settled, the state
+        settled, nothing rendered; the same world whatever ran before."""
+        rng = np.random.default_rng(seed)
         if object_name is None:
             names = sorted(self.objects)
             object_name = names[int(rng.integers(len(names)))]
@@ -131,20 +142,25 @@ class GraspSimulator:
         yaw = float(rng.uniform(-sc.yaw_range, sc.yaw_range))
         self.scene.place_object(spec, xy, yaw)
         self.scene.place_obstacles(rng, sc.num_obstacles)
-        # let the object settle on its support (a few ms; keeps trials repeatable)
-        import pybullet as p
 
-        for _ in range(4):
-            p.stepSimulation(physicsClientId=self.scene.client)
         self._ik_seed = int(rng.integers(2**31))
         self._trial_rng = rng
-        if self._reset_state is not None:
-            p.removeState(self._reset_state, physicsClientId=self.scene.client)
-        self._reset_state = p.saveState(physicsClientId=self.scene.client)
-        self._obs = None
-        self._obs = self.observe()
-        self.last_reset_seconds = time.perf_counter() - t0
-        return self._obs
+        self._settle()
+        self._placed = (object_name, seed)
+        self._executed = False
+
+    def _settle(self) -> None:
+        """The robot at home with its motors in one canonical state, then a few steps for
+        the object to settle on its support. A rollout leaves its motor commands behind, so
+        without the canonical motors a rollout depended on which rollout ran before it (a
+        trial re-run by a resumed run differed from the uninterrupted run's)."""
+        import pybullet as p
+
+        home = self.model.home.detach().cpu().numpy()
+        self.scene.set_robot(home)
+        self.scene.release_motors(home)
+        for _ in range(4):
+            p.stepSimulation(physicsClientId=self.scene.client)
 
     def observe(self) -> Observation:
         """Renders the camera (once per reset; cached) and returns the observation."""
@@ -166,14 +182,17 @@ class GraspSimulator:
     ) -> RolloutResult:
         """Executes theta (world frame, ``10``) with a grasp type; never raises for a trial.
 
-        The world is restored to the state ``reset`` left before the rollout, so several
-        executes after one reset are independent and repeatable.
+        A later execute after the same reset first rebuilds the scene as ``reset`` made it,
+        so several executes after one reset are independent and repeatable, and a rollout
+        does not depend on the rollouts before it.
         """
-        import pybullet as p
-
-        if self._reset_state is None:
+        if self._placed is None:
             self.reset()
-        p.restoreState(self._reset_state, physicsClientId=self.scene.client)
+        if self._executed:
+            # a later execute after one reset: rebuild the scene as reset made it (restoring
+            # the saved state is not enough: a rollout leaves motor and solver state behind)
+            self._place(*self._placed)
+        self._executed = True
         gen = torch.Generator().manual_seed(self._ik_seed)
         try:
             g = GraspType.parse(grasp_type)

@@ -98,6 +98,39 @@ def test_rollout_is_repeatable_for_a_seed(sim) -> None:
         np.testing.assert_array_equal(b.contacts.points, a.contacts.points)
 
 
+def test_a_rollout_does_not_depend_on_the_rollouts_before_it(sim) -> None:
+    """A fresh world and one that has run other grasp types' rollouts reach the same state
+    after a reset and the same rollout result: a resumed run (a fresh process) re-runs a
+    trial exactly as the uninterrupted run did."""
+    import pybullet as p
+
+    from hgrasp_torch.sim import GraspSimulator
+
+    def after_reset(s):
+        s.reset("W1", seed=21)
+        c, sc = s.scene.client, s.scene
+        q = [p.getJointState(sc.robot, j, physicsClientId=c)[:2] for j in sc.joint_indices]
+        return np.array(q), np.array(p.getBasePositionAndOrientation(sc.obj.body,
+                                                                     physicsClientId=c)[0])
+
+    fresh = GraspSimulator(seed=0)
+    try:
+        q0, x0 = after_reset(fresh)
+        th = fresh.scripted_theta(GraspType.POWER, np.random.default_rng(4))
+        r0 = fresh.execute(th, GraspType.POWER)
+    finally:
+        fresh.close()
+    for name, g in (("P1", GraspType.PRECISION), ("M1", GraspType.MEDIUM_WRAP)):
+        sim.reset(name, seed=3)
+        sim.execute(sim.scripted_theta(g, np.random.default_rng(1)), g)
+    q1, x1 = after_reset(sim)
+    np.testing.assert_array_equal(q1, q0)
+    np.testing.assert_array_equal(x1, x0)
+    r1 = sim.execute(th, GraspType.POWER)
+    assert r1.outcome == r0.outcome and r1.quality == r0.quality
+    assert r1.lift_height == r0.lift_height
+
+
 def test_successful_grasp_result_is_complete(sim) -> None:
     sim.reset("M1", seed=2)
     r = sim.execute(sim.scripted_theta(GraspType.MEDIUM_WRAP), GraspType.MEDIUM_WRAP,
