@@ -8,7 +8,8 @@ Two shares are printed:
 
 - per trial: (sum of trial wall times - physics) / sum of trial wall times, where physics
   is what the simulator reports as its stepping time (``RolloutResult.timings["physics"]``);
-- whole process: (process wall time - physics) / process wall time, which adds setup,
+- whole process: (process wall time - physics) / process wall time, where physics now
+  also counts the demonstrations' stepping; this adds setup, the rest of the
   demonstrations, checkpoint and database writes, and the Rerun recording.
 
 Usage::
@@ -75,14 +76,21 @@ def main(argv: list[str] | None = None) -> int:
     records = read_trials(out)
     pb = phase_breakdown(records)
     physics = pb.totals["physics"]
+    # the demonstrations are rollouts too: their stepping is physics, not overhead
+    from hgrasp_torch.learning.run import load_demonstrations
+
+    demo_physics = sum(float(d.result.timings.get("physics", 0.0))
+                       for d in load_demonstrations(out))
     print(summary.format())
     print()
     print(f"trials: {len(records)}; Rerun recording: {'off' if args.no_rerun else 'on'}; "
           f"torch threads: {cfg.threads}")
     print(f"share outside physics, per trial:    {100 * pb.overhead_share:5.1f}%  "
           f"(target <= 25%)")
-    print(f"share outside physics, whole process: {100 * (wall - physics) / wall:5.1f}%  "
-          f"({wall:.1f} s wall, {physics:.1f} s physics, setup+demos "
+    phys_all = physics + demo_physics
+    print(f"share outside physics, whole process: {100 * (wall - phys_all) / wall:5.1f}%  "
+          f"({wall:.1f} s wall, {phys_all:.1f} s physics of which demonstrations "
+          f"{demo_physics:.1f} s; setup, demonstrations, checkpoints and commits "
           f"{wall - pb.totals['total']:.1f} s)")
     if tmp is not None:
         tmp.cleanup()

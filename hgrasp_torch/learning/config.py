@@ -173,8 +173,10 @@ class PerceptionConfig:
             ``patch_radius``) is moved to its nearest observed point if that is within this
             distance (m), else dropped (0: drop every unseen contact).
         max_patches_per_type: cap on the contact database's patches per grasp type (the
-            least supported go first). The search's cost grows with it: 32 patches a type
-            took about 1.5x the time of the 7-11 after the demonstrations, 64 about 2.3x.
+            least supported go first); the search's cost grows with it.
+        screen_keep: Algorithm 1 screens every (patch, yaw) hypothesis with a short ICP on a
+            16-point subsample and fits only each subset's ``screen_keep`` best; 0 fits
+            every hypothesis (slower: see the README).
     """
 
     num_candidates: int = field(default=5, metadata=_range(1, None))
@@ -183,6 +185,7 @@ class PerceptionConfig:
     patch_radius: float = field(default=0.012, metadata=_range(0.0, None, lo_open=True))
     contact_snap: float = field(default=0.04, metadata=_range(0.0, None))
     max_patches_per_type: int = field(default=32, metadata=_range(1, None))
+    screen_keep: int = field(default=3, metadata=_range(0, None))
 
 
 @dataclass(frozen=True)

@@ -205,6 +205,9 @@ class HierarchicalLearner:
         self.review_geometry = bool(config.record.rerun)
         #: ask the environment for link traces (robot animation in review), when it can
         self.record_trace = bool(config.record.rerun and config.record.trace)
+        # the database's state while no trial has changed it since the last checkpoint:
+        # checkpoint() serialises and rebuilds the database only after it changed
+        self._clean_db: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -316,19 +319,14 @@ class HierarchicalLearner:
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
-        """Everything the learner needs to continue: policies, GPs, windows, database."""
-        types = {}
-        for g, m in self.models.items():
-            entry = {
-                "policy": m.policy.to_dict(),
-                "gp": m.gp.checkpoint().as_dict(),
-                "window": m.window.to_dict(),
-            }
-            gen = getattr(m.gp, "_restart_gen", None)  # restarts of cold refits (see report)
-            if isinstance(gen, torch.Generator):
-                entry["gp_restart_gen"] = gen.get_state()
-            types[int(g)] = entry
-        return {"version": 1, "types": types, "database": _database_state(self.database)}
+        """Everything the learner needs to continue: policies, GPs, windows, database.
+
+        The database entry is the last :meth:`checkpoint`'s own object while no trial has
+        changed the database: treat the result as read-only.
+        """
+        types = {int(g): _type_state(m) for g, m in self.models.items()}
+        db = self._clean_db if self._clean_db is not None else _database_state(self.database)
+        return {"version": 1, "types": types, "database": db}
 
     def checkpoint(self) -> dict[str, Any]:
         """:meth:`state_dict`, after which the learner continues *from that state*.
@@ -336,14 +334,19 @@ class HierarchicalLearner:
         The live objects are replaced by ones rebuilt from the returned state, so a run
         that continues in this process and one resumed from this checkpoint in another
         process compute bit for bit the same (a freshly rebuilt GP or policy can differ from
-        the live one in the last bits of cached factorisations, and physics amplifies any
-        difference). The run driver calls this at every commit.
+        the live one in the last bits of cached factorisations and in state a checkpoint
+        does not hold, such as an escalated jitter, and physics amplifies any difference).
+        Every grasp type is rebuilt (rebuilding only the updated one broke the kill-9
+        resume test's bit-identity); the database, which only successes change and nothing
+        else mutates, is serialised and rebuilt only after it changed. The run driver calls
+        this at every commit.
         """
         state = self.state_dict()
-        fresh = type(self).from_state_dict(self.env, self.config, copy.deepcopy(state),
-                                           collision_cost=self._collision_cost)
-        self.models = fresh.models
-        self.database = fresh.database
+        for g, entry in state["types"].items():
+            self.models[g] = _type_from_state(copy.deepcopy(entry))
+        if self._clean_db is None:
+            self.database = _database_from_state(state["database"])
+            self._clean_db = state["database"]
         return state
 
     @classmethod
@@ -351,18 +354,7 @@ class HierarchicalLearner:
                         *, collision_cost: CollisionCostFactory | None = None
                         ) -> HierarchicalLearner:
         """Rebuilds a learner exactly from :meth:`state_dict` (no refit)."""
-        from hgrasp_torch.models import ReturnGP
-        from hgrasp_torch.policies import ContextualGaussianPolicy, RolloutWindow
-
-        models = {}
-        for g, entry in state["types"].items():
-            gp = ReturnGP.from_checkpoint(entry["gp"])
-            if "gp_restart_gen" in entry and isinstance(getattr(gp, "_restart_gen", None),
-                                                        torch.Generator):
-                gp._restart_gen.set_state(entry["gp_restart_gen"])
-            models[int(g)] = _TypeModel(
-                ContextualGaussianPolicy.from_dict(entry["policy"]), gp,
-                RolloutWindow.from_dict(entry["window"]))
+        models = {int(g): _type_from_state(entry) for g, entry in state["types"].items()}
         return cls(env, config, models, _database_from_state(state["database"]),
                    collision_cost=collision_cost)
 
@@ -522,12 +514,13 @@ class HierarchicalLearner:
         ds = 6 * len(self.fingers)
         types, ctx_w, resid = [], [], []
         errors = []
-        try:  # all grasp types in one search (shared seeds, one batched ICP)
+        try:  # all grasp types in one search (one batched ICP per stage)
             found_all = find_candidates_by_type(
                 cloud, self.database, self.config.perception.num_candidates,
                 [GraspType(g) for g in self.models], fingers=self.fingers,
                 generator=torch_generator(seed), normals=normals,
-                camera_position=obs.camera_position)
+                camera_position=obs.camera_position,
+                screen_keep=self.config.perception.screen_keep or None)
         except HGraspError as exc:  # e.g. a cloud too small to search
             errors.append(_one_line(exc))
             found_all = {}
@@ -625,6 +618,7 @@ class HierarchicalLearner:
             contacts = _visible_contacts(obs, _finger_contacts(result), self.database.radius,
                                          self.config.perception.contact_snap)
             if all(f in contacts for f in self.fingers):
+                self._clean_db = None
                 try:
                     self.database.add(GraspType(g), obs.points, contacts,
                                       object_pose=obs.object_pose, object_normals=obs.normals,
@@ -842,6 +836,30 @@ def _context_from_patch(patch: Any, fingers: Sequence[str]) -> np.ndarray:
         parts.append(_np(patch.finger_points(f)).reshape(-1, 3).mean(axis=0))
         parts.append(_np(patch.normal(f)).reshape(3))
     return np.concatenate(parts).astype(float)
+
+
+def _type_state(m: _TypeModel) -> dict[str, Any]:
+    entry = {
+        "policy": m.policy.to_dict(),
+        "gp": m.gp.checkpoint().as_dict(),
+        "window": m.window.to_dict(),
+    }
+    gen = getattr(m.gp, "_restart_gen", None)  # restarts of cold refits (see report)
+    if isinstance(gen, torch.Generator):
+        entry["gp_restart_gen"] = gen.get_state()
+    return entry
+
+
+def _type_from_state(entry: Mapping[str, Any]) -> _TypeModel:
+    from hgrasp_torch.models import ReturnGP
+    from hgrasp_torch.policies import ContextualGaussianPolicy, RolloutWindow
+
+    gp = ReturnGP.from_checkpoint(entry["gp"])
+    if "gp_restart_gen" in entry and isinstance(getattr(gp, "_restart_gen", None),
+                                                torch.Generator):
+        gp._restart_gen.set_state(entry["gp_restart_gen"])
+    return _TypeModel(ContextualGaussianPolicy.from_dict(entry["policy"]), gp,
+                      RolloutWindow.from_dict(entry["window"]))
 
 
 def _database_state(db: Any) -> dict[str, Any]:

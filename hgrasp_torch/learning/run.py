@@ -360,7 +360,7 @@ def run_learning(
         i = n_done
         while i < target and (options.stop_after is None or len(this) < options.stop_after):
             outcome = learner.run_trial(i)
-            store.commit_trial(outcome.record, learner.checkpoint())
+            checkpoint = learner.checkpoint()
             rec = outcome.record
             this.append(rec)
             successes += rec.success
@@ -370,6 +370,9 @@ def run_learning(
             art = replace(outcome.artifacts,
                           success_rate=float(np.mean(recent_s)) if recent_s else math.nan,
                           gp_error=float(np.mean(recent_e)) if recent_e else math.nan)
+            # observers (the Rerun recording) see the trial before it is committed: a kill
+            # in between re-runs it on resume (the same trial, logged again), where the
+            # other order could leave a committed trial that no recording ever holds
             for ob in list(all_obs):
                 try:
                     ob(art)
@@ -377,6 +380,7 @@ def run_learning(
                     warnings.warn(f"observer {ob!r} failed on trial {i} and is dropped: "
                                   f"{type(exc).__name__}: {exc}", stacklevel=1)
                     all_obs.remove(ob)
+            store.commit_trial(rec, checkpoint)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix_str(f"success {100 * successes / (i + 1):.0f}% "

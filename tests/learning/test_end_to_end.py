@@ -96,13 +96,14 @@ def test_base_run_is_complete(base_run):
 def test_learning_beats_the_demonstration_start(base_run):
     """Greedy evaluation of the state after the demonstrations (init.pt) and after the run
     (last checkpoint) on the same held-out scenes (scene seeds unused by the run): every
-    training object at 2 poses, no learning, the expected-return-greedy selection and the
+    training object at 3 poses, no learning, the expected-return-greedy selection and the
     policy mean (so exploration luck does not enter).
 
-    Statistic: paired successes on 12 scenes; the learned state must win at least 3 more
+    Statistic: paired successes on 18 scenes; the learned state must win at least 4 more
     scenes than it loses (the exact one-sided sign-test p-value of the discordant pairs is
-    printed). Measured on an 80-trial run of this configuration: demonstrations only 1/12,
-    learned 6/12 (it learned to pick precision on P and medium wrap on M objects)."""
+    printed). With the simulator's pinch fix the demonstrations alone grasp more (3 of 12
+    at 2 poses, learned 5 of 12), so 2 poses no longer separated them; at 3 poses, seeds
+    987 and 555: demonstrations only 2/18 and 1/18, learned 8/18 and 9/18."""
     import yaml
 
     from hgrasp_torch.learning.evaluation import evaluate_learner
@@ -120,7 +121,7 @@ def test_learning_beats_the_demonstration_start(base_run):
         out = {}
         for label, state in (("demos only", init_state), ("learned", last_state)):
             learner = HierarchicalLearner.from_state_dict(env, cfg, state)
-            rows, recs = evaluate_learner(learner, names, poses=2, seed=987)
+            rows, recs = evaluate_learner(learner, names, poses=3, seed=987)
             out[label] = np.array([r.success for r in recs])
     finally:
         env.close()
@@ -130,7 +131,7 @@ def test_learning_beats_the_demonstration_start(base_run):
     p = sum(math.comb(n, k) for k in range(wins, n + 1)) / 2**n if n else 1.0
     print(f"held-out scenes: demos only {a.sum()}/{len(a)}, learned {b.sum()}/{len(b)}; "
           f"learned wins {wins}, loses {losses} (sign test p = {p:.3f})")
-    assert wins - losses >= 3, (a, b)
+    assert wins - losses >= 4, (a, b)
 
 
 def _learn_cmd(run, demos_from) -> list[str]:
