@@ -79,7 +79,8 @@ def _check_finite(name: str, x: Tensor) -> None:
         )
 
 
-def _origin_matrix(el: ET.Element | None, dtype: torch.dtype) -> Tensor:
+def urdf_origin_matrix(el: ET.Element | None, dtype: torch.dtype = torch.float64) -> Tensor:
+    """``4 x 4`` transform of a URDF ``<origin xyz rpy>`` (fixed-axis roll, pitch, yaw)."""
     xyz = [0.0, 0.0, 0.0]
     rpy = [0.0, 0.0, 0.0]
     if el is not None:
@@ -297,7 +298,7 @@ class RobotModel:
             j = by_child.get(name)
             if j is None:
                 continue  # the root frame: identity
-            new[idx] = _origin_matrix(j.find("origin"), self.dtype).to(self.device)
+            new[idx] = urdf_origin_matrix(j.find("origin"), self.dtype).to(self.device)
         if (new - offs).abs().max() > 1e-5:  # not the same chain: leave pk's own
             return
         self.chain._static_offsets = new
@@ -455,7 +456,7 @@ class RobotModel:
             root = ET.parse(self.urdf_path).getroot()
             link = root.find(f"link[@name='{self.description.root_link}']")
             org = None if link is None else link.find("inertial/origin")
-            self._root_com_t = _origin_matrix(org, self.dtype).to(self.device)
+            self._root_com_t = urdf_origin_matrix(org, self.dtype).to(self.device)
         return self._root_com_t
 
     def pybullet_base_com_pose(
@@ -577,7 +578,7 @@ class RobotModel:
         order: list[int] = []
         acc = torch.eye(4, dtype=self.dtype)
         for j in seq:
-            acc = acc @ _origin_matrix(j.find("origin"), self.dtype)
+            acc = acc @ urdf_origin_matrix(j.find("origin"), self.dtype)
             if j.get("type") == "fixed":
                 continue
             if j.get("type") not in ("revolute", "continuous"):

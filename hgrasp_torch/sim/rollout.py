@@ -527,15 +527,10 @@ class RolloutEngine:
             lift_check()
         # shake: sinusoids on the last two arm joints, velocity feed-forward
         n_shake = int(round(cfg.shake_duration / dt))
+        shaken = n_shake > 0 and (self.n_arm == 0 or self.n_arm >= 2)
         if n_shake > 0 and self.n_arm == 0:
             self._phase = "shake"
             self._shake_free_base(q_end, qh, n_shake, check_steps, lift_check)
-            self._phase = "settle_back"
-            self._command(q_end, zero, qh)
-            n_back = int(round(cfg.settle_back_duration / dt))
-            for s in range(0, n_back, check_steps):
-                self._step(min(check_steps, n_back - s))
-                lift_check()
         elif n_shake > 0 and self.n_arm >= 2:
             self._phase = "shake"
             amp = np.zeros(self.n_arm)
@@ -551,6 +546,7 @@ class RolloutEngine:
                 if k >= check_steps:
                     k = 0
                     lift_check()
+        if shaken:
             # settle back to the centre: an object flung loose by the shake falls meanwhile
             self._phase = "settle_back"
             self._command(q_end, zero, qh)

@@ -28,7 +28,6 @@ Example::
 
 from __future__ import annotations
 
-import math
 import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field, replace
@@ -36,6 +35,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+import torch
 
 __all__ = ["LinkMesh", "RobotVisuals", "load_robot_visuals", "visual_origin_matrix",
            "DEFAULT_COLOR", "DEFAULT_MAX_TRIANGLES"]
@@ -134,20 +134,9 @@ class RobotVisuals:
 
 def visual_origin_matrix(origin: ET.Element | None) -> np.ndarray:
     """``4 x 4`` transform of a URDF ``<origin xyz rpy>`` (fixed-axis roll, pitch, yaw)."""
-    xyz = [0.0, 0.0, 0.0]
-    rpy = [0.0, 0.0, 0.0]
-    if origin is not None:
-        xyz = [float(v) for v in origin.get("xyz", "0 0 0").split()]
-        rpy = [float(v) for v in origin.get("rpy", "0 0 0").split()]
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(p), math.sin(p),
-                              math.cos(y), math.sin(y))
-    m = np.eye(4)
-    m[:3, :3] = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                 [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                 [-sp, cp * sr, cp * cr]]
-    m[:3, 3] = xyz
-    return m
+    from hgrasp_torch.kinematics.model import urdf_origin_matrix
+
+    return urdf_origin_matrix(origin, torch.float64).numpy()
 
 
 def _rgba(text: str | None) -> tuple[int, int, int, int] | None:
