@@ -44,7 +44,7 @@ def _pad(db, per_type: int, seed: int = 0):
 
     out = ContactDatabase(radius=db.radius, max_patches_per_type=max(per_type, 1))
     g = torch.Generator().manual_seed(seed)
-    for gt in db.grasp_types():
+    for gt in db.grasp_types:
         base = list(db.patches(gt))
         lst = out._patches.setdefault(gt, [])
         lst.extend(base[:per_type])
