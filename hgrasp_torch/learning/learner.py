@@ -336,8 +336,7 @@ class HierarchicalLearner:
         process compute bit for bit the same (a freshly rebuilt GP or policy can differ from
         the live one in the last bits of cached factorisations and in state a checkpoint
         does not hold, such as an escalated jitter, and physics amplifies any difference).
-        Every grasp type is rebuilt (rebuilding only the updated one broke the kill-9
-        resume test's bit-identity); the database, which only successes change and nothing
+        Every grasp type is rebuilt; the database, which only successes change and nothing
         else mutates, is serialised and rebuilt only after it changed. The run driver calls
         this at every commit.
         """
