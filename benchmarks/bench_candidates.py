@@ -2,10 +2,10 @@
 (the learner's default), against an exhaustive call per grasp type.
 
 :func:`~hgrasp_torch.perception.find_candidates_by_type` searches the three grasp types in
-one call against one spatial index of the cloud, one batched ICP call per stage; each type
-draws its seeds from its own stream, so its candidates are those of a call for it alone.
-The peer, measured in the same run on the same clouds, seeds and databases, is the same
-search without screening called once per grasp type. Screening (the default,
+one call against one spatial index of the cloud, one batched ICP call per stage; the N
+seeds are shared, so a type's candidates are those of a call for it alone with the same
+generator. The peer, measured in the same run on the same clouds, seeds and databases, is
+the same search without screening called once per grasp type. Screening (the default,
 ``screen_keep=3``): every (patch, yaw) hypothesis first runs 6 ICP iterations on a 16-point
 subsample of its patch, and only each subset's 3 best get the full point-to-plane fit.
 
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     def exhaustive(db, o, seed):
         return joint(db, o, seed, screen_keep=None)
 
-    def per_type(db, o, seed):  # the same seeds: each type draws from its own stream
+    def per_type(db, o, seed):  # the same seeds: the first draw of the same generator
         return [find_grasp_candidates(
             o.points, db, args.candidates, grasp_type=g, generator=gen(seed),
             normals=o.normals, camera_position=o.camera_position, screen_keep=None)

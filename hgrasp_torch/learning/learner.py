@@ -519,7 +519,7 @@ class HierarchicalLearner:
                 [GraspType(g) for g in self.models], fingers=self.fingers,
                 generator=torch_generator(seed), normals=normals,
                 camera_position=obs.camera_position,
-                screen_keep=self.config.perception.screen_keep or None)
+                screen_keep=self.config.perception.screen_keep)
         except HGraspError as exc:  # e.g. a cloud too small to search
             errors.append(_one_line(exc))
             found_all = {}

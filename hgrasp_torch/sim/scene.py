@@ -140,7 +140,8 @@ class Scene:
 
     # ------------------------------------------------------------------ trial setup
     def clear(self) -> None:
-        """Removes the object, its pedestal and the obstacles; restores the clean robot state."""
+        """Removes the object, its pedestal and the obstacles; restores the clean robot state
+        (joint states, motors at home, a free base's constraint target)."""
         c = self.client
         if self.obj is not None:
             p.removeBody(self.obj.body, physicsClientId=c)
@@ -151,7 +152,10 @@ class Scene:
         self.obj, self.obstacles = None, []
         self.obstacle_boxes = np.zeros((0, 10))
         p.restoreState(self._clean_state, physicsClientId=c)
-        if self.base_constraint >= 0:  # restoreState leaves constraint targets alone
+        # restoreState leaves motor commands and constraint targets as the last rollout set
+        # them: without these a rollout depended on which rollout ran before it
+        self.release_motors(self.model.home.detach().cpu().numpy())
+        if self.base_constraint >= 0:
             self.move_base(*self.model.pybullet_base_com_pose())
 
     def set_robot(self, q: np.ndarray) -> None:
@@ -162,13 +166,9 @@ class Scene:
 
     def release_motors(self, q: np.ndarray) -> None:
         """Puts every joint motor in one canonical state: hold ``q`` (position control at
-        the arm's force and gains).
-
-        ``restoreState`` and ``resetJointState`` leave the motors as the last rollout
-        commanded them (targets, forces, gains of its grasp type), so without this the
-        steps between rollouts, and through them the next rollout, depend on which
-        rollout ran before: a trial re-run in a fresh process (a resumed run) differed.
-        """
+        the arm's force and gains), whatever targets, forces and gains a rollout's grasp
+        type left (``restoreState`` and ``resetJointState`` keep them; a trial re-run in a
+        fresh process, by a resumed run, differed from the uninterrupted run's)."""
         n = len(self.joint_indices)
         ph = self.physics
         p.setJointMotorControlArray(self.robot, list(self.joint_indices), p.POSITION_CONTROL,

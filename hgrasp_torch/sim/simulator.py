@@ -122,8 +122,9 @@ class GraspSimulator:
         return self._obs
 
     def _place(self, object_name: str | None, seed: int) -> None:
-        """The scene of ``reset(object_name, seed)``: the object placed and settled, the state
-        settled, nothing rendered; the same world whatever ran before."""
+        """The scene of ``reset(object_name, seed)``, nothing rendered: the object placed
+        and settled on its support, the robot at home; the same world whatever ran before
+        (:meth:`Scene.clear` puts the motors in one canonical state)."""
         rng = np.random.default_rng(seed)
         if object_name is None:
             names = sorted(self.objects)
@@ -145,22 +146,12 @@ class GraspSimulator:
 
         self._ik_seed = int(rng.integers(2**31))
         self._trial_rng = rng
-        self._settle()
-        self._placed = (object_name, seed)
-        self._executed = False
-
-    def _settle(self) -> None:
-        """The robot at home with its motors in one canonical state, then a few steps for
-        the object to settle on its support. A rollout leaves its motor commands behind, so
-        without the canonical motors a rollout depended on which rollout ran before it (a
-        trial re-run by a resumed run differed from the uninterrupted run's)."""
         import pybullet as p
 
-        home = self.model.home.detach().cpu().numpy()
-        self.scene.set_robot(home)
-        self.scene.release_motors(home)
-        for _ in range(4):
+        for _ in range(4):  # let the object settle on its support (a few ms)
             p.stepSimulation(physicsClientId=self.scene.client)
+        self._placed = (object_name, seed)
+        self._executed = False
 
     def observe(self) -> Observation:
         """Renders the camera (once per reset; cached) and returns the observation."""
