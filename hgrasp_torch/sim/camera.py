@@ -9,6 +9,7 @@ oriented towards the camera, i.e. out of the object.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -66,8 +67,9 @@ class DepthCamera:
         """``3`` camera origin in the world."""
         return np.asarray(self.config.position, dtype=np.float64)
 
-    def _render(self, client_id: int) -> tuple[np.ndarray, np.ndarray]:
+    def _render(self, client_id: int, hidden: Sequence[int] = ()) -> tuple[np.ndarray, np.ndarray]:
         c = self.config
+        restore = _hide(client_id, hidden)
         try:
             _, _, _, depth_buf, seg = p.getCameraImage(
                 c.width, c.height, self._view, self._proj,
@@ -76,25 +78,33 @@ class DepthCamera:
             )
         except p.error as exc:  # pragma: no cover - a disconnected client
             raise SimulationError(f"camera render failed: {exc}") from exc
+        finally:
+            _show(client_id, restore)
         depth_buf = np.asarray(depth_buf, dtype=np.float64).reshape(c.height, c.width)
         seg = np.asarray(seg, dtype=np.int64).reshape(c.height, c.width)
         return depth_buf, seg
 
     def capture(
-        self, client_id: int, body_id: int, rng: np.random.Generator | None = None
+        self, client_id: int, body_id: int, rng: np.random.Generator | None = None,
+        hidden: Sequence[int] = (),
     ) -> CameraCapture:
         """Renders and returns the points of one body.
+
+        Back-projection and normals are computed on the object's bounding box in the image
+        (one pixel of margin), which gives the same points as the whole image.
 
         Args:
             client_id: PyBullet client.
             body_id: the body (object) to segment.
             rng: generator for depth noise (required when ``depth_noise > 0``).
+            hidden: bodies left out of the render (made transparent for it and restored):
+                they neither appear nor occlude.
 
         Raises:
             PointCloudError: the body is not visible.
         """
         c = self.config
-        depth_buf, seg = self._render(client_id)
+        depth_buf, seg = self._render(client_id, hidden)
         mask = seg == body_id
         if c.depth_noise > 0:
             if rng is None:
@@ -103,15 +113,20 @@ class DepthCamera:
             lin = lin + rng.normal(scale=c.depth_noise, size=lin.shape)
             lin = np.clip(lin, c.near, c.far)
             depth_buf = (c.far - c.far * c.near / lin) / (c.far - c.near)
-        pts_img = self._unproject(depth_buf)
         linear = c.far * c.near / (c.far - (c.far - c.near) * depth_buf)
-        normals_img = self._normals(pts_img, mask)
-        valid = mask & np.all(np.isfinite(normals_img), axis=-1)
+        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+        if len(rows) == 0:
+            raise _not_visible(body_id, mask, c)
+        # the object's bounding box plus the one-pixel ring its normals' differences read
+        # (a box cut by the image's edge drops the edge's pixels, as the whole image does)
+        y0, y1 = max(rows[0] - 1, 0), min(rows[-1] + 2, c.height)
+        x0, x1 = max(cols[0] - 1, 0), min(cols[-1] + 2, c.width)
+        box = (slice(y0, y1), slice(x0, x1))
+        pts_img = self._unproject(depth_buf[box], box)
+        normals_img = self._normals(pts_img, mask[box])
+        valid = mask[box] & np.all(np.isfinite(normals_img), axis=-1)
         if valid.sum() < 3:
-            raise PointCloudError(
-                f"the object (body {body_id}) covers {int(mask.sum())} pixels of the "
-                f"{c.width}x{c.height} camera image; move the camera or the object into view"
-            )
+            raise _not_visible(body_id, mask, c)
         return CameraCapture(
             points=pts_img[valid].copy(),
             normals=normals_img[valid].copy(),
@@ -120,9 +135,12 @@ class DepthCamera:
             mask=mask,
         )
 
-    def _unproject(self, depth_buf: np.ndarray) -> np.ndarray:
+    def _unproject(self, depth_buf: np.ndarray,
+                   box: tuple[slice, slice] = (slice(None), slice(None))) -> np.ndarray:
+        """World points of the pixels of ``box`` (``depth_buf`` is that box of the buffer)."""
         ndc = np.stack(
-            [self._ndc_x, self._ndc_y, 2 * depth_buf - 1, np.ones_like(depth_buf)], axis=-1
+            [self._ndc_x[box], self._ndc_y[box], 2 * depth_buf - 1, np.ones_like(depth_buf)],
+            axis=-1,
         )
         w = ndc @ self._inv_pv.T
         return w[..., :3] / w[..., 3:4]
@@ -147,3 +165,33 @@ class DepthCamera:
         # they are dropped (NaN) so every returned point has a reliable normal.
         out[1:-1, 1:-1] = n
         return out
+
+
+def _not_visible(body_id: int, mask: np.ndarray, c: CameraConfig) -> PointCloudError:
+    return PointCloudError(
+        f"the object (body {body_id}) covers {int(mask.sum())} pixels of the "
+        f"{c.width}x{c.height} camera image; move the camera or the object into view"
+    )
+
+
+def _hide(client_id: int, bodies: Sequence[int]) -> list[tuple[int, int, int, list[float]]]:
+    """Makes every visual shape of ``bodies`` transparent (TinyRenderer then skips it);
+    returns what :func:`_show` needs to restore their colours."""
+    saved = []
+    for b in bodies:
+        per_link: dict[int, int] = {}
+        for v in p.getVisualShapeData(b, physicsClientId=client_id):
+            link = int(v[1])
+            k = per_link.get(link, 0)
+            per_link[link] = k + 1
+            rgba = list(v[7])
+            if rgba[3] > 0:
+                p.changeVisualShape(b, link, shapeIndex=k, rgbaColor=rgba[:3] + [0.0],
+                                    physicsClientId=client_id)
+                saved.append((b, link, k, rgba))
+    return saved
+
+
+def _show(client_id: int, saved: Sequence[tuple[int, int, int, list[float]]]) -> None:
+    for b, link, k, rgba in saved:
+        p.changeVisualShape(b, link, shapeIndex=k, rgbaColor=rgba, physicsClientId=client_id)

@@ -107,6 +107,11 @@ class CameraConfig:
         up: ``3`` up vector.
         near, far: clipping planes (m).
         depth_noise: standard deviation of Gaussian noise on the depth of each pixel (m).
+        render_robot: draw the robot in the camera image, so that it can occlude the
+            object. Off by default: the camera observes with the robot at home, out of the
+            object's line of sight in the default scene (a test checks that the object's
+            pixels are the same either way), and the robot's meshes are most of a render's
+            cost (about 16 of 18 ms with TinyRenderer).
     """
 
     width: int = 320
@@ -118,8 +123,12 @@ class CameraConfig:
     near: float = 0.1
     far: float = 3.0
     depth_noise: float = 0.0
+    render_robot: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.render_robot, bool):
+            raise ConfigError(f"camera render_robot must be true or false, got "
+                              f"{self.render_robot!r}")
         if not (isinstance(self.width, int) and isinstance(self.height, int)
                 and self.width >= 8 and self.height >= 8):
             raise ConfigError(

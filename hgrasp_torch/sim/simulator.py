@@ -160,7 +160,9 @@ class GraspSimulator:
         if self._obs is not None:
             return self._obs
         t0 = time.perf_counter()
-        cap = self.camera.capture(self.scene.client, self.scene.obj.body, self._trial_rng)
+        hidden = () if self.camera.config.render_robot else (self.scene.robot,)
+        cap = self.camera.capture(self.scene.client, self.scene.obj.body, self._trial_rng,
+                                  hidden=hidden)
         self.last_camera_seconds = time.perf_counter() - t0
         return Observation(
             points=cap.points, normals=cap.normals, camera_position=cap.camera_position,

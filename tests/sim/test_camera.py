@@ -54,3 +54,39 @@ def test_observe_needs_reset() -> None:
 
     with GraspSimulator(objects=["P1"]) as s, pytest.raises(PointCloudError):
         s.observe()
+
+
+def test_object_box_gives_the_points_of_the_whole_image(sim) -> None:
+    """capture back-projects only the object's box: the same points and normals as the
+    whole image's back-projection and normals (the previous computation, as the oracle)."""
+    for name, seed in (("P1", 0), ("W2", 5), ("M1", 9)):
+        sim.reset(name, seed=seed)
+        cam, cl, body = sim.camera, sim.scene.client, sim.scene.obj.body
+        cap = cam.capture(cl, body, hidden=(sim.scene.robot,))
+        depth, seg = cam._render(cl, (sim.scene.robot,))
+        pts = cam._unproject(depth)
+        nrm = cam._normals(pts, seg == body)
+        valid = (seg == body) & np.all(np.isfinite(nrm), axis=-1)
+        np.testing.assert_array_equal(cap.mask, seg == body)
+        np.testing.assert_allclose(cap.points, pts[valid], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(cap.normals, nrm[valid], rtol=0, atol=1e-12)
+
+
+def test_the_robot_at_home_does_not_occlude_the_object(sim) -> None:
+    """The camera leaves the robot out by default (CameraConfig.render_robot): in the default
+    scene the robot, which is in view, covers none of the object's pixels, and hiding it for
+    the render restores its colours."""
+    import pybullet as p
+
+    cl, robot = sim.scene.client, sim.scene.robot
+    colours = [v[7] for v in p.getVisualShapeData(robot, physicsClientId=cl)]
+    for name in sorted(sim.objects)[:6]:
+        for seed in range(3):
+            sim.reset(name, seed=seed)
+            body = sim.scene.obj.body
+            _, seg_with = sim.camera._render(cl)
+            _, seg_without = sim.camera._render(cl, (robot,))
+            assert (seg_with == robot).sum() > 100  # the robot is in the image
+            assert not (seg_without == robot).any()
+            np.testing.assert_array_equal(seg_with == body, seg_without == body)
+    assert [v[7] for v in p.getVisualShapeData(robot, physicsClientId=cl)] == colours
