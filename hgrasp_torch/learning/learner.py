@@ -208,6 +208,8 @@ class HierarchicalLearner:
         # the database's state while no trial has changed it since the last checkpoint:
         # checkpoint() serialises and rebuilds the database only after it changed
         self._clean_db: dict[str, Any] | None = None
+        # likewise each grasp type's state (policy, GP, window) while no update changed it
+        self._clean_types: dict[int, dict[str, Any]] = {}
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -324,7 +326,8 @@ class HierarchicalLearner:
         The database entry is the last :meth:`checkpoint`'s own object while no trial has
         changed the database: treat the result as read-only.
         """
-        types = {int(g): _type_state(m) for g, m in self.models.items()}
+        types = {int(g): self._clean_types.get(int(g)) or _type_state(m)
+                 for g, m in self.models.items()}
         db = self._clean_db if self._clean_db is not None else _database_state(self.database)
         return {"version": 1, "types": types, "database": db}
 
@@ -336,13 +339,16 @@ class HierarchicalLearner:
         process compute bit for bit the same (a freshly rebuilt GP or policy can differ from
         the live one in the last bits of cached factorisations and in state a checkpoint
         does not hold, such as an escalated jitter, and physics amplifies any difference).
-        Every grasp type is rebuilt; the database, which only successes change and nothing
-        else mutates, is serialised and rebuilt only after it changed. The run driver calls
-        this at every commit.
+        Only what a trial changed is rebuilt: the grasp type its update refitted, and the
+        database after a success grew it. The others were only read (predictions), which
+        leaves nothing behind but caches that are recomputed bit for bit the same. The run
+        driver calls this at every commit.
         """
         state = self.state_dict()
         for g, entry in state["types"].items():
-            self.models[g] = _type_from_state(copy.deepcopy(entry))
+            if g not in self._clean_types:
+                self.models[g] = _type_from_state(copy.deepcopy(entry))
+                self._clean_types[g] = entry
         if self._clean_db is None:
             self.database = _database_from_state(state["database"])
             self._clean_db = state["database"]
@@ -603,6 +609,7 @@ class HierarchicalLearner:
     def _update(self, g: int, s_local: torch.Tensor, theta_local: torch.Tensor,
                 result: RolloutResult, obs: Observation) -> None:
         m = self.models[g]
+        self._clean_types.pop(int(g), None)
         r = float(result.ret)
         z = torch.cat([theta_local, s_local]).reshape(1, -1)
         m.gp.condition_on(z, torch.tensor([r], dtype=torch.float64))
@@ -862,26 +869,25 @@ def _type_from_state(entry: Mapping[str, Any]) -> _TypeModel:
 
 
 def _database_state(db: Any) -> dict[str, Any]:
-    """The contact database as the bytes of its own ``.npz`` format (exact round trip)."""
-    import pathlib
-    import tempfile
-
-    with tempfile.TemporaryDirectory() as tmp:
-        path = pathlib.Path(tmp) / "contact_db.npz"
-        db.save(path)
-        return {"format": "npz", "data": path.read_bytes()}
+    """The contact database as its named arrays (:meth:`ContactDatabase.to_arrays`), an
+    exact round trip without the cost of writing and parsing a zip file."""
+    return {"format": "arrays", "arrays": db.to_arrays()}
 
 
 def _database_from_state(state: Mapping[str, Any]) -> Any:
-    import pathlib
-    import tempfile
-
+    """The database of :func:`_database_state` (or of the ``.npz`` bytes that checkpoints
+    held before, ``format: npz``)."""
     from hgrasp_torch.perception import ContactDatabase
 
-    with tempfile.TemporaryDirectory() as tmp:
-        path = pathlib.Path(tmp) / "contact_db.npz"
-        path.write_bytes(state["data"])
-        return ContactDatabase.load(path)
+    if state.get("format") == "npz":
+        import pathlib
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            path = pathlib.Path(tmp) / "contact_db.npz"
+            path.write_bytes(state["data"])
+            return ContactDatabase.load(path)
+    return ContactDatabase.from_arrays(state["arrays"], "the checkpoint's database")
 
 
 def _via_path(theta_world: np.ndarray, num_points: int = 24) -> np.ndarray:

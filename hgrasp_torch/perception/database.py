@@ -358,8 +358,11 @@ class ContactDatabase:
         return _align_residual(kb, ka) <= self.merge_tolerance
 
     # ------------------------------------------------------------------ persistence
-    def save(self, path: str | os.PathLike[str]) -> None:
-        """Writes the database to one ``.npz`` file (atomically: temp file + rename)."""
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The database as named arrays (what :meth:`save` writes; :meth:`from_arrays` reads).
+
+        The patches' arrays share memory with their tensors (patches are immutable).
+        """
         arrays: dict[str, np.ndarray] = {}
         entries = []
         for i, p in enumerate(self):
@@ -387,6 +390,49 @@ class ContactDatabase:
             "patches": entries,
         }
         arrays["index"] = np.frombuffer(json.dumps(index).encode("utf-8"), dtype=np.uint8)
+        return arrays
+
+    @classmethod
+    def from_arrays(cls, data: Mapping[str, Any], source: str = "arrays") -> ContactDatabase:
+        """Rebuilds a database from :meth:`to_arrays` (copies: nothing is shared).
+
+        Raises:
+            RunStoreError: ``data`` is not a contact database (``source`` names it).
+        """
+        if "index" not in data:
+            raise RunStoreError(f"ContactDatabase: {source} has no index entry")
+        index = json.loads(bytes(np.asarray(data["index"])).decode("utf-8"))
+        if index.get("format") != _FORMAT:
+            raise RunStoreError(
+                f"ContactDatabase: {source} is not a contact database "
+                f"(format {index.get('format')!r})"
+            )
+        db = cls(
+            radius=index["radius"],
+            merge_tolerance=index["merge_tolerance"],
+            max_patches_per_type=index["max_patches_per_type"],
+            max_points_per_patch=index["max_points_per_patch"],
+        )
+        db._serial = int(index["serial"])
+        for i, e in enumerate(index["patches"]):
+            g = GraspType.parse(e["grasp_type"])
+            patch = ContactPatch(
+                grasp_type=g,
+                fingers=tuple(e["fingers"]),
+                points=torch.from_numpy(np.array(data[f"p{i}_points"])),
+                labels=torch.from_numpy(np.array(data[f"p{i}_labels"])),
+                centers=torch.from_numpy(np.array(data[f"p{i}_centers"])),
+                normals=torch.from_numpy(np.array(data[f"p{i}_normals"])),
+                frame=e["frame"],
+                count=int(e["count"]),
+                serial=int(e["serial"]),
+            )
+            db._patches.setdefault(g, []).append(patch)
+        return db
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Writes the database to one ``.npz`` file (atomically: temp file + rename)."""
+        arrays = self.to_arrays()
         path = os.fspath(path)
         tmp = path + ".tmp.npz"
         try:
@@ -410,36 +456,7 @@ class ContactDatabase:
                 f"written by ContactDatabase.save"
             ) from exc
         with data:
-            if "index" not in data.files:
-                raise RunStoreError(f"ContactDatabase.load: {path!r} has no index entry")
-            index = json.loads(bytes(data["index"]).decode("utf-8"))
-            if index.get("format") != _FORMAT:
-                raise RunStoreError(
-                    f"ContactDatabase.load: {path!r} is not a contact database "
-                    f"(format {index.get('format')!r})"
-                )
-            db = cls(
-                radius=index["radius"],
-                merge_tolerance=index["merge_tolerance"],
-                max_patches_per_type=index["max_patches_per_type"],
-                max_points_per_patch=index["max_points_per_patch"],
-            )
-            db._serial = int(index["serial"])
-            for i, e in enumerate(index["patches"]):
-                g = GraspType.parse(e["grasp_type"])
-                patch = ContactPatch(
-                    grasp_type=g,
-                    fingers=tuple(e["fingers"]),
-                    points=torch.from_numpy(data[f"p{i}_points"].copy()),
-                    labels=torch.from_numpy(data[f"p{i}_labels"].copy()),
-                    centers=torch.from_numpy(data[f"p{i}_centers"].copy()),
-                    normals=torch.from_numpy(data[f"p{i}_normals"].copy()),
-                    frame=e["frame"],
-                    count=int(e["count"]),
-                    serial=int(e["serial"]),
-                )
-                db._patches.setdefault(g, []).append(patch)
-        return db
+            return cls.from_arrays({k: data[k] for k in data.files}, repr(path))
 
 
 def _farthest_point_sample(points: Tensor, k: int) -> Tensor:

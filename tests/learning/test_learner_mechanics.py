@@ -143,3 +143,24 @@ def test_stopped_run_resumes_to_the_uninterrupted_sequence(tmp_path, demos):
     # the resumed run may raise its target
     more = run_learning(tmp_path / "part", resume=True, options=RunOptions(trials=7, **opts))
     assert more.trials == 7
+
+
+def test_checkpoints_that_hold_the_database_as_npz_bytes_still_resume(demos, tmp_path):
+    """Checkpoints written before the database was held as arrays (``format: npz``, the
+    bytes of ContactDatabase.save) rebuild the same learner: the same next trials."""
+    a, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
+    a.checkpoint()
+    a.run_trial(0)
+    state = copy.deepcopy(a.checkpoint())
+    assert state["database"]["format"] == "arrays"
+    a.database.save(tmp_path / "db.npz")
+    legacy = {**state, "database": {"format": "npz",
+                                    "data": (tmp_path / "db.npz").read_bytes()}}
+    b = HierarchicalLearner.from_state_dict(ToyEnvironment(), CFG, state)
+    c = HierarchicalLearner.from_state_dict(ToyEnvironment(), CFG, legacy)
+    assert len(list(c.database)) == len(list(b.database)) > 0
+    for i in range(1, 4):
+        rb, rc = b.run_trial(i).record, c.run_trial(i).record
+        b.checkpoint()
+        c.checkpoint()
+        assert _same(rb, rc), (rb, rc)
