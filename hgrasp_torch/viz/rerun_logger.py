@@ -109,6 +109,17 @@ def _xyzw(q_wxyz: np.ndarray) -> np.ndarray:
     return q[:, [1, 2, 3, 0]]
 
 
+def _pose_columns(translation: np.ndarray, quaternion_xyzw: np.ndarray) -> list[Any]:
+    """The columns of ``rr.Transform3D.columns(translation=..., quaternion=...)``, built
+    from the two component batches directly (a third cheaper: a trial sends one per link)."""
+    return [
+        rr.components.Translation3DBatch(translation).described(
+            rr.Transform3D.descriptor_translation()).partition(),
+        rr.components.RotationQuatBatch(quaternion_xyzw).described(
+            rr.Transform3D.descriptor_quaternion()).partition(),
+    ]
+
+
 def _quat_rotate(q_wxyz: np.ndarray, v: np.ndarray) -> np.ndarray:
     w, x, y, z = q_wxyz
     r = np.array([
@@ -299,12 +310,12 @@ class RerunTrialLogger:
                  rr.TimeColumn("sim_time", duration=t_abs)]
         pos = np.asarray(tr.positions, float)[k]
         quat = np.asarray(tr.quaternions, float)[k]
+        xyzw = _xyzw(quat).reshape(quat.shape)  # every link at once
         vis = self.robot_visuals()
         for j, name in enumerate(tr.link_names):
             self._log_link_shape(name, vis)
             rec.send_columns(f"world/robot/{_safe(name)}", indexes=index,
-                             columns=rr.Transform3D.columns(translation=pos[:, j],
-                                                            quaternion=_xyzw(quat[:, j])))
+                             columns=_pose_columns(pos[:, j], xyzw[:, j]))
         if vis and vis.root_link and vis.root_fixed and vis.root_link not in tr.link_names:
             # the root link is not in the trace (PyBullet's base): a fixed base stays at the
             # description's base pose

@@ -302,3 +302,20 @@ def test_log_robot_logs_the_meshes_at_setup_once(toy_robot, tmp_path):
         c = read_recording(path)
         assert all(c.rows[s] == 1 for s in shapes)
         assert ("/world/robot/base" in c.rows) == fixed
+
+
+def test_pose_columns_are_what_transform3d_columns_builds() -> None:
+    """The trace's per-link columns, built from the component batches directly, carry the
+    same descriptors and Arrow data as ``rr.Transform3D.columns`` (the reference)."""
+    import rerun as rr
+
+    from hgrasp_torch.viz.rerun_logger import _pose_columns
+
+    rng = np.random.default_rng(0)
+    t, q = rng.normal(size=(7, 3)), rng.normal(size=(7, 4))
+    ref = list(rr.Transform3D.columns(translation=t, quaternion=q))
+    ours = _pose_columns(t, q)
+    assert [str(c.component_descriptor()) for c in ours] == [
+        str(c.component_descriptor()) for c in ref]
+    for a, b in zip(ours, ref, strict=True):
+        assert a.as_arrow_array().equals(b.as_arrow_array())
