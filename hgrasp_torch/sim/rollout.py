@@ -33,8 +33,8 @@ Non-finite or exploding states end the trial as ``PHYSICS_BLOWUP``; any other ex
 as ``ERROR``. Nothing raises to the caller.
 
 Per-step Python overhead is kept low: one ``setJointMotorControlArray`` call every
-``control_every`` physics steps, outcome checks every ``check_interval`` seconds, no per-step
-contact queries.
+``CONTROL_EVERY`` physics steps (the arm's joints alone while the hand's targets are the ones
+it holds), outcome checks every ``check_interval`` seconds, no per-step contact queries.
 """
 
 from __future__ import annotations
@@ -333,13 +333,26 @@ class RolloutEngine:
             qn = q_arm[3:] / np.linalg.norm(q_arm[3:])
             self.scene.move_base(q_arm[:3].tolist(), qn.tolist())
             q_arm, v_arm = q_arm[:0], v_arm[:0]
+        hand = q_hand.tolist()
+        if hand == self._hand_commanded and self.n_arm:
+            # the hand's targets are those it already holds (motor targets persist):
+            # command the arm alone, a third of the call's cost
+            n = self.n_arm
+            p.setJointMotorControlArray(
+                self.scene.robot, self.arm_j, p.POSITION_CONTROL,
+                targetPositions=q_arm.tolist(), targetVelocities=v_arm.tolist(),
+                forces=self._forces[:n], positionGains=self._kp[:n], velocityGains=self._kd[:n],
+                physicsClientId=self.scene.client,
+            )
+            return
         p.setJointMotorControlArray(
             self.scene.robot, self._all_j, p.POSITION_CONTROL,
-            targetPositions=np.concatenate([q_arm, q_hand]).tolist(),
-            targetVelocities=np.concatenate([v_arm, self._zero_hand]).tolist(),
+            targetPositions=q_arm.tolist() + hand,
+            targetVelocities=v_arm.tolist() + self._zero_hand,
             forces=self._forces, positionGains=self._kp, velocityGains=self._kd,
             physicsClientId=self.scene.client,
         )
+        self._hand_commanded = hand
 
     def _shake_free_base(self, q_end: np.ndarray, qh: np.ndarray, n_shake: int,
                          check_steps: int, check) -> None:
@@ -418,7 +431,8 @@ class RolloutEngine:
         sc, cfg, ph = self.scene, self.cfg, self.physics
         dt = ph.time_step
         self._all_j = self.arm_j + self.hand_j
-        self._zero_hand = np.zeros(self.n_hand)
+        self._zero_hand = [0.0] * self.n_hand
+        self._hand_commanded: list[float] | None = None  # the hand targets last commanded
         arm_force = [ph.arm_force] * self.n_arm
         self._forces = arm_force + recipe.efforts.tolist()
         wrist = [i for i, n in enumerate(self.hand_names) if n in recipe.wrist]

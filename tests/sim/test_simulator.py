@@ -195,3 +195,40 @@ def test_user_urdf_object_loads(tmp_path) -> None:
         obs = s.reset("duck", seed=0)
         assert obs.points.shape[0] > 30
         assert s.scene.obj.geometry.top > 0.02
+
+
+def test_arm_only_motor_commands_change_nothing(sim, monkeypatch) -> None:
+    """While the hand's targets are unchanged a rollout commands the arm alone (the hand's
+    motor targets persist): the rollout is bit for bit the one that commands every joint
+    at every step (the reference, forced by forgetting what the hand was commanded)."""
+    from hgrasp_torch.environment import GraspType
+
+    def rollout():
+        sim.reset("W1", seed=2)
+        r = sim.execute(sim.scripted_theta(GraspType.POWER), GraspType.POWER, record_trace=True)
+        return r.outcome, r.ret, r.trace.positions.copy()
+
+    import hgrasp_torch.sim.rollout as rollout_module
+
+    engine = sim.engine
+    pb = rollout_module.p
+    real, sizes = pb.setJointMotorControlArray, []
+
+    def counting(body, joints, *args, **kwargs):
+        sizes.append(len(joints))
+        return real(body, joints, *args, **kwargs)
+
+    monkeypatch.setattr(pb, "setJointMotorControlArray", counting)
+    lean = rollout()
+    monkeypatch.setattr(pb, "setJointMotorControlArray", real)
+    assert sizes.count(engine.n_arm) > 0.5 * len(sizes)  # mostly the arm alone
+    original = engine._command
+
+    def every_joint(*args):
+        engine._hand_commanded = None
+        original(*args)
+
+    monkeypatch.setattr(engine, "_command", every_joint)
+    full = rollout()
+    assert lean[0] == full[0] and lean[1] == full[1]
+    np.testing.assert_array_equal(lean[2], full[2])
