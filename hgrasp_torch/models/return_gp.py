@@ -637,16 +637,20 @@ class ReturnGP(ExactGP, GPyTorchModel):
         ``d(-loglik)/dA = (A^-1 - alpha alpha^T) / 2`` contracted with ``dA/dtheta`` for the
         lengthscale(s), outputscale, noise and constant; autograd handles only the cheap
         constraint transforms and priors. About 4x cheaper than back-propagating through
-        the Cholesky factorisation.
+        the Cholesky factorisation. For the model this class builds, the constraint
+        transforms and priors are in closed form as well (:meth:`_closed_form_chain`), which
+        halves the cost again on the small kernel matrices of a learning run.
         """
         params = self._opt_params()
         for p in params:
             p.grad = None
         kern = self.covar_module.base_kernel
-        ls_t = kern.lengthscale.reshape(-1)
-        sf2_t = self.covar_module.outputscale.reshape(())
-        noise_t = self.likelihood.noise.reshape(())
-        c_t = self._constant()
+        fast = self._closed_form_chain()
+        with torch.set_grad_enabled(fast is None):
+            ls_t = kern.lengthscale.reshape(-1)
+            sf2_t = self.covar_module.outputscale.reshape(())
+            noise_t = self.likelihood.noise.reshape(())
+            c_t = self._constant()
         y = self.train_targets
         n = y.shape[0]
         with torch.no_grad():
@@ -675,6 +679,9 @@ class ReturnGP(ExactGP, GPyTorchModel):
             g_ls = 0.5 * tk / ls.pow(3) if ls.numel() > 1 else (0.5 * tk / ls.pow(3)).sum(
                 ).reshape(1)
             g_c = -alpha.sum()
+        if fast is not None:
+            # the constraint transforms and the priors in closed form too: no autograd
+            return fast(float(data_loss), n, g_ls, g_sf2, g_noise, g_c)
         surrogate = ((ls_t * g_ls).sum() + sf2_t * g_sf2 + noise_t * g_noise) / n
         if isinstance(self.mean_module, ConstantMean):
             surrogate = surrogate + c_t * g_c / n
@@ -689,6 +696,20 @@ class ReturnGP(ExactGP, GPyTorchModel):
         for p in params:
             p.grad = None
         return val, grad
+
+    def _closed_form_chain(self) -> Any:
+        """For the model this class builds (softplus ``GreaterThan`` constraints; log-normal
+        or gamma priors on lengthscale, outputscale and noise, or none), a function that
+        finishes :meth:`_loss_and_grad` without autograd: the chain rule through the
+        softplus transforms and the priors' log densities and derivatives in closed form.
+        ``None`` for any other structure (a user's own prior or constraint), which keeps the
+        autograd path. Checked once per instance."""
+        cached = self.__dict__.get("_closed_form")
+        if cached is not None:
+            return cached or None
+        fn = _closed_form_chain_for(self)
+        self.__dict__["_closed_form"] = fn if fn is not None else False
+        return fn
 
     def _loss_at(self, vec: np.ndarray) -> float:
         saved = self._get_vector()
@@ -1003,3 +1024,93 @@ class ReturnGP(ExactGP, GPyTorchModel):
         gp._install_data(gp.train_Z_raw.clone(), gp.train_R_raw.clone())
         gp._fitted = ckpt.fitted
         return gp
+
+
+def _softplus_greater_than(constraint: Any) -> float | None:
+    """The lower bound of a GPyTorch ``GreaterThan`` that is ``softplus(raw) + bound``."""
+    t = getattr(constraint, "_transform", None)
+    if type(constraint) is not GreaterThan or not isinstance(t, torch.nn.Softplus):
+        return None
+    if t.beta != 1 or not constraint.enforced:
+        return None
+    return float(constraint.lower_bound)
+
+
+def _log_density_and_slope(prior: Any) -> Any:
+    """``x -> (sum log p(x), d log p / dx)`` of a log-normal or gamma prior; else None."""
+    if type(prior) is LogNormalPrior:
+        # torch.distributions.Normal's own arithmetic: log(scale) and scale**2 in the
+        # parameters' dtype (float32 for GPyTorch's priors), so the value is the same
+        mu = float(prior.loc)
+        var = float(prior.scale**2)
+        const = -float(prior.scale.log()) - math.log(math.sqrt(2 * math.pi))
+
+        def lognormal(x: Tensor) -> tuple[float, Tensor]:
+            lx = torch.log(x)
+            dev = lx - mu
+            return (float((const - dev.square() / (2 * var) - lx).sum()),
+                    (-1.0 - dev / var) / x)
+
+        return lognormal
+    if type(prior) is GammaPrior:
+        a, b = float(prior.concentration), float(prior.rate)
+        const = a * math.log(b) - math.lgamma(a)
+
+        def gamma(x: Tensor) -> tuple[float, Tensor]:
+            return float((const + (a - 1) * torch.log(x) - b * x).sum()), (a - 1) / x - b
+
+        return gamma
+    return None
+
+
+def _closed_form_chain_for(gp: ReturnGP) -> Any:
+    kern = gp.covar_module.base_kernel
+    noise_covar = gp.likelihood.noise_covar
+    names = [n for n, _ in sorted(gp.named_parameters(), key=lambda kv: kv[0])]
+    constant = isinstance(gp.mean_module, ConstantMean)
+    expected = ["covar_module.base_kernel.raw_lengthscale", "covar_module.raw_outputscale",
+                "likelihood.noise_covar.raw_noise"] + (["mean_module.raw_constant"] if constant
+                                                       else [])
+    if names != expected or not isinstance(gp.mean_module, ConstantMean | ZeroMean):
+        return None
+    bounds = [_softplus_greater_than(c) for c in (kern.raw_lengthscale_constraint,
+                                                  gp.covar_module.raw_outputscale_constraint,
+                                                  noise_covar.raw_noise_constraint)]
+    if any(b is None for b in bounds):
+        return None
+    slots = {"covar_module.base_kernel.lengthscale_prior": 0,
+             "covar_module.outputscale_prior": 1, "likelihood.noise_covar.noise_prior": 2}
+    priors: list[Any] = [None, None, None]
+    for name, _, prior, _, _ in gp.named_priors():
+        fn = _log_density_and_slope(prior)
+        if name not in slots or fn is None or priors[slots[name]] is not None:
+            return None
+        priors[slots[name]] = fn
+    threshold = 20.0  # torch.nn.Softplus(beta=1): identity above its threshold
+    if any(float(c._transform.threshold) != threshold for c in (
+            kern.raw_lengthscale_constraint, gp.covar_module.raw_outputscale_constraint,
+            noise_covar.raw_noise_constraint)):
+        return None
+
+    def finish(data_loss: float, n: int, g_ls: Tensor, g_sf2: Tensor, g_noise: Tensor,
+               g_c: Tensor) -> tuple[float, np.ndarray]:
+        raws = (kern.raw_lengthscale.detach().reshape(-1),
+                gp.covar_module.raw_outputscale.detach().reshape(-1),
+                noise_covar.raw_noise.detach().reshape(-1))
+        grads, logprior = [], 0.0
+        for raw, bound, prior, g in zip(raws, bounds, priors, (g_ls, g_sf2, g_noise),
+                                        strict=True):
+            soft = torch.where(raw > threshold, raw, torch.nn.functional.softplus(raw))
+            slope = torch.where(raw > threshold, torch.ones_like(raw), torch.sigmoid(raw))
+            d_nat = g.reshape(-1) / n
+            if prior is not None:
+                lp, dlp = prior(soft + bound)
+                logprior += lp
+                d_nat = d_nat - dlp / n
+            grads.append(d_nat * slope)
+        if constant:
+            grads.append(g_c.reshape(-1) / n)
+        grad = torch.cat(grads).cpu().numpy()
+        return data_loss / n - logprior / n, grad
+
+    return finish

@@ -23,10 +23,20 @@ def _data(n: int, d: int, seed: int = 0):
     return z, r
 
 
-@pytest.mark.parametrize("ard,priors,mean", [(False, True, "constant"), (True, False, "zero")])
-def test_objective_equals_gpytorch_mll(ard, priors, mean):
+@pytest.mark.parametrize("ard,priors,mean,custom", [
+    (False, True, "constant", False), (True, False, "zero", False),
+    (True, True, "constant", False), (False, True, "zero", False),
+    (True, True, "constant", True)])
+def test_objective_equals_gpytorch_mll(ard, priors, mean, custom):
     z, r = _data(30, 3)
     gp = ReturnGP(z, r, ard=ard, priors=priors, mean=mean)
+    if custom:  # a prior the closed form does not know: the autograd path
+        from gpytorch.priors import NormalPrior
+
+        gp.covar_module.base_kernel.register_prior(
+            "lengthscale_prior", NormalPrior(0.5, 0.2), lambda m: m.lengthscale,
+            lambda m, v: m._set_lengthscale(v))
+    assert (gp._closed_form_chain() is None) == custom
     with torch.no_grad():
         gp.covar_module.base_kernel.lengthscale = torch.full_like(
             gp.covar_module.base_kernel.lengthscale, 0.37)
