@@ -272,8 +272,9 @@ class LearnConfig:
         seed: the one seed of the run (torch, numpy, PyBullet; each trial derives its own
             generators from ``(seed, trial)``).
         trials: number of learning trials.
-        threads: torch intra-op threads in the learner's process (1 is fastest on small
-            batched kernels).
+        threads: torch intra-op threads, and BLAS and OpenMP threads, in the learner's
+            process (1 is fastest on its small kernels; multi-threaded OpenBLAS made a GP
+            refit 2.5x slower).
     """
 
     name: str = "run"

@@ -129,7 +129,7 @@ def evaluate_run(run: str | os.PathLike[str], *, objects: str | Sequence[str] | 
         RunStoreError: not a run, or no checkpoint to evaluate.
         AssetError: an object file cannot be loaded.
     """
-    from hgrasp_torch.learning.run import make_environment
+    from hgrasp_torch.learning.run import limit_threads, make_environment
 
     run = pathlib.Path(run)
     with RunStore.open(run) as store:
@@ -151,6 +151,7 @@ def evaluate_run(run: str | os.PathLike[str], *, objects: str | Sequence[str] | 
     k = config.eval.poses if poses is None else poses
     cfg = replace(config, env=replace(config.env, objects=objs, obstacles=False),
                   record=replace(config.record, trace=False))
+    limit_threads(cfg.threads)
     env = make_environment(cfg, seed=seed, objects=objs)
     try:
         learner = HierarchicalLearner.from_state_dict(env, cfg, state)

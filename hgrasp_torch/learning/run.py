@@ -46,6 +46,7 @@ __all__ = [
     "make_environment",
     "make_demonstrations",
     "phase_breakdown",
+    "limit_threads",
     "METRIC_WINDOW",
 ]
 
@@ -96,6 +97,23 @@ def resolve_objects(objects: str | Sequence[str]) -> list[Any] | None:
 
 #: Mass (kg) given to objects loaded from a bare mesh file (URDFs carry their own).
 USER_MESH_MASS = 0.1
+
+
+def limit_threads(n: int) -> None:
+    """Caps torch's intra-op threads and the BLAS and OpenMP pools of this process at ``n``.
+
+    The learner's linear algebra is small (kernel matrices of tens to hundreds, 3 x 3 and
+    6 x 6 solves), where extra threads only synchronise: with OpenBLAS's default of one
+    thread a core, a warm GP refit took 48 ms against 19 ms with one thread (L-BFGS-B's
+    BLAS calls). Libraries loaded after this call keep their own defaults, so NumPy's and
+    SciPy's BLAS are loaded first.
+    """
+    import scipy.linalg  # noqa: F401 - load SciPy's own OpenBLAS before limiting it
+    import scipy.optimize  # noqa: F401
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(int(n))
+    threadpool_limits(limits=int(n))
 
 
 def make_environment(config: LearnConfig, *, seed: int | None = None,
@@ -323,7 +341,7 @@ def run_learning(
                                                       f"{config.seed}-{time.time_ns()}",
                                       **options.extra_meta})
         target = config.trials
-    torch.set_num_threads(config.threads)
+    limit_threads(config.threads)
     try:
         env = (options.env_factory or make_environment)(config)
         if resume and (store.num_committed() > 0 or store.checkpoint_path(None).is_file()):

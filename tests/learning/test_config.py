@@ -119,3 +119,21 @@ def test_experiment_configs_load():
     assert load_config(root / "fig4_rwr_eps.yaml").acquisition.name == "epsilon_greedy"
     coll = load_config(root / "fig5_reps_ucb_coll.yaml")
     assert coll.collision.enabled and coll.env.obstacles
+
+
+def test_limit_threads_caps_torch_and_every_blas_pool():
+    import torch
+    from threadpoolctl import threadpool_info
+
+    from hgrasp_torch.learning.run import limit_threads
+
+    try:
+        limit_threads(2)
+        assert torch.get_num_threads() == 2
+        pools = threadpool_info()
+        assert any(p["internal_api"] == "openblas" for p in pools)
+        assert all(p["num_threads"] == 2 for p in pools)
+    finally:
+        limit_threads(1)
+    assert torch.get_num_threads() == 1
+    assert all(p["num_threads"] == 1 for p in threadpool_info())
