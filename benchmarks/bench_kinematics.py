@@ -6,7 +6,13 @@
   damped least squares, restarts) against PyBullet's ``calculateInverseKinematics`` (one call
   per target, hand joints damped so that it moves the arm; base centre-of-mass quirk
   handled), both checked by PyBullet's own link frames.
-- One grasp path of 120 points (target: well under 100 ms) and 60 paths of 32 points.
+- One grasp path of 120 points (target: well under 100 ms) and 60 paths of 32 points, on
+  the default backend ("auto": the NumPy kernels here) and on the torch one.
+- The learner's case: the approach + lift paths ``RolloutEngine.plan`` builds (B = 1, 55
+  points, ``solve_joint_path``'s defaults) for scripted thetas of every grasp type and
+  training object: ms per plan on both backends, and PyBullet's IK per point along the same
+  paths (the first point from the rest pose with 5 calls, then 1 call per point from the
+  previous solution), all checked by the tool frame's FK.
 
 Run: ``python benchmarks/bench_kinematics.py``.
 """
@@ -162,24 +168,155 @@ def main() -> None:
     theta = torch.cat([pos[:1], pos[:1] + torch.tensor([0.0, 0.0, 0.06], dtype=DT), quat[:1]], -1)
     path = plan_grasp_motion(theta, 120)
     seed = res.q[:1]
-    t_path, m_path, jp = _best(lambda: solve_joint_path(model, path, q_seed=seed), 10)
-    t_cold, _, _ = _best(lambda: solve_joint_path(model, path), 5)
-    print(
-        f"  joint path, 120 points: {t_path * 1e3:.1f} ms from a solved seed (median "
-        f"{m_path * 1e3:.1f}), {t_cold * 1e3:.1f} ms from the rest pose (IK restarts for the "
-        f"first point); target 100 ms: {'MET' if max(t_path, t_cold) <= 0.1 else 'MISSED'}; "
-        f"max error {float(jp.max_position_error[0]):.1e} m, "
-        f"max joint step {float(jp.max_joint_step[0]):.3f} rad"
-    )
+    for backend in ("auto", "torch"):
+        t_path, m_path, jp = _best(
+            lambda b=backend: solve_joint_path(model, path, q_seed=seed, backend=b), 10
+        )
+        t_cold, _, _ = _best(lambda b=backend: solve_joint_path(model, path, backend=b), 5)
+        print(
+            f"  joint path, 120 points [{backend}]: {t_path * 1e3:.1f} ms from a solved seed "
+            f"(median {m_path * 1e3:.1f}), {t_cold * 1e3:.1f} ms from the rest pose (IK "
+            f"restarts for the first point); target 100 ms: "
+            f"{'MET' if max(t_path, t_cold) <= 0.1 else 'MISSED'}; max error "
+            f"{float(jp.max_position_error[0]):.1e} m, max joint step "
+            f"{float(jp.max_joint_step[0]):.3f} rad"
+        )
     th60 = torch.cat([pos, pos + torch.tensor([0.0, 0.0, 0.06], dtype=DT), quat], -1)
     path60 = plan_grasp_motion(th60, 32)
-    t60, _, jp60 = _best(lambda: solve_joint_path(model, path60, q_seed=res.q), 3)
-    print(
-        f"  {k} joint paths x 32 points: {t60 * 1e3:.0f} ms, solved {int(jp60.success.sum())}/{k} "
-        f"(the rest start 18 cm above the grasp, where some of these orientations are beyond "
-        f"joint 6's limit: reported, not hidden)"
-    )
+    for backend in ("auto", "torch"):
+        t60, _, jp60 = _best(
+            lambda b=backend: solve_joint_path(model, path60, q_seed=res.q, backend=b), 3
+        )
+        print(
+            f"  {k} joint paths x 32 points [{backend}]: {t60 * 1e3:.0f} ms, solved "
+            f"{int(jp60.success.sum())}/{k} (the rest start 18 cm above the grasp, where some "
+            f"of these orientations are beyond joint 6's limit: reported, not hidden)"
+        )
+
+    _learner_case(model, cid, body, jidx, lidx)
     p.disconnect(cid)
+
+
+def _learner_paths():
+    """(path, q_hand) pairs exactly as ``RolloutEngine.plan`` hands them to solve_joint_path:
+    scripted thetas (with the operator's jitter) of every grasp type on every training
+    object, captured by wrapping the rollout module's solve_joint_path."""
+    import hgrasp_torch.sim.rollout as rollout
+    from hgrasp_torch.sim import GraspSimulator
+    from hgrasp_torch.sim.objects import TRAINING_OBJECTS
+
+    captured = []
+    solve = rollout.solve_joint_path
+
+    def spy(model, path, **kwargs):
+        captured.append((path, kwargs.get("q_hand")))
+        return solve(model, path, **kwargs)
+
+    rollout.solve_joint_path = spy
+    rng = np.random.default_rng(0)
+    try:
+        with GraspSimulator(seed=0) as sim:
+            for i, spec in enumerate(TRAINING_OBJECTS * 2):
+                sim.reset(spec.name, seed=i)
+                for g, recipe in sim.recipes.items():
+                    try:
+                        sim.engine.plan(sim.scripted_theta(g, rng), recipe,
+                                        torch.Generator().manual_seed(i))
+                    except Exception:  # noqa: BLE001 - an unreachable path is still a case
+                        pass
+    finally:
+        rollout.solve_joint_path = solve
+    return captured
+
+
+def _learner_case(model: RobotModel, cid: int, body: int, jidx, lidx) -> None:
+    cases = _learner_paths()
+    n_pts = cases[0][0].positions.shape[1]
+    times: dict[str, list[float]] = {"auto": [], "torch": []}
+    results: dict[str, list] = {"auto": [], "torch": []}
+    for _ in range(3):  # interleaved rounds: both backends see the same machine load
+        for backend in times:
+            t0 = time.perf_counter()
+            out = [
+                solve_joint_path(model, pth, q_hand=qh, generator=torch.Generator().manual_seed(i),
+                                 backend=backend)
+                for i, (pth, qh) in enumerate(cases)
+            ]
+            times[backend].append((time.perf_counter() - t0) / len(cases))
+            results[backend] = out
+    fast, ref = min(times["auto"]), min(times["torch"])
+    same = sum(
+        bool(a.success[0]) == bool(b.success[0])
+        for a, b in zip(results["auto"], results["torch"], strict=True)
+    )
+    dq = max(
+        float((a.q - b.q).abs().max())
+        for a, b in zip(results["auto"], results["torch"], strict=True)
+    )
+    ok = sum(bool(a.success[0]) for a in results["auto"])
+    e_p = max(float(a.max_position_error[0]) for a in results["auto"])
+    e_r = max(float(a.max_rotation_error[0]) for a in results["auto"])
+
+    # peer: PyBullet IK per point along the same paths (palm link target, hand at the path's
+    # posture and heavily damped), first point from the rest pose, then from the last solution
+    palm_from_tool = torch.linalg.inv(model._tool_offset)
+    lower, upper = model.lower.tolist(), model.upper.tolist()
+    ranges = [u - lo for lo, u in zip(lower, upper, strict=True)]
+    damping = [0.01] * model.n_arm + [1e3] * model.n_hand
+    palm_link = lidx[model.description.tool.link]
+    na = model.n_arm
+
+    def bullet_path(pth, qh):
+        tt = torch.eye(4, dtype=DT).repeat(n_pts, 1, 1)
+        tt[:, :3, :3] = quat_to_matrix(pth.quaternions[0])
+        tt[:, :3, 3] = pth.positions[0]
+        palm = tt @ palm_from_tool
+        palm_q = matrix_to_quat(palm[:, :3, :3]).tolist()
+        palm_p = palm[:, :3, 3].tolist()
+        hand = torch.as_tensor(qh, dtype=DT).tolist()
+        rest = model.rest[:na].tolist() + hand
+        q = list(rest)
+        sols = []
+        for i in range(n_pts):
+            for _ in range(5 if i == 0 else 1):
+                for j, v in zip(jidx, q, strict=True):
+                    p.resetJointState(body, j, v, physicsClientId=cid)
+                w, x, y, z = palm_q[i]
+                sol = p.calculateInverseKinematics(
+                    body, palm_link, palm_p[i], [x, y, z, w], lowerLimits=lower,
+                    upperLimits=upper, jointRanges=ranges, restPoses=rest,
+                    jointDamping=damping, maxNumIterations=200, residualThreshold=1e-6,
+                    physicsClientId=cid,
+                )
+                q = list(sol[:na]) + hand
+            sols.append(sol[:na])
+        return torch.tensor(sols, dtype=DT)
+
+    t0 = time.perf_counter()
+    q_pb = [bullet_path(pth, qh) for pth, qh in cases]
+    t_pb = (time.perf_counter() - t0) / len(cases)
+    pb_ok, pb_ep = 0, []
+    for (pth, qh), qq in zip(cases, q_pb, strict=True):
+        pp, pq = model.tool_pose(model.full_q(qq, torch.as_tensor(qh, dtype=DT)))
+        ep = (pp - pth.positions[0]).norm(dim=-1)
+        er = quat_angle(pq, pth.quaternions[0])
+        pb_ok += int(bool(((ep < 1e-3) & (er < 1e-2)).all()))
+        pb_ep.append(float(ep.max()))
+    print(
+        f"  learner's plan ({len(cases)} approach + lift paths of {n_pts} points as "
+        f"RolloutEngine.plan builds them, B = 1, defaults): ours {fast * 1e3:.1f} ms per plan "
+        f"[auto], {ref * 1e3:.1f} ms [torch] -> {ref / fast:.1f}x (best of 3 interleaved "
+        f"rounds; all rounds auto {', '.join(f'{t * 1e3:.1f}' for t in times['auto'])}, torch "
+        f"{', '.join(f'{t * 1e3:.1f}' for t in times['torch'])}); solved {ok}/{len(cases)}, "
+        f"success flags equal {same}/{len(cases)}, max |q_auto - q_torch| {dq:.1e} rad, max "
+        f"errors {e_p:.1e} m / {e_r:.1e} rad"
+    )
+    print(
+        f"  peer PyBullet calculateInverseKinematics per point along the same paths: "
+        f"{t_pb * 1e3:.1f} ms per path -> ours {t_pb / fast:.1f}x faster; every point within "
+        f"1 mm / 0.01 rad on {pb_ok}/{len(cases)} paths, median of the paths' largest "
+        f"position errors {statistics.median(pb_ep):.1e} m"
+    )
 
 
 if __name__ == "__main__":

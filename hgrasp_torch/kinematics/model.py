@@ -29,6 +29,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import numpy as np
 import pytorch_kinematics as pk
 import torch
 from torch import Tensor
@@ -40,6 +41,7 @@ from hgrasp_torch.exceptions import (
     ShapeError,
     UnreachableError,
 )
+from hgrasp_torch.kinematics.dls_numpy import ArmChainNP, dls_np, rotation_error_np
 from hgrasp_torch.kinematics.robot import DEFAULT_ROBOT, RobotDescription
 from hgrasp_torch.kinematics.rotations import (
     matrix_to_quat,
@@ -52,6 +54,12 @@ __all__ = ["IKResult", "RobotModel"]
 
 #: Weighted pose error (m) below which a problem switches to the small damping.
 _DAMPING_SWITCH = 0.01
+
+#: IK / joint-path backends: "auto" (NumPy where it applies, else torch), "torch", "numpy"
+BACKENDS = ("auto", "torch", "numpy")
+
+#: hand postures whose root -> tool transform :meth:`RobotModel.tool_in_root` keeps
+_TOOL_CACHE_SIZE = 32
 
 
 class IKResult(NamedTuple):
@@ -417,11 +425,25 @@ class RobotModel:
         Returns:
             ``... x 4 x 4`` transform ``root_T_tool`` at that hand posture.
         """
+        # cached per single posture without gradients (a full-chain FK, ~1.6 ms; the IK of
+        # every grasp path needs it twice at the same pre-shape)
+        qh = None if q_hand is None else torch.as_tensor(q_hand)
+        key = None
+        if qh is None or (qh.dim() == 1 and not (qh.requires_grad and torch.is_grad_enabled())):
+            key = () if qh is None else tuple(qh.tolist())
+            cache = self.__dict__.setdefault("_tool_in_root_cache", {})
+            if key in cache:
+                return cache[key].clone()
         root = self.description.hand.root_link
         q = self.full_q(torch.zeros(self.n_arm, dtype=self.dtype, device=self.device), q_hand)
         t = self.link_transforms(q, [root, self._tool_link])
         root_t, tool_t = t[..., 0, :, :], t[..., 1, :, :]
-        return torch.linalg.inv(root_t) @ tool_t @ self._tool_offset
+        out = torch.linalg.inv(root_t) @ tool_t @ self._tool_offset
+        if key is not None:
+            if len(cache) >= _TOOL_CACHE_SIZE:
+                cache.pop(next(iter(cache)))
+            cache[key] = out.detach().clone()
+        return out
 
     def base_pose_for_tool(
         self, position: Tensor, quaternion: Tensor, q_hand: Tensor | None = None
@@ -831,6 +853,36 @@ class RobotModel:
         out[rows] = q
         return out
 
+    def _np_arm(self) -> ArmChainNP:
+        """The arm chain as NumPy arrays (built once; the fast path's kinematics)."""
+        if "_arm_np" not in self.__dict__:
+            if self._arm_chain is None:
+                raise KinematicsError(f"robot {self.description.name!r} has no arm joints")
+            self._arm_np = ArmChainNP(self._arm_chain)
+        return self._arm_np
+
+    def _use_numpy(self, backend: str, *tensors: Tensor) -> bool:
+        """Whether an IK solve runs on the NumPy kernels (:mod:`.dls_numpy`).
+
+        ``"auto"``: yes for a float64 CPU model unless one of ``tensors`` needs gradients (the
+        torch path keeps the autograd graph); ``"numpy"`` insists (float64 CPU models only);
+        ``"torch"``: never.
+        """
+        if backend not in BACKENDS:
+            raise ConfigError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+        if backend == "torch":
+            return False
+        fits = self.dtype == torch.float64 and self.device.type == "cpu"
+        if backend == "numpy":
+            if not fits:
+                raise ConfigError(
+                    f"backend='numpy' needs a float64 CPU model, this one is {self.dtype} on "
+                    f"{self.device}; use backend='torch' or 'auto'"
+                )
+            return True
+        grad = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+        return fits and not grad
+
     def tool_errors(
         self, q_arm: Tensor, target_pos: Tensor, target_quat: Tensor, q_hand: Tensor | None = None
     ) -> tuple[Tensor, Tensor]:
@@ -858,6 +910,7 @@ class RobotModel:
         null_space_gain: float = 0.02,
         max_step: float = 0.3,
         generator: torch.Generator | None = None,
+        backend: str = "auto",
     ) -> IKResult:
         """Batched damped-least-squares IK of the arm for tool-frame targets.
 
@@ -890,6 +943,10 @@ class RobotModel:
             null_space_gain: gain of the null-space pull per iteration.
             max_step: largest joint change per iteration (rad).
             generator: torch random generator for the restarts (reproducibility).
+            backend: ``"auto"`` (the NumPy float64 kernels of :mod:`.dls_numpy` for a float64
+                CPU model when no input needs gradients, else torch), ``"torch"`` or
+                ``"numpy"``. Both draw the same restarts from ``generator`` and agree to
+                rounding; NumPy is ~10x faster on small batches.
 
         Returns:
             :class:`IKResult` with ``q: B x J_arm``.
@@ -938,6 +995,13 @@ class RobotModel:
                 s = lo + u * rng
             seeds.append(torch.minimum(torch.maximum(s, lo), hi))
         q0 = torch.cat(seeds, 0)  # (R*B) x J
+        tol = (position_tolerance * 0.01, rotation_tolerance * 0.01)
+        if self._use_numpy(backend, pos, quat, seed, qr, root_tool):
+            return self._ik_numpy(
+                q0, target, root_tool, qr, seed, restarts, iterations, damping,
+                rotation_weight, null_space_gain, max_step, tol, position_tolerance,
+                rotation_tolerance,
+            )
         q = self._dls(
             q0,
             target.repeat(restarts, 1, 1),
@@ -948,7 +1012,7 @@ class RobotModel:
             rotation_weight,
             null_space_gain,
             max_step,
-            tol=(position_tolerance * 0.01, rotation_tolerance * 0.01),
+            tol=tol,
             groups=restarts,
         )
         t, _ = self.arm_tool_kinematics(q, root_tool)
@@ -961,6 +1025,68 @@ class RobotModel:
         best = score.argmin(0)
         ar = torch.arange(b, device=self.device)
         return IKResult(q[best, ar], ep[best, ar], er[best, ar], ok[best, ar])
+
+    def _ik_numpy(
+        self,
+        q0: Tensor,
+        target: Tensor,
+        root_tool: Tensor,
+        q_rest: Tensor,
+        seed: Tensor,
+        restarts: int,
+        iterations: int,
+        damping: Sequence[float],
+        rotation_weight: float,
+        null_space_gain: float,
+        max_step: float,
+        tol: tuple[float, float],
+        position_tolerance: float,
+        rotation_tolerance: float,
+    ) -> IKResult:
+        """The end of :meth:`ik` on the NumPy kernels (the same iterations and selection)."""
+        na = self.n_arm
+        b = target.shape[0]
+        ch = self._np_arm()
+        rt = root_tool.detach().numpy()
+        tool = ch.tool_post(rt)
+        tgt = np.tile(target.detach().numpy(), (restarts, 1, 1))
+        t_r, t_p = tgt[:, :3, :3], tgt[:, :3, 3]
+        lo = self.lower[:na].numpy()
+        hi = self.upper[:na].numpy()
+        q = dls_np(
+            ch,
+            q0.detach().numpy(),
+            t_r,
+            t_p,
+            tool,
+            np.tile(q_rest.detach().numpy(), (restarts, 1)),
+            lo,
+            hi,
+            iterations,
+            damping,
+            rotation_weight,
+            null_space_gain,
+            max_step,
+            tol=tol,
+            groups=restarts,
+        )
+        r, p, _ = ch.kin(q, tool)
+        d = t_p - p
+        ep = np.sqrt(np.einsum("ni,ni->n", d, d))
+        _, er = rotation_error_np(t_r, r)
+        ep, er, q = ep.reshape(restarts, b), er.reshape(restarts, b), q.reshape(restarts, b, na)
+        ok = (ep < position_tolerance) & (er < rotation_tolerance)
+        dq = q - seed.detach().numpy()[None]
+        dist = np.sqrt(np.einsum("rbj,rbj->rb", dq, dq))
+        score = np.where(ok, dist, 1e6 + ep + rotation_weight * er)
+        best = score.argmin(0)
+        ar = np.arange(b)
+        return IKResult(
+            torch.from_numpy(q[best, ar]),
+            torch.from_numpy(ep[best, ar]),
+            torch.from_numpy(er[best, ar]),
+            torch.from_numpy(ok[best, ar]),
+        )
 
     def ik_strict(
         self, target_pos: Tensor, target_quat: Tensor, *args: Any, **kwargs: Any

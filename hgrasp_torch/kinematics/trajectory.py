@@ -27,11 +27,13 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from hgrasp_torch.environment import THETA_DIM
 from hgrasp_torch.exceptions import ConfigError, NonFiniteError, ShapeError
+from hgrasp_torch.kinematics.dls_numpy import dls_np, rotation_error_np
 from hgrasp_torch.kinematics.model import RobotModel
 from hgrasp_torch.kinematics.rotations import (
     pose_to_matrix,
@@ -251,6 +253,7 @@ def solve_joint_path(
     rotation_tolerance: float = 1e-2,
     max_joint_step: float = 0.2,
     generator: torch.Generator | None = None,
+    backend: str = "auto",
 ) -> JointPath:
     """Solves task-space paths into arm joint paths, vectorised over the batch.
 
@@ -282,6 +285,8 @@ def solve_joint_path(
         rotation_tolerance: success threshold on every point's rotation error (rad).
         max_joint_step: success threshold on the largest joint change between samples (rad).
         generator: random generator for the first point's restarts.
+        backend: ``"auto"``, ``"torch"`` or ``"numpy"`` (see :meth:`RobotModel.ik`): the
+            NumPy float64 kernels for a float64 CPU model when nothing needs gradients.
 
     Returns:
         :class:`JointPath` with ``q: B x T x J_arm``.
@@ -311,6 +316,7 @@ def solve_joint_path(
         rotation_tolerance=rotation_tolerance,
         rotation_weight=rotation_weight,
         generator=generator,
+        backend=backend,
     )
     root_tool = model.tool_in_root(q_hand)  # 4 x 4, or B x 4 x 4 for one posture per path
     if root_tool.dim() == 3 and root_tool.shape[0] != b:
@@ -318,11 +324,20 @@ def solve_joint_path(
             f"q_hand: expected J_hand or {b} x J_hand (one posture per path), got "
             f"{tuple(torch.as_tensor(q_hand).shape)}"
         )
-    root_tool_all = root_tool.repeat_interleave(t_n, 0) if root_tool.dim() == 3 else root_tool
     targets = pose_to_matrix(pos, quat)  # B x T x 4 x 4
     keys = list(range(0, t_n, stride))
     if keys[-1] != t_n - 1:
         keys.append(t_n - 1)
+    if model._use_numpy(backend, pos, quat, root_tool, first.q):
+        qp, ep, er = _track_numpy(
+            model, first.q, targets, root_tool, keys, iterations_per_step, polish_iterations,
+            damping, rotation_weight, null_space_gain,
+        )
+        return _joint_path(
+            task_path, first.success, qp, ep, er, position_tolerance, rotation_tolerance,
+            max_joint_step,
+        )
+    root_tool_all = root_tool.repeat_interleave(t_n, 0) if root_tool.dim() == 3 else root_tool
     qk = [first.q]
     q = first.q
     for k in keys[1:]:
@@ -367,15 +382,95 @@ def solve_joint_path(
     ep = (flat_t[:, :3, 3] - tt[:, :3, 3]).norm(dim=-1).reshape(b, t_n)
     _, er = rotation_error(flat_t[:, :3, :3], tt[:, :3, :3])
     er = er.reshape(b, t_n)
+    return _joint_path(
+        task_path, first.success, qp, ep, er, position_tolerance, rotation_tolerance,
+        max_joint_step,
+    )
+
+
+def _joint_path(
+    task_path: TaskPath,
+    first_ok: Tensor,
+    qp: Tensor,
+    ep: Tensor,
+    er: Tensor,
+    position_tolerance: float,
+    rotation_tolerance: float,
+    max_joint_step: float,
+) -> JointPath:
+    """The :class:`JointPath` of solved joints ``B x T x J`` and their ``B x T`` errors."""
     mps, mrs = ep.amax(-1), er.amax(-1)
     mjs = _max_step(qp)
     ok = (
-        first.success
+        first_ok
         & (mps < position_tolerance)
         & (mrs < rotation_tolerance)
         & (mjs <= max_joint_step)
     )
     return JointPath(qp, task_path.times, task_path.times_s, ok, mps, mrs, mjs)
+
+
+def _track_numpy(
+    model: RobotModel,
+    q_first: Tensor,
+    targets: Tensor,
+    root_tool: Tensor,
+    keys: list[int],
+    iterations_per_step: int,
+    polish_iterations: int,
+    damping: float,
+    rotation_weight: float,
+    null_space_gain: float,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The key steps, interpolation, polish and final errors of :func:`solve_joint_path` on
+    the NumPy kernels (:mod:`.dls_numpy`): the same iterations as the torch path.
+
+    Returns ``(q B x T x J, position errors B x T, rotation errors B x T)``.
+    """
+    ch = model._np_arm()
+    na = model.n_arm
+    b, t_n = targets.shape[:2]
+    lo = model.lower[:na].numpy()
+    hi = model.upper[:na].numpy()
+    tg = targets.detach().numpy()
+    t_r, t_p = tg[..., :3, :3], tg[..., :3, 3]  # B x T x 3 x 3, B x T x 3
+    tool = ch.tool_post(root_tool.detach().numpy())  # shared, or one per path
+    q = q_first.detach().numpy()
+    qkey = np.empty((b, len(keys), na))
+    qkey[:, 0] = q
+    for i, k in enumerate(keys[1:], 1):
+        q = dls_np(
+            ch, q, t_r[:, k], t_p[:, k], tool, q, lo, hi, iterations_per_step,
+            (damping,), rotation_weight, null_space_gain, max_step=0.3,
+        )
+        qkey[:, i] = q
+    if len(keys) == t_n:
+        qp = qkey
+    else:
+        kt = np.asarray(keys, dtype=np.float64)
+        ti = np.arange(t_n, dtype=np.float64)
+        hi_k = np.clip(np.searchsorted(kt, ti), 1, len(keys) - 1)
+        lo_k = hi_k - 1
+        w = ((ti - kt[lo_k]) / (kt[hi_k] - kt[lo_k]))[None, :, None]
+        qp = qkey[:, lo_k] + w * (qkey[:, hi_k] - qkey[:, lo_k])
+    flat = qp.reshape(b * t_n, na)
+    fr, fp = t_r.reshape(b * t_n, 3, 3), t_p.reshape(b * t_n, 3)
+    if tool.ndim == 3:  # one hand posture per path: per row
+        tool = np.repeat(tool, t_n, 0)
+    if polish_iterations > 0:
+        flat = dls_np(
+            ch, flat, fr, fp, tool, flat, lo, hi, polish_iterations, (damping,),
+            rotation_weight, null_space_gain, max_step=0.3,
+        )
+    r, p, _ = ch.kin(flat, tool)
+    d = fp - p
+    ep = np.sqrt(np.einsum("ni,ni->n", d, d)).reshape(b, t_n)
+    _, er = rotation_error_np(fr, r)
+    return (
+        torch.from_numpy(flat.reshape(b, t_n, na)),
+        torch.from_numpy(ep),
+        torch.from_numpy(er.reshape(b, t_n)),
+    )
 
 
 def plan_joint_move(
