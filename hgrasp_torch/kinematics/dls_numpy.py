@@ -45,17 +45,17 @@ class ArmChainNP:
 
         pre_r, pre_p = a("pre_r"), a("pre_p")  # J x 3 x 3, J x 3
         nj = pre_r.shape[0]
-        # joint k's homogeneous transform is a0[k] + sin(q_k) a1[k] + (1 - cos(q_k)) a2[k]:
-        # [pre_r (I + s K + (1 - c) K^2), pre_p; 0, 1] (Rodrigues) with pre_r folded in
+        # joint k's homogeneous transform [pre_r (I + s K + (1 - c) K^2), pre_p; 0, 1]
+        # (Rodrigues, pre_r folded in) is a0[k] + sin(q_k) a1[k] - cos(q_k) a2[k]
         self.a0 = np.zeros((nj, 4, 4))
-        self.a0[:, :3, :3] = pre_r
+        self.a0[:, :3, :3] = pre_r + pre_r @ a("k2")
         self.a0[:, :3, 3] = pre_p
         self.a0[:, 3, 3] = 1.0
         self.a1 = np.zeros((nj, 4, 4))
         self.a1[:, :3, :3] = pre_r @ a("k")
         self.a2 = np.zeros((nj, 4, 4))
         self.a2[:, :3, :3] = pre_r @ a("k2")
-        self.axes = a("axes_col")[..., 0]  # J x 3
+        self.axes_col = a("axes_col")  # J x 3 x 1
         self.post = a("post")
         self.base = np.eye(4)
         self.base[:3, :3] = a("base_r")
@@ -73,9 +73,7 @@ class ArmChainNP:
         """Tool FK + geometric Jacobian: ``N x J`` -> (R ``N x 3 x 3``, p ``N x 3``,
         J ``N x 6 x J``); ``tool``: last joint -> tool, ``4 x 4`` or ``N x 4 x 4``."""
         qo = q if self.identity_order else q[:, self.order]
-        s = np.sin(qo)[..., None, None]
-        c1 = (1 - np.cos(qo))[..., None, None]
-        a = self.a0 + s * self.a1 + c1 * self.a2  # N x J x 4 x 4
+        a = self.a0 + np.sin(qo)[..., None, None] * self.a1 - np.cos(qo)[..., None, None] * self.a2
         frames = np.empty(a.shape)
         t = self.base
         for k in range(self.n):
@@ -83,7 +81,7 @@ class ArmChainNP:
             frames[:, k] = t
         tt = t @ tool
         pt = tt[:, :3, 3]
-        z = np.einsum("nkij,kj->nki", frames[:, :, :3, :3], self.axes)  # N x J x 3
+        z = (frames[:, :, :3, :3] @ self.axes_col)[..., 0]  # N x J x 3 joint axes (world)
         d = pt[:, None] - frames[:, :, :3, 3]  # joint origins -> tool
         jv = z[..., _I1] * d[..., _I2] - z[..., _I2] * d[..., _I1]  # z x d
         jac = np.concatenate([jv, z], -1).transpose(0, 2, 1)  # N x 6 x J
