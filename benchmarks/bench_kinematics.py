@@ -172,7 +172,12 @@ def main() -> None:
         t_path, m_path, jp = _best(
             lambda b=backend: solve_joint_path(model, path, q_seed=seed, backend=b), 10
         )
-        t_cold, _, _ = _best(lambda b=backend: solve_joint_path(model, path, backend=b), 5)
+        t_cold, _, _ = _best(
+            lambda b=backend: solve_joint_path(
+                model, path, backend=b, generator=torch.Generator().manual_seed(3)
+            ),
+            5,
+        )
         print(
             f"  joint path, 120 points [{backend}]: {t_path * 1e3:.1f} ms from a solved seed "
             f"(median {m_path * 1e3:.1f}), {t_cold * 1e3:.1f} ms from the rest pose (IK "
@@ -185,7 +190,10 @@ def main() -> None:
     path60 = plan_grasp_motion(th60, 32)
     for backend in ("auto", "torch"):
         t60, _, jp60 = _best(
-            lambda b=backend: solve_joint_path(model, path60, q_seed=res.q, backend=b), 3
+            lambda b=backend: solve_joint_path(
+                model, path60, q_seed=res.q, backend=b, generator=torch.Generator().manual_seed(3)
+            ),
+            3,
         )
         print(
             f"  {k} joint paths x 32 points [{backend}]: {t60 * 1e3:.0f} ms, solved "
@@ -220,8 +228,9 @@ def _learner_paths():
                 sim.reset(spec.name, seed=i)
                 for g, recipe in sim.recipes.items():
                     try:
-                        sim.engine.plan(sim.scripted_theta(g, rng), recipe,
-                                        torch.Generator().manual_seed(i))
+                        sim.engine.plan(
+                            sim.scripted_theta(g, rng), recipe, torch.Generator().manual_seed(i)
+                        )
                     except Exception:  # noqa: BLE001 - an unreachable path is still a case
                         pass
     finally:
@@ -238,8 +247,13 @@ def _learner_case(model: RobotModel, cid: int, body: int, jidx, lidx) -> None:
         for backend in times:
             t0 = time.perf_counter()
             out = [
-                solve_joint_path(model, pth, q_hand=qh, generator=torch.Generator().manual_seed(i),
-                                 backend=backend)
+                solve_joint_path(
+                    model,
+                    pth,
+                    q_hand=qh,
+                    generator=torch.Generator().manual_seed(i),
+                    backend=backend,
+                )
                 for i, (pth, qh) in enumerate(cases)
             ]
             times[backend].append((time.perf_counter() - t0) / len(cases))
@@ -283,9 +297,17 @@ def _learner_case(model: RobotModel, cid: int, body: int, jidx, lidx) -> None:
                     p.resetJointState(body, j, v, physicsClientId=cid)
                 w, x, y, z = palm_q[i]
                 sol = p.calculateInverseKinematics(
-                    body, palm_link, palm_p[i], [x, y, z, w], lowerLimits=lower,
-                    upperLimits=upper, jointRanges=ranges, restPoses=rest,
-                    jointDamping=damping, maxNumIterations=200, residualThreshold=1e-6,
+                    body,
+                    palm_link,
+                    palm_p[i],
+                    [x, y, z, w],
+                    lowerLimits=lower,
+                    upperLimits=upper,
+                    jointRanges=ranges,
+                    restPoses=rest,
+                    jointDamping=damping,
+                    maxNumIterations=200,
+                    residualThreshold=1e-6,
                     physicsClientId=cid,
                 )
                 q = list(sol[:na]) + hand

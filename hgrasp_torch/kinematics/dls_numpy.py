@@ -23,7 +23,7 @@ import numpy as np
 
 __all__ = ["ArmChainNP", "rotation_error_np", "dls_np"]
 
-#: Weighted pose error (m) below which a problem switches to the small damping (as in torch).
+#: Weighted pose error (m) below which a problem switches to the small damping (both backends).
 DAMPING_SWITCH = 0.01
 
 

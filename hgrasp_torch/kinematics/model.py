@@ -41,7 +41,12 @@ from hgrasp_torch.exceptions import (
     ShapeError,
     UnreachableError,
 )
-from hgrasp_torch.kinematics.dls_numpy import ArmChainNP, dls_np, rotation_error_np
+from hgrasp_torch.kinematics.dls_numpy import (
+    DAMPING_SWITCH,
+    ArmChainNP,
+    dls_np,
+    rotation_error_np,
+)
 from hgrasp_torch.kinematics.robot import DEFAULT_ROBOT, RobotDescription
 from hgrasp_torch.kinematics.rotations import (
     matrix_to_quat,
@@ -52,8 +57,9 @@ from hgrasp_torch.kinematics.rotations import (
 
 __all__ = ["IKResult", "RobotModel"]
 
-#: Weighted pose error (m) below which a problem switches to the small damping.
-_DAMPING_SWITCH = 0.01
+#: Weighted pose error (m) below which a problem switches to the small damping (one constant
+#: for both backends).
+_DAMPING_SWITCH = DAMPING_SWITCH
 
 #: IK / joint-path backends: "auto" (NumPy where it applies, else torch), "torch", "numpy"
 BACKENDS = ("auto", "torch", "numpy")
@@ -998,8 +1004,19 @@ class RobotModel:
         tol = (position_tolerance * 0.01, rotation_tolerance * 0.01)
         if self._use_numpy(backend, pos, quat, seed, qr, root_tool):
             return self._ik_numpy(
-                q0, target, root_tool, qr, seed, restarts, iterations, damping,
-                rotation_weight, null_space_gain, max_step, tol, position_tolerance,
+                q0,
+                target,
+                root_tool,
+                qr,
+                seed,
+                restarts,
+                iterations,
+                damping,
+                rotation_weight,
+                null_space_gain,
+                max_step,
+                tol,
+                position_tolerance,
                 rotation_tolerance,
             )
         q = self._dls(

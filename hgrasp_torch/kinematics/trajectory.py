@@ -330,11 +330,25 @@ def solve_joint_path(
         keys.append(t_n - 1)
     if model._use_numpy(backend, pos, quat, root_tool, first.q):
         qp, ep, er = _track_numpy(
-            model, first.q, targets, root_tool, keys, iterations_per_step, polish_iterations,
-            damping, rotation_weight, null_space_gain,
+            model,
+            first.q,
+            targets,
+            root_tool,
+            keys,
+            iterations_per_step,
+            polish_iterations,
+            damping,
+            rotation_weight,
+            null_space_gain,
         )
         return _joint_path(
-            task_path, first.success, qp, ep, er, position_tolerance, rotation_tolerance,
+            task_path,
+            first.success,
+            qp,
+            ep,
+            er,
+            position_tolerance,
+            rotation_tolerance,
             max_joint_step,
         )
     root_tool_all = root_tool.repeat_interleave(t_n, 0) if root_tool.dim() == 3 else root_tool
@@ -383,7 +397,13 @@ def solve_joint_path(
     _, er = rotation_error(flat_t[:, :3, :3], tt[:, :3, :3])
     er = er.reshape(b, t_n)
     return _joint_path(
-        task_path, first.success, qp, ep, er, position_tolerance, rotation_tolerance,
+        task_path,
+        first.success,
+        qp,
+        ep,
+        er,
+        position_tolerance,
+        rotation_tolerance,
         max_joint_step,
     )
 
@@ -402,10 +422,7 @@ def _joint_path(
     mps, mrs = ep.amax(-1), er.amax(-1)
     mjs = _max_step(qp)
     ok = (
-        first_ok
-        & (mps < position_tolerance)
-        & (mrs < rotation_tolerance)
-        & (mjs <= max_joint_step)
+        first_ok & (mps < position_tolerance) & (mrs < rotation_tolerance) & (mjs <= max_joint_step)
     )
     return JointPath(qp, task_path.times, task_path.times_s, ok, mps, mrs, mjs)
 
@@ -440,8 +457,19 @@ def _track_numpy(
     qkey[:, 0] = q
     for i, k in enumerate(keys[1:], 1):
         q = dls_np(
-            ch, q, t_r[:, k], t_p[:, k], tool, q, lo, hi, iterations_per_step,
-            (damping,), rotation_weight, null_space_gain, max_step=0.3,
+            ch,
+            q,
+            t_r[:, k],
+            t_p[:, k],
+            tool,
+            q,
+            lo,
+            hi,
+            iterations_per_step,
+            (damping,),
+            rotation_weight,
+            null_space_gain,
+            max_step=0.3,
         )
         qkey[:, i] = q
     if len(keys) == t_n:
@@ -459,8 +487,19 @@ def _track_numpy(
         tool = np.repeat(tool, t_n, 0)
     if polish_iterations > 0:
         flat = dls_np(
-            ch, flat, fr, fp, tool, flat, lo, hi, polish_iterations, (damping,),
-            rotation_weight, null_space_gain, max_step=0.3,
+            ch,
+            flat,
+            fr,
+            fp,
+            tool,
+            flat,
+            lo,
+            hi,
+            polish_iterations,
+            (damping,),
+            rotation_weight,
+            null_space_gain,
+            max_step=0.3,
         )
     r, p, _ = ch.kin(flat, tool)
     d = fp - p

@@ -77,9 +77,23 @@ def test_dls_kernel_matches_torch_with_early_stop_and_groups(arm_model, null_gai
     ch = arm_model._np_arm()
     tg = target.numpy()
     lo, hi = arm_model.lower[:7].numpy(), arm_model.upper[:7].numpy()
-    q_n = dls_np(ch, q0.numpy(), tg[:, :3, :3], tg[:, :3, 3], ch.tool_post(rt.numpy()),
-                 q0.numpy(), lo, hi, 60, damping, 0.5, null_gain, 0.3, tol=(1e-5, 1e-4),
-                 groups=groups)
+    q_n = dls_np(
+        ch,
+        q0.numpy(),
+        tg[:, :3, :3],
+        tg[:, :3, 3],
+        ch.tool_post(rt.numpy()),
+        q0.numpy(),
+        lo,
+        hi,
+        60,
+        damping,
+        0.5,
+        null_gain,
+        0.3,
+        tol=(1e-5, 1e-4),
+        groups=groups,
+    )
     # 60 iterations from random seeds, some against the joint limits: rounding differences
     # (the kernels agree to 1e-13) grow to ~1e-8 rad; a wrong step would be >> 1e-3
     np.testing.assert_allclose(q_n, q_t.numpy(), atol=1e-6, rtol=0)
@@ -91,8 +105,7 @@ def test_ik_backends_agree_and_reach_their_targets(arm_model):
     qh = q[0, 7:]
     pos, quat = arm_model.tool_pose(arm_model.full_q(q[:, :7], qh))
     res = {
-        b: arm_model.ik(pos, quat, q_hand=qh, generator=torch.Generator().manual_seed(3),
-                        backend=b)
+        b: arm_model.ik(pos, quat, q_hand=qh, generator=torch.Generator().manual_seed(3), backend=b)
         for b in ("numpy", "torch")
     }
     assert torch.equal(res["numpy"].success, res["torch"].success)
@@ -103,8 +116,7 @@ def test_ik_backends_agree_and_reach_their_targets(arm_model):
         ok = r.success
         assert float((got_p - pos).norm(dim=-1)[ok].max()) < 1e-3
         assert float(quat_angle(got_q, quat)[ok].max()) < 1e-2
-        torch.testing.assert_close((got_p - pos).norm(dim=-1), r.position_error, atol=1e-9,
-                                   rtol=0)
+        torch.testing.assert_close((got_p - pos).norm(dim=-1), r.position_error, atol=1e-9, rtol=0)
 
 
 def _learner_paths():
@@ -127,8 +139,11 @@ def _learner_paths():
                 sim.reset(name, seed=i)
                 for g, recipe in sim.recipes.items():
                     try:
-                        sim.engine.plan(sim.scripted_theta(g, rng, jitter_scale=2.0), recipe,
-                                        torch.Generator().manual_seed(i))
+                        sim.engine.plan(
+                            sim.scripted_theta(g, rng, jitter_scale=2.0),
+                            recipe,
+                            torch.Generator().manual_seed(i),
+                        )
                     except Exception:  # noqa: BLE001 - a failed path is a case too
                         pass
     finally:
@@ -174,8 +189,9 @@ def test_joint_paths_of_both_backends_agree_on_real_and_random_paths(arm_model):
     n_ok = 0
     for i, (pth, qh) in enumerate(cases):
         jp = {
-            b: solve_joint_path(arm_model, pth, q_hand=qh,
-                                generator=torch.Generator().manual_seed(i), backend=b)
+            b: solve_joint_path(
+                arm_model, pth, q_hand=qh, generator=torch.Generator().manual_seed(i), backend=b
+            )
             for b in ("numpy", "torch")
         }
         fast, ref = jp["numpy"], jp["torch"]
@@ -224,8 +240,9 @@ def test_tool_in_root_cache_is_per_posture_and_not_aliased(arm_model):
     a0.zero_()  # a caller mutating its copy does not touch the cache
     a1 = arm_model.tool_in_root(q[0, 7:])
     root = arm_model.description.hand.root_link
-    t = arm_model.link_transforms(arm_model.full_q(torch.zeros(7, dtype=DT), q[0, 7:]),
-                                  [root, arm_model._tool_link])
+    t = arm_model.link_transforms(
+        arm_model.full_q(torch.zeros(7, dtype=DT), q[0, 7:]), [root, arm_model._tool_link]
+    )
     ref = torch.linalg.inv(t[0]) @ t[1] @ arm_model._tool_offset
     torch.testing.assert_close(a1, ref, atol=1e-12, rtol=0)
     qh = q[0, 7:].clone().requires_grad_(True)
