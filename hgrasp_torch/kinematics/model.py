@@ -952,7 +952,8 @@ class RobotModel:
             backend: ``"auto"`` (the NumPy float64 kernels of :mod:`.dls_numpy` for a float64
                 CPU model when no input needs gradients, else torch), ``"torch"`` or
                 ``"numpy"``. Both draw the same restarts from ``generator`` and agree to
-                rounding; NumPy is ~10x faster on small batches.
+                rounding; NumPy is 3-4x faster on the learner's small batches
+                (``benchmarks/bench_kinematics.py``).
 
         Returns:
             :class:`IKResult` with ``q: B x J_arm``.
