@@ -164,7 +164,7 @@ class RerunTrialLogger:
         self.max_triangles = max_triangles
         self._robot_src = robot
         self._visuals: Any = None  # RobotVisuals once read; False when unreadable
-        self._links_logged: set[str] = set()
+        self._links_logged: dict[str, bool] = {}  # link entity -> draws anything
         #: flush the sink after every trial, so a killed run's recording holds every trial
         #: the database committed (up to the one being logged)
         self.flush_each_trial = True
@@ -313,7 +313,8 @@ class RerunTrialLogger:
         xyzw = _xyzw(quat).reshape(quat.shape)  # every link at once
         vis = self.robot_visuals()
         for j, name in enumerate(tr.link_names):
-            self._log_link_shape(name, vis)
+            if not self._log_link_shape(name, vis):
+                continue  # nothing drawn in this link's frame (a tip or sensor frame)
             rec.send_columns(f"world/robot/{_safe(name)}", indexes=index,
                              columns=_pose_columns(pos[:, j], xyzw[:, j]))
         if vis and vis.root_link and vis.root_fixed and vis.root_link not in tr.link_names:
@@ -378,13 +379,16 @@ class RerunTrialLogger:
             self._log_link_shape(name, vis)
         self.rec.flush(timeout_sec=30.0)
 
-    def _log_link_shape(self, name: str, vis: Any) -> None:
-        """Logs link ``name``'s static geometry at ``world/robot/<link>/shape``, once."""
+    def _log_link_shape(self, name: str, vis: Any) -> bool:
+        """Logs link ``name``'s static geometry at ``world/robot/<link>/shape``, once;
+        whether the link draws anything (a URDF link without a visual does not)."""
         path = f"world/robot/{_safe(name)}"
         if path in self._links_logged:
-            return
-        self._links_logged.add(path)
+            return self._links_logged[path]
         mesh = vis.links.get(name) if vis else None
+        draws = mesh is not None or vis is None or name in vis.failures or (
+            name not in vis.link_names)
+        self._links_logged[path] = draws
         if mesh is not None:
             kw: dict[str, Any] = {}
             if mesh.vertex_colors is not None:
@@ -399,6 +403,7 @@ class RerunTrialLogger:
             self.rec.log(path + "/shape", rr.Boxes3D(half_sizes=[[b, b, b]],
                                                      colors=[(200, 200, 210)]), static=True)
         # else: a URDF link without any <visual> (a tip or sensor frame) draws nothing
+        return draws
 
     def _log_metrics(self, art: TrialArtifacts) -> None:
         rec = self.rec

@@ -130,8 +130,9 @@ def _entity_columns(c, entity: str) -> set[str]:
 def test_robot_meshes_are_logged_once_in_the_link_frames(toy_robot, tmp_path):
     """The toy robot's visuals: one static mesh per link under its link entity, logged once
     over three trials, with the files' vertices; a box for the unreadable one (one warning),
-    nothing for the link without a visual; the root link (not in the trace) at its base
-    pose; the link transforms at each sim_time sample equal the trace."""
+    nothing (no shape, no transforms) for the link without a visual; the root link (not in
+    the trace) at its base pose; the link transforms at each sim_time sample equal the
+    trace."""
     from hgrasp_torch.viz.rerun_logger import RobotMeshWarning
     from hgrasp_torch.viz.robot_meshes import load_robot_visuals
 
@@ -170,8 +171,12 @@ def test_robot_meshes_are_logged_once_in_the_link_frames(toy_robot, tmp_path):
         np.testing.assert_allclose(verts, vis.links[link].vertices, atol=1e-7)
     assert "Boxes3D:half_sizes" in _entity_columns(c, "/world/robot/broken/shape")
     assert "/world/robot/tip/shape" not in c.rows
-    # transforms: per sample of every trial, for every traced link and for the root link
+    # transforms: per sample of every trial, for every traced link that draws something
+    # (not the tip, which has no visual) and for the root link
+    assert "/world/robot/tip" not in c.rows
     for j, link in enumerate(names):
+        if link == "tip":
+            continue
         got = c.values(f"/world/robot/{link}", "Transform3D:translation", index="sim_time")
         assert len(got) == 3 * T
         want = np.concatenate([tr.positions[:, j] for tr in traces])
@@ -248,8 +253,13 @@ def test_iiwa_shadow_links_at_their_fk_poses(tmp_path):
         v = _static_value(c, f"/world/robot/{link}/shape", "Mesh3D:vertex_positions")
         return Rotation.from_quat(r).apply(v) + t
 
+    drawn = [j for j, n in enumerate(names) if n in vis.links]
+    assert len(drawn) > 0.7 * len(names)
+    for n in set(names) - {names[j] for j in drawn}:  # tip and sensor frames: no transform
+        assert f"/world/robot/{n}" not in c.rows, n
     for k in range(2):
-        for j, link in enumerate(names):
+        for j in drawn:
+            link = names[j]
             t, r = pose(link, k)
             np.testing.assert_allclose(t, pos[k, j], atol=1e-6)
             assert abs(abs(np.dot(r, quat[k, j][[1, 2, 3, 0]])) - 1.0) < 1e-6, link
