@@ -416,15 +416,24 @@ def find_candidates_by_type(
     mlab = lab[kbest]
     usable = p_valid[kbest] & (mlab >= 0)
     f_count, c_all = len(fingers), kbest.numel()
+    # |p - m|^2 = |p|^2 + (|m|^2 - 2 p.m): the bracket is one addmm over all candidates'
+    # moved points at once (unusable ones get |m|^2 = inf), and |p|^2, the same for every
+    # m, is added after the min (coordinates centred on the cloud against cancellation)
     masks = torch.zeros(c_all, f_count, n, dtype=torch.bool, device=dev)
-    for s in range(0, c_all, 16):
-        d = torch.cdist(pts[None].expand(min(16, c_all - s), n, 3), moved[s : s + 16])
-        d = d.masked_fill(~usable[s : s + 16, None, :], float("inf"))
-        dmin, arg = d.min(dim=2)  # c x n
-        near_lab = mlab[s : s + 16].gather(1, arg)
-        close = dmin <= r_region
+    mid = pts.mean(0)
+    pc, mc = pts - mid, moved - mid
+    m_sq = mc.square().sum(-1).masked_fill(~usable, float("inf"))  # T*N x P
+    p_sq = pc.square().sum(-1)  # n
+    chunk = max(1, (1 << 22) // max(1, n * mc.shape[1]))
+    for s in range(0, c_all, chunk):
+        mm = mc[s : s + chunk]
+        c = mm.shape[0]
+        d = torch.addmm(m_sq[s : s + chunk].reshape(1, -1), pc, mm.reshape(-1, 3).T, alpha=-2.0)
+        dmin, arg = d.view(n, c, -1).min(dim=2)  # n x c
+        near_lab = mlab[s : s + chunk].gather(1, arg.T)  # c x n
+        close = (dmin.T + p_sq) <= r_region**2
         for f in range(f_count):
-            masks[s : s + 16, f] = close & (near_lab == f)
+            masks[s : s + chunk, f] = close & (near_lab == f)
     counts = masks.sum(2)  # T*N x F
     w = masks.to(dt)
     centers = (w @ pts) / counts.clamp_min(1)[..., None].to(dt)

@@ -235,3 +235,24 @@ def test_all_types_in_one_call_equal_one_type_at_a_time(shapes):
         assert torch.allclose(j.residuals, one.residuals, atol=1e-6)
     with pytest.raises(InputError, match="distinct"):
         find_candidates_by_type(pts, db, 4, [GraspType.POWER, "power"])
+
+
+def test_region_masks_match_a_brute_force_oracle(shapes):
+    """Each finger's region is the set of cloud points whose nearest moved patch point (of
+    the configured fingers) is that finger's and lies within region_radius (oracle: cdist)."""
+    db = _demo(shapes)
+    (patch,) = db[GraspType.PRECISION]
+    pts, nrm = _sample(shapes, 1800, seed=6)
+    radius = 2.5e-3
+    cands = find_grasp_candidates(pts, db, 12, generator=torch.Generator().manual_seed(2),
+                                  normals=nrm, region_radius=radius)
+    assert len(cands) > 0
+    fingers = ("thumb", "index")
+    lab = torch.tensor([fingers.index(f) for f in patch.fingers])[patch.labels]
+    for i in range(len(cands)):
+        moved = patch.points @ cands.rotation[i].T + cands.translation[i]
+        d = torch.cdist(pts, moved)
+        dmin, arg = d.min(1)
+        for f in range(2):
+            want = (dmin <= radius) & (lab[arg] == f)
+            assert torch.equal(cands.region_masks[i, f], want), (i, f)
