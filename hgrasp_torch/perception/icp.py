@@ -492,13 +492,79 @@ def _kabsch(x: Tensor, p: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
     mx = xw.sum(1) / ws[:, None]
     mp = (p * w[..., None]).sum(1) / ws[:, None]
     s = xw.transpose(1, 2) @ p - ws[:, None, None] * mx[:, :, None] * mp[:, None, :]
-    u, _, vh = torch.linalg.svd(s.to(torch.float64))
+    r = _kabsch_rotation(s.to(torch.float64)).to(x.dtype)
+    t = mp - (r @ mx[..., None])[..., 0]
+    return r, t
+
+
+_POLAR_DET = 1e-6  # det(S) / |S|_F^3 at or below this: SVD (reflections, near rank 2)
+_POLAR_MAX_IT = 20  # scaled Newton needs about 5-9 iterations at det ratios above 1e-6
+_POLAR_TOL = 1e-8  # Frobenius change of the iterate that ends the iterations (the last
+# iterate's error is about its square: quadratic convergence)
+# cofactors of a 3 x 3 matrix stored as 9 rows (row-major): cof = X[_A] * X[_B] - X[_C] * X[_D]
+_COF = torch.tensor([[4, 5, 3, 7, 8, 6, 1, 2, 0], [8, 6, 7, 2, 0, 1, 5, 3, 4],
+                     [5, 3, 4, 8, 6, 7, 2, 0, 1], [7, 8, 6, 1, 2, 0, 4, 5, 3]]).reshape(-1)
+
+
+def _kabsch_rotation(s: Tensor) -> Tensor:
+    """The rotation ``R`` maximising ``trace(R S)`` for cross-covariances ``S = sum x p^T``,
+    ``b x 3 x 3`` (float64): ``R = V diag(1, 1, d) U^T`` with ``S = U Sigma V^T`` and
+    ``d = sign det(V U^T)`` (Kabsch).
+
+    Where ``det S`` is clearly positive, ``R`` is the orthogonal polar factor of ``S^T``,
+    computed by Newton's iteration ``X <- (g X + X^-T / g) / 2`` with determinant scaling
+    ``g = |det X|^(-1/3)`` and the closed-form 3 x 3 inverse (cofactors); the batch is
+    stored as 9 rows of ``b`` entries, so each step is a few vectorised elementwise ops
+    instead of one LAPACK SVD per matrix. Rows with ``det S <= 1e-6 |S|_F^3`` (a
+    reflection is the best orthogonal fit, or the points are nearly planar or collinear,
+    where the sign of ``det`` is not resolved) and rows the iteration has not settled on
+    take the SVD as before.
+    """
+    b = s.shape[0]
+    x = s.transpose(1, 2).reshape(b, 9)
+    x = (x / torch.linalg.vector_norm(x, dim=1, keepdim=True).clamp_min(1e-300)).T  # 9 x b
+    cof_idx = _COF.to(x.device)
+    cof = x.index_select(0, cof_idx).view(4, 9, b)
+    cof = cof[0] * cof[1] - cof[2] * cof[3]
+    det = (x[:3] * cof[:3]).sum(0)  # along the first row: the cofactor expansion
+    polar = det > _POLAR_DET
+    out = torch.empty(b, 3, 3, dtype=s.dtype, device=s.device)
+    rows = polar.nonzero().squeeze(1)
+    if rows.numel():
+        xp = x
+        if rows.numel() < b:
+            xp, cof, det = x[:, rows], cof[:, rows], det[rows]
+        for _ in range(_POLAR_MAX_IT):
+            g = det.pow(-1.0 / 3.0)
+            nxt = torch.addcmul(xp * (0.5 * g), cof, (0.5 / (g * det)))
+            change = (nxt - xp).square_().sum(0)
+            xp = nxt
+            if float(change.max()) <= _POLAR_TOL**2:
+                break
+            cof = xp.index_select(0, cof_idx).view(4, 9, -1)
+            cof = cof[0] * cof[1] - cof[2] * cof[3]
+            det = (xp[:3] * cof[:3]).sum(0)
+        ok = change <= _POLAR_TOL**2
+        out[rows[ok]] = xp[:, ok].T.reshape(-1, 3, 3)
+        polar[rows[~ok]] = False
+    rest = (~polar).nonzero().squeeze(1)
+    if rest.numel():
+        out[rest] = _kabsch_svd(s[rest])
+    return out
+
+
+def _det3(x: Tensor) -> Tensor:
+    """Determinants of ``b x 3 x 3`` matrices (triple product of the columns)."""
+    return (x[:, :, 0] * torch.linalg.cross(x[:, :, 1], x[:, :, 2], dim=1)).sum(1)
+
+
+def _kabsch_svd(s: Tensor) -> Tensor:
+    """:func:`_kabsch_rotation` by SVD, for every row."""
+    u, _, vh = torch.linalg.svd(s)
     v = vh.transpose(1, 2)
     det = torch.linalg.det(v @ u.transpose(1, 2))
     v = torch.cat([v[..., :2], v[..., 2:] * torch.where(det < 0, -1.0, 1.0)[:, None, None]], -1)
-    r = (v @ u.transpose(1, 2)).to(x.dtype)
-    t = mp - (r @ mx[..., None])[..., 0]
-    return r, t
+    return v @ u.transpose(1, 2)
 
 
 def _log_so3(r: Tensor) -> Tensor:
