@@ -131,7 +131,11 @@ def transform_points(points: Tensor, rotation: Tensor, translation: Tensor) -> T
     Returns:
         ``B x n x 3``.
     """
-    return points @ rotation.transpose(-1, -2) + translation[..., None, :]
+    # (R X^T)^T: the same products as X R^T, but one GEMM per pair of shape 3 x 3 by 3 x n
+    # is about 2x faster than n x 3 by 3 x 3 on a CPU; the copy restores the row-major
+    # layout that the callers' reductions over the coordinates are fast on
+    out = (rotation @ points.transpose(-1, -2)).transpose(-1, -2).contiguous()
+    return out.add_(translation[..., None, :])
 
 
 @dataclass(frozen=True, eq=False)
@@ -577,31 +581,40 @@ def _log_so3(r: Tensor) -> Tensor:
 
 
 def _rodrigues(w: Tensor) -> Tensor:
-    """Rotation matrices of rotation vectors ``b x 3``."""
+    """Rotation matrices of rotation vectors ``b x 3``: ``cos I + sin K + (1 - cos) a a^T``
+    (``K`` the cross-product matrix of the unit axis ``a``; ``K^2 = a a^T - I``)."""
     ang = w.norm(dim=1, keepdim=True)
     axis = w / ang.clamp_min(1e-12)
     x, y, z = axis.unbind(1)
     o = torch.zeros_like(x)
-    k = torch.stack([o, -z, y, z, o, -x, -y, x, o], 1).reshape(-1, 3, 3)
     s, c = ang.sin()[..., None], ang.cos()[..., None]
-    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(k)
-    return eye + s * k + (1 - c) * (k @ k)
+    k = torch.stack([o, -z, y, z, o, -x, -y, x, o], 1).reshape(-1, 3, 3)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device)
+    return (axis[:, :, None] * axis[:, None, :]).mul_(1 - c).add_(k.mul_(s)).add_(eye * c)
 
 
 def _plane_step(
-    y: Tensor, p: Tensor, nq: Tensor, w: Tensor, r: Tensor, t: Tensor
+    x: Tensor, p: Tensor, nq: Tensor, w: Tensor, r: Tensor, t: Tensor
 ) -> tuple[Tensor, Tensor]:
-    """One linearised point-to-plane update of ``(r, t)`` given moved points ``y``."""
-    res = ((y - p) * nq).sum(-1) * w  # b x n
-    jac = torch.cat([torch.linalg.cross(y, nq), nq], -1)  # b x n x 6
-    jw = jac * w[..., None]
-    a = (jw.transpose(1, 2) @ jac).to(torch.float64)
-    b = (jw * res[..., None]).sum(1).to(torch.float64)
+    """One linearised point-to-plane update of ``(r, t)`` for source points ``x`` (moved by
+    ``r, t``), matches ``p`` with normals ``nq`` (all ``b x n x 3``) and weights ``w``.
+
+    Works on ``b x 3 x n`` (coordinate-major) copies, so the cross products and residuals
+    are contiguous row operations and the normal equations one batched GEMM."""
+    y = torch.baddbmm(t[..., None], r, x.transpose(1, 2))  # b x 3 x n, the moved points
+    nt = nq.transpose(1, 2).contiguous()
+    res = (y - p.transpose(1, 2)).mul_(nt).sum(1).mul_(w)  # b x n
+    y0, y1, y2 = y.unbind(1)
+    n0, n1, n2 = nt.unbind(1)
+    jac = torch.stack([y1 * n2 - y2 * n1, y2 * n0 - y0 * n2, y0 * n1 - y1 * n0, n0, n1, n2], 1)
+    jw = jac * w[:, None, :]  # b x 6 x n
+    a = (jw @ jac.transpose(1, 2)).to(torch.float64)
+    b = (jw @ res[..., None])[..., 0].to(torch.float64)
     lam = 1e-9 * a.diagonal(dim1=1, dim2=2).sum(-1).clamp_min(1e-18)
     a = a + lam[:, None, None] * torch.eye(6, dtype=torch.float64, device=y.device)
-    x = -torch.linalg.solve(a, b).to(y.dtype)
-    dr = _rodrigues(x[:, :3])
-    return dr @ r, (dr @ t[..., None])[..., 0] + x[:, 3:]
+    d = -torch.linalg.solve(a, b).to(y.dtype)
+    dr = _rodrigues(d[:, :3])
+    return dr @ r, (dr @ t[..., None])[..., 0] + d[:, 3:]
 
 
 def icp(
@@ -928,7 +941,7 @@ def _icp_core(
         ok = ~failed
         if plane:
             nq = index.normals.to(wdt).index_select(0, cur.reshape(-1)).reshape(-1, n, 3)
-            r_new, t_new = _plane_step(transform_points(xa, ra, tra), p, nq, w, ra, tra)
+            r_new, t_new = _plane_step(xa, p, nq, w, ra, tra)
         else:
             r_new, t_new = _kabsch(xa, p, w)
         if accel > 1.0:
