@@ -355,15 +355,21 @@ def _local_step(
     two stored points) and a ``b x n`` mask of queries outside the local grid (moved too
     far for the lookup to be trusted)."""
     c = (q - cur_pt).mul_(inv_cell[:, None, None]).add_(_G / 2.0).floor_()
-    far = ((c < 0) | (c > _G - 1)).any(-1)
-    c = c.clamp_(0, _G - 1).to(torch.long)
-    lin = (c[..., 0] * _G + c[..., 1]) * _G + c[..., 2]
-    lin.add_(cur * _G**3)
+    far = (c.amin(-1) < 0) | (c.amax(-1) > _G - 1)
+    # cell index (x slowest) by one GEMV on the float cell coordinates (exact integers)
+    key = (c.dtype, c.device)
+    if key not in _CELL_W:
+        _CELL_W[key] = torch.tensor([_G * _G, _G, 1], dtype=c.dtype, device=c.device)
+    lin = (c.clamp_(0, _G - 1) @ _CELL_W[key]).to(torch.long).add_(cur * _G**3)
     two = index.local_table.index_select(0, lin.reshape(-1))  # r x 2
-    pts = index.flat.index_select(0, two.reshape(-1)).reshape(-1, 2, 3)
-    d = _sqdist(pts, q.reshape(-1, 1, 3))  # r x 2
-    pick = (d[:, 1] < d[:, 0]).to(torch.long)
+    qf = q.reshape(-1, 3)
+    d0 = _sqdist(index.flat.index_select(0, two[:, 0]), qf)
+    d1 = _sqdist(index.flat.index_select(0, two[:, 1]), qf)
+    pick = (d1 < d0).to(torch.long)
     return two.gather(1, pick[:, None]).reshape(lin.shape), far
+
+
+_CELL_W: dict[tuple[torch.dtype, torch.device], Tensor] = {}
 
 
 def _greedy(
@@ -566,7 +572,7 @@ def _kabsch_svd(s: Tensor) -> Tensor:
     """:func:`_kabsch_rotation` by SVD, for every row."""
     u, _, vh = torch.linalg.svd(s)
     v = vh.transpose(1, 2)
-    det = torch.linalg.det(v @ u.transpose(1, 2))
+    det = _det3(v @ u.transpose(1, 2))  # +-1
     v = torch.cat([v[..., :2], v[..., 2:] * torch.where(det < 0, -1.0, 1.0)[:, None, None]], -1)
     return v @ u.transpose(1, 2)
 
@@ -952,12 +958,10 @@ def _icp_core(
             cosang = (delta * prev_delta).sum(1) / (
                 delta.norm(dim=1) * prev_delta.norm(dim=1)
             ).clamp_min(1e-30)
-            boost = ok & (cosang > _ACCEL_COS) & accel_ok
-            alpha = torch.where(boost, accel, 1.0).to(wdt)
-            r_acc = _rodrigues(w_inc * alpha[:, None]) @ ra
-            t_acc = tra + alpha[:, None] * d_t
-            r_new = torch.where(boost[:, None, None], r_acc, r_new)
-            t_new = torch.where(boost[:, None], t_acc, t_new)
+            boost = (ok & (cosang > _ACCEL_COS) & accel_ok).nonzero().squeeze(1)
+            if boost.numel():  # only the boosted rows' rotations are rebuilt
+                r_new[boost] = _rodrigues(w_inc[boost] * accel) @ ra[boost]
+                t_new[boost] = tra[boost] + accel * d_t[boost]
             prev_delta = torch.where(ok[:, None], delta, prev_delta)
         y_prev = y
         ra = torch.where(ok[:, None, None], r_new, ra)
