@@ -292,8 +292,10 @@ def build_target_index(
         r = rows_valid[s : s + _CHUNK]
         c = cand_flat[r]  # c x K
         dvec = flat[r, None, :] - flat[c]  # c x K x 3
-        score = (dvec.square().sum(-1)[..., None]
-                 + (2.0 * cell_flat[r, None, None]) * (dvec @ offs.T))  # c x K x G^3
+        score = torch.addmm(  # one GEMM writes the c x K x G^3 scores (no extra passes)
+            dvec.square().sum(-1).reshape(-1, 1),
+            (dvec * (2.0 * cell_flat[r, None, None])).reshape(-1, 3), offs.T,
+        ).view(c.shape[0], c.shape[1], -1)
         a1 = score.min(dim=1, keepdim=True).indices  # (min is faster than argmin here)
         a2 = score.scatter_(1, a1, float("inf")).min(dim=1, keepdim=True).indices
         two = torch.cat([a1, a2], 1).transpose(1, 2)  # c x G^3 x 2: nearest, second nearest
@@ -308,8 +310,10 @@ def build_target_index(
     csize = ext / _G0
     goffs = _grid_offsets(_G0, dev, dt) + 0.5  # G0^3 x 3
     centres = lo[:, None, :] + goffs[None] * csize[:, None, :]  # T x G0^3 x 3
-    d = torch.cdist(centres, pc)  # T x G0^3 x m
-    d.masked_fill_(~valid[:, None, :], inf)
+    # nearest point to each centre c: argmin |p|^2 - 2 c.p (|c|^2 is the same for every p),
+    # one batched GEMM; padding points get |p|^2 = inf
+    p_sq = torch.where(valid, pc.square().sum(-1), inf)
+    d = torch.baddbmm(p_sq[:, None, :], centres, pc.transpose(1, 2), alpha=-2.0)
     coarse_table = (d.min(dim=2).indices + base[:, :, 0]).reshape(-1)
     return TargetIndex(
         points=pts,
