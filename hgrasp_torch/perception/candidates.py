@@ -138,26 +138,27 @@ def _plane_score(
     rot: Tensor,
     trans: Tensor,
     index: Any,
-    tid: Tensor,
-    targets: Tensor,
+    target: Tensor,
     target_normals: Tensor,
     gate: float,
 ) -> Tensor:
     """Truncated point-to-plane RMSE of moved sources, ``B``.
 
     ``src``: ``B x P x 3`` (``valid``, ``lengths``), moved by ``rot`` / ``trans``; each
-    point's nearest point in target ``tid`` (``targets``, ``target_normals``: ``T x m x 3``)
-    gives its distance to that point's tangent plane, or ``gate`` beyond the gate.
+    valid point's nearest point in the one target of ``index`` (``target``,
+    ``target_normals``: ``m x 3``) gives its distance to that point's tangent plane, or
+    ``gate`` beyond the gate. Only the valid points are searched (no padding queries).
     """
     moved = transform_points(src, rot, trans)
-    nn_idx, nn_d2 = nearest_neighbors(index, moved, tid)
-    n_at = target_normals[tid[:, None], nn_idx]
-    p_at = targets[tid[:, None], nn_idx]
-    plane = ((moved - p_at) * n_at).sum(-1)
-    g2 = torch.full((), gate**2, dtype=moved.dtype, device=moved.device)
-    sq = torch.where(valid & (nn_d2 <= gate**2), plane.square(), g2)
-    sq = torch.where(valid, sq, torch.zeros_like(g2))
-    return (sq.sum(1) / lengths.to(moved.dtype)).sqrt()
+    row, col = valid.nonzero(as_tuple=True)
+    q = moved[row, col]  # (valid points) x 3
+    nn_idx, nn_d2 = nearest_neighbors(index, q[None], torch.zeros(1, dtype=torch.long,
+                                                                  device=q.device))
+    nn_idx, nn_d2 = nn_idx[0], nn_d2[0]
+    plane = ((q - target[nn_idx]) * target_normals[nn_idx]).sum(-1)
+    sq = torch.where(nn_d2 <= gate**2, plane.square(), torch.full_like(plane, gate**2))
+    sse = torch.zeros(src.shape[0], dtype=sq.dtype, device=sq.device).index_add_(0, row, sq)
+    return (sse / lengths.to(sq.dtype)).sqrt()
 
 
 def _empty(cloud: Tensor, fingers: tuple[str, ...], g: GraspType, dropped: int) -> GraspCandidates:
@@ -379,9 +380,7 @@ def find_candidates_by_type(
 
     def score_of(source: Tensor, lengths: Tensor, rot: Tensor, trans: Tensor) -> Tensor:
         valid = torch.arange(source.shape[1], device=dev)[None, :] < lengths[:, None]
-        zeros = torch.zeros(source.shape[0], dtype=torch.long, device=dev)
-        return _plane_score(source, valid, lengths, rot, trans, full, zeros, pts[None],
-                            nrm[None], gate)
+        return _plane_score(source, valid, lengths, rot, trans, full, pts, nrm, gate)
 
     zeros = torch.zeros(qq.numel(), dtype=torch.long, device=dev)
     if screen and max(group) > screen:
