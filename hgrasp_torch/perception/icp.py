@@ -604,16 +604,16 @@ def _rodrigues(w: Tensor) -> Tensor:
 
 
 def _plane_step(
-    x: Tensor, p: Tensor, nq: Tensor, w: Tensor, r: Tensor, t: Tensor
+    y: Tensor, p: Tensor, nq: Tensor, w: Tensor, r: Tensor, t: Tensor
 ) -> tuple[Tensor, Tensor]:
-    """One linearised point-to-plane update of ``(r, t)`` for source points ``x`` (moved by
-    ``r, t``), matches ``p`` with normals ``nq`` (all ``b x n x 3``) and weights ``w``.
+    """One linearised point-to-plane update of ``(r, t)`` given moved points ``y``, matches
+    ``p`` with normals ``nq`` (all ``b x n x 3``) and weights ``w``.
 
     Works on ``b x 3 x n`` (coordinate-major) copies, so the cross products and residuals
     are contiguous row operations and the normal equations one batched GEMM."""
-    y = torch.baddbmm(t[..., None], r, x.transpose(1, 2))  # b x 3 x n, the moved points
+    res = ((y - p) * nq).sum(-1) * w  # b x n
+    y = y.transpose(1, 2).contiguous()
     nt = nq.transpose(1, 2).contiguous()
-    res = (y - p.transpose(1, 2)).mul_(nt).sum(1).mul_(w)  # b x n
     y0, y1, y2 = y.unbind(1)
     n0, n1, n2 = nt.unbind(1)
     jac = torch.stack([y1 * n2 - y2 * n1, y2 * n0 - y0 * n2, y0 * n1 - y1 * n0, n0, n1, n2], 1)
@@ -951,7 +951,7 @@ def _icp_core(
         ok = ~failed
         if plane:
             nq = index.normals.to(wdt).index_select(0, cur.reshape(-1)).reshape(-1, n, 3)
-            r_new, t_new = _plane_step(xa, p, nq, w, ra, tra)
+            r_new, t_new = _plane_step(y, p, nq, w, ra, tra)  # y: the current moved points
         else:
             r_new, t_new = _kabsch(xa, p, w)
         if accel > 1.0:
