@@ -131,7 +131,11 @@ def transform_points(points: Tensor, rotation: Tensor, translation: Tensor) -> T
     Returns:
         ``B x n x 3``.
     """
-    return points @ rotation.transpose(-1, -2) + translation[..., None, :]
+    # (R X^T)^T: the same products as X R^T, but one GEMM per pair of shape 3 x 3 by 3 x n
+    # is about 2x faster than n x 3 by 3 x 3 on a CPU; the copy restores the row-major
+    # layout that the callers' reductions over the coordinates are fast on
+    out = (rotation @ points.transpose(-1, -2)).transpose(-1, -2).contiguous()
+    return out.add_(translation[..., None, :])
 
 
 @dataclass(frozen=True, eq=False)
@@ -288,8 +292,10 @@ def build_target_index(
         r = rows_valid[s : s + _CHUNK]
         c = cand_flat[r]  # c x K
         dvec = flat[r, None, :] - flat[c]  # c x K x 3
-        score = (dvec.square().sum(-1)[..., None]
-                 + (2.0 * cell_flat[r, None, None]) * (dvec @ offs.T))  # c x K x G^3
+        score = torch.addmm(  # one GEMM writes the c x K x G^3 scores (no extra passes)
+            dvec.square().sum(-1).reshape(-1, 1),
+            (dvec * (2.0 * cell_flat[r, None, None])).reshape(-1, 3), offs.T,
+        ).view(c.shape[0], c.shape[1], -1)
         a1 = score.min(dim=1, keepdim=True).indices  # (min is faster than argmin here)
         a2 = score.scatter_(1, a1, float("inf")).min(dim=1, keepdim=True).indices
         two = torch.cat([a1, a2], 1).transpose(1, 2)  # c x G^3 x 2: nearest, second nearest
@@ -304,8 +310,10 @@ def build_target_index(
     csize = ext / _G0
     goffs = _grid_offsets(_G0, dev, dt) + 0.5  # G0^3 x 3
     centres = lo[:, None, :] + goffs[None] * csize[:, None, :]  # T x G0^3 x 3
-    d = torch.cdist(centres, pc)  # T x G0^3 x m
-    d.masked_fill_(~valid[:, None, :], inf)
+    # nearest point to each centre c: argmin |p|^2 - 2 c.p (|c|^2 is the same for every p),
+    # one batched GEMM; padding points get |p|^2 = inf
+    p_sq = torch.where(valid, pc.square().sum(-1), inf)
+    d = torch.baddbmm(p_sq[:, None, :], centres, pc.transpose(1, 2), alpha=-2.0)
     coarse_table = (d.min(dim=2).indices + base[:, :, 0]).reshape(-1)
     return TargetIndex(
         points=pts,
@@ -351,15 +359,21 @@ def _local_step(
     two stored points) and a ``b x n`` mask of queries outside the local grid (moved too
     far for the lookup to be trusted)."""
     c = (q - cur_pt).mul_(inv_cell[:, None, None]).add_(_G / 2.0).floor_()
-    far = ((c < 0) | (c > _G - 1)).any(-1)
-    c = c.clamp_(0, _G - 1).to(torch.long)
-    lin = (c[..., 0] * _G + c[..., 1]) * _G + c[..., 2]
-    lin.add_(cur * _G**3)
+    far = (c.amin(-1) < 0) | (c.amax(-1) > _G - 1)
+    # cell index (x slowest) by one GEMV on the float cell coordinates (exact integers)
+    key = (c.dtype, c.device)
+    if key not in _CELL_W:
+        _CELL_W[key] = torch.tensor([_G * _G, _G, 1], dtype=c.dtype, device=c.device)
+    lin = (c.clamp_(0, _G - 1) @ _CELL_W[key]).to(torch.long).add_(cur * _G**3)
     two = index.local_table.index_select(0, lin.reshape(-1))  # r x 2
-    pts = index.flat.index_select(0, two.reshape(-1)).reshape(-1, 2, 3)
-    d = _sqdist(pts, q.reshape(-1, 1, 3))  # r x 2
-    pick = (d[:, 1] < d[:, 0]).to(torch.long)
+    qf = q.reshape(-1, 3)
+    d0 = _sqdist(index.flat.index_select(0, two[:, 0]), qf)
+    d1 = _sqdist(index.flat.index_select(0, two[:, 1]), qf)
+    pick = (d1 < d0).to(torch.long)
     return two.gather(1, pick[:, None]).reshape(lin.shape), far
+
+
+_CELL_W: dict[tuple[torch.dtype, torch.device], Tensor] = {}
 
 
 def _greedy(
@@ -492,13 +506,79 @@ def _kabsch(x: Tensor, p: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
     mx = xw.sum(1) / ws[:, None]
     mp = (p * w[..., None]).sum(1) / ws[:, None]
     s = xw.transpose(1, 2) @ p - ws[:, None, None] * mx[:, :, None] * mp[:, None, :]
-    u, _, vh = torch.linalg.svd(s.to(torch.float64))
-    v = vh.transpose(1, 2)
-    det = torch.linalg.det(v @ u.transpose(1, 2))
-    v = torch.cat([v[..., :2], v[..., 2:] * torch.where(det < 0, -1.0, 1.0)[:, None, None]], -1)
-    r = (v @ u.transpose(1, 2)).to(x.dtype)
+    r = _kabsch_rotation(s.to(torch.float64)).to(x.dtype)
     t = mp - (r @ mx[..., None])[..., 0]
     return r, t
+
+
+_POLAR_DET = 1e-6  # det(S) / |S|_F^3 at or below this: SVD (reflections, near rank 2)
+_POLAR_MAX_IT = 20  # scaled Newton needs about 5-9 iterations at det ratios above 1e-6
+_POLAR_TOL = 1e-8  # Frobenius change of the iterate that ends the iterations (the last
+# iterate's error is about its square: quadratic convergence)
+# cofactors of a 3 x 3 matrix stored as 9 rows (row-major): cof = X[_A] * X[_B] - X[_C] * X[_D]
+_COF = torch.tensor([[4, 5, 3, 7, 8, 6, 1, 2, 0], [8, 6, 7, 2, 0, 1, 5, 3, 4],
+                     [5, 3, 4, 8, 6, 7, 2, 0, 1], [7, 8, 6, 1, 2, 0, 4, 5, 3]]).reshape(-1)
+
+
+def _kabsch_rotation(s: Tensor) -> Tensor:
+    """The rotation ``R`` maximising ``trace(R S)`` for cross-covariances ``S = sum x p^T``,
+    ``b x 3 x 3`` (float64): ``R = V diag(1, 1, d) U^T`` with ``S = U Sigma V^T`` and
+    ``d = sign det(V U^T)`` (Kabsch).
+
+    Where ``det S`` is clearly positive, ``R`` is the orthogonal polar factor of ``S^T``,
+    computed by Newton's iteration ``X <- (g X + X^-T / g) / 2`` with determinant scaling
+    ``g = |det X|^(-1/3)`` and the closed-form 3 x 3 inverse (cofactors); the batch is
+    stored as 9 rows of ``b`` entries, so each step is a few vectorised elementwise ops
+    instead of one LAPACK SVD per matrix. Rows with ``det S <= 1e-6 |S|_F^3`` (a
+    reflection is the best orthogonal fit, or the points are nearly planar or collinear,
+    where the sign of ``det`` is not resolved) and rows the iteration has not settled on
+    take the SVD as before.
+    """
+    b = s.shape[0]
+    x = s.transpose(1, 2).reshape(b, 9)
+    x = (x / torch.linalg.vector_norm(x, dim=1, keepdim=True).clamp_min(1e-300)).T  # 9 x b
+    cof_idx = _COF.to(x.device)
+    cof = x.index_select(0, cof_idx).view(4, 9, b)
+    cof = cof[0] * cof[1] - cof[2] * cof[3]
+    det = (x[:3] * cof[:3]).sum(0)  # along the first row: the cofactor expansion
+    polar = det > _POLAR_DET
+    out = torch.empty(b, 3, 3, dtype=s.dtype, device=s.device)
+    rows = polar.nonzero().squeeze(1)
+    if rows.numel():
+        xp = x
+        if rows.numel() < b:
+            xp, cof, det = x[:, rows], cof[:, rows], det[rows]
+        for _ in range(_POLAR_MAX_IT):
+            g = det.pow(-1.0 / 3.0)
+            nxt = torch.addcmul(xp * (0.5 * g), cof, (0.5 / (g * det)))
+            change = (nxt - xp).square_().sum(0)
+            xp = nxt
+            if float(change.max()) <= _POLAR_TOL**2:
+                break
+            cof = xp.index_select(0, cof_idx).view(4, 9, -1)
+            cof = cof[0] * cof[1] - cof[2] * cof[3]
+            det = (xp[:3] * cof[:3]).sum(0)
+        ok = change <= _POLAR_TOL**2
+        out[rows[ok]] = xp[:, ok].T.reshape(-1, 3, 3)
+        polar[rows[~ok]] = False
+    rest = (~polar).nonzero().squeeze(1)
+    if rest.numel():
+        out[rest] = _kabsch_svd(s[rest])
+    return out
+
+
+def _det3(x: Tensor) -> Tensor:
+    """Determinants of ``b x 3 x 3`` matrices (triple product of the columns)."""
+    return (x[:, :, 0] * torch.linalg.cross(x[:, :, 1], x[:, :, 2], dim=1)).sum(1)
+
+
+def _kabsch_svd(s: Tensor) -> Tensor:
+    """:func:`_kabsch_rotation` by SVD, for every row."""
+    u, _, vh = torch.linalg.svd(s)
+    v = vh.transpose(1, 2)
+    det = _det3(v @ u.transpose(1, 2))  # +-1
+    v = torch.cat([v[..., :2], v[..., 2:] * torch.where(det < 0, -1.0, 1.0)[:, None, None]], -1)
+    return v @ u.transpose(1, 2)
 
 
 def _log_so3(r: Tensor) -> Tensor:
@@ -511,31 +591,40 @@ def _log_so3(r: Tensor) -> Tensor:
 
 
 def _rodrigues(w: Tensor) -> Tensor:
-    """Rotation matrices of rotation vectors ``b x 3``."""
+    """Rotation matrices of rotation vectors ``b x 3``: ``cos I + sin K + (1 - cos) a a^T``
+    (``K`` the cross-product matrix of the unit axis ``a``; ``K^2 = a a^T - I``)."""
     ang = w.norm(dim=1, keepdim=True)
     axis = w / ang.clamp_min(1e-12)
     x, y, z = axis.unbind(1)
     o = torch.zeros_like(x)
-    k = torch.stack([o, -z, y, z, o, -x, -y, x, o], 1).reshape(-1, 3, 3)
     s, c = ang.sin()[..., None], ang.cos()[..., None]
-    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(k)
-    return eye + s * k + (1 - c) * (k @ k)
+    k = torch.stack([o, -z, y, z, o, -x, -y, x, o], 1).reshape(-1, 3, 3)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device)
+    return (axis[:, :, None] * axis[:, None, :]).mul_(1 - c).add_(k.mul_(s)).add_(eye * c)
 
 
 def _plane_step(
     y: Tensor, p: Tensor, nq: Tensor, w: Tensor, r: Tensor, t: Tensor
 ) -> tuple[Tensor, Tensor]:
-    """One linearised point-to-plane update of ``(r, t)`` given moved points ``y``."""
+    """One linearised point-to-plane update of ``(r, t)`` given moved points ``y``, matches
+    ``p`` with normals ``nq`` (all ``b x n x 3``) and weights ``w``.
+
+    Works on ``b x 3 x n`` (coordinate-major) copies, so the cross products and residuals
+    are contiguous row operations and the normal equations one batched GEMM."""
     res = ((y - p) * nq).sum(-1) * w  # b x n
-    jac = torch.cat([torch.linalg.cross(y, nq), nq], -1)  # b x n x 6
-    jw = jac * w[..., None]
-    a = (jw.transpose(1, 2) @ jac).to(torch.float64)
-    b = (jw * res[..., None]).sum(1).to(torch.float64)
+    y = y.transpose(1, 2).contiguous()
+    nt = nq.transpose(1, 2).contiguous()
+    y0, y1, y2 = y.unbind(1)
+    n0, n1, n2 = nt.unbind(1)
+    jac = torch.stack([y1 * n2 - y2 * n1, y2 * n0 - y0 * n2, y0 * n1 - y1 * n0, n0, n1, n2], 1)
+    jw = jac * w[:, None, :]  # b x 6 x n
+    a = (jw @ jac.transpose(1, 2)).to(torch.float64)
+    b = (jw @ res[..., None])[..., 0].to(torch.float64)
     lam = 1e-9 * a.diagonal(dim1=1, dim2=2).sum(-1).clamp_min(1e-18)
     a = a + lam[:, None, None] * torch.eye(6, dtype=torch.float64, device=y.device)
-    x = -torch.linalg.solve(a, b).to(y.dtype)
-    dr = _rodrigues(x[:, :3])
-    return dr @ r, (dr @ t[..., None])[..., 0] + x[:, 3:]
+    d = -torch.linalg.solve(a, b).to(y.dtype)
+    dr = _rodrigues(d[:, :3])
+    return dr @ r, (dr @ t[..., None])[..., 0] + d[:, 3:]
 
 
 def icp(
@@ -862,7 +951,7 @@ def _icp_core(
         ok = ~failed
         if plane:
             nq = index.normals.to(wdt).index_select(0, cur.reshape(-1)).reshape(-1, n, 3)
-            r_new, t_new = _plane_step(transform_points(xa, ra, tra), p, nq, w, ra, tra)
+            r_new, t_new = _plane_step(y, p, nq, w, ra, tra)  # y: the current moved points
         else:
             r_new, t_new = _kabsch(xa, p, w)
         if accel > 1.0:
@@ -873,12 +962,10 @@ def _icp_core(
             cosang = (delta * prev_delta).sum(1) / (
                 delta.norm(dim=1) * prev_delta.norm(dim=1)
             ).clamp_min(1e-30)
-            boost = ok & (cosang > _ACCEL_COS) & accel_ok
-            alpha = torch.where(boost, accel, 1.0).to(wdt)
-            r_acc = _rodrigues(w_inc * alpha[:, None]) @ ra
-            t_acc = tra + alpha[:, None] * d_t
-            r_new = torch.where(boost[:, None, None], r_acc, r_new)
-            t_new = torch.where(boost[:, None], t_acc, t_new)
+            boost = (ok & (cosang > _ACCEL_COS) & accel_ok).nonzero().squeeze(1)
+            if boost.numel():  # only the boosted rows' rotations are rebuilt
+                r_new[boost] = _rodrigues(w_inc[boost] * accel) @ ra[boost]
+                t_new[boost] = tra[boost] + accel * d_t[boost]
             prev_delta = torch.where(ok[:, None], delta, prev_delta)
         y_prev = y
         ra = torch.where(ok[:, None, None], r_new, ra)
