@@ -177,11 +177,6 @@ class PerceptionConfig:
         screen_keep: Algorithm 1 screens every (patch, yaw) hypothesis with a short ICP on a
             16-point subsample and fits only each subset's ``screen_keep`` best; 0 fits
             every hypothesis (slower: see the README).
-        processes: the grasp types are searched in this many groups side by side, this
-            process and ``processes - 1`` workers
-            (:class:`~hgrasp_torch.perception.parallel.CandidateSearchPool`); 1: one joint
-            search here. Where a group runs never changes the result; the split does, so
-            this is part of a run's configuration.
     """
 
     num_candidates: int = field(default=5, metadata=_range(1, None))
@@ -191,7 +186,6 @@ class PerceptionConfig:
     contact_snap: float = field(default=0.04, metadata=_range(0.0, None))
     max_patches_per_type: int = field(default=32, metadata=_range(1, None))
     screen_keep: int = field(default=3, metadata=_range(0, None))
-    processes: int = field(default=2, metadata=_range(1, None))
 
 
 @dataclass(frozen=True)

@@ -153,7 +153,6 @@ def evaluate_run(run: str | os.PathLike[str], *, objects: str | Sequence[str] | 
                   record=replace(config.record, trace=False))
     limit_threads(cfg.threads)
     env = make_environment(cfg, seed=seed, objects=objs)
-    learner: HierarchicalLearner | None = None
     try:
         learner = HierarchicalLearner.from_state_dict(env, cfg, state)
         names = list(getattr(env, "object_names", None) or sorted(getattr(env, "objects", {})))
@@ -161,8 +160,6 @@ def evaluate_run(run: str | os.PathLike[str], *, objects: str | Sequence[str] | 
             raise RunStoreError("the evaluation environment lists no objects (object_names)")
         rows, records = evaluate_learner(learner, names, k, seed)
     finally:
-        if learner is not None:
-            learner.close()
         close = getattr(env, "close", None)
         if callable(close):
             close()

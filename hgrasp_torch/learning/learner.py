@@ -210,7 +210,6 @@ class HierarchicalLearner:
         self._clean_db: dict[str, Any] | None = None
         # likewise each grasp type's state (policy, GP, window) while no update changed it
         self._clean_types: dict[int, dict[str, Any]] = {}
-        self._pool: Any = None  # CandidateSearchPool when perception.processes > 1
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -510,22 +509,6 @@ class HierarchicalLearner:
             times["update"] = time.perf_counter() - t0
         return finish()
 
-    def _search_pool(self) -> Any:
-        """The candidate search's worker processes, started at the first search (that search
-        runs in this process while they start: the same result)."""
-        if self._pool is None:
-            from hgrasp_torch.perception.parallel import CandidateSearchPool
-
-            self._pool = CandidateSearchPool(self.config.perception.processes)
-        return self._pool
-
-    def close(self) -> None:
-        """Stops the candidate search's worker processes (idempotent; the learner stays
-        usable and starts them again when it next searches)."""
-        if self._pool is not None:
-            self._pool.close()
-            self._pool = None
-
     # ------------------------------------------------------------------ phases
     def _candidates(self, obs: Observation, seed: int) -> CandidateSet:
         from hgrasp_torch.perception import find_candidates_by_type
@@ -536,18 +519,13 @@ class HierarchicalLearner:
         ds = 6 * len(self.fingers)
         types, ctx_w, resid = [], [], []
         errors = []
-        pc = self.config.perception
-        options = dict(fingers=self.fingers, normals=normals,
-                       camera_position=obs.camera_position, screen_keep=pc.screen_keep)
-        try:
-            if pc.processes > 1:  # grasp-type groups side by side, one process each
-                found_all = self._search_pool().find(
-                    cloud, self.database, pc.num_candidates, [GraspType(g) for g in self.models],
-                    seed=seed, **options)
-            else:  # all grasp types in one search (one batched ICP per stage)
-                found_all = find_candidates_by_type(
-                    cloud, self.database, pc.num_candidates, [GraspType(g) for g in self.models],
-                    generator=torch_generator(seed), **options)
+        try:  # all grasp types in one search (one batched ICP per stage)
+            found_all = find_candidates_by_type(
+                cloud, self.database, self.config.perception.num_candidates,
+                [GraspType(g) for g in self.models], fingers=self.fingers,
+                generator=torch_generator(seed), normals=normals,
+                camera_position=obs.camera_position,
+                screen_keep=self.config.perception.screen_keep)
         except HGraspError as exc:  # e.g. a cloud too small to search
             errors.append(_one_line(exc))
             found_all = {}

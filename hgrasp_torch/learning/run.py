@@ -342,7 +342,6 @@ def run_learning(
                                       **options.extra_meta})
         target = config.trials
     limit_threads(config.threads)
-    learner: HierarchicalLearner | None = None
     try:
         env = (options.env_factory or make_environment)(config)
         if resume and (store.num_committed() > 0 or store.checkpoint_path(None).is_file()):
@@ -411,8 +410,6 @@ def run_learning(
         all_records = store.trials()
         store.set_meta("status", "finished" if len(all_records) >= target else "partial")
     finally:
-        if learner is not None:
-            learner.close()
         close = getattr(locals().get("env"), "close", None)
         if callable(close):
             try:

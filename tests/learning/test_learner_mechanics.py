@@ -164,36 +164,3 @@ def test_checkpoints_that_hold_the_database_as_npz_bytes_still_resume(demos, tmp
         b.checkpoint()
         c.checkpoint()
         assert _same(rb, rc), (rb, rc)
-
-
-def test_where_the_candidate_search_runs_changes_nothing(demos):
-    """perception.processes=2 (the default) searches one group of grasp types in a worker
-    process: the trials are bit for bit those of searching every group in this process."""
-    import time
-
-    from hgrasp_torch.environment import GraspType
-    from hgrasp_torch.perception.parallel import CandidateSearchPool, split_grasp_types
-
-    assert CFG.perception.processes == 2
-    a, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
-    b, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
-    assert len(split_grasp_types(a.database, [GraspType(g) for g in a.models], 2)) == 2
-    pool = a._search_pool()
-    deadline = time.monotonic() + 120
-    while not pool.workers_alive and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert pool.workers_alive == 1
-    b._pool = CandidateSearchPool(2)
-    b._pool.close()  # no worker: every group runs in this process
-    try:
-        for learner in (a, b):
-            learner.checkpoint()
-        for i in range(4):
-            ra, rb = a.run_trial(i).record, b.run_trial(i).record
-            a.checkpoint()
-            b.checkpoint()
-            assert ra.num_candidates > 0 and _same(ra, rb), (ra, rb)
-        assert pool.workers_alive == 1  # the worker did the searching
-    finally:
-        a.close()
-        b.close()
