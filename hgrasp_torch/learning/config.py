@@ -243,11 +243,18 @@ class RecordConfig:
         trace: ask the environment for link traces (robot animation in Rerun).
         trace_stride: keep every n-th trace sample in the recording (the simulator samples
             its trace at 30 Hz).
+        checkpoint_every: the learner continues from a checkpoint (its state written to
+            ``RUN/checkpoints`` and the live objects rebuilt from it) after every n-th
+            trial; a resumed run replays the committed trials since its last checkpoint
+            (checked against their rows). 1: every trial (resuming replays nothing; costs
+            ~40 ms a trial). Part of the arithmetic (a rebuilt GP can differ from a live one
+            in the last bits), so part of the configuration.
     """
 
     rerun: bool = True
     trace: bool = True
     trace_stride: int = field(default=1, metadata=_range(1, None))
+    checkpoint_every: int = field(default=10, metadata=_range(1, None))
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from hgrasp_torch.environment import Environment, GraspType
+from hgrasp_torch.exceptions import RunStoreError
 from hgrasp_torch.learning.artifacts import TrialArtifacts
 from hgrasp_torch.learning.config import LearnConfig, config_from_dict, dump_config
 from hgrasp_torch.learning.learner import HierarchicalLearner
@@ -152,8 +153,6 @@ def load_demonstrations(run: str | os.PathLike[str]) -> list[Any]:
     Raises:
         RunStoreError: no such file, or unreadable.
     """
-    from hgrasp_torch.exceptions import RunStoreError
-
     p = pathlib.Path(run)
     if p.is_dir():
         p = p / "demonstrations.pt"
@@ -344,9 +343,11 @@ def run_learning(
     limit_threads(config.threads)
     try:
         env = (options.env_factory or make_environment)(config)
+        every = config.record.checkpoint_every
         if resume and (store.num_committed() > 0 or store.checkpoint_path(None).is_file()):
-            n_done, state = store.resume_state()
+            n_done, last_ckpt, state = store.resume_state(every)
             learner = HierarchicalLearner.from_state_dict(env, config, state)
+            _replay(store, learner, last_ckpt + 1, n_done, options.progress)
         else:  # a new run, or one killed before its initial checkpoint: (re)initialise
             if options.demos_from is not None:
                 demos = load_demonstrations(options.demos_from)
@@ -378,7 +379,8 @@ def run_learning(
         i = n_done
         while i < target and (options.stop_after is None or len(this) < options.stop_after):
             outcome = learner.run_trial(i)
-            checkpoint = learner.checkpoint()
+            # on the checkpoint grid, the learner continues from its rebuilt state
+            checkpoint = learner.checkpoint() if (i + 1) % every == 0 else None
             rec = outcome.record
             this.append(rec)
             successes += rec.success
@@ -406,6 +408,10 @@ def run_learning(
             i += 1
         if bar is not None:
             bar.close()
+        if i > 0 and not store.checkpoint_path(i - 1).is_file():
+            # the state after the last trial, off the checkpoint grid: for `hgrasp eval`
+            # (a resume starts from the grid and replays, as an uninterrupted run computes)
+            store.save_checkpoint(i - 1, learner.state_dict())
         _export_database(store, learner)
         all_records = store.trials()
         store.set_meta("status", "finished" if len(all_records) >= target else "partial")
@@ -418,6 +424,35 @@ def run_learning(
                 pass
         store.close()
     return _summary(run_dir, config, all_records, this, time.perf_counter() - t_wall)
+
+
+def _replay(store: RunStore, learner: HierarchicalLearner, start: int, stop: int,
+            progress: bool) -> None:
+    """Re-runs the committed trials ``start .. stop - 1`` after the checkpoint the learner
+    was rebuilt from, as the run computed them, checking each against its row.
+
+    Raises:
+        RunStoreError: a replayed trial differs from its committed row (the run is not
+            deterministic here: a different machine, library or code version).
+    """
+    if stop <= start:
+        return
+    bar = _progress(progress, stop, start)
+    if bar is not None:
+        bar.set_description("replaying")
+    try:
+        for j in range(start, stop):
+            rec = learner.run_trial(j).record
+            if store.row_of(rec) != store.stored_row(j):
+                raise RunStoreError(
+                    f"run {str(store.root)!r}: replaying trial {j} after the checkpoint of "
+                    f"trial {start - 1} did not reproduce its committed row (a different "
+                    f"machine, library or code version?); it cannot be resumed exactly")
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
 
 
 def _export_database(store: RunStore, learner: HierarchicalLearner) -> None:

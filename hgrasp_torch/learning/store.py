@@ -14,16 +14,19 @@ Layout of a run directory ``RUN/``::
 Commit protocol (what makes ``kill -9`` at any instant safe):
 
 1. the learner finishes trial ``i`` and its updates;
-2. the checkpoint ``ckpt_{i}.pt`` is written to a temporary file, flushed, fsynced and
-   renamed over its final name (``os.replace`` is atomic): a checkpoint file is either
-   absent or complete;
+2. after every ``record.checkpoint_every``-th trial, the checkpoint ``ckpt_{i}.pt`` is
+   written to a temporary file, flushed, fsynced and renamed over its final name
+   (``os.replace`` is atomic): a checkpoint file is either absent or complete;
 3. the trial row ``i`` is inserted in one SQLite transaction: **this is the commit point**;
-4. checkpoints older than ``i - 1`` are deleted.
+4. after a checkpoint, checkpoints older than ``i - 1`` are deleted.
 
 On resume, ``n`` = the number of committed rows (which must be ``0 .. n-1``); the state is
-``ckpt_{n-1}.pt`` (or ``init.pt`` when ``n = 0``), which step 4 never deletes before row
-``n`` is committed; a checkpoint newer than the last row (crash between steps 2 and 3) is
-stale and removed; the trial is re-run with the same generators and gives the same row.
+the newest checkpoint ``ckpt_{c}.pt`` with ``c < n`` on the checkpoint grid (or
+``init.pt``), which step 4 never deletes before a newer one is committed; a checkpoint
+newer than the last row (crash between steps 2 and 3) is stale and removed. The committed
+trials ``c + 1 .. n - 1`` are replayed (same generators, same rows: checked, not committed
+again) and trial ``n`` is run. A process that ends cleanly also writes the state after its
+last trial off the grid, for ``hgrasp eval`` (resume does not start from it).
 """
 
 from __future__ import annotations
@@ -402,7 +405,9 @@ class RunStore:
         Args:
             record: the trial; its index must be the next one (``num_committed()``).
             checkpoint: learner state after the trial (``torch.save``-able), or ``None``
-                to commit without one (only for stores nobody resumes).
+                to commit without one (a run that checkpoints every few trials replays the
+                ones in between on resume: :meth:`resume_state`). Writing one removes the
+                checkpoints of trials before the previous one (never ``init.pt``).
 
         Raises:
             RunStoreError: the index is not the next one.
@@ -509,18 +514,40 @@ class RunStore:
             with contextlib.suppress(FileNotFoundError):
                 p.unlink()
 
-    def resume_state(self) -> tuple[int, dict[str, Any]]:
-        """``(n, state)``: committed trials and the checkpoint after trial ``n - 1``.
+    def resume_state(self, every: int = 1) -> tuple[int, int, dict[str, Any]]:
+        """``(n, c, state)``: ``n`` committed trials, and the newest checkpoint a run that
+        checkpoints after every ``every``-th trial resumes from: ``state`` after trial
+        ``c`` (the largest ``c < n`` with ``(c + 1) % every == 0`` that has a file), or the
+        initial one (``c = -1``). The trials ``c + 1 .. n - 1`` are to be replayed.
 
         Removes stale checkpoints (written for a trial that was never committed).
         """
+        if int(every) != every or every < 1:
+            raise RunStoreError(f"checkpoint interval must be an integer >= 1, got {every}")
         self.check_contiguous()
         n = self.num_committed()
+        c = -1
         for t in self.checkpoint_trials():
             if t >= n:
                 self.checkpoint_path(t).unlink()
-        state = self.load_checkpoint(n - 1 if n > 0 else None)
-        return n, state
+            elif (t + 1) % every == 0:
+                c = max(c, t)
+        return n, c, self.load_checkpoint(c if c >= 0 else None)
+
+    def row_of(self, record: TrialRecord) -> tuple[Any, ...]:
+        """What :meth:`commit_trial` would store for ``record``, without the times (the
+        part a deterministic replay of the trial must reproduce exactly)."""
+        names = [n for n, _ in _COLUMNS]
+        row = _record_to_row(record)
+        return tuple(v for n, v in zip(names, row, strict=True)
+                     if not n.startswith("t_") and n not in ("env_timings", "committed_at"))
+
+    def stored_row(self, trial: int) -> tuple[Any, ...]:
+        """:meth:`row_of` the committed trial ``trial``."""
+        row = self._conn.execute("SELECT * FROM trials WHERE trial = ?", (int(trial),)).fetchone()
+        if row is None:
+            raise RunStoreError(f"run {str(self.root)!r} has no trial {trial}")
+        return self.row_of(_row_to_record(row))
 
     # ------------------------------------------------------------------ recording segments
     def next_recording_path(self) -> pathlib.Path:

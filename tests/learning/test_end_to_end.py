@@ -40,7 +40,8 @@ pytestmark = pytest.mark.slow
 #: the base run's size and settings (shared by every test here)
 BASE_TRIALS = 30
 SETTINGS = ["demos.per_type=4", "seed=0"]
-KILL_TRIALS = 6
+#: the killed run's length: past the first checkpoint on the grid (record.checkpoint_every=10)
+KILL_TRIALS = 12
 
 
 def _rows(run) -> list[tuple]:
@@ -162,8 +163,10 @@ def test_kill9_and_resume_lose_and_duplicate_nothing(base_run, tmp_path):
     env = dict(os.environ, RERUN_ANALYTICS="off")
     names = None
     seen: dict[int, tuple] = {}
-    # two kills at different instants: just after a commit, and in the middle of a rollout
-    for k, (after_rows, delay) in enumerate(((1, 0.2), (3, 1.5))):
+    # two kills at different instants: just after a commit, and in the middle of a rollout;
+    # each resume replays the committed trials after the last grid checkpoint (here: from
+    # the initial state), the last one passes the first grid checkpoint (trial 9)
+    for k, (after_rows, delay) in enumerate(((1, 0.2), (5, 0.9))):
         cmd = _learn_cmd(run, base_run) if k == 0 else [
             sys.executable, "-m", "hgrasp_torch.cli", "learn", "--resume", str(run),
             "--no-progress"]

@@ -125,17 +125,23 @@ def test_same_seed_same_trials_other_seed_other_trials(demos):
                                                                             strict=True))
 
 
-def test_stopped_run_resumes_to_the_uninterrupted_sequence(tmp_path, demos):
+@pytest.mark.parametrize("every", [1, 3])
+def test_stopped_run_resumes_to_the_uninterrupted_sequence(tmp_path, demos, every):
+    """Checkpoints every ``every`` trials: a run stopped after 4 resumes from the newest
+    one on the grid (replaying the trials after it) and gives the uninterrupted rows."""
+    cfg = dataclasses.replace(CFG, record=dataclasses.replace(CFG.record,
+                                                              checkpoint_every=every))
     opts = dict(progress=False, env_factory=lambda cfg: ToyEnvironment(),
                 demo_factory=lambda env, cfg: demos)
-    full = run_learning(tmp_path / "full", config=CFG, options=RunOptions(**opts))
+    full = run_learning(tmp_path / "full", config=cfg, options=RunOptions(**opts))
     assert full.trials == 6
-    part = run_learning(tmp_path / "part", config=CFG, options=RunOptions(stop_after=2, **opts))
-    assert part.trials == 2
+    part = run_learning(tmp_path / "part", config=cfg, options=RunOptions(stop_after=4, **opts))
+    assert part.trials == 4
     with RunStore.open(tmp_path / "part") as st:
-        assert st.checkpoint_trials() == [0, 1]
+        # the grid's newest (and the one before it), plus the final state off the grid
+        assert st.checkpoint_trials() == [2, 3]
     again = run_learning(tmp_path / "part", resume=True, options=RunOptions(**opts))
-    assert again.trials == 6 and again.trials_this_process == 4
+    assert again.trials == 6 and again.trials_this_process == 2
     with RunStore.open(tmp_path / "full") as s1, RunStore.open(tmp_path / "part") as s2:
         r1, r2 = s1.trials(), s2.trials()
     assert [r.trial for r in r2] == list(range(6))
@@ -164,3 +170,21 @@ def test_checkpoints_that_hold_the_database_as_npz_bytes_still_resume(demos, tmp
         b.checkpoint()
         c.checkpoint()
         assert _same(rb, rc), (rb, rc)
+
+
+def test_a_replay_that_does_not_reproduce_its_row_stops_the_resume(tmp_path, demos):
+    """Resuming replays the committed trials after the last grid checkpoint and checks
+    them against their rows: a row that the replay does not reproduce is an error, not a
+    silently different run."""
+    import sqlite3
+
+    from hgrasp_torch.exceptions import RunStoreError
+
+    cfg = dataclasses.replace(CFG, record=dataclasses.replace(CFG.record, checkpoint_every=3))
+    opts = dict(progress=False, env_factory=lambda cfg: ToyEnvironment(),
+                demo_factory=lambda env, cfg: demos)
+    run_learning(tmp_path / "run", config=cfg, options=RunOptions(stop_after=5, **opts))
+    with sqlite3.connect(tmp_path / "run" / "trials.db") as db:  # trial 4: replayed
+        db.execute("UPDATE trials SET R = R + 1 WHERE trial = 4")
+    with pytest.raises(RunStoreError, match="replaying trial 4"):
+        run_learning(tmp_path / "run", resume=True, options=RunOptions(**opts))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sqlite3
 
@@ -56,8 +57,8 @@ def test_commit_protocol_keeps_two_checkpoints_and_resumes(tmp_path):
     store.save_checkpoint(4, {"state": "stale"})
     store.close()
     with RunStore.open(tmp_path / "run", write=True) as again:
-        n, state = again.resume_state()
-        assert (n, state) == (4, {"state": 3})
+        n, c, state = again.resume_state()
+        assert (n, c, state) == (4, 3, {"state": 3})
         assert 4 not in again.checkpoint_trials()
         with pytest.raises(RunStoreError, match="next trial"):
             again.commit_trial(_record(7), None)
@@ -68,7 +69,7 @@ def test_resume_of_an_empty_run_uses_init(tmp_path):
     store.save_checkpoint(None, {"state": "init"})
     store.close()
     with RunStore.open(tmp_path / "run", write=True) as again:
-        assert again.resume_state() == (0, {"state": "init"})
+        assert again.resume_state() == (0, -1, {"state": "init"})
 
 
 def test_lock_excludes_a_second_writer(tmp_path):
@@ -123,4 +124,26 @@ def test_recording_segments(tmp_path):
     p1.write_bytes(b"x")
     assert (p0.name, p1.name) == ("run.rrd", "run.1.rrd")
     assert store.recording_paths() == [p0, p1]
+    store.close()
+
+
+def test_resume_state_on_a_checkpoint_grid(tmp_path):
+    """Every third trial checkpointed: resume starts from the newest grid checkpoint before
+    the last row (not from an off-grid one, as a process's final state is), and rows
+    compare without their times."""
+    store = RunStore.create(tmp_path / "run", "seed: 0\n")
+    store.save_checkpoint(None, {"state": "init"})
+    for i in range(8):
+        store.commit_trial(_record(i), {"state": i} if (i + 1) % 3 == 0 else None)
+    store.save_checkpoint(7, {"state": "final"})  # off the grid
+    assert store.checkpoint_trials() == [5, 7]  # writing 5 removed 2
+    assert store.resume_state(3) == (8, 5, {"state": 5})
+    assert store.resume_state(1) == (8, 7, {"state": "final"})
+    rec = _record(3)
+    assert store.row_of(rec) == store.stored_row(3)
+    timed = dataclasses.replace(rec, timings={**rec.timings, "total": 99.0})
+    assert store.row_of(timed) == store.stored_row(3)
+    assert store.row_of(dataclasses.replace(rec, ret=rec.ret + 1e-12)) != store.stored_row(3)
+    with pytest.raises(RunStoreError):
+        store.resume_state(0)
     store.close()
