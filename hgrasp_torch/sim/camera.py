@@ -28,7 +28,8 @@ class CameraCapture(NamedTuple):
         points: ``n x 3`` world points on the object's camera-facing surface.
         normals: ``n x 3`` unit normals pointing out of the object (towards the camera).
         camera_position: ``3`` camera origin in the world.
-        depth: ``H x W`` linear depth image (m; ``far`` where nothing was hit).
+        depth: ``H x W`` linear depth image (m; ``far`` where nothing was hit, and outside
+            the object's window when the camera renders only that).
         mask: ``H x W`` bool, pixels of the object.
     """
 
@@ -57,7 +58,9 @@ class DepthCamera:
         self._proj = p.computeProjectionMatrixFOV(c.fov, c.width / c.height, c.near, c.far)
         view = np.asarray(self._view, dtype=np.float64).reshape(4, 4).T
         proj = np.asarray(self._proj, dtype=np.float64).reshape(4, 4).T
-        self._inv_pv = np.linalg.inv(proj @ view)
+        self._proj_m = proj
+        self._pv = proj @ view
+        self._inv_pv = np.linalg.inv(self._pv)
         u = (np.arange(c.width) + 0.5) / c.width * 2 - 1
         v = 1 - (np.arange(c.height) + 0.5) / c.height * 2
         self._ndc_x, self._ndc_y = np.meshgrid(u, v)
@@ -67,12 +70,26 @@ class DepthCamera:
         """``3`` camera origin in the world."""
         return np.asarray(self.config.position, dtype=np.float64)
 
-    def _render(self, client_id: int, hidden: Sequence[int] = ()) -> tuple[np.ndarray, np.ndarray]:
+    def _render(self, client_id: int, hidden: Sequence[int] = (),
+                window: tuple[int, int, int, int] | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Depth buffer and segmentation of the whole image, or of the pixel ``window``
+        ``(row0, row1, col0, col1)`` alone (an off-axis projection onto the same pixel
+        grid; outside it the buffers read far and -1)."""
         c = self.config
+        w, h, proj = c.width, c.height, self._proj
+        if window is not None:
+            y0, y1, x0, x1 = window
+            w, h = x1 - x0, y1 - y0
+            # clip-space scale and shift that maps the window's NDC range onto [-1, 1]
+            m = np.eye(4)
+            m[0, 0], m[0, 3] = c.width / w, -((x0 + x1) / c.width - 1) * c.width / w
+            m[1, 1], m[1, 3] = c.height / h, -(1 - (y0 + y1) / c.height) * c.height / h
+            proj = (m @ self._proj_m).T.reshape(-1).tolist()
         restore = _hide(client_id, hidden)
         try:
             _, _, _, depth_buf, seg = p.getCameraImage(
-                c.width, c.height, self._view, self._proj,
+                w, h, self._view, proj,
                 renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK * 0,
                 physicsClientId=client_id,
             )
@@ -80,9 +97,38 @@ class DepthCamera:
             raise SimulationError(f"camera render failed: {exc}") from exc
         finally:
             _show(client_id, restore)
-        depth_buf = np.asarray(depth_buf, dtype=np.float64).reshape(c.height, c.width)
-        seg = np.asarray(seg, dtype=np.int64).reshape(c.height, c.width)
-        return depth_buf, seg
+        depth_buf = np.asarray(depth_buf, dtype=np.float64).reshape(h, w)
+        seg = np.asarray(seg, dtype=np.int64).reshape(h, w)
+        if window is None:
+            return depth_buf, seg
+        full_d = np.ones((c.height, c.width))
+        full_s = np.full((c.height, c.width), -1, dtype=np.int64)
+        full_d[y0:y1, x0:x1], full_s[y0:y1, x0:x1] = depth_buf, seg
+        return full_d, full_s
+
+    def object_window(self, client_id: int, body_id: int, margin: int = 2
+                      ) -> tuple[int, int, int, int] | None:
+        """The pixel window ``(row0, row1, col0, col1)`` that holds the body's bounding box
+        as the camera sees it (``margin`` pixels around it), or ``None`` when the box is not
+        wholly in front of the camera."""
+        c = self.config
+        lo, hi = (np.asarray(v, dtype=np.float64) for v in p.getAABB(
+            body_id, physicsClientId=client_id))
+        corners = np.array([[x, y, z, 1.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])])
+        clip = corners @ self._pv.T
+        if not np.all(clip[:, 3] > 1e-9):
+            return None
+        ndc = clip[:, :2] / clip[:, 3:4]
+        col = (ndc[:, 0] + 1) / 2 * c.width
+        row = (1 - ndc[:, 1]) / 2 * c.height
+        x0 = int(max(0, np.floor(col.min()) - margin))
+        x1 = int(min(c.width, np.ceil(col.max()) + margin))
+        y0 = int(max(0, np.floor(row.min()) - margin))
+        y1 = int(min(c.height, np.ceil(row.max()) + margin))
+        if x1 - x0 < 3 or y1 - y0 < 3:
+            return None
+        return y0, y1, x0, x1
 
     def capture(
         self, client_id: int, body_id: int, rng: np.random.Generator | None = None,
@@ -104,7 +150,8 @@ class DepthCamera:
             PointCloudError: the body is not visible.
         """
         c = self.config
-        depth_buf, seg = self._render(client_id, hidden)
+        window = self.object_window(client_id, body_id) if c.crop_to_object else None
+        depth_buf, seg = self._render(client_id, hidden, window)
         mask = seg == body_id
         if c.depth_noise > 0:
             if rng is None:

@@ -112,6 +112,10 @@ class CameraConfig:
             object's line of sight in the default scene (a test checks that the object's
             pixels are the same either way), and the robot's meshes are most of a render's
             cost (about 16 of 18 ms with TinyRenderer).
+        crop_to_object: render only the pixels of the object's bounding box (as the
+            camera sees it, two pixels of margin), through an off-axis projection onto the
+            same pixel grid: the object's points are those of the whole image (tested), and
+            a render costs about 1 ms instead of 13 (TinyRenderer's cost is per pixel).
     """
 
     width: int = 320
@@ -124,11 +128,13 @@ class CameraConfig:
     far: float = 3.0
     depth_noise: float = 0.0
     render_robot: bool = False
+    crop_to_object: bool = True
 
     def __post_init__(self) -> None:
-        if not isinstance(self.render_robot, bool):
-            raise ConfigError(f"camera render_robot must be true or false, got "
-                              f"{self.render_robot!r}")
+        for name in ("render_robot", "crop_to_object"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"camera {name} must be true or false, got "
+                                  f"{getattr(self, name)!r}")
         if not (isinstance(self.width, int) and isinstance(self.height, int)
                 and self.width >= 8 and self.height >= 8):
             raise ConfigError(

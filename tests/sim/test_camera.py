@@ -59,9 +59,14 @@ def test_observe_needs_reset() -> None:
 def test_object_box_gives_the_points_of_the_whole_image(sim) -> None:
     """capture back-projects only the object's box: the same points and normals as the
     whole image's back-projection and normals (the previous computation, as the oracle)."""
+    import dataclasses
+
+    from hgrasp_torch.sim.camera import DepthCamera
+
+    cam = DepthCamera(dataclasses.replace(sim.camera.config, crop_to_object=False))
     for name, seed in (("P1", 0), ("W2", 5), ("M1", 9)):
         sim.reset(name, seed=seed)
-        cam, cl, body = sim.camera, sim.scene.client, sim.scene.obj.body
+        cl, body = sim.scene.client, sim.scene.obj.body
         cap = cam.capture(cl, body, hidden=(sim.scene.robot,))
         depth, seg = cam._render(cl, (sim.scene.robot,))
         pts = cam._unproject(depth)
@@ -90,3 +95,33 @@ def test_the_robot_at_home_does_not_occlude_the_object(sim) -> None:
             assert not (seg_without == robot).any()
             np.testing.assert_array_equal(seg_with == body, seg_without == body)
     assert [v[7] for v in p.getVisualShapeData(robot, physicsClientId=cl)] == colours
+
+
+def test_rendering_the_object_window_gives_the_whole_image_points(sim) -> None:
+    """The default camera renders only the object's window (an off-axis projection onto the
+    same pixels): the object's pixels are exactly the whole image's, its points agree to
+    the depth buffer's float32 precision, and a box behind the camera has no window."""
+    import dataclasses
+
+    import pybullet as p
+
+    from hgrasp_torch.sim.camera import DepthCamera
+
+    assert sim.camera.config.crop_to_object
+    whole = DepthCamera(dataclasses.replace(sim.camera.config, crop_to_object=False))
+    for name in sorted(sim.objects)[:6]:
+        for seed in range(2):
+            sim.reset(name, seed=seed)
+            cl, body, robot = sim.scene.client, sim.scene.obj.body, sim.scene.robot
+            win = sim.camera.object_window(cl, body)
+            assert win is not None and (win[1] - win[0]) * (win[3] - win[2]) < 0.1 * 320 * 240
+            a = sim.camera.capture(cl, body, hidden=(robot,))
+            b = whole.capture(cl, body, hidden=(robot,))
+            np.testing.assert_array_equal(a.mask, b.mask)
+            np.testing.assert_allclose(a.points, b.points, rtol=0, atol=2e-6)
+            np.testing.assert_allclose(a.normals, b.normals, rtol=0, atol=5e-3)
+    cam_pos = np.asarray(sim.camera.config.position)
+    behind = cam_pos + (cam_pos - np.asarray(sim.camera.config.target))
+    p.resetBasePositionAndOrientation(body, behind.tolist(), [0, 0, 0, 1],
+                                      physicsClientId=cl)
+    assert sim.camera.object_window(cl, body) is None
