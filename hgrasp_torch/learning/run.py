@@ -327,7 +327,11 @@ def run_learning(
         store = RunStore.open(run_dir, write=True)
         import yaml
 
-        config = config_from_dict(yaml.safe_load(store.config_yaml) or {})
+        stored = yaml.safe_load(store.config_yaml) or {}
+        config = config_from_dict(stored)
+        if "checkpoint_every" not in (stored.get("record") or {}):
+            # a run written before checkpoints had an interval checkpointed every trial
+            config = replace(config, record=replace(config.record, checkpoint_every=1))
         target = options.trials if options.trials is not None else int(
             store.get_meta("target_trials") or config.trials)
         if options.trials is not None:

@@ -188,3 +188,23 @@ def test_a_replay_that_does_not_reproduce_its_row_stops_the_resume(tmp_path, dem
         db.execute("UPDATE trials SET R = R + 1 WHERE trial = 4")
     with pytest.raises(RunStoreError, match="replaying trial 4"):
         run_learning(tmp_path / "run", resume=True, options=RunOptions(**opts))
+
+
+def test_a_run_from_before_the_checkpoint_interval_resumes_from_its_last_trial(tmp_path, demos):
+    """A run whose config.yaml has no record.checkpoint_every was checkpointed after every
+    trial: it resumes from its last checkpoint (nothing to replay), as it did then."""
+    import yaml
+
+    cfg = dataclasses.replace(CFG, record=dataclasses.replace(CFG.record, checkpoint_every=1))
+    opts = dict(progress=False, env_factory=lambda cfg: ToyEnvironment(),
+                demo_factory=lambda env, cfg: demos)
+    run_learning(tmp_path / "old", config=cfg, options=RunOptions(stop_after=3, **opts))
+    run_learning(tmp_path / "ref", config=cfg, options=RunOptions(**opts))
+    with RunStore.open(tmp_path / "old", write=True) as st:  # as such a run stored it
+        stored = yaml.safe_load(st.config_yaml)
+        del stored["record"]["checkpoint_every"]
+        st.set_meta("config", yaml.safe_dump(stored))
+    again = run_learning(tmp_path / "old", resume=True, options=RunOptions(**opts))
+    assert again.trials == 6 and again.trials_this_process == 3
+    with RunStore.open(tmp_path / "old") as s1, RunStore.open(tmp_path / "ref") as s2:
+        assert all(_same(x, y) for x, y in zip(s1.trials(), s2.trials(), strict=True))
