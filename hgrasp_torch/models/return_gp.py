@@ -59,7 +59,7 @@ import copy
 import math
 from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -638,14 +638,14 @@ class ReturnGP(ExactGP, GPyTorchModel):
         lengthscale(s), outputscale, noise and constant; autograd handles only the cheap
         constraint transforms and priors. About 4x cheaper than back-propagating through
         the Cholesky factorisation. For the model this class builds, the constraint
-        transforms and priors are in closed form as well (:meth:`_closed_form_chain`), which
-        halves the cost again on the small kernel matrices of a learning run.
+        transforms and priors are in closed form as well (:func:`_closed_form_spec`; measured
+        2.7 against 3.9 ms an evaluation at 20-40 points, on a loaded machine).
         """
         params = self._opt_params()
         for p in params:
             p.grad = None
         kern = self.covar_module.base_kernel
-        fast = self._closed_form_chain()
+        fast = _closed_form_spec(self)  # read at every call: the model may have changed
         with torch.set_grad_enabled(fast is None):
             ls_t = kern.lengthscale.reshape(-1)
             sf2_t = self.covar_module.outputscale.reshape(())
@@ -681,7 +681,8 @@ class ReturnGP(ExactGP, GPyTorchModel):
             g_c = -alpha.sum()
         if fast is not None:
             # the constraint transforms and the priors in closed form too: no autograd
-            return fast(float(data_loss), n, g_ls, g_sf2, g_noise, g_c)
+            return _closed_form_finish(self, fast, float(data_loss), n,
+                                       (g_ls, g_sf2, g_noise), g_c)
         surrogate = ((ls_t * g_ls).sum() + sf2_t * g_sf2 + noise_t * g_noise) / n
         if isinstance(self.mean_module, ConstantMean):
             surrogate = surrogate + c_t * g_c / n
@@ -696,20 +697,6 @@ class ReturnGP(ExactGP, GPyTorchModel):
         for p in params:
             p.grad = None
         return val, grad
-
-    def _closed_form_chain(self) -> Any:
-        """For the model this class builds (softplus ``GreaterThan`` constraints; log-normal
-        or gamma priors on lengthscale, outputscale and noise, or none), a function that
-        finishes :meth:`_loss_and_grad` without autograd: the chain rule through the
-        softplus transforms and the priors' log densities and derivatives in closed form.
-        ``None`` for any other structure (a user's own prior or constraint), which keeps the
-        autograd path. Checked once per instance."""
-        cached = self.__dict__.get("_closed_form")
-        if cached is not None:
-            return cached or None
-        fn = _closed_form_chain_for(self)
-        self.__dict__["_closed_form"] = fn if fn is not None else False
-        return fn
 
     def _loss_at(self, vec: np.ndarray) -> float:
         saved = self._get_vector()
@@ -1063,7 +1050,21 @@ def _log_density_and_slope(prior: Any) -> Any:
     return None
 
 
-def _closed_form_chain_for(gp: ReturnGP) -> Any:
+#: torch.nn.Softplus(beta=1, threshold=20): identity above its threshold
+_SOFTPLUS_THRESHOLD = 20.0
+
+
+class _ClosedForm(NamedTuple):
+    bounds: tuple[float, float, float]  # lengthscale, outputscale, noise lower bounds
+    priors: tuple[Any, Any, Any]  # their log densities and slopes (or None)
+    constant: bool  # a constant mean (its raw parameter last)
+
+
+def _closed_form_spec(gp: ReturnGP) -> _ClosedForm | None:
+    """What :meth:`ReturnGP._loss_and_grad` needs to finish without autograd, for the model
+    the class builds (softplus ``GreaterThan`` constraints; log-normal or gamma priors on
+    lengthscale, outputscale and noise, or none); ``None`` for any other structure (a
+    user's own prior or constraint), which keeps the autograd path."""
     kern = gp.covar_module.base_kernel
     noise_covar = gp.likelihood.noise_covar
     names = [n for n, _ in sorted(gp.named_parameters(), key=lambda kv: kv[0])]
@@ -1073,10 +1074,11 @@ def _closed_form_chain_for(gp: ReturnGP) -> Any:
                                                        else [])
     if names != expected or not isinstance(gp.mean_module, ConstantMean | ZeroMean):
         return None
-    bounds = [_softplus_greater_than(c) for c in (kern.raw_lengthscale_constraint,
-                                                  gp.covar_module.raw_outputscale_constraint,
-                                                  noise_covar.raw_noise_constraint)]
-    if any(b is None for b in bounds):
+    constraints = (kern.raw_lengthscale_constraint, gp.covar_module.raw_outputscale_constraint,
+                   noise_covar.raw_noise_constraint)
+    bounds = [_softplus_greater_than(c) for c in constraints]
+    if any(b is None for b in bounds) or any(
+            float(c._transform.threshold) != _SOFTPLUS_THRESHOLD for c in constraints):
         return None
     slots = {"covar_module.base_kernel.lengthscale_prior": 0,
              "covar_module.outputscale_prior": 1, "likelihood.noise_covar.noise_prior": 2}
@@ -1086,31 +1088,28 @@ def _closed_form_chain_for(gp: ReturnGP) -> Any:
         if name not in slots or fn is None or priors[slots[name]] is not None:
             return None
         priors[slots[name]] = fn
-    threshold = 20.0  # torch.nn.Softplus(beta=1): identity above its threshold
-    if any(float(c._transform.threshold) != threshold for c in (
-            kern.raw_lengthscale_constraint, gp.covar_module.raw_outputscale_constraint,
-            noise_covar.raw_noise_constraint)):
-        return None
+    return _ClosedForm(tuple(bounds), tuple(priors), constant)  # type: ignore[arg-type]
 
-    def finish(data_loss: float, n: int, g_ls: Tensor, g_sf2: Tensor, g_noise: Tensor,
-               g_c: Tensor) -> tuple[float, np.ndarray]:
-        raws = (kern.raw_lengthscale.detach().reshape(-1),
-                gp.covar_module.raw_outputscale.detach().reshape(-1),
-                noise_covar.raw_noise.detach().reshape(-1))
-        grads, logprior = [], 0.0
-        for raw, bound, prior, g in zip(raws, bounds, priors, (g_ls, g_sf2, g_noise),
-                                        strict=True):
-            soft = torch.where(raw > threshold, raw, torch.nn.functional.softplus(raw))
-            slope = torch.where(raw > threshold, torch.ones_like(raw), torch.sigmoid(raw))
-            d_nat = g.reshape(-1) / n
-            if prior is not None:
-                lp, dlp = prior(soft + bound)
-                logprior += lp
-                d_nat = d_nat - dlp / n
-            grads.append(d_nat * slope)
-        if constant:
-            grads.append(g_c.reshape(-1) / n)
-        grad = torch.cat(grads).cpu().numpy()
-        return data_loss / n - logprior / n, grad
 
-    return finish
+def _closed_form_finish(gp: ReturnGP, spec: _ClosedForm, data_loss: float, n: int,
+                        g_natural: tuple[Tensor, Tensor, Tensor], g_c: Tensor
+                        ) -> tuple[float, np.ndarray]:
+    """Value and raw-parameter gradient from the data term's natural-parameter gradients:
+    the priors' terms and the softplus chain rule, at ``gp``'s current parameters."""
+    raws = (gp.covar_module.base_kernel.raw_lengthscale.detach().reshape(-1),
+            gp.covar_module.raw_outputscale.detach().reshape(-1),
+            gp.likelihood.noise_covar.raw_noise.detach().reshape(-1))
+    grads, logprior = [], 0.0
+    for raw, bound, prior, g in zip(raws, spec.bounds, spec.priors, g_natural, strict=True):
+        above = raw > _SOFTPLUS_THRESHOLD
+        soft = torch.where(above, raw, torch.nn.functional.softplus(raw))
+        slope = torch.where(above, torch.ones_like(raw), torch.sigmoid(raw))
+        d_nat = g.reshape(-1) / n
+        if prior is not None:
+            lp, dlp = prior(soft + bound)
+            logprior += lp
+            d_nat = d_nat - dlp / n
+        grads.append(d_nat * slope)
+    if spec.constant:
+        grads.append(g_c.reshape(-1) / n)
+    return data_loss / n - logprior / n, torch.cat(grads).cpu().numpy()

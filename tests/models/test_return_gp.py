@@ -36,7 +36,9 @@ def test_objective_equals_gpytorch_mll(ard, priors, mean, custom):
         gp.covar_module.base_kernel.register_prior(
             "lengthscale_prior", NormalPrior(0.5, 0.2), lambda m: m.lengthscale,
             lambda m, v: m._set_lengthscale(v))
-    assert (gp._closed_form_chain() is None) == custom
+    from hgrasp_torch.models.return_gp import _closed_form_spec
+
+    assert (_closed_form_spec(gp) is None) == custom
     with torch.no_grad():
         gp.covar_module.base_kernel.lengthscale = torch.full_like(
             gp.covar_module.base_kernel.lengthscale, 0.37)
@@ -273,3 +275,34 @@ def test_posterior_recovers_from_linear_operator_not_psd(monkeypatch):
     p = gp.posterior(x)
     assert len(calls) == 2
     assert torch.allclose(p.mean, expected, atol=1e-6)
+
+
+def test_objective_of_a_copy_is_the_copy_s_and_follows_a_new_prior():
+    """The closed-form gradient reads the model it is called on: a deep copy (as BoTorch's
+    fantasies make) with other hyperparameters gets its own value and gradient, and a prior
+    registered after a first evaluation is honoured (both against GPyTorch autograd)."""
+    import copy
+
+    from gpytorch.priors import NormalPrior
+
+    z, r = _data(25, 2)
+    gp = ReturnGP(z, r)
+    gp.train()
+    gp._loss_and_grad()  # evaluated once before copying
+    twin = copy.deepcopy(gp)
+    with torch.no_grad():
+        twin.covar_module.base_kernel.lengthscale = torch.full_like(
+            twin.covar_module.base_kernel.lengthscale, 0.21)
+    twin.covar_module.base_kernel.register_prior(
+        "lengthscale_prior", NormalPrior(0.5, 0.2), lambda m: m.lengthscale,
+        lambda m, v: m._set_lengthscale(v))
+    for model in (gp, twin):
+        mll = ExactMarginalLogLikelihood(model.likelihood, model)
+        ref = -mll(model(model.train_inputs[0]), model.train_targets)
+        params = model._opt_params()
+        grads = torch.autograd.grad(ref, params, allow_unused=True)
+        ref_grad = torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1)
+                              for g, p in zip(grads, params, strict=True)])
+        val, grad = model._loss_and_grad()
+        assert math.isclose(val, float(ref), rel_tol=1e-10)
+        assert torch.allclose(torch.as_tensor(grad), ref_grad, rtol=1e-7, atol=1e-9)
