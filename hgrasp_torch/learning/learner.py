@@ -323,8 +323,8 @@ class HierarchicalLearner:
     def state_dict(self) -> dict[str, Any]:
         """Everything the learner needs to continue: policies, GPs, windows, database.
 
-        The database entry is the last :meth:`checkpoint`'s own object while no trial has
-        changed the database: treat the result as read-only.
+        The database entry, and each grasp type's entry, is the last :meth:`checkpoint`'s
+        own object while no trial has changed it: treat the result as read-only.
         """
         types = {int(g): self._clean_types.get(int(g)) or _type_state(m)
                  for g, m in self.models.items()}
@@ -342,7 +342,7 @@ class HierarchicalLearner:
         Only what a trial changed is rebuilt: the grasp type its update refitted, and the
         database after a success grew it. The others were only read (predictions), which
         leaves nothing behind but caches that are recomputed bit for bit the same. The run
-        driver calls this at every commit.
+        driver calls this after every ``record.checkpoint_every``-th trial.
         """
         state = self.state_dict()
         for g, entry in state["types"].items():

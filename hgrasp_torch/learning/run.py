@@ -4,10 +4,12 @@
 :mod:`hgrasp_torch.learning.store`), builds the environment from ``config.env``, asks it for
 scripted demonstrations (``config.demos.per_type`` per grasp type), initialises the learner
 from them, checkpoints that state as ``init.pt``, then runs trials ``0 .. trials-1``,
-committing each (checkpoint, then row). ``resume=True`` reopens ``RUN/``, rebuilds the
-learner from the checkpoint of the last committed trial and continues with the next index.
+committing each (a checkpoint after every ``record.checkpoint_every``-th, then the row).
+``resume=True`` reopens ``RUN/``, rebuilds the learner from the newest checkpoint on that
+grid, replays the committed trials after it (checked against their rows) and continues
+with the next index.
 
-Observers (e.g. the Rerun logger of :mod:`hgrasp_torch.viz`) are called after each commit
+Observers (e.g. the Rerun logger of :mod:`hgrasp_torch.viz`) are called before each commit
 with the trial's :class:`~hgrasp_torch.learning.artifacts.TrialArtifacts`; an observer that
 raises is reported once and dropped, never stopping the run.
 """

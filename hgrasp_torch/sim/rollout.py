@@ -337,11 +337,11 @@ class RolloutEngine:
         if hand == self._hand_commanded and self.n_arm:
             # the hand's targets are those it already holds (motor targets persist):
             # command the arm alone, a third of the call's cost
-            n = self.n_arm
+            forces, kp, kd = self._arm_motor
             p.setJointMotorControlArray(
                 self.scene.robot, self.arm_j, p.POSITION_CONTROL,
                 targetPositions=q_arm.tolist(), targetVelocities=v_arm.tolist(),
-                forces=self._forces[:n], positionGains=self._kp[:n], velocityGains=self._kd[:n],
+                forces=forces, positionGains=kp, velocityGains=kd,
                 physicsClientId=self.scene.client,
             )
             return
@@ -440,6 +440,8 @@ class RolloutEngine:
             self._forces[self.n_arm + i] = max(self._forces[self.n_arm + i], ph.wrist_force)
         self._kp = [ph.arm_position_gain] * self.n_arm + [ph.finger_position_gain] * self.n_hand
         self._kd = [ph.arm_velocity_gain] * self.n_arm + [ph.finger_velocity_gain] * self.n_hand
+        na = self.n_arm
+        self._arm_motor = (self._forces[:na], self._kp[:na], self._kd[:na])  # arm-only commands
         q = plan.q
         qh = recipe.preshape.copy()
         if self.n_arm:
