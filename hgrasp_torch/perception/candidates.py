@@ -58,6 +58,7 @@ from hgrasp_torch.perception.cloud import as_cloud, estimate_normals, knn
 from hgrasp_torch.perception.database import ContactDatabase, ContactPatch
 from hgrasp_torch.perception.icp import (
     _subsample,
+    _use_numba,
     build_target_index,
     icp,
     nearest_neighbors,
@@ -141,6 +142,7 @@ def _plane_score(
     target: Tensor,
     target_normals: Tensor,
     gate: float,
+    compiled: bool = False,
 ) -> Tensor:
     """Truncated point-to-plane RMSE of moved sources, ``B``.
 
@@ -148,7 +150,11 @@ def _plane_score(
     valid point's nearest point in the one target of ``index`` (``target``,
     ``target_normals``: ``m x 3``) gives its distance to that point's tangent plane, or
     ``gate`` beyond the gate. Only the valid points are searched (no padding queries).
+    ``compiled``: by the Numba kernel (float64; the same graph search).
     """
+    if compiled:
+        return _plane_score_compiled(src, lengths, rot, trans, index, target, target_normals,
+                                     gate)
     moved = transform_points(src, rot, trans)
     row, col = valid.nonzero(as_tuple=True)
     q = moved[row, col]  # (valid points) x 3
@@ -159,6 +165,27 @@ def _plane_score(
     sq = torch.where(nn_d2 <= gate**2, plane.square(), torch.full_like(plane, gate**2))
     sse = torch.zeros(src.shape[0], dtype=sq.dtype, device=sq.device).index_add_(0, row, sq)
     return (sse / lengths.to(sq.dtype)).sqrt()
+
+
+def _plane_score_compiled(src: Tensor, lengths: Tensor, rot: Tensor, trans: Tensor,
+                          index: Any, target: Tensor, target_normals: Tensor,
+                          gate: float) -> Tensor:
+    import numpy as np
+
+    from hgrasp_torch.perception.icp import _index_arrays, _numba_kernels
+
+    a = _index_arrays(index)
+    f64 = lambda t: t.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
+    b = src.shape[0]
+    out = np.empty(b)
+    zeros = np.zeros(b, dtype=np.int64)
+    _numba_kernels().plane_score_kernel(
+        f64(src), lengths.to(torch.long).contiguous().numpy(), f64(rot), f64(trans),
+        np.full(src.shape[:2], -1, dtype=np.int64), a["centroid"], zeros, a["flat"], a["nbr"],
+        a["coarse_lo"], a["coarse_inv"], a["coarse_table"], f64(target), f64(target_normals),
+        zeros, float(gate) ** 2, out,
+    )
+    return torch.from_numpy(out).to(src.dtype)
 
 
 def _empty(cloud: Tensor, fingers: tuple[str, ...], g: GraspType, dropped: int) -> GraspCandidates:
@@ -219,6 +246,7 @@ def find_candidates_by_type(
     screen_keep: int | None = 3,
     screen_points: int = 16,
     screen_iterations: int = 6,
+    backend: str = "auto",
 ) -> dict[GraspType, GraspCandidates]:
     """Algorithm 1 for several grasp types at once: ``N`` candidates per type.
 
@@ -251,6 +279,8 @@ def find_candidates_by_type(
         yaw_hypotheses: initial rotations about world z per pair (evenly spaced).
         max_iterations, tolerance: of the final point-to-plane ICP stage (:func:`icp`).
         screen_keep, screen_points, screen_iterations: the screening stage (above).
+        backend: of the ICP stages and scores (:func:`~hgrasp_torch.perception.icp.icp`):
+            ``"auto"`` (compiled on the CPU), ``"torch"`` or ``"numba"``.
 
     Returns:
         ``{grasp type: GraspCandidates}`` in the order of ``grasp_types`` (a type without
@@ -286,6 +316,7 @@ def find_candidates_by_type(
         )
     pts_in = as_cloud(cloud, "cloud", min_points=10)
     dev, dt = pts_in.device, pts_in.dtype
+    compiled = _use_numba(backend, dev)
     if normals is not None:
         nrm_in = as_cloud(normals, "normals", dtype=dt, device=dev)
         if nrm_in.shape != pts_in.shape:
@@ -380,7 +411,7 @@ def find_candidates_by_type(
 
     def score_of(source: Tensor, lengths: Tensor, rot: Tensor, trans: Tensor) -> Tensor:
         valid = torch.arange(source.shape[1], device=dev)[None, :] < lengths[:, None]
-        return _plane_score(source, valid, lengths, rot, trans, full, pts, nrm, gate)
+        return _plane_score(source, valid, lengths, rot, trans, full, pts, nrm, gate, compiled)
 
     zeros = torch.zeros(qq.numel(), dtype=torch.long, device=dev)
     if screen and max(group) > screen:
@@ -388,7 +419,7 @@ def find_candidates_by_type(
         res0 = icp(
             sub_src[kk_idx], full, max_iterations=int(screen_iterations), tolerance=tolerance,
             max_correspondence_distance=gate, source_lengths=sub_len[kk_idx], target_ids=zeros,
-            init_rotation=r0, init_translation=t0, coarse_points=None,
+            init_rotation=r0, init_translation=t0, coarse_points=None, backend=backend,
         )
         keep_pairs = best_of(
             score_of(sub_src[kk_idx], sub_len[kk_idx], res0.rotation, res0.translation),
@@ -401,7 +432,7 @@ def find_candidates_by_type(
         src[kk_idx], full, max_iterations=max_iterations, tolerance=tolerance,
         max_correspondence_distance=gate, source_lengths=p_len[kk_idx],
         target_ids=zeros[: kk_idx.numel()], init_rotation=r0, init_translation=t0,
-        method="point_to_plane", coarse_points=None,
+        method="point_to_plane", coarse_points=None, backend=backend,
     )
     score = score_of(src[kk_idx], p_len[kk_idx], res.rotation, res.translation)
     pair = best_of(score, group, 1)  # T*N, in group order

@@ -60,10 +60,12 @@ the distances to the matched points' tangent planes (target normals required).
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -467,7 +469,7 @@ def nearest_neighbors(
 def _brute(index: TargetIndex, q: Tensor, tid: Tensor) -> Tensor:
     """Exact nearest neighbours by brute force. ``q``: ``b x n x 3``; ``tid``: ``b``."""
     m = index.points.shape[1]
-    pc = index.flat.reshape(-1, m, 3)[tid]
+    pc = index.flat.reshape(-1, m, 3)[tid].to(q.dtype)
     d = torch.cdist(q, pc)
     valid = torch.arange(m, device=q.device)[None, :] < index.lengths[tid][:, None]
     d.masked_fill_(~valid[:, None, :], float("inf"))
@@ -475,6 +477,111 @@ def _brute(index: TargetIndex, q: Tensor, tid: Tensor) -> Tensor:
 
 
 _ONES3: dict[tuple[torch.dtype, torch.device], Tensor] = {}
+
+_BACKENDS = ("auto", "torch", "numba")
+_NUMBA: list[Any] = []  # the kernels module once imported (or an ImportError)
+_INDEX_ARRAYS: weakref.WeakKeyDictionary[TargetIndex, dict[str, Any]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _numba_kernels() -> Any:
+    """The compiled kernels (imported once; Numba compiles them on first use)."""
+    if not _NUMBA:
+        try:
+            from hgrasp_torch.perception import _icp_numba
+        except ImportError as exc:  # numba missing or broken
+            _NUMBA.append(exc)
+        else:
+            _NUMBA.append(_icp_numba)
+    if isinstance(_NUMBA[0], ImportError):
+        raise _NUMBA[0]
+    return _NUMBA[0]
+
+
+def _use_numba(backend: str, device: torch.device) -> bool:
+    """Whether an ICP on ``device`` runs the compiled kernels (``backend``, validated)."""
+    if backend not in _BACKENDS:
+        raise InputError(f"icp: expected backend in {_BACKENDS}, got {backend!r}")
+    if backend == "torch":
+        return False
+    if device.type != "cpu":
+        if backend == "numba":
+            raise InputError(
+                f"icp: the numba backend runs on the CPU only, got data on {device}; use "
+                f"backend='torch' (or 'auto')"
+            )
+        return False
+    if backend == "numba":
+        try:
+            _numba_kernels()
+        except ImportError as exc:
+            raise InputError(
+                f"icp: backend='numba' needs numba ({exc}); pip install numba, or use "
+                f"backend='torch'"
+            ) from exc
+        return True
+    try:  # auto
+        _numba_kernels()
+    except ImportError:
+        return False
+    return True
+
+
+def _index_arrays(index: TargetIndex) -> dict[str, Any]:
+    """The index as float64 / int64 NumPy arrays for the kernels (cached per index)."""
+    got = _INDEX_ARRAYS.get(index)
+    if got is None:
+        f64 = lambda t: t.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
+        i64 = lambda t: t.detach().to(torch.long).contiguous().numpy()  # noqa: E731
+        got = {
+            "flat": f64(index.flat),
+            "normals": (f64(index.normals) if index.normals is not None
+                        else np.zeros((1, 3))),
+            "nbr": i64(index.neighbors),
+            "k_near": int(index.neighbors_near.shape[1]),
+            "inv_sep": (f64(index.inv_sep) if index.inv_sep is not None
+                        else np.zeros(tuple(index.neighbors.shape))),
+            "local_table": i64(index.local_table),
+            "local_inv_cell": f64(index.local_inv_cell),
+            "coarse_lo": f64(index.coarse_lo),
+            "coarse_inv": f64(index.coarse_inv_cell),
+            "coarse_table": i64(index.coarse_table),
+            "spacing": f64(index.spacing),
+            "centroid": f64(index.centroid),
+        }
+        _INDEX_ARRAYS[index] = got
+    return got
+
+
+def _numba_loop(
+    index: TargetIndex, xc: Tensor, xl: Tensor, tid: Tensor, r0: Tensor, ti0: Tensor,
+    caps: Tensor, max_iterations: int, tolerance: float, gate2: float, accel: float,
+    plane: bool, near: bool,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The iterations by the compiled kernel (float64, CPU); also returns the final
+    matches (``B x n`` flat indices; -1 on padding)."""
+    kern = _numba_kernels()
+    a = _index_arrays(index)
+    b, n, _ = xc.shape
+    np_ = lambda t, dt: t.detach().to(dt).contiguous().numpy()  # noqa: E731
+    out_r = np.empty((b, 3, 3))
+    out_t = np.empty((b, 3))
+    out_rmse = np.empty(b)
+    out_fit = np.empty(b)
+    out_conv = np.zeros(b, dtype=np.bool_)
+    out_it = np.zeros(b, dtype=np.int64)
+    out_cur = np.full((b, n), -1, dtype=np.int64)
+    kern.icp_kernel(
+        np_(xc, torch.float64), np_(xl, torch.long), np_(tid, torch.long),
+        np_(r0, torch.float64), np_(ti0, torch.float64), np_(caps, torch.long),
+        a["flat"], a["normals"], a["nbr"], a["k_near"], a["inv_sep"], a["local_table"],
+        a["local_inv_cell"], a["coarse_lo"], a["coarse_inv"], a["coarse_table"],
+        a["spacing"], max_iterations, tolerance, gate2, accel, plane, near,
+        out_r, out_t, out_rmse, out_fit, out_conv, out_it, out_cur,
+    )
+    t = torch.from_numpy
+    return t(out_r), t(out_t), t(out_rmse), t(out_fit), t(out_conv), t(out_it), t(out_cur)
 
 
 def _sqdist(a: Tensor, b: Tensor) -> Tensor:
@@ -645,6 +752,7 @@ def icp(
     method: str = "point_to_point",
     acceleration: float = 4.0,
     coarse_points: int | None = _COARSE_POINTS,
+    backend: str = "auto",
 ) -> ICPResult:
     """Aligns each source cloud onto its target by point-to-point ICP, all pairs at once.
 
@@ -696,7 +804,13 @@ def icp(
             good transform), with the same basin of convergence in the tests.
         dtype: working precision (float32 by default: coordinates are centred per cloud,
             so float32 resolves nanometres on objects of centimetres); ``None`` uses the
-            inputs' dtype. Results come back in the source's dtype.
+            inputs' dtype. Results come back in the source's dtype. The ``"numba"``
+            backend always works in float64.
+        backend: ``"torch"`` (every pair in lock step, vectorised tensor operations; any
+            device), ``"numba"`` (the same algorithm compiled, one pair at a time; CPU
+            only; see :mod:`hgrasp_torch.perception._icp_numba`) or ``"auto"`` (Numba on
+            the CPU, torch elsewhere). On a CPU the compiled loop is several times faster
+            for Algorithm 1's many small pairs (``benchmarks/bench_candidates.py``).
 
     Returns:
         :class:`ICPResult` in the source's dtype, on its device.
@@ -710,7 +824,7 @@ def icp(
     kw = dict(
         source_lengths=source_lengths, target_lengths=target_lengths, target_ids=target_ids,
         exact=exact, dtype=dtype, matching=matching, method=method,
-        acceleration=acceleration,
+        acceleration=acceleration, backend=backend,
     )
     if coarse_points is not None and (
         int(coarse_points) != coarse_points or coarse_points < 0 or 0 < coarse_points < 3
@@ -817,6 +931,7 @@ def _icp_core(
     matching: str = "exact",
     method: str = "point_to_point",
     acceleration: float = 4.0,
+    backend: str = "auto",
     _caps: Tensor | None = None,
 ) -> ICPResult:
     """The body of :func:`icp` (``_caps``: per-pair iteration caps, at most ``max_iterations``)."""
@@ -840,6 +955,7 @@ def _icp_core(
             f"icp: expected method 'point_to_point' or 'point_to_plane', got {method!r}"
         )
     x_pad, xl = pad_clouds(source, source_lengths, name="source", min_points=3)
+    compiled = _use_numba(backend, x_pad.device)
     index = (
         target if isinstance(target, TargetIndex) else build_target_index(target, target_lengths)
     )
@@ -856,6 +972,8 @@ def _icp_core(
         )
     out_dtype = x_pad.dtype
     wdt = torch.promote_types(x_pad.dtype, index.dtype) if dtype is None else dtype
+    if compiled:
+        wdt = torch.float64
     dev = x_pad.device
     b, n, _ = x_pad.shape
     t_count = index.num_targets
@@ -901,7 +1019,7 @@ def _icp_core(
     xc = torch.where(valid_all[..., None], x - cx[:, None, :], torch.zeros((), dtype=wdt))
     ct = index.centroid.to(wdt)[tid]
     flat = index.flat.to(wdt)
-    if flat.dtype != index.flat.dtype:
+    if flat.dtype != index.flat.dtype and not compiled:
         index = TargetIndex(
             **{
                 **index.__dict__,
@@ -913,7 +1031,32 @@ def _icp_core(
         )
     # internal transform maps centred source to centred target: y - ct = R (x - cx) + ti
     ti0 = t0 - ct + (r0 @ cx[..., None])[..., 0]
+    caps = (
+        torch.full((b,), int(max_iterations), dtype=torch.long, device=dev)
+        if _caps is None else _caps.to(dev).clamp(1, int(max_iterations))
+    )
+    if compiled:
+        out_r, out_t, out_rmse, out_fit, out_conv, out_it, _ = _numba_loop(
+            index, xc, xl, tid, r0, ti0, caps, int(max_iterations), float(tolerance), gate2,
+            accel, plane, near,
+        )
+    else:
+        out_r, out_t, out_rmse, out_fit, out_conv, out_it = _torch_loop(
+            index, flat, xc, valid_all, xl, tid, r0, ti0, caps, int(max_iterations),
+            float(tolerance), gate2, accel, plane, near, wdt,
+        )
+    return _finish(index, flat, xc, cx, ct, valid_all, xl, tid, out_r, out_t, out_rmse,
+                   out_fit, out_conv, out_it, gate2, exact, out_dtype)
 
+
+def _torch_loop(
+    index: TargetIndex, flat: Tensor, xc: Tensor, valid_all: Tensor, xl: Tensor, tid: Tensor,
+    r0: Tensor, ti0: Tensor, cap_a: Tensor, max_iterations: int, tolerance: float,
+    gate2: float, accel: float, plane: bool, near: bool, wdt: torch.dtype,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The torch core's iterations: every pair in lock step (see the module docstring)."""
+    dev = xc.device
+    b, n, _ = xc.shape
     out_r = torch.empty(b, 3, 3, dtype=wdt, device=dev)
     out_t = torch.empty(b, 3, dtype=wdt, device=dev)
     out_rmse = torch.zeros(b, dtype=wdt, device=dev)
@@ -942,10 +1085,6 @@ def _icp_core(
     # per point: how far it may move before its match must be checked again (settled pairs)
     slack = torch.full((b, n), float("-inf"), dtype=wdt, device=dev)
     eps_a = _MARGIN_EPS * spacing_a  # float32 rounding allowance on the margins
-    cap_a = (
-        torch.full((b,), int(max_iterations), dtype=torch.long, device=dev)
-        if _caps is None else _caps.to(dev).clamp(1, int(max_iterations))
-    )
     for _ in range(int(max_iterations)):
         failed = cnt < 3
         ok = ~failed
@@ -1034,7 +1173,15 @@ def _icp_core(
             slack, eps_a, radius_a, y = slack[keep], eps_a[keep], radius_a[keep], y[keep]
             if accel > 1.0:
                 prev_delta, accel_ok = prev_delta[keep], accel_ok[keep]
+    return out_r, out_t, out_rmse, out_fit, out_conv, out_it
 
+
+def _finish(
+    index: TargetIndex, flat: Tensor, xc: Tensor, cx: Tensor, ct: Tensor, valid_all: Tensor,
+    xl: Tensor, tid: Tensor, out_r: Tensor, out_t: Tensor, out_rmse: Tensor, out_fit: Tensor,
+    out_conv: Tensor, out_it: Tensor, gate2: float, exact: bool, out_dtype: torch.dtype,
+) -> ICPResult:
+    """Back to original coordinates (and the brute-force re-measure of ``exact``)."""
     rot = out_r
     # back to original coordinates: t = ti + ct - R cx
     trans = out_t + ct - (rot @ cx[..., None])[..., 0]
