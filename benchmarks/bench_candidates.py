@@ -16,7 +16,10 @@ padded to 32 and 64 patches a type with copies turned about z and perturbed by 2
 
 Printed per database size: CPU time per observation (process time, one torch thread) of
 the three, the speed-up against the peer, and the mean truncated point-to-plane residual of
-the candidates each returns (lower is better). Nothing is asserted.
+the candidates each returns (lower is better). These run on the default backend (the
+compiled kernels on a CPU). A fourth column runs the screened search on the torch core
+(``backend="torch"``), the peer of the compiled kernels; the line under the table says
+whether the two returned the same candidates. Nothing is asserted.
 
 Usage::
 
@@ -99,6 +102,9 @@ def main(argv: list[str] | None = None) -> int:
             o.points, db, args.candidates, types, generator=gen(seed), normals=o.normals,
             camera_position=o.camera_position, **kw).values())
 
+    def torch_core(db, o, seed):
+        return joint(db, o, seed, backend="torch")
+
     def exhaustive(db, o, seed):
         return joint(db, o, seed, screen_keep=None)
 
@@ -112,13 +118,14 @@ def main(argv: list[str] | None = None) -> int:
           f"{max(len(o.points) for o in obs)} points; N = {args.candidates} per type; "
           "CPU ms per observation (speed-up vs per type) and mean residual (mm)")
     print(f"{'patches/type':>12} | {'per type (peer)':>18} | {'joint':>22} | "
-          f"{'joint, screened':>22}")
+          f"{'joint, screened':>22} | {'screened, torch core':>26}")
     for size in args.sizes:
         db = db0 if size == 0 else _pad(db0, size)
         label = "/".join(str(len(db.patches(g))) for g in types)
-        res, cpu = {}, {}
-        for name, fn in (("per_type", per_type), ("joint", exhaustive), ("screened", joint)):
-            fn(db, obs[0], 0)  # warm-up
+        res, cpu, found = {}, {}, {}
+        for name, fn in (("per_type", per_type), ("joint", exhaustive), ("screened", joint),
+                         ("torch", torch_core)):
+            fn(db, obs[0], 0)  # warm-up (and the kernels' compilation)
             t0 = time.process_time()
             out = []
             for r in range(args.repeats):
@@ -127,11 +134,21 @@ def main(argv: list[str] | None = None) -> int:
             cpu[name] = (time.process_time() - t0) / (args.repeats * len(obs))
             vals = [c.residuals.numpy() for c in out if len(c)]
             res[name] = 1000 * float(np.concatenate(vals).mean()) if vals else float("nan")
+            found[name] = out
         cells = [f"{1000 * cpu['per_type']:8.1f} ms {res['per_type']:5.2f}"]
         for name in ("joint", "screened"):
             cells.append(f"{1000 * cpu[name]:8.1f} ms {cpu['per_type'] / cpu[name]:4.1f}x "
                          f"{res[name]:5.2f}")
-        print(f"{label:>12} | {cells[0]:>18} | {cells[1]:>22} | {cells[2]:>22}")
+        cells.append(f"{1000 * cpu['torch']:8.1f} ms, compiled {cpu['torch'] / cpu['screened']:4.2f}x")
+        print(f"{label:>12} | {cells[0]:>18} | {cells[1]:>22} | {cells[2]:>22} | {cells[3]:>26}")
+        same = [bool(torch.equal(a.patch_index, b.patch_index)
+                     and torch.allclose(a.contexts, b.contexts, atol=1e-9))
+                for a, b in zip(found["screened"], found["torch"], strict=True)]
+        worst = max((float((a.residuals - b.residuals).abs().max()) for a, b in
+                     zip(found["screened"], found["torch"], strict=True) if len(a) and
+                     a.residuals.shape == b.residuals.shape), default=0.0)
+        print(f"{'':>12}   compiled vs torch core: {sum(same)} / {len(same)} candidate sets "
+              f"the same (patches, contexts to 1e-9 m); residuals differ by <= {worst:.1e} m")
     env.close()
     return 0
 

@@ -56,6 +56,15 @@ the match's graph neighbours (the check would keep the match).
 
 ``method="point_to_plane"`` replaces the Kabsch fit by one linearised Gauss-Newton step on
 the distances to the matched points' tangent planes (target normals required).
+
+Two backends run this algorithm (``backend=``): the torch core, every pair of the batch in
+lock step with vectorised tensor operations (any device, float32 by default), and compiled
+Numba kernels (:mod:`hgrasp_torch.perception._icp_numba`), one pair at a time in float64 on
+the CPU, with Horn's quaternion method where the torch core takes an SVD. ``"auto"`` (the
+default) takes the kernels on a CPU: Algorithm 1's screening runs thousands of 16-point
+pairs, where the torch core's time goes into per-operation overhead (146 -> 54 ms an
+observation, the same candidates; ``benchmarks/bench_candidates.py``). The tests run both
+and compare them pair by pair.
 """
 
 from __future__ import annotations

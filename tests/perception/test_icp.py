@@ -1,7 +1,12 @@
-"""Batched ICP: recovery of known transforms, batch = loop, ragged = singles, errors."""
+"""Batched ICP: recovery of known transforms, batch = loop, ragged = singles, errors.
+
+Every test runs on both backends (the torch core and the compiled kernels): the module's
+``icp`` is rebound per backend by the autouse fixture below.
+"""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import pytest
@@ -11,10 +16,19 @@ from hgrasp_torch.exceptions import InputError, PointCloudError, ShapeError
 from hgrasp_torch.perception.icp import (
     ICPResult,
     build_target_index,
-    icp,
     nearest_neighbors,
     transform_points,
 )
+from hgrasp_torch.perception.icp import icp as _icp
+
+icp = _icp  # rebound per backend by the fixture below
+
+
+@pytest.fixture(autouse=True, params=["torch", "numba"])
+def backend(request, monkeypatch):
+    """Runs each test with ``icp`` on one backend."""
+    monkeypatch.setitem(globals(), "icp", functools.partial(_icp, backend=request.param))
+    return request.param
 
 
 def _angle_deg(r_est: torch.Tensor, r_true: torch.Tensor) -> torch.Tensor:
@@ -236,7 +250,9 @@ def test_bad_inputs_raise_typed_errors(shapes):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-def test_runs_on_gpu_and_matches_cpu(shapes):
+def test_runs_on_gpu_and_matches_cpu(shapes, backend):
+    if backend == "numba":
+        pytest.skip("the numba backend is CPU only (the GPU runs the torch core)")
     src, tgt, _, _ = _pairs(shapes, 4, seed=10)
     cpu = icp(src, tgt, max_correspondence_distance=0.02, dtype=torch.float64)
     gpu = icp(src.cuda(), tgt.cuda(), max_correspondence_distance=0.02, dtype=torch.float64)

@@ -1,0 +1,188 @@
+"""The compiled (Numba) ICP kernels against the torch core, an SVD oracle and Algorithm 1.
+
+The two backends run the same algorithm on the same index, one in float32 lock step, the
+other in float64 one pair at a time: their iterates agree to rounding, so these tests
+compare them pair by pair (the torch core in float64 too, where that makes them closer).
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hgrasp_torch.environment import GraspType
+from hgrasp_torch.exceptions import InputError
+from hgrasp_torch.perception import ContactDatabase
+from hgrasp_torch.perception.candidates import find_candidates_by_type
+from hgrasp_torch.perception.icp import build_target_index, icp
+
+icp_mod = importlib.import_module("hgrasp_torch.perception.icp")
+kern = importlib.import_module("hgrasp_torch.perception._icp_numba")
+
+
+def _angle_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    tr = (a.transpose(-1, -2) @ b).diagonal(dim1=-2, dim2=-1).sum(-1)
+    return torch.rad2deg(torch.acos(((tr - 1) / 2).clamp(-1, 1)))
+
+
+def _patch_pairs(shapes, seed: int, b: int = 300, k: int = 16):
+    """Small patches of the bumpy object (``k`` points each, as Algorithm 1 screens), moved
+    off their place by up to 30 degrees and 8 mm, against the whole object."""
+    pts, nrm = shapes.blob(1500)
+    g = torch.Generator().manual_seed(seed)
+    centre = torch.randint(1500, (b,), generator=g)
+    d = torch.cdist(pts[centre], pts)
+    idx = d.topk(3 * k, largest=False).indices[:, torch.randperm(3 * k, generator=g)[:k]]
+    src = pts[idx]  # b x k x 3
+    r = torch.stack([shapes.random_rotation(g, math.radians(30)) for _ in range(b)])
+    mid = src.mean(1, keepdim=True)
+    src = (src - mid) @ r.transpose(1, 2) + mid
+    src = src + 0.008 * (torch.rand(b, 1, 3, generator=g, dtype=torch.float64) - 0.5)
+    return src, pts, nrm
+
+
+@pytest.mark.parametrize("method", ["point_to_point", "point_to_plane"])
+def test_backends_agree_pair_by_pair(shapes, method):
+    src, pts, nrm = _patch_pairs(shapes, seed=3)
+    index = build_target_index(pts[None].float(), target_normals=nrm[None].float())
+    ids = torch.zeros(src.shape[0], dtype=torch.long)
+    kw = dict(max_iterations=15, max_correspondence_distance=0.006, target_ids=ids,
+              method=method, coarse_points=None)
+    a = icp(src, index, backend="torch", dtype=torch.float64, **kw)
+    b = icp(src, index, backend="numba", **kw)
+    ang = _angle_deg(a.rotation, b.rotation)
+    shift = (a.translation - b.translation).norm(dim=1)
+    same = (ang < 1e-4) & (shift < 1e-7)
+    # the same iterates (a pair whose matches tie to rounding may take another path)
+    assert float(same.float().mean()) > 0.97
+    assert float((a.iterations == b.iterations).float().mean()) > 0.97
+    assert torch.allclose(a.rmse[same], b.rmse[same], rtol=1e-6, atol=1e-8)  # 10 nm
+    assert torch.equal(a.converged[same], b.converged[same])
+    # where they differ, neither is worse by much (the same local minima, other rounding)
+    assert float((a.rmse - b.rmse).abs().max()) < 1e-3
+
+
+def test_compiled_kabsch_matches_an_svd_oracle():
+    """Polar Newton with Horn's quaternion fallback against SVD Kabsch, on noisy, thin,
+    planar, collinear and mirrored point sets (the same set as the torch core's test)."""
+    g = torch.Generator().manual_seed(11)
+    b, n = 400, 16
+    x = torch.randn(b, n, 3, generator=g, dtype=torch.float64)
+    scale = torch.ones(b, 3, dtype=torch.float64)
+    scale[100:200, 2] = 0.01
+    scale[200:250, 2] = 0.0
+    scale[250:280, 1:] = 0.0
+    x = x * scale[:, None, :]
+    q = torch.nn.functional.normalize(torch.randn(b, 4, generator=g, dtype=torch.float64), dim=1)
+    rot = torch.stack([_quat(qq) for qq in q])
+    refl = torch.ones(b, dtype=torch.float64)
+    refl[280:340] = -1.0
+    noise = torch.zeros(b, dtype=torch.float64)
+    noise[::2] = 0.05
+    p = x @ (rot * refl[:, None, None]).transpose(1, 2) + noise[:, None, None] * torch.randn(
+        b, n, 3, generator=g, dtype=torch.float64)
+    s = (x - x.mean(1, keepdim=True)).transpose(1, 2) @ (p - p.mean(1, keepdim=True))
+    u, _, vh = torch.linalg.svd(s)
+    d = torch.sign(torch.linalg.det(vh.transpose(1, 2) @ u.transpose(1, 2)))
+    e = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], 1))
+    want = (vh.transpose(1, 2) @ e @ u.transpose(1, 2)).numpy()
+    work = [np.empty((3, 3)), np.empty(9), np.empty(9), np.empty(9), np.empty((4, 4)),
+            np.empty((4, 4))]
+    got = []
+    for i in range(b):
+        kern._kabsch_rotation(s[i].numpy().copy(), *work)
+        got.append(work[0].copy())
+    got = np.stack(got)
+    sn = s.numpy()
+    assert np.allclose(np.swapaxes(got, 1, 2) @ got, np.eye(3), atol=1e-10)
+    assert np.allclose(np.linalg.det(got), 1.0, atol=1e-10)
+    obj = lambda r: (r * np.swapaxes(sn, 1, 2)).sum((1, 2))  # noqa: E731
+    assert np.allclose(obj(got), obj(want), rtol=1e-10, atol=1e-12)
+    unique = np.ones(b, dtype=bool)
+    unique[250:280] = False  # collinear: free about the axis
+    assert np.allclose(got[unique], want[unique], atol=1e-9)
+    # Horn's method alone (the fallback) is an exact maximiser too, on every row
+    horn = []
+    for i in range(b):
+        kern._horn(sn[i].copy(), float(np.linalg.norm(sn[i])), work[0], work[4], work[5])
+        horn.append(work[0].copy())
+    assert np.allclose(obj(np.stack(horn)), obj(want), rtol=1e-10, atol=1e-12)
+
+
+def _quat(q: torch.Tensor) -> torch.Tensor:
+    w, x, y, z = q.tolist()
+    return torch.tensor([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ], dtype=torch.float64)
+
+
+def test_compiled_plane_solve_matches_numpy():
+    g = np.random.default_rng(4)
+    for _ in range(50):
+        j = g.normal(size=(6, 30))
+        a = j @ j.T
+        b = g.normal(size=6)
+        d = np.empty(6)
+        assert kern._solve6(a.copy(), b.copy(), d)
+        assert np.allclose(d, np.linalg.solve(a, b), rtol=1e-9, atol=1e-12)
+    assert not kern._solve6(-np.eye(6), np.ones(6), d)  # not positive definite: LU fallback
+
+
+def test_kernel_constants_equal_the_torch_cores():
+    for name in ("_G", "_G0", "_ACCEL_COS", "_SETTLE", "_REFINE_STEPS", "_MARGIN_EPS",
+                 "_POLAR_DET", "_POLAR_MAX_IT", "_POLAR_TOL"):
+        assert getattr(kern, name) == getattr(icp_mod, name), name
+    assert kern._NN_STEPS == 4 * icp_mod._REFINE_STEPS  # as nearest_neighbors
+
+
+def _two_type_db(shapes):
+    """Pinches of two grasp types between random surface points of the bumpy object."""
+    pts, nrm = shapes.blob(2500)
+    db = ContactDatabase(radius=0.01, merge_tolerance=0.0)
+    pose = torch.tensor([0, 0, 0, 1, 0, 0, 0], dtype=torch.float64)
+    g = torch.Generator().manual_seed(5)
+    for k in range(16):
+        c = pts[torch.randint(2500, (2,), generator=g)]
+        db.add(GraspType.PRECISION if k % 2 else GraspType.POWER, pts,
+               {"thumb": c[:1], "index": c[1:]}, object_pose=pose, object_normals=nrm)
+    return pts, nrm, db
+
+
+def test_algorithm_1_candidates_agree_across_backends(shapes):
+    pts, nrm, db = _two_type_db(shapes)
+    g = torch.Generator().manual_seed(2)
+    keep = torch.randperm(2500, generator=g)[:900]  # a sparser sampling than the patches'
+    cloud = pts[keep] @ shapes.yaw_matrix(0.4).T + torch.tensor([0.01, -0.02, 0.0],
+                                                                dtype=torch.float64)
+    normals = nrm[keep] @ shapes.yaw_matrix(0.4).T
+    kw = dict(normals=normals, yaw_hypotheses=4)
+    types = [GraspType.POWER, GraspType.PRECISION]
+    a = find_candidates_by_type(cloud, db, 12, types,
+                                generator=torch.Generator().manual_seed(1), backend="torch", **kw)
+    b = find_candidates_by_type(cloud, db, 12, types,
+                                generator=torch.Generator().manual_seed(1), backend="numba", **kw)
+    for g in types:
+        ca, cb = a[g], b[g]
+        assert len(ca) > 0
+        same = ca.patch_index == cb.patch_index
+        assert float(same.float().mean()) >= 0.9  # near-ties may pick another patch
+        assert torch.equal(ca.region_masks[same], cb.region_masks[same])
+        assert torch.allclose(ca.contexts[same], cb.contexts[same], atol=1e-12)
+        assert torch.allclose(ca.residuals[same], cb.residuals[same], rtol=1e-3, atol=1e-7)
+        # a different pick is one of nearly equal score
+        assert float((ca.residuals - cb.residuals).abs().max()) < 5e-4
+
+
+def test_backend_is_validated(shapes):
+    src = torch.randn(2, 20, 3, dtype=torch.float64)
+    with pytest.raises(InputError, match="backend"):
+        icp(src, src, backend="cuda")
+    pts, nrm, db = _two_type_db(shapes)
+    with pytest.raises(InputError, match="backend"):
+        find_candidates_by_type(pts, db, 4, backend="fortran")
