@@ -139,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
         for name in ("joint", "screened"):
             cells.append(f"{1000 * cpu[name]:8.1f} ms {cpu['per_type'] / cpu[name]:4.1f}x "
                          f"{res[name]:5.2f}")
-        cells.append(f"{1000 * cpu['torch']:8.1f} ms, compiled {cpu['torch'] / cpu['screened']:4.2f}x")
+        speed = cpu["torch"] / cpu["screened"]
+        cells.append(f"{1000 * cpu['torch']:8.1f} ms, compiled {speed:4.2f}x")
         print(f"{label:>12} | {cells[0]:>18} | {cells[1]:>22} | {cells[2]:>22} | {cells[3]:>26}")
         same = [bool(torch.equal(a.patch_index, b.patch_index)
                      and torch.allclose(a.contexts, b.contexts, atol=1e-9))
