@@ -69,6 +69,7 @@ and compare them pair by pair.
 
 from __future__ import annotations
 
+import warnings
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -495,12 +496,18 @@ _INDEX_ARRAYS: weakref.WeakKeyDictionary[TargetIndex, dict[str, Any]] = (
 
 
 def _numba_kernels() -> Any:
-    """The compiled kernels (imported once; Numba compiles them on first use)."""
+    """The compiled kernels (imported once; Numba compiles them on first use).
+
+    Raises ImportError when Numba is missing or cannot load them (e.g. no writable cache
+    directory: set ``NUMBA_CACHE_DIR``); ``backend="auto"`` then falls back to the torch
+    core, with one warning."""
     if not _NUMBA:
         try:
             from hgrasp_torch.perception import _icp_numba
-        except ImportError as exc:  # numba missing or broken
-            _NUMBA.append(exc)
+        except Exception as exc:  # numba missing, or broken / its cache not writable
+            err = exc if isinstance(exc, ImportError) else ImportError(
+                f"{type(exc).__name__}: {exc}")
+            _NUMBA.append(err)
         else:
             _NUMBA.append(_icp_numba)
     if isinstance(_NUMBA[0], ImportError):
@@ -532,9 +539,16 @@ def _use_numba(backend: str, device: torch.device) -> bool:
         return True
     try:  # auto
         _numba_kernels()
-    except ImportError:
+    except ImportError as exc:
+        if not _WARNED:
+            _WARNED.append(True)
+            warnings.warn(f"icp: the compiled kernels are unavailable ({exc}); using the "
+                          f"torch core (slower on a CPU)", RuntimeWarning, stacklevel=3)
         return False
     return True
+
+
+_WARNED: list[bool] = []
 
 
 def _index_arrays(index: TargetIndex) -> dict[str, Any]:

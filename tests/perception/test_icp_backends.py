@@ -186,3 +186,15 @@ def test_backend_is_validated(shapes):
     pts, nrm, db = _two_type_db(shapes)
     with pytest.raises(InputError, match="backend"):
         find_candidates_by_type(pts, db, 4, backend="fortran")
+
+
+def test_auto_falls_back_to_the_torch_core_when_the_kernels_cannot_load(monkeypatch):
+    src = torch.randn(2, 30, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    monkeypatch.setattr(icp_mod, "_NUMBA", [ImportError("no module named numba")])
+    monkeypatch.setattr(icp_mod, "_WARNED", [])
+    with pytest.warns(RuntimeWarning, match="torch core"):
+        auto = icp(src, src, max_correspondence_distance=0.5)
+    want = icp(src, src, max_correspondence_distance=0.5, backend="torch")
+    assert torch.equal(auto.rotation, want.rotation)  # the torch core ran
+    with pytest.raises(InputError, match="needs numba"):
+        icp(src, src, backend="numba")
