@@ -67,6 +67,61 @@ def random_rotation(generator: torch.Generator, max_angle: float | None = None) 
     return torch.eye(3, dtype=torch.float64) + math.sin(ang) * k + (1 - math.cos(ang)) * k @ k
 
 
+def oracle_kabsch(s: Tensor) -> Tensor:
+    """Kabsch by SVD (independent of the module): argmax_R trace(R S), det R = +1."""
+    u, _, vh = torch.linalg.svd(s)
+    d = torch.sign(torch.linalg.det(vh.transpose(1, 2) @ u.transpose(1, 2)))
+    e = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], 1))
+    return vh.transpose(1, 2) @ e @ u.transpose(1, 2)
+
+
+def random_rotations(g: torch.Generator, b: int) -> Tensor:
+    """``b`` uniformly random rotations, float64."""
+    q = torch.nn.functional.normalize(torch.randn(b, 4, generator=g, dtype=torch.float64), dim=1)
+    w, x, y, z = q.unbind(1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], 1).reshape(b, 3, 3)
+
+
+def kabsch_cases() -> SimpleNamespace:
+    """400 cross-covariances ``S`` of 16-point sets for the Kabsch tests, with the truth.
+
+    Rows 0-99 blobs, 100-199 thin patches (det ratio ~1e-3), 200-249 exactly planar,
+    250-279 collinear (``unique`` is False: R is free about the axis), 280-339 mirror images
+    (the best orthogonal map is improper); every second row has noise 0.05.
+    """
+    g = torch.Generator().manual_seed(11)
+    b, n = 400, 16
+    x = torch.randn(b, n, 3, generator=g, dtype=torch.float64)
+    scale = torch.ones(b, 3, dtype=torch.float64)
+    scale[100:200, 2] = 0.01
+    scale[200:250, 2] = 0.0
+    scale[250:280, 1:] = 0.0
+    x = x * scale[:, None, :]
+    rot = random_rotations(g, b)
+    refl = torch.ones(b, dtype=torch.float64)
+    refl[280:340] = -1.0
+    m = rot * refl[:, None, None]
+    noise = torch.zeros(b, dtype=torch.float64)
+    noise[::2] = 0.05
+    p = x @ m.transpose(1, 2) + noise[:, None, None] * torch.randn(
+        b, n, 3, generator=g, dtype=torch.float64)
+    xc, pc = x - x.mean(1, keepdim=True), p - p.mean(1, keepdim=True)
+    unique = torch.ones(b, dtype=torch.bool)
+    unique[250:280] = False
+    return SimpleNamespace(s=xc.transpose(1, 2) @ pc, rotation=rot, reflected=refl < 0,
+                           noise=noise, unique=unique, oracle=oracle_kabsch)
+
+
+@pytest.fixture
+def kabsch() -> SimpleNamespace:
+    """:func:`kabsch_cases` (with the SVD oracle as ``oracle``)."""
+    return kabsch_cases()
+
+
 @pytest.fixture
 def shapes() -> SimpleNamespace:
     """The helpers above: ``blob``, ``blob_directions``, ``yaw_matrix``, ``random_rotation``."""

@@ -403,57 +403,22 @@ def test_match_margin_is_a_safe_move_bound(shapes):
     assert bool((d2[kept, 0] > d2[kept, 1:].min(1).values).all())
 
 
-def _oracle_kabsch(s: torch.Tensor) -> torch.Tensor:
-    """Kabsch by SVD (independent of the module): argmax_R trace(R S), det R = +1."""
-    u, _, vh = torch.linalg.svd(s)
-    d = torch.sign(torch.linalg.det(vh.transpose(1, 2) @ u.transpose(1, 2)))
-    e = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], 1))
-    return vh.transpose(1, 2) @ e @ u.transpose(1, 2)
-
-
-def _random_rotations(g: torch.Generator, b: int) -> torch.Tensor:
-    q = torch.nn.functional.normalize(torch.randn(b, 4, generator=g, dtype=torch.float64), dim=1)
-    w, x, y, z = q.unbind(1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], 1).reshape(b, 3, 3)
-
-
-def test_closed_form_kabsch_matches_an_svd_oracle(monkeypatch):
+def test_closed_form_kabsch_matches_an_svd_oracle(monkeypatch, kabsch):
     """The polar (Newton) Kabsch equals SVD Kabsch on random rotations with noise, thin
     patches, reflections and planar / collinear point sets; only the reflected and
     degenerate rows fall back to the SVD."""
     import importlib
 
     icp_mod = importlib.import_module("hgrasp_torch.perception.icp")
-    g = torch.Generator().manual_seed(11)
-    b, n = 400, 16
-    x = torch.randn(b, n, 3, generator=g, dtype=torch.float64)
-    # thickness along z: blobs, thin patches (det ratio ~1e-3), exactly planar, collinear
-    scale = torch.ones(b, 3, dtype=torch.float64)
-    scale[100:200, 2] = 0.01
-    scale[200:250, 2] = 0.0
-    scale[250:280, 1:] = 0.0
-    x = x * scale[:, None, :]
-    rot = _random_rotations(g, b)
-    refl = torch.ones(b, dtype=torch.float64)
-    refl[280:340] = -1.0  # the data are a mirror image: the best orthogonal map is improper
-    m = rot * refl[:, None, None]
-    noise = torch.zeros(b, dtype=torch.float64)
-    noise[::2] = 0.05
-    p = x @ m.transpose(1, 2) + noise[:, None, None] * torch.randn(
-        b, n, 3, generator=g, dtype=torch.float64)
-    xc, pc = x - x.mean(1, keepdim=True), p - p.mean(1, keepdim=True)
-    s = xc.transpose(1, 2) @ pc
+    s, rot, noise, unique = kabsch.s, kabsch.rotation, kabsch.noise, kabsch.unique
+    b = s.shape[0]
 
     svd_rows = []
     real_svd = icp_mod._kabsch_svd
     monkeypatch.setattr(icp_mod, "_kabsch_svd", lambda a: (svd_rows.append(a.shape[0]),
                                                              real_svd(a))[1])
     r = icp_mod._kabsch_rotation(s)
-    want = _oracle_kabsch(s)
+    want = kabsch.oracle(s)
     eye = torch.eye(3, dtype=torch.float64)
     assert torch.allclose(r.transpose(1, 2) @ r, eye.expand(b, 3, 3), atol=1e-10)
     assert torch.allclose(torch.linalg.det(r), torch.ones(b, dtype=torch.float64), atol=1e-10)
@@ -461,11 +426,9 @@ def test_closed_form_kabsch_matches_an_svd_oracle(monkeypatch):
     # free about their axis), and R itself is the oracle's where it is unique
     obj = lambda q: (q * s.transpose(1, 2)).sum((1, 2))  # noqa: E731
     assert torch.allclose(obj(r), obj(want), rtol=1e-10, atol=1e-12)
-    unique = torch.ones(b, dtype=torch.bool)
-    unique[250:280] = False
     assert torch.allclose(r[unique], want[unique], atol=1e-9)
     # the noise-free, proper rows recover the rotation itself
-    clean = (noise == 0) & (refl > 0) & unique
+    clean = (noise == 0) & ~kabsch.reflected & unique
     assert torch.allclose(r[clean], rot[clean], atol=1e-9)
     # the closed form served every row with a clearly positive det S (more than 240 here);
     # planar, collinear and mirrored ones (and thin noisy ones, where the noise makes the

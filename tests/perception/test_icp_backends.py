@@ -66,60 +66,33 @@ def test_backends_agree_pair_by_pair(shapes, method):
     assert float((a.rmse - b.rmse).abs().max()) < 1e-3
 
 
-def test_compiled_kabsch_matches_an_svd_oracle():
+def test_compiled_kabsch_matches_an_svd_oracle(kabsch):
     """Polar Newton with Horn's quaternion fallback against SVD Kabsch, on noisy, thin,
-    planar, collinear and mirrored point sets (the same set as the torch core's test)."""
-    g = torch.Generator().manual_seed(11)
-    b, n = 400, 16
-    x = torch.randn(b, n, 3, generator=g, dtype=torch.float64)
-    scale = torch.ones(b, 3, dtype=torch.float64)
-    scale[100:200, 2] = 0.01
-    scale[200:250, 2] = 0.0
-    scale[250:280, 1:] = 0.0
-    x = x * scale[:, None, :]
-    q = torch.nn.functional.normalize(torch.randn(b, 4, generator=g, dtype=torch.float64), dim=1)
-    rot = torch.stack([_quat(qq) for qq in q])
-    refl = torch.ones(b, dtype=torch.float64)
-    refl[280:340] = -1.0
-    noise = torch.zeros(b, dtype=torch.float64)
-    noise[::2] = 0.05
-    p = x @ (rot * refl[:, None, None]).transpose(1, 2) + noise[:, None, None] * torch.randn(
-        b, n, 3, generator=g, dtype=torch.float64)
-    s = (x - x.mean(1, keepdim=True)).transpose(1, 2) @ (p - p.mean(1, keepdim=True))
-    u, _, vh = torch.linalg.svd(s)
-    d = torch.sign(torch.linalg.det(vh.transpose(1, 2) @ u.transpose(1, 2)))
-    e = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], 1))
-    want = (vh.transpose(1, 2) @ e @ u.transpose(1, 2)).numpy()
+    planar, collinear and mirrored point sets (the torch core's test set)."""
+    sn = kabsch.s.numpy()
+    b = sn.shape[0]
+    want = kabsch.oracle(kabsch.s).numpy()
     work = [np.empty((3, 3)), np.empty(9), np.empty(9), np.empty(9), np.empty((4, 4)),
             np.empty((4, 4))]
     got = []
     for i in range(b):
-        kern._kabsch_rotation(s[i].numpy().copy(), *work)
+        kern._kabsch_rotation(sn[i].copy(), *work)
         got.append(work[0].copy())
     got = np.stack(got)
-    sn = s.numpy()
     assert np.allclose(np.swapaxes(got, 1, 2) @ got, np.eye(3), atol=1e-10)
     assert np.allclose(np.linalg.det(got), 1.0, atol=1e-10)
     obj = lambda r: (r * np.swapaxes(sn, 1, 2)).sum((1, 2))  # noqa: E731
     assert np.allclose(obj(got), obj(want), rtol=1e-10, atol=1e-12)
-    unique = np.ones(b, dtype=bool)
-    unique[250:280] = False  # collinear: free about the axis
+    unique = kabsch.unique.numpy()  # collinear rows are free about the axis
     assert np.allclose(got[unique], want[unique], atol=1e-9)
+    clean = ((kabsch.noise == 0) & ~kabsch.reflected & kabsch.unique).numpy()
+    assert np.allclose(got[clean], kabsch.rotation.numpy()[clean], atol=1e-9)
     # Horn's method alone (the fallback) is an exact maximiser too, on every row
     horn = []
     for i in range(b):
         kern._horn(sn[i].copy(), float(np.linalg.norm(sn[i])), work[0], work[4], work[5])
         horn.append(work[0].copy())
     assert np.allclose(obj(np.stack(horn)), obj(want), rtol=1e-10, atol=1e-12)
-
-
-def _quat(q: torch.Tensor) -> torch.Tensor:
-    w, x, y, z = q.tolist()
-    return torch.tensor([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ], dtype=torch.float64)
 
 
 def test_compiled_plane_solve_matches_numpy():
