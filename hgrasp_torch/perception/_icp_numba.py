@@ -331,8 +331,7 @@ def _transform(x, r, t, ln, y):
 @njit(**_OPTS)
 def icp_kernel(xc, lens, tid, r0, t0, caps, flat, normals, nbr, k_near, inv_sep, local_table,
                local_inv_cell, coarse_lo, coarse_inv, coarse_table, spacing, max_iter, tol,
-               gate2, accel, plane, near, out_r, out_t, out_rmse, out_fit, out_conv, out_it,
-               out_cur):
+               gate2, accel, plane, near, out_r, out_t, out_rmse, out_fit, out_conv, out_it):
     """The torch core's loop, one pair at a time (see the module docstring).
 
     ``xc``: ``B x n x 3`` centred sources (``lens``), ``r0``/``t0``: the internal initial
@@ -554,18 +553,16 @@ def icp_kernel(xc, lens, tid, r0, t0, caps, flat, normals, nbr, k_near, inv_sep,
         out_fit[p] = fit
         out_conv[p] = done_conv
         out_it[p] = it
-        for i in range(ln):
-            out_cur[p, i] = cur[i]
 
 
 @njit(**_OPTS)
-def plane_score_kernel(src, lens, rot, trans, start, centroid, tid, flat, nbr, coarse_lo,
+def plane_score_kernel(src, lens, rot, trans, centroid, tid, flat, nbr, coarse_lo,
                        coarse_inv, coarse_table, target, target_normals, base, gate2, out):
     """Truncated point-to-plane RMSE of each moved source (``candidates._plane_score``).
 
     Each valid point of ``src[b]`` (original coordinates), moved by ``rot[b]``,
-    ``trans[b]``, is matched by greedy descent (at most 32 steps on the full graph) from
-    ``start[b, i]`` (a flat index), or from the coarse grid where that is negative;
+    ``trans[b]``, is matched as :func:`~hgrasp_torch.perception.icp.nearest_neighbors`
+    does: from the coarse grid, by greedy descent (at most 32 steps on the full graph);
     ``target``/``target_normals`` are the target's original points and normals, whose row
     of flat index ``f`` is ``f - base[b]``.
     """
@@ -583,9 +580,7 @@ def plane_score_kernel(src, lens, rot, trans, start, centroid, tid, flat, nbr, c
             q0 = m0 - centroid[tt, 0]
             q1 = m1 - centroid[tt, 1]
             q2 = m2 - centroid[tt, 2]
-            c = start[p, i]
-            if c < 0:
-                c = _coarse(coarse_lo, coarse_inv, coarse_table, tt, q0, q1, q2)
+            c = _coarse(coarse_lo, coarse_inv, coarse_table, tt, q0, q1, q2)
             c = _greedy_until(flat, nbr, k_full, c, q0, q1, q2, _NN_STEPS)
             if _d2(flat, c, q0, q1, q2) <= gate2:
                 j = c - base[p]

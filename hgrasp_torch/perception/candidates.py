@@ -181,7 +181,7 @@ def _plane_score_compiled(src: Tensor, lengths: Tensor, rot: Tensor, trans: Tens
     zeros = np.zeros(b, dtype=np.int64)
     _numba_kernels().plane_score_kernel(
         f64(src), lengths.to(torch.long).contiguous().numpy(), f64(rot), f64(trans),
-        np.full(src.shape[:2], -1, dtype=np.int64), a["centroid"], zeros, a["flat"], a["nbr"],
+        a["centroid"], zeros, a["flat"], a["nbr"],
         a["coarse_lo"], a["coarse_inv"], a["coarse_table"], f64(target), f64(target_normals),
         zeros, float(gate) ** 2, out,
     )

@@ -490,6 +490,7 @@ _ONES3: dict[tuple[torch.dtype, torch.device], Tensor] = {}
 
 _BACKENDS = ("auto", "torch", "numba")
 _NUMBA: list[Any] = []  # the kernels module once imported (or an ImportError)
+_WARNED: list[bool] = []  # the fallback's warning was given
 _INDEX_ARRAYS: weakref.WeakKeyDictionary[TargetIndex, dict[str, Any]] = (
     weakref.WeakKeyDictionary()
 )
@@ -548,9 +549,6 @@ def _use_numba(backend: str, device: torch.device) -> bool:
     return True
 
 
-_WARNED: list[bool] = []
-
-
 def _index_arrays(index: TargetIndex) -> dict[str, Any]:
     """The index as float64 / int64 NumPy arrays for the kernels (cached per index)."""
     got = _INDEX_ARRAYS.get(index)
@@ -581,12 +579,11 @@ def _numba_loop(
     index: TargetIndex, xc: Tensor, xl: Tensor, tid: Tensor, r0: Tensor, ti0: Tensor,
     caps: Tensor, max_iterations: int, tolerance: float, gate2: float, accel: float,
     plane: bool, near: bool,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """The iterations by the compiled kernel (float64, CPU); also returns the final
-    matches (``B x n`` flat indices; -1 on padding)."""
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The iterations by the compiled kernel (float64, CPU)."""
     kern = _numba_kernels()
     a = _index_arrays(index)
-    b, n, _ = xc.shape
+    b = xc.shape[0]
     np_ = lambda t, dt: t.detach().to(dt).contiguous().numpy()  # noqa: E731
     out_r = np.empty((b, 3, 3))
     out_t = np.empty((b, 3))
@@ -594,17 +591,16 @@ def _numba_loop(
     out_fit = np.empty(b)
     out_conv = np.zeros(b, dtype=np.bool_)
     out_it = np.zeros(b, dtype=np.int64)
-    out_cur = np.full((b, n), -1, dtype=np.int64)
     kern.icp_kernel(
         np_(xc, torch.float64), np_(xl, torch.long), np_(tid, torch.long),
         np_(r0, torch.float64), np_(ti0, torch.float64), np_(caps, torch.long),
         a["flat"], a["normals"], a["nbr"], a["k_near"], a["inv_sep"], a["local_table"],
         a["local_inv_cell"], a["coarse_lo"], a["coarse_inv"], a["coarse_table"],
         a["spacing"], max_iterations, tolerance, gate2, accel, plane, near,
-        out_r, out_t, out_rmse, out_fit, out_conv, out_it, out_cur,
+        out_r, out_t, out_rmse, out_fit, out_conv, out_it,
     )
     t = torch.from_numpy
-    return t(out_r), t(out_t), t(out_rmse), t(out_fit), t(out_conv), t(out_it), t(out_cur)
+    return t(out_r), t(out_t), t(out_rmse), t(out_fit), t(out_conv), t(out_it)
 
 
 def _sqdist(a: Tensor, b: Tensor) -> Tensor:
@@ -1059,7 +1055,7 @@ def _icp_core(
         if _caps is None else _caps.to(dev).clamp(1, int(max_iterations))
     )
     if compiled:
-        out_r, out_t, out_rmse, out_fit, out_conv, out_it, _ = _numba_loop(
+        out_r, out_t, out_rmse, out_fit, out_conv, out_it = _numba_loop(
             index, xc, xl, tid, r0, ti0, caps, int(max_iterations), float(tolerance), gate2,
             accel, plane, near,
         )
