@@ -591,3 +591,45 @@ def plane_score_kernel(src, lens, rot, trans, centroid, tid, flat, nbr, coarse_l
             else:
                 sse += gate2
         out[p] = math.sqrt(sse / ln)
+
+
+@njit(**_OPTS)
+def region_masks_kernel(pc, moved, usable, labels, r2, masks):
+    """Algorithm 1's finger regions: ``masks[c, f, i]`` is set where the nearest usable
+    moved patch point of candidate ``c`` to cloud point ``i`` lies within ``sqrt(r2)`` and
+    belongs to finger ``f`` (``labels``). ``pc``: ``n x 3``, ``moved``: ``C x P x 3``, both
+    centred on the cloud. Cloud points outside a candidate's box of moved points, grown by
+    the radius, cannot be within it and are skipped."""
+    c_all, p_max, _ = moved.shape
+    n = pc.shape[0]
+    r = math.sqrt(r2)
+    for c in range(c_all):
+        lo0 = lo1 = lo2 = np.inf
+        hi0 = hi1 = hi2 = -np.inf
+        for j in range(p_max):
+            if usable[c, j]:
+                lo0 = min(lo0, moved[c, j, 0])
+                lo1 = min(lo1, moved[c, j, 1])
+                lo2 = min(lo2, moved[c, j, 2])
+                hi0 = max(hi0, moved[c, j, 0])
+                hi1 = max(hi1, moved[c, j, 1])
+                hi2 = max(hi2, moved[c, j, 2])
+        for i in range(n):
+            x0, x1, x2 = pc[i, 0], pc[i, 1], pc[i, 2]
+            if (x0 < lo0 - r or x0 > hi0 + r or x1 < lo1 - r or x1 > hi1 + r
+                    or x2 < lo2 - r or x2 > hi2 + r):
+                continue
+            best = np.inf
+            arg = -1
+            for j in range(p_max):
+                if not usable[c, j]:
+                    continue
+                a = moved[c, j, 0] - x0
+                b = moved[c, j, 1] - x1
+                e = moved[c, j, 2] - x2
+                d = a * a + b * b + e * e
+                if d < best:
+                    best = d
+                    arg = j
+            if arg >= 0 and best <= r2:
+                masks[c, labels[c, arg], i] = True

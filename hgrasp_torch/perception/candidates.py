@@ -188,6 +188,65 @@ def _plane_score_compiled(src: Tensor, lengths: Tensor, rot: Tensor, trans: Tens
     return torch.from_numpy(out).to(src.dtype)
 
 
+_SOURCE_CACHE: list[tuple[Any, ...]] = []  # the last call's (key, patches, arrays)
+
+
+def _sources(patches: list[tuple[int, int, ContactPatch]], fingers: tuple[str, ...],
+             dev: torch.device, dt: torch.dtype) -> tuple[Tensor, ...]:
+    """The padded source arrays of ``(type slot, index, patch)`` entries: types, lengths,
+    ``M x P x 3`` points, finger labels in ``fingers``' order (-1: not configured), the
+    padding mask, centroids and each point's distance to its centroid.
+
+    A learner searches the same database trial after trial, so the last call's arrays are
+    kept and reused while the patches are the same objects (a database replaces a patch
+    object whenever it changes one; the arrays are never written to)."""
+    key = (tuple((t, j, id(p)) for t, j, p in patches), fingers, dev, dt)
+    if _SOURCE_CACHE and _SOURCE_CACHE[0][0] == key:
+        return _SOURCE_CACHE[0][2]
+    m_count = len(patches)
+    p_type = torch.tensor([t for t, _, _ in patches], device=dev)
+    p_len = torch.tensor([p.points.shape[0] for _, _, p in patches], device=dev)
+    p_max = int(p_len.max())
+    src = torch.zeros(m_count, p_max, 3, dtype=dt, device=dev)
+    lab = torch.full((m_count, p_max), -1, dtype=torch.long, device=dev)
+    for k, (_, _, p) in enumerate(patches):
+        src[k, : p.points.shape[0]] = p.points.to(device=dev, dtype=dt)
+        remap = torch.tensor(
+            [fingers.index(f) if f in fingers else -1 for f in p.fingers], device=dev
+        )
+        lab[k, : p.points.shape[0]] = remap[p.labels.to(dev)]
+    p_valid = torch.arange(p_max, device=dev)[None, :] < p_len[:, None]
+    p_cent = (src * p_valid[..., None]).sum(1) / p_len[:, None].to(dt)
+    p_rad = torch.where(p_valid, (src - p_cent[:, None]).norm(dim=-1), torch.zeros((), dtype=dt))
+    out = (p_type, p_len, src, lab, p_valid, p_cent, p_rad)
+    # the patch objects are held with the key, so their ids cannot be reused meanwhile
+    _SOURCE_CACHE[:] = [(key, [p for _, _, p in patches], out)]
+    return out
+
+
+def _region_masks(pc: Tensor, mc: Tensor, usable: Tensor, mlab: Tensor, r_region: float,
+                  masks: Tensor) -> None:
+    """Fills ``masks`` (``C x F x n``): cloud point ``i`` (``pc``) is in finger ``f``'s
+    region of candidate ``c`` when its nearest usable moved patch point (``mc``, ``C x P x
+    3``) is within ``r_region`` and labelled ``f``."""
+    n, f_count = pc.shape[0], masks.shape[1]
+    # |p - m|^2 = |p|^2 + (|m|^2 - 2 p.m): the bracket is one addmm over all candidates'
+    # moved points at once (unusable ones get |m|^2 = inf), and |p|^2, the same for every
+    # m, is added after the min
+    m_sq = mc.square().sum(-1).masked_fill(~usable, float("inf"))  # C x P
+    p_sq = pc.square().sum(-1)  # n
+    chunk = max(1, (1 << 22) // max(1, n * mc.shape[1]))
+    for s in range(0, mc.shape[0], chunk):
+        mm = mc[s : s + chunk]
+        c = mm.shape[0]
+        d = torch.addmm(m_sq[s : s + chunk].reshape(1, -1), pc, mm.reshape(-1, 3).T, alpha=-2.0)
+        dmin, arg = d.view(n, c, -1).min(dim=2)  # n x c
+        near_lab = mlab[s : s + chunk].gather(1, arg.T)  # c x n
+        close = (dmin.T + p_sq) <= r_region**2
+        for f in range(f_count):
+            masks[s : s + chunk, f] = close & (near_lab == f)
+
+
 def _empty(cloud: Tensor, fingers: tuple[str, ...], g: GraspType, dropped: int) -> GraspCandidates:
     n, f = cloud.shape[0], len(fingers)
     z = lambda *s: torch.zeros(*s, dtype=cloud.dtype, device=cloud.device)  # noqa: E731
@@ -349,21 +408,8 @@ def find_candidates_by_type(
 
     # sources: every active type's patches, padded; finger labels in the configured order
     patches = [(t, j, p) for t, g in enumerate(active) for j, p in found[g]]
-    m_count = len(patches)
-    p_type = torch.tensor([t for t, _, _ in patches], device=dev)
-    p_len = torch.tensor([p.points.shape[0] for _, _, p in patches], device=dev)
-    p_max = int(p_len.max())
-    src = torch.zeros(m_count, p_max, 3, dtype=dt, device=dev)
-    lab = torch.full((m_count, p_max), -1, dtype=torch.long, device=dev)
-    for k, (_, _, p) in enumerate(patches):
-        src[k, : p.points.shape[0]] = p.points.to(device=dev, dtype=dt)
-        remap = torch.tensor(
-            [fingers.index(f) if f in fingers else -1 for f in p.fingers], device=dev
-        )
-        lab[k, : p.points.shape[0]] = remap[p.labels.to(dev)]
-    p_valid = torch.arange(p_max, device=dev)[None, :] < p_len[:, None]
-    p_cent = (src * p_valid[..., None]).sum(1) / p_len[:, None].to(dt)
-    p_rad = torch.where(p_valid, (src - p_cent[:, None]).norm(dim=-1), torch.zeros((), dtype=dt))
+    p_type, p_len, src, lab, p_valid, p_cent, p_rad = _sources(patches, fingers, dev, dt)
+    p_max = src.shape[1]
 
     # subsets around random seeds shared by all types, sized per type: group q = t * N + i;
     # a subset fixes where its pairs start (their patch centroid on the subset's centroid)
@@ -446,24 +492,19 @@ def find_candidates_by_type(
     mlab = lab[kbest]
     usable = p_valid[kbest] & (mlab >= 0)
     f_count, c_all = len(fingers), kbest.numel()
-    # |p - m|^2 = |p|^2 + (|m|^2 - 2 p.m): the bracket is one addmm over all candidates'
-    # moved points at once (unusable ones get |m|^2 = inf), and |p|^2, the same for every
-    # m, is added after the min (coordinates centred on the cloud against cancellation)
     masks = torch.zeros(c_all, f_count, n, dtype=torch.bool, device=dev)
     mid = pts.mean(0)
-    pc, mc = pts - mid, moved - mid
-    m_sq = mc.square().sum(-1).masked_fill(~usable, float("inf"))  # T*N x P
-    p_sq = pc.square().sum(-1)  # n
-    chunk = max(1, (1 << 22) // max(1, n * mc.shape[1]))
-    for s in range(0, c_all, chunk):
-        mm = mc[s : s + chunk]
-        c = mm.shape[0]
-        d = torch.addmm(m_sq[s : s + chunk].reshape(1, -1), pc, mm.reshape(-1, 3).T, alpha=-2.0)
-        dmin, arg = d.view(n, c, -1).min(dim=2)  # n x c
-        near_lab = mlab[s : s + chunk].gather(1, arg.T)  # c x n
-        close = (dmin.T + p_sq) <= r_region**2
-        for f in range(f_count):
-            masks[s : s + chunk, f] = close & (near_lab == f)
+    pc, mc = pts - mid, moved - mid  # coordinates centred on the cloud (less cancellation)
+    if compiled:
+        from hgrasp_torch.perception.icp import _numba_kernels
+
+        f64 = lambda t: t.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
+        _numba_kernels().region_masks_kernel(
+            f64(pc), f64(mc), usable.contiguous().numpy(), mlab.contiguous().numpy(),
+            float(r_region) ** 2, masks.numpy(),
+        )
+    else:
+        _region_masks(pc, mc, usable, mlab, r_region, masks)
     counts = masks.sum(2)  # T*N x F
     w = masks.to(dt)
     centers = (w @ pts) / counts.clamp_min(1)[..., None].to(dt)

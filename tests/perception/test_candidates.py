@@ -256,3 +256,41 @@ def test_region_masks_match_a_brute_force_oracle(shapes):
         for f in range(2):
             want = (dmin <= radius) & (lab[arg] == f)
             assert torch.equal(cands.region_masks[i, f], want), (i, f)
+
+
+def test_cached_sources_follow_the_database(shapes):
+    """The padded patch arrays are reused between calls while the database holds the same
+    patch objects, and rebuilt once it changes: every call equals a call from scratch."""
+    import importlib
+
+    cand = importlib.import_module("hgrasp_torch.perception.candidates")
+    db = _many(shapes, [(GraspType.PRECISION, d) for d in PINCHES[:3]])
+    pts, nrm = _sample(shapes, 1200, seed=4)
+
+    def run(fresh: bool):
+        if fresh:
+            cand._SOURCE_CACHE.clear()
+        return find_grasp_candidates(pts, db, 8, generator=torch.Generator().manual_seed(2),
+                                     normals=nrm)
+
+    def same(a, b):
+        return (torch.equal(a.patch_index, b.patch_index) and torch.equal(a.contexts, b.contexts)
+                and torch.equal(a.residuals, b.residuals))
+
+    first = run(True)
+    cached = cand._SOURCE_CACHE[0][2]
+    assert same(run(False), first) and cand._SOURCE_CACHE[0][2] is cached  # reused
+    # a new patch (a pinch elsewhere) changes the arrays and possibly the result
+    full, _ = shapes.blob(2500)
+    at = lambda d: full[(torch.nn.functional.normalize(full - CENTRE, dim=1)  # noqa: E731
+                         @ torch.nn.functional.normalize(torch.tensor(d, dtype=torch.float64),
+                                                         dim=0)).argmax()]
+    nrm_full = shapes.blob(2500)[1]
+    db.add(GraspType.PRECISION, full, {"thumb": at(PINCHES[4][0])[None],
+                                       "index": at(PINCHES[4][1])[None]},
+           object_pose=torch.tensor([0, 0, 0, 1, 0, 0, 0], dtype=torch.float64),
+           object_normals=nrm_full)
+    after = run(False)
+    assert cand._SOURCE_CACHE[0][2] is not cached
+    assert cand._SOURCE_CACHE[0][2][2].shape[0] == 4  # four patches now
+    assert same(after, run(True))

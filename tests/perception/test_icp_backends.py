@@ -171,3 +171,22 @@ def test_auto_falls_back_to_the_torch_core_when_the_kernels_cannot_load(monkeypa
     assert torch.equal(auto.rotation, want.rotation)  # the torch core ran
     with pytest.raises(InputError, match="needs numba"):
         icp(src, src, backend="numba")
+
+
+def test_compiled_region_masks_equal_the_torch_ones():
+    """The finger-region kernel (box pruning, then the nearest usable moved point) against
+    the torch GEMM version, on random candidates with unusable and unlabelled points."""
+    cand = importlib.import_module("hgrasp_torch.perception.candidates")
+    g = torch.Generator().manual_seed(7)
+    pc = 0.03 * torch.randn(700, 3, generator=g, dtype=torch.float64)
+    mc = 0.01 * torch.randn(9, 120, 3, generator=g, dtype=torch.float64)
+    mc = mc + 0.04 * torch.randn(9, 1, 3, generator=g, dtype=torch.float64)
+    labels = torch.randint(-1, 3, (9, 120), generator=g)
+    usable = (labels >= 0) & (torch.rand(9, 120, generator=g) > 0.1)
+    want = torch.zeros(9, 3, 700, dtype=torch.bool)
+    cand._region_masks(pc, mc, usable, labels, 0.01, want)
+    got = torch.zeros_like(want)
+    kern.region_masks_kernel(pc.numpy(), mc.contiguous().numpy(), usable.numpy(),
+                             labels.numpy(), 0.01**2, got.numpy())
+    assert 100 < int(want.sum()) < 3000  # regions neither empty nor everything
+    assert torch.equal(got, want)
