@@ -1028,6 +1028,9 @@ def _icp_core(
         if t0.shape[-1] != 3 or t0.dim() not in (1, 2):
             raise ShapeError(f"icp: expected init_translation B x 3, got {tuple(t0.shape)}")
         t0 = t0.expand(b, 3)
+    if not (bool(torch.isfinite(r0).all()) and bool(torch.isfinite(t0).all())):
+        # (the kernels index grids by the moved points: they must never see a NaN)
+        raise PointCloudError("icp: the initial transform has non-finite values")
     gate2 = float("inf") if max_correspondence_distance is None else float(
         max_correspondence_distance
     ) ** 2

@@ -247,6 +247,10 @@ def test_bad_inputs_raise_typed_errors(shapes):
         icp(src, tgt, max_correspondence_distance=-1.0)
     with pytest.raises(InputError, match="target_ids"):
         icp(src, tgt, target_ids=[0, 5])
+    with pytest.raises(PointCloudError, match="initial transform"):
+        icp(src, tgt, init_translation=torch.tensor([0.0, float("nan"), 0.0]))
+    with pytest.raises(PointCloudError, match="initial transform"):
+        icp(src, tgt, init_rotation=torch.full((3, 3), float("inf")), coarse_points=0)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
