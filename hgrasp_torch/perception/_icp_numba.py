@@ -363,6 +363,8 @@ def icp_kernel(xc, lens, tid, r0, t0, caps, flat, normals, nbr, k_near, inv_sep,
     nxt = np.empty(9)
     am = np.empty((6, 6))
     bv = np.empty(6)
+    a_keep = np.empty((6, 6))
+    b_keep = np.empty(6)
     dv = np.empty(6)
     jac = np.empty(6)
     mv = np.empty(6)
@@ -430,10 +432,10 @@ def icp_kernel(xc, lens, tid, r0, t0, caps, flat, normals, nbr, k_near, inv_sep,
                     lam = 1e-9 * max(tr, 1e-18)
                     for a in range(6):
                         am[a, a] += lam
-                    a_copy = am.copy()
-                    b_copy = bv.copy()
+                    a_keep[:, :] = am
+                    b_keep[:] = bv
                     if not _solve6(am, bv, dv):
-                        dv[:] = np.linalg.solve(a_copy, b_copy)
+                        dv[:] = np.linalg.solve(a_keep, b_keep)
                     _rodrigues(-dv[0], -dv[1], -dv[2], dr)
                     _matmul3(dr, r, rn)
                     for a in range(3):
