@@ -347,6 +347,9 @@ def run_learning(
                                       **options.extra_meta})
         target = config.trials
     limit_threads(config.threads)
+    from hgrasp_torch.perception import warm_up
+
+    warm_up()  # compile the ICP kernels here, not in the first trial's perception
     try:
         env = (options.env_factory or make_environment)(config)
         every = config.record.checkpoint_every

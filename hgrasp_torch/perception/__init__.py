@@ -27,6 +27,7 @@ from hgrasp_torch.perception.candidates import (
     context_dim,
     find_candidates_by_type,
     find_grasp_candidates,
+    warm_up,
 )
 from hgrasp_torch.perception.cloud import (
     OutlierResult,
@@ -79,6 +80,7 @@ __all__ = [
     "context_dim",
     "find_candidates_by_type",
     "find_grasp_candidates",
+    "warm_up",
     "CandidateFrame",
     "quaternion_multiply",
 ]

@@ -65,7 +65,8 @@ from hgrasp_torch.perception.icp import (
     transform_points,
 )
 
-__all__ = ["GraspCandidates", "find_grasp_candidates", "find_candidates_by_type", "context_dim"]
+__all__ = ["GraspCandidates", "find_grasp_candidates", "find_candidates_by_type", "context_dim",
+           "warm_up"]
 
 
 def context_dim(fingers: Sequence[str]) -> int:
@@ -543,3 +544,28 @@ def find_candidates_by_type(
             num_dropped=dropped,
         )
     return out
+
+
+def warm_up(backend: str = "auto") -> bool:
+    """Compiles the ICP kernels now, by one small search on a synthetic sphere (all the
+    kernels, through the same calls as a real search), so a learner's first trial does not
+    pay the compilation (about 15 s after an install; well under a second once cached).
+
+    Returns:
+        whether the compiled kernels are in use (``False``: the torch core, nothing to do).
+    """
+    if not _use_numba(backend, torch.device("cpu")):
+        return False
+    n = 400
+    i = torch.arange(n, dtype=torch.float64) + 0.5
+    phi, th = torch.acos(1 - 2 * i / n), math.pi * (1 + 5**0.5) * i
+    nrm = torch.stack([phi.sin() * th.cos(), phi.sin() * th.sin(), phi.cos()], 1)
+    pts = 0.03 * nrm
+    db = ContactDatabase(radius=0.01)
+    for g in (GraspType.PRECISION, GraspType.POWER):
+        db.add(g, pts, {"thumb": pts[:1], "index": pts[n // 2 : n // 2 + 1]},
+               object_normals=nrm)
+    find_candidates_by_type(pts, db, 2, (GraspType.PRECISION, GraspType.POWER), normals=nrm,
+                            generator=torch.Generator().manual_seed(0), yaw_hypotheses=2,
+                            screen_keep=1, backend=backend)
+    return True

@@ -190,3 +190,39 @@ def test_compiled_region_masks_equal_the_torch_ones():
                              labels.numpy(), 0.01**2, got.numpy())
     assert 100 < int(want.sum()) < 3000  # regions neither empty nor everything
     assert torch.equal(got, want)
+
+
+def test_warm_up_compiles_what_a_search_needs():
+    """In a fresh process, after ``warm_up()`` a default search (as the learner calls it)
+    compiles nothing more: the warm-up took the same signatures."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import importlib, math, torch
+        from hgrasp_torch.environment import GraspType
+        from hgrasp_torch.perception import ContactDatabase, find_candidates_by_type, warm_up
+        kern = importlib.import_module("hgrasp_torch.perception._icp_numba")
+        assert warm_up()
+        names = ("icp_kernel", "plane_score_kernel", "region_masks_kernel")
+        before = {k: len(getattr(kern, k).signatures) for k in names}
+        assert all(before.values()), before
+        g = torch.Generator().manual_seed(0)
+        v = torch.nn.functional.normalize(torch.randn(900, 3, generator=g,
+                                                      dtype=torch.float64), dim=1)
+        pts = v * (0.03 + 0.005 * v[:, :1])
+        db = ContactDatabase(radius=0.01)
+        for k in range(6):
+            c = pts[torch.randint(900, (2,), generator=g)]
+            db.add(list(GraspType)[k % 3], pts, {"thumb": c[:1], "index": c[1:]},
+                   object_normals=v)
+        find_candidates_by_type(pts.numpy(), db, 5, normals=v.numpy(), generator=g,
+                                camera_position=[0.0, 0.0, 1.0])
+        after = {k: len(getattr(kern, k).signatures) for k in names}
+        assert after == before, (before, after)
+        print("ok")
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-2000:]
