@@ -14,7 +14,7 @@ from typing import NamedTuple
 import numpy as np
 
 from hgrasp_torch.environment import GraspType, Observation, RolloutResult
-from hgrasp_torch.exceptions import ConfigError
+from hgrasp_torch.exceptions import ConfigError, PointCloudError
 from hgrasp_torch.sim.objects import training_objects
 
 __all__ = ["Demonstration", "scripted_demonstrations"]
@@ -38,6 +38,9 @@ class Demonstration(NamedTuple):
     result: RolloutResult
 
 
+_RESET_TRIES = 10
+
+
 def scripted_demonstrations(
     sim, grasp_type: GraspType | int | str, n: int = 12, seed: int = 0,
     objects: list[str] | None = None, jitter_scale: float = 1.0,
@@ -54,6 +57,10 @@ def scripted_demonstrations(
 
     Returns:
         ``n`` demonstrations, successful or not (filter on ``result.success``).
+
+    Raises:
+        PointCloudError: ten scenes in a row in which the camera does not see the object
+            (a scene it cannot see is otherwise drawn again, with the next seed).
     """
     g = GraspType.parse(grasp_type)
     if n < 1:
@@ -65,7 +72,13 @@ def scripted_demonstrations(
     out = []
     for i in range(n):
         name = names[i % len(names)]
-        obs = sim.reset(name, seed=int(rng.integers(2**31)))
+        for attempt in range(_RESET_TRIES):  # a scene the camera cannot see is drawn again
+            try:
+                obs = sim.reset(name, seed=int(rng.integers(2**31)))
+                break
+            except PointCloudError:
+                if attempt == _RESET_TRIES - 1:
+                    raise
         theta = sim.scripted_theta(g, rng, jitter_scale)
         res = sim.execute(theta, g)
         out.append(Demonstration(name, obs, theta, g, res))

@@ -49,6 +49,29 @@ class PlacedObject:
     size_scale: float
 
 
+def _box_cuts_segments(center: np.ndarray, half: np.ndarray, yaw: float, start: np.ndarray,
+                       ends: np.ndarray) -> bool:
+    """Whether a box (``center``, half extents ``half``, turned by ``yaw`` about z) meets any
+    segment from ``start`` to a row of ``ends`` (slab test in the box's frame)."""
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    rot_t = np.array([[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]])  # world -> box
+    a = rot_t @ (start - center)
+    b = (ends - center) @ rot_t.T
+    d = b - a  # k x 3
+    t0, t1 = np.zeros(len(d)), np.ones(len(d))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(3):
+            inv = 1.0 / d[:, k]
+            lo, hi = (-half[k] - a[k]) * inv, (half[k] - a[k]) * inv
+            near, far = np.minimum(lo, hi), np.maximum(lo, hi)
+            parallel = d[:, k] == 0
+            inside = abs(a[k]) <= half[k]
+            near = np.where(parallel, np.where(inside, -np.inf, np.inf), near)
+            far = np.where(parallel, np.where(inside, np.inf, -np.inf), far)
+            t0, t1 = np.maximum(t0, near), np.minimum(t1, far)
+    return bool(np.any(t0 <= t1))
+
+
 def _xyzw(q_wxyz: Sequence[float]) -> list[float]:
     return [float(q_wxyz[1]), float(q_wxyz[2]), float(q_wxyz[3]), float(q_wxyz[0])]
 
@@ -316,8 +339,18 @@ class Scene:
         self._filter(body)
         return body, ped.post_height
 
-    def place_obstacles(self, rng: np.random.Generator, n: int) -> np.ndarray:
+    def place_obstacles(self, rng: np.random.Generator, n: int,
+                        keep_visible_from: np.ndarray | None = None) -> np.ndarray:
         """Places ``n`` static boxes around the object at random azimuths.
+
+        Args:
+            rng: the draws of azimuth and distance.
+            n: number of boxes.
+            keep_visible_from: a viewpoint (the camera) the boxes must not hide the object
+                from: a draw whose box cuts a line of sight from it to the object's
+                bounding box (its corners, face centres and centre) is drawn again, up to
+                64 times (then the last draw stands). Draws that hide nothing are the same
+                as without it.
 
         Returns:
             ``n x 10`` boxes ``[cx, cy, cz, hx, hy, hz, qw, qx, qy, qz]``.
@@ -326,17 +359,28 @@ class Scene:
         if self.obj is None or n == 0:
             return self.obstacle_boxes
         he = np.asarray(sc.obstacle_half_extents, dtype=np.float64)
+        targets = None
+        if keep_visible_from is not None:
+            lo, hi = (np.asarray(v, dtype=np.float64)
+                      for v in p.getAABB(self.obj.body, physicsClientId=c))
+            grid = np.array([[a, b, d] for a in (0.0, 0.5, 1.0) for b in (0.0, 0.5, 1.0)
+                             for d in (0.0, 0.5, 1.0)])
+            targets = lo + grid * (hi - lo)  # 27 points: corners, edge and face centres
+            eye = np.asarray(keep_visible_from, dtype=np.float64).reshape(3)
         boxes = []
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=he.tolist(), physicsClientId=c)
         vis = p.createVisualShape(p.GEOM_BOX, halfExtents=he.tolist(),
                                   rgbaColor=[0.5, 0.5, 0.55, 1], physicsClientId=c)
         for _ in range(n):
-            az = rng.uniform(-math.pi, math.pi)
-            d = rng.uniform(*sc.obstacle_distance)
-            cxy = self.obj.position[:2] + d * np.array([math.cos(az), math.sin(az)])
-            yaw = az  # long side tangent to the circle around the object
+            for _attempt in range(64):
+                az = rng.uniform(-math.pi, math.pi)
+                d = rng.uniform(*sc.obstacle_distance)
+                cxy = self.obj.position[:2] + d * np.array([math.cos(az), math.sin(az)])
+                yaw = az  # long side tangent to the circle around the object
+                center = np.array([cxy[0], cxy[1], he[2]])
+                if targets is None or not _box_cuts_segments(center, he, yaw, eye, targets):
+                    break
             q = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
-            center = np.array([cxy[0], cxy[1], he[2]])
             b = p.createMultiBody(0, col, vis, center.tolist(), _xyzw(q), physicsClientId=c)
             self._filter(b)
             self.obstacles.append(b)

@@ -142,7 +142,8 @@ class GraspSimulator:
         xy = np.asarray(sc.object_xy) + rng.uniform(-sc.position_jitter, sc.position_jitter, 2)
         yaw = float(rng.uniform(-sc.yaw_range, sc.yaw_range))
         self.scene.place_object(spec, xy, yaw)
-        self.scene.place_obstacles(rng, sc.num_obstacles)
+        # boxes never hide the object from the camera (the scene would have nothing to see)
+        self.scene.place_obstacles(rng, sc.num_obstacles, keep_visible_from=self.camera.position)
 
         self._ik_seed = int(rng.integers(2**31))
         self._trial_rng = rng

@@ -232,3 +232,68 @@ def test_arm_only_motor_commands_change_nothing(sim, monkeypatch) -> None:
     full = rollout()
     assert lean[0] == full[0] and lean[1] == full[1]
     np.testing.assert_array_equal(lean[2], full[2])
+
+
+def test_obstacles_never_hide_the_object_from_the_camera() -> None:
+    """Obstacles are drawn again where they would cut the camera's view of the object
+    (P1 and P2 are small enough to vanish behind one): every scene shows the object with
+    obstacles as it does with them left out of the render."""
+    cfg = SimConfig(scene=SceneConfig(num_obstacles=2))
+    with GraspSimulator(config=cfg, objects=["P1", "P2"]) as s:
+        for seed in (1012, 1018, 1025, 1030, 1031, 1042, 1043, 7, 8, 9):  # 7 were hidden
+            name = "P1" if seed % 2 == 0 else "P2"
+            obs = s.reset(name, seed=seed)
+            assert obs.obstacles.shape == (2, 10)
+            robot = () if s.camera.config.render_robot else (s.scene.robot,)
+            seen = s.camera.capture(s.scene.client, s.scene.obj.body, hidden=robot).mask.sum()
+            free = s.camera.capture(s.scene.client, s.scene.obj.body,
+                                    hidden=(*robot, *s.scene.obstacles)).mask.sum()
+            assert seen >= 0.95 * free > 0, (name, seed, seen, free)
+
+
+def test_box_segment_test_matches_sampling() -> None:
+    from hgrasp_torch.sim.scene import _box_cuts_segments
+
+    rng = np.random.default_rng(3)
+    half = np.array([0.02, 0.05, 0.06])
+    hits = 0
+    for _ in range(400):
+        center, yaw = rng.uniform(-0.05, 0.05, 3), rng.uniform(-np.pi, np.pi)
+        start, end = rng.uniform(-0.15, 0.15, 3), rng.uniform(-0.15, 0.15, (1, 3))
+        t = np.linspace(0, 1, 4001)[:, None]
+        pts = start + t * (end - start)
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        local = (pts - center) @ np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]])
+        sampled = bool(np.any(np.all(np.abs(local) <= half, axis=1)))
+        got = _box_cuts_segments(center, half, yaw, start, end)
+        hits += got
+        if got != sampled:  # only a grazing segment may escape the sampling
+            assert got and not sampled
+    assert 50 < hits < 350
+
+
+def test_demonstrations_draw_again_a_scene_the_camera_cannot_see(sim, monkeypatch) -> None:
+    """A reset whose cloud is unusable (here every second one fails, as a fully hidden
+    object would) is drawn again with the next seed; ten in a row raise."""
+    from hgrasp_torch.exceptions import PointCloudError
+    from hgrasp_torch.sim import scripted_demonstrations
+
+    real, calls = sim.reset, []
+
+    def flaky(name, seed=None):
+        calls.append(seed)
+        if len(calls) % 2 == 1:
+            raise PointCloudError("the object (body 2) covers 0 pixels")
+        return real(name, seed=seed)
+
+    monkeypatch.setattr(sim, "reset", flaky)
+    demos = scripted_demonstrations(sim, GraspType.PRECISION, n=2, seed=5)
+    assert len(demos) == 2 and len(calls) == 4 and len(set(calls)) == 4  # new seeds
+    assert all(d.observation.points.shape[0] > 10 for d in demos)
+
+    def never(name, seed=None):
+        raise PointCloudError("covers 0 pixels")
+
+    monkeypatch.setattr(sim, "reset", never)
+    with pytest.raises(PointCloudError):
+        scripted_demonstrations(sim, GraspType.PRECISION, n=1, seed=5)
