@@ -49,6 +49,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -57,6 +58,10 @@ from hgrasp_torch.exceptions import InputError
 from hgrasp_torch.perception.cloud import as_cloud, estimate_normals, knn
 from hgrasp_torch.perception.database import ContactDatabase, ContactPatch
 from hgrasp_torch.perception.icp import (
+    _f64,
+    _i64,
+    _index_arrays,
+    _numba_kernels,
     _subsample,
     _use_numba,
     build_target_index,
@@ -171,20 +176,15 @@ def _plane_score(
 def _plane_score_compiled(src: Tensor, lengths: Tensor, rot: Tensor, trans: Tensor,
                           index: Any, target: Tensor, target_normals: Tensor,
                           gate: float) -> Tensor:
-    import numpy as np
-
-    from hgrasp_torch.perception.icp import _index_arrays, _numba_kernels
-
+    """:func:`_plane_score` by the compiled kernel."""
     a = _index_arrays(index)
-    f64 = lambda t: t.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
     b = src.shape[0]
     out = np.empty(b)
     zeros = np.zeros(b, dtype=np.int64)
     _numba_kernels().plane_score_kernel(
-        f64(src), lengths.to(torch.long).contiguous().numpy(), f64(rot), f64(trans),
-        a["centroid"], zeros, a["flat"], a["nbr"],
-        a["coarse_lo"], a["coarse_inv"], a["coarse_table"], f64(target), f64(target_normals),
-        zeros, float(gate) ** 2, out,
+        _f64(src), _i64(lengths), _f64(rot), _f64(trans), a["centroid"], zeros, a["flat"],
+        a["nbr"], a["coarse_lo"], a["coarse_inv"], a["coarse_table"], _f64(target),
+        _f64(target_normals), zeros, float(gate) ** 2, out,
     )
     return torch.from_numpy(out).to(src.dtype)
 
@@ -497,11 +497,8 @@ def find_candidates_by_type(
     mid = pts.mean(0)
     pc, mc = pts - mid, moved - mid  # coordinates centred on the cloud (less cancellation)
     if compiled:
-        from hgrasp_torch.perception.icp import _numba_kernels
-
-        f64 = lambda t: t.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
         _numba_kernels().region_masks_kernel(
-            f64(pc), f64(mc), usable.contiguous().numpy(), mlab.contiguous().numpy(),
+            _f64(pc), _f64(mc), usable.contiguous().numpy(), _i64(mlab),
             float(r_region) ** 2, masks.numpy(),
         )
     else:

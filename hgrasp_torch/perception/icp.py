@@ -549,12 +549,21 @@ def _use_numba(backend: str, device: torch.device) -> bool:
     return True
 
 
+def _f64(t: Tensor) -> np.ndarray:
+    """A contiguous float64 NumPy array of a CPU tensor, as the kernels take them."""
+    return t.detach().to(torch.float64).contiguous().numpy()
+
+
+def _i64(t: Tensor) -> np.ndarray:
+    """A contiguous int64 NumPy array of a CPU tensor."""
+    return t.detach().to(torch.long).contiguous().numpy()
+
+
 def _index_arrays(index: TargetIndex) -> dict[str, Any]:
     """The index as float64 / int64 NumPy arrays for the kernels (cached per index)."""
     got = _INDEX_ARRAYS.get(index)
     if got is None:
-        f64 = lambda t: t.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
-        i64 = lambda t: t.detach().to(torch.long).contiguous().numpy()  # noqa: E731
+        f64, i64 = _f64, _i64
         got = {
             "flat": f64(index.flat),
             "normals": (f64(index.normals) if index.normals is not None
@@ -584,7 +593,6 @@ def _numba_loop(
     kern = _numba_kernels()
     a = _index_arrays(index)
     b = xc.shape[0]
-    np_ = lambda t, dt: t.detach().to(dt).contiguous().numpy()  # noqa: E731
     out_r = np.empty((b, 3, 3))
     out_t = np.empty((b, 3))
     out_rmse = np.empty(b)
@@ -592,8 +600,7 @@ def _numba_loop(
     out_conv = np.zeros(b, dtype=np.bool_)
     out_it = np.zeros(b, dtype=np.int64)
     kern.icp_kernel(
-        np_(xc, torch.float64), np_(xl, torch.long), np_(tid, torch.long),
-        np_(r0, torch.float64), np_(ti0, torch.float64), np_(caps, torch.long),
+        _f64(xc), _i64(xl), _i64(tid), _f64(r0), _f64(ti0), _i64(caps),
         a["flat"], a["normals"], a["nbr"], a["k_near"], a["inv_sep"], a["local_table"],
         a["local_inv_cell"], a["coarse_lo"], a["coarse_inv"], a["coarse_table"],
         a["spacing"], max_iterations, tolerance, gate2, accel, plane, near,
