@@ -1,5 +1,5 @@
 """Compiled (Numba) CPU kernels of :func:`hgrasp_torch.perception.icp.icp` and of
-Algorithm 1's point-to-plane score.
+Algorithm 1's point-to-plane score and finger regions.
 
 The torch core of :mod:`hgrasp_torch.perception.icp` runs every pair of a batch in lock
 step with vectorised tensor operations. On a CPU, with batches of thousands of small pairs
@@ -7,14 +7,15 @@ step with vectorised tensor operations. On a CPU, with batches of thousands of s
 operations per iteration, not into arithmetic. These kernels run the same algorithm on
 the same :class:`~hgrasp_torch.perception.icp.TargetIndex` one pair at a time in compiled
 loops: the warm-started matching (local-grid lookup, greedy steps on the k-NN graph, the
-bisector-plane margins of settled pairs), Kabsch by the Newton polar iteration with an SVD
-fallback or the linearised point-to-plane step, the over-relaxation and Open3D's stopping
-rule, step for step as in the torch core. They work in float64 throughout (the torch core
+bisector-plane margins of settled pairs), Kabsch by the Newton polar iteration (with
+Horn's quaternion method where the torch core falls back to an SVD) or the linearised
+point-to-plane step, the over-relaxation and Open3D's stopping rule, step for step as in
+the torch core. They work in float64 throughout (the torch core
 works in float32 by default), so iterates agree with the torch core's to rounding and a
 near-tie may resolve the other way; the tests compare the two backends.
 
-Numba compiles the kernels on first use (a few seconds) and caches them next to this
-file.
+Numba compiles the kernels on first use (about 15 s; :func:`hgrasp_torch.perception.warm_up`
+does it up front) and caches them next to this file.
 """
 
 from __future__ import annotations
@@ -24,8 +25,8 @@ import math
 import numpy as np
 from numba import njit
 
-# the torch core's constants (hgrasp_torch.perception.icp), passed in by the caller where
-# they are module-level there; these must stay equal to them (the tests check)
+# the torch core's constants (hgrasp_torch.perception.icp), repeated here because compiled
+# code reads module globals as constants; they must stay equal (the tests check)
 _G = 5
 _G0 = 12
 _ACCEL_COS = 0.9
