@@ -348,9 +348,9 @@ class Scene:
             n: number of boxes.
             keep_visible_from: a viewpoint (the camera) the boxes must not hide the object
                 from: a draw whose box cuts a line of sight from it to the object's
-                bounding box (its corners, face centres and centre) is drawn again, up to
-                64 times (then the last draw stands). Draws that hide nothing are the same
-                as without it.
+                bounding box (27 points: corners, edge and face centres, centre) is drawn
+                again, up to 64 times (then the last draw stands). Draws that hide nothing
+                are the same as without it.
 
         Returns:
             ``n x 10`` boxes ``[cx, cy, cz, hx, hy, hz, qw, qx, qy, qz]``.
@@ -365,7 +365,7 @@ class Scene:
                       for v in p.getAABB(self.obj.body, physicsClientId=c))
             grid = np.array([[a, b, d] for a in (0.0, 0.5, 1.0) for b in (0.0, 0.5, 1.0)
                              for d in (0.0, 0.5, 1.0)])
-            targets = lo + grid * (hi - lo)  # 27 points: corners, edge and face centres
+            targets = lo + grid * (hi - lo)  # 27: corners, edge and face centres, centre
             eye = np.asarray(keep_visible_from, dtype=np.float64).reshape(3)
         boxes = []
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=he.tolist(), physicsClientId=c)
