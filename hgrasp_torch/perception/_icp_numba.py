@@ -330,6 +330,155 @@ def _transform(x, r, t, ln, y):
 
 
 @njit(**_OPTS)
+def _plane_fit(x_moved, cur, w, ln, flat, normals, r, t, rn, tn, am, bv, a_keep, b_keep, dv,
+               jac, dr):
+    """One linearised point-to-plane step from ``(r, t)`` into ``(rn, tn)`` (the torch
+    core's ``_plane_step``): the 6 x 6 normal equations of the inliers, ridge 1e-9 trace."""
+    for i in range(6):
+        bv[i] = 0.0
+        for j in range(6):
+            am[i, j] = 0.0
+    for i in range(ln):
+        if w[i] == 0.0:
+            continue
+        c = cur[i]
+        n0, n1, n2 = normals[c, 0], normals[c, 1], normals[c, 2]
+        y0, y1, y2 = x_moved[i, 0], x_moved[i, 1], x_moved[i, 2]
+        res = (y0 - flat[c, 0]) * n0 + (y1 - flat[c, 1]) * n1 + (y2 - flat[c, 2]) * n2
+        jac[0] = y1 * n2 - y2 * n1
+        jac[1] = y2 * n0 - y0 * n2
+        jac[2] = y0 * n1 - y1 * n0
+        jac[3] = n0
+        jac[4] = n1
+        jac[5] = n2
+        for a in range(6):
+            bv[a] += jac[a] * res
+            for e in range(a + 1):
+                am[a, e] += jac[a] * jac[e]
+    tr = 0.0
+    for a in range(6):
+        tr += am[a, a]
+        for e in range(a + 1, 6):
+            am[a, e] = am[e, a]
+    lam = 1e-9 * max(tr, 1e-18)
+    for a in range(6):
+        am[a, a] += lam
+    a_keep[:, :] = am
+    b_keep[:] = bv
+    if not _solve6(am, bv, dv):
+        dv[:] = np.linalg.solve(a_keep, b_keep)
+    _rodrigues(-dv[0], -dv[1], -dv[2], dr)
+    _matmul3(dr, r, rn)
+    for a in range(3):
+        tn[a] = (dr[a, 0] * t[0] + dr[a, 1] * t[1] + dr[a, 2] * t[2]) - dv[3 + a]
+
+
+@njit(**_OPTS)
+def _kabsch_fit(x, cur, w, ln, flat, rn, tn, s, xk, cof, nxt, a4, v4):
+    """The rigid fit of the inlier matches into ``(rn, tn)`` (the torch core's ``_kabsch``)."""
+    ws = 0.0
+    mx0 = mx1 = mx2 = 0.0
+    mp0 = mp1 = mp2 = 0.0
+    for a in range(3):
+        for e in range(3):
+            s[a, e] = 0.0
+    for i in range(ln):
+        if w[i] == 0.0:
+            continue
+        c = cur[i]
+        ws += 1.0
+        mx0 += x[i, 0]
+        mx1 += x[i, 1]
+        mx2 += x[i, 2]
+        mp0 += flat[c, 0]
+        mp1 += flat[c, 1]
+        mp2 += flat[c, 2]
+        for a in range(3):
+            for e in range(3):
+                s[a, e] += x[i, a] * flat[c, e]
+    ws = max(ws, 1e-12)
+    mx0, mx1, mx2 = mx0 / ws, mx1 / ws, mx2 / ws
+    mp0, mp1, mp2 = mp0 / ws, mp1 / ws, mp2 / ws
+    for a in range(3):
+        ma = mx0 if a == 0 else (mx1 if a == 1 else mx2)
+        s[a, 0] -= ws * ma * mp0
+        s[a, 1] -= ws * ma * mp1
+        s[a, 2] -= ws * ma * mp2
+    _kabsch_rotation(s, rn, xk, cof, nxt, a4, v4)
+    tn[0] = mp0 - (rn[0, 0] * mx0 + rn[0, 1] * mx1 + rn[0, 2] * mx2)
+    tn[1] = mp1 - (rn[1, 0] * mx0 + rn[1, 1] * mx1 + rn[1, 2] * mx2)
+    tn[2] = mp2 - (rn[2, 0] * mx0 + rn[2, 1] * mx1 + rn[2, 2] * mx2)
+
+
+@njit(**_OPTS)
+def _relax(r, t, rn, tn, radius, accel, accel_ok, prev, delta, tmp, winc, dr):
+    """Over-relaxation: when the update ``(r, t) -> (rn, tn)`` points the way of the last one
+    (cosine above 0.9 in (rotation vector x radius, translation)) and ``accel_ok``, scale it
+    by ``accel`` in place; ``prev`` becomes this update."""
+    for a in range(3):
+        for e in range(3):  # rn @ r^T
+            tmp[a, e] = rn[a, 0] * r[e, 0] + rn[a, 1] * r[e, 1] + rn[a, 2] * r[e, 2]
+    _log_so3(tmp, winc)
+    for a in range(3):
+        delta[a] = winc[a] * radius
+        delta[3 + a] = tn[a] - t[a]
+    dot = n_d = n_p = 0.0
+    for a in range(6):
+        dot += delta[a] * prev[a]
+        n_d += delta[a] * delta[a]
+        n_p += prev[a] * prev[a]
+    cosang = dot / max(math.sqrt(n_d) * math.sqrt(n_p), 1e-30)
+    if cosang > _ACCEL_COS and accel_ok:
+        _rodrigues(winc[0] * accel, winc[1] * accel, winc[2] * accel, dr)
+        _matmul3(dr, r, rn)
+        for a in range(3):
+            tn[a] = t[a] + accel * delta[3 + a]
+    for a in range(6):
+        prev[a] = delta[a]
+
+
+@njit(**_OPTS)
+def _rematch_local(y, cur, ln, flat, nbr, k_near, local_table, inv_cell):
+    """Unsettled pairs: each match from the local grid of the previous one (the nearer of
+    the cell's two points); a query beyond that grid takes one greedy step on the near
+    graph."""
+    g3 = _G * _G * _G
+    for i in range(ln):
+        c = cur[i]
+        q0, q1, q2 = y[i, 0], y[i, 1], y[i, 2]
+        f0 = math.floor((q0 - flat[c, 0]) * inv_cell + _G / 2.0)
+        f1 = math.floor((q1 - flat[c, 1]) * inv_cell + _G / 2.0)
+        f2 = math.floor((q2 - flat[c, 2]) * inv_cell + _G / 2.0)
+        far = (min(f0, f1, f2) < 0.0) or (max(f0, f1, f2) > _G - 1.0)
+        f0 = min(max(f0, 0.0), _G - 1.0)
+        f1 = min(max(f1, 0.0), _G - 1.0)
+        f2 = min(max(f2, 0.0), _G - 1.0)
+        lin = c * g3 + int(f0) * _G * _G + int(f1) * _G + int(f2)
+        a0 = local_table[lin, 0]
+        a1 = local_table[lin, 1]
+        c = a1 if _d2(flat, a1, q0, q1, q2) < _d2(flat, a0, q0, q1, q2) else a0
+        if far:
+            c, _a = _greedy_step(flat, nbr, k_near, c, q0, q1, q2)
+        cur[i] = c
+
+
+@njit(**_OPTS)
+def _rematch_settled(y, y_prev, cur, slack, ln, flat, nbr, inv_sep, k_step, eps):
+    """Settled pairs: a match is checked (one greedy step, with its margin) only once its
+    point has moved, since the last check, by more than that check's margin."""
+    for i in range(ln):
+        dx = y[i, 0] - y_prev[i, 0]
+        dy = y[i, 1] - y_prev[i, 1]
+        dz = y[i, 2] - y_prev[i, 2]
+        slack[i] -= math.sqrt(dx * dx + dy * dy + dz * dz)
+        if slack[i] < 0.0:
+            c, gap = _greedy_margin(flat, nbr, inv_sep, k_step, cur[i], y[i, 0], y[i, 1],
+                                    y[i, 2])
+            cur[i] = c
+            slack[i] = gap - eps
+
+
+@njit(**_OPTS)
 def icp_kernel(xc, lens, tid, r0, t0, caps, flat, normals, nbr, k_near, inv_sep, local_table,
                local_inv_cell, coarse_lo, coarse_inv, coarse_table, spacing, max_iter, tol,
                gate2, accel, plane, near, out_r, out_t, out_rmse, out_fit, out_conv, out_it):
@@ -337,40 +486,23 @@ def icp_kernel(xc, lens, tid, r0, t0, caps, flat, normals, nbr, k_near, inv_sep,
 
     ``xc``: ``B x n x 3`` centred sources (``lens``), ``r0``/``t0``: the internal initial
     transform (centred source -> centred target), ``flat`` etc.: the index's arrays in
-    float64 / int64. Writes the internal transform, rmse, fitness, converged, iterations
-    and the final matches (flat indices) of every pair.
+    float64 / int64. Writes the internal transform, rmse, fitness, converged and iterations
+    of every pair.
     """
     b, n, _ = xc.shape
     k_full = nbr.shape[1]
     k_step = k_near if near else k_full
-    g3 = _G * _G * _G
-    y = np.empty((n, 3))
-    y_prev = np.empty((n, 3))
-    cur = np.empty(n, dtype=np.int64)
-    w = np.empty(n)
-    slack = np.empty(n)
-    r = np.empty((3, 3))
-    rn = np.empty((3, 3))
-    tmp = np.empty((3, 3))
-    dr = np.empty((3, 3))
-    t = np.empty(3)
-    tn = np.empty(3)
-    s = np.empty((3, 3))
-    winc = np.empty(3)
-    delta = np.empty(6)
-    prev = np.empty(6)
-    xk = np.empty(9)
-    cof = np.empty(9)
-    nxt = np.empty(9)
-    am = np.empty((6, 6))
-    bv = np.empty(6)
-    a_keep = np.empty((6, 6))
-    b_keep = np.empty(6)
-    dv = np.empty(6)
-    jac = np.empty(6)
-    mv = np.empty(6)
-    a4 = np.empty((4, 4))
-    v4 = np.empty((4, 4))
+    # work arrays, allocated once for all pairs
+    y, y_prev = np.empty((n, 3)), np.empty((n, 3))
+    cur, w, slack = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n)
+    r, rn, tmp, dr, s = (np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)),
+                         np.empty((3, 3)), np.empty((3, 3)))
+    t, tn, winc = np.empty(3), np.empty(3), np.empty(3)
+    delta, prev, bv, b_keep, dv, jac = (np.empty(6), np.empty(6), np.empty(6), np.empty(6),
+                                        np.empty(6), np.empty(6))
+    xk, cof, nxt = np.empty(9), np.empty(9), np.empty(9)
+    am, a_keep = np.empty((6, 6)), np.empty((6, 6))
+    a4, v4 = np.empty((4, 4)), np.empty((4, 4))
     for p in range(b):
         ln = lens[p]
         x = xc[p]
@@ -385,16 +517,12 @@ def icp_kernel(xc, lens, tid, r0, t0, caps, flat, normals, nbr, k_near, inv_sep,
         cnt, rmse, fit = _metrics(flat, y, cur, ln, gate2, w)
         settled = False
         accel_ok = True
-        for i in range(6):
-            prev[i] = 0.0
+        prev[:] = 0.0
+        slack[:] = -np.inf
         radius = 0.0
         for i in range(ln):
             radius = max(radius, math.sqrt(x[i, 0] ** 2 + x[i, 1] ** 2 + x[i, 2] ** 2))
-        for i in range(ln):
-            slack[i] = -np.inf
         sp = spacing[tt]
-        eps = _MARGIN_EPS * sp
-        inv_cell = local_inv_cell[tt]
         cap = min(max(caps[p], 1), max_iter)
         it = 0
         done_conv = False
@@ -402,142 +530,22 @@ def icp_kernel(xc, lens, tid, r0, t0, caps, flat, normals, nbr, k_near, inv_sep,
             failed = cnt < 3
             if not failed:
                 if plane:
-                    for i in range(6):
-                        bv[i] = 0.0
-                        for j in range(6):
-                            am[i, j] = 0.0
-                    for i in range(ln):
-                        if w[i] == 0.0:
-                            continue
-                        c = cur[i]
-                        n0, n1, n2 = normals[c, 0], normals[c, 1], normals[c, 2]
-                        y0, y1, y2 = y[i, 0], y[i, 1], y[i, 2]
-                        res = ((y0 - flat[c, 0]) * n0 + (y1 - flat[c, 1]) * n1
-                               + (y2 - flat[c, 2]) * n2)
-                        jac[0] = y1 * n2 - y2 * n1
-                        jac[1] = y2 * n0 - y0 * n2
-                        jac[2] = y0 * n1 - y1 * n0
-                        jac[3] = n0
-                        jac[4] = n1
-                        jac[5] = n2
-                        for a in range(6):
-                            bv[a] += jac[a] * res
-                            for e in range(a + 1):
-                                am[a, e] += jac[a] * jac[e]
-                    for a in range(6):
-                        for e in range(a + 1, 6):
-                            am[a, e] = am[e, a]
-                    tr = 0.0
-                    for a in range(6):
-                        tr += am[a, a]
-                    lam = 1e-9 * max(tr, 1e-18)
-                    for a in range(6):
-                        am[a, a] += lam
-                    a_keep[:, :] = am
-                    b_keep[:] = bv
-                    if not _solve6(am, bv, dv):
-                        dv[:] = np.linalg.solve(a_keep, b_keep)
-                    _rodrigues(-dv[0], -dv[1], -dv[2], dr)
-                    _matmul3(dr, r, rn)
-                    for a in range(3):
-                        tn[a] = (dr[a, 0] * t[0] + dr[a, 1] * t[1] + dr[a, 2] * t[2]) - dv[3 + a]
+                    _plane_fit(y, cur, w, ln, flat, normals, r, t, rn, tn, am, bv, a_keep,
+                               b_keep, dv, jac, dr)
                 else:
-                    ws = 0.0
-                    mx0 = mx1 = mx2 = 0.0
-                    mp0 = mp1 = mp2 = 0.0
-                    for a in range(3):
-                        for e in range(3):
-                            s[a, e] = 0.0
-                    for i in range(ln):
-                        if w[i] == 0.0:
-                            continue
-                        c = cur[i]
-                        ws += 1.0
-                        mx0 += x[i, 0]
-                        mx1 += x[i, 1]
-                        mx2 += x[i, 2]
-                        mp0 += flat[c, 0]
-                        mp1 += flat[c, 1]
-                        mp2 += flat[c, 2]
-                        for a in range(3):
-                            for e in range(3):
-                                s[a, e] += x[i, a] * flat[c, e]
-                    ws = max(ws, 1e-12)
-                    mx0 /= ws
-                    mx1 /= ws
-                    mx2 /= ws
-                    mp0 /= ws
-                    mp1 /= ws
-                    mp2 /= ws
-                    mv[0], mv[1], mv[2], mv[3], mv[4], mv[5] = mx0, mx1, mx2, mp0, mp1, mp2
-                    for a in range(3):
-                        for e in range(3):
-                            s[a, e] -= ws * mv[a] * mv[3 + e]
-                    _kabsch_rotation(s, rn, xk, cof, nxt, a4, v4)
-                    for a in range(3):
-                        tn[a] = mv[3 + a] - (rn[a, 0] * mx0 + rn[a, 1] * mx1 + rn[a, 2] * mx2)
+                    _kabsch_fit(x, cur, w, ln, flat, rn, tn, s, xk, cof, nxt, a4, v4)
                 if accel > 1.0:
-                    for a in range(3):
-                        for e in range(3):  # r_new @ r^T
-                            tmp[a, e] = rn[a, 0] * r[e, 0] + rn[a, 1] * r[e, 1] + rn[a, 2] * r[e, 2]
-                    _log_so3(tmp, winc)
-                    dot = 0.0
-                    n_d = 0.0
-                    n_p = 0.0
-                    for a in range(3):
-                        delta[a] = winc[a] * radius
-                        delta[3 + a] = tn[a] - t[a]
-                    for a in range(6):
-                        dot += delta[a] * prev[a]
-                        n_d += delta[a] * delta[a]
-                        n_p += prev[a] * prev[a]
-                    cosang = dot / max(math.sqrt(n_d) * math.sqrt(n_p), 1e-30)
-                    if cosang > _ACCEL_COS and accel_ok:
-                        _rodrigues(winc[0] * accel, winc[1] * accel, winc[2] * accel, dr)
-                        _matmul3(dr, r, rn)
-                        for a in range(3):
-                            tn[a] = t[a] + accel * delta[3 + a]
-                    for a in range(6):
-                        prev[a] = delta[a]
-                for a in range(3):
-                    t[a] = tn[a]
-                    for e in range(3):
-                        r[a, e] = rn[a, e]
+                    _relax(r, t, rn, tn, radius, accel, accel_ok, prev, delta, tmp, winc, dr)
+                r[:, :] = rn
+                t[:] = tn
                 it += 1
-            for i in range(ln):
-                y_prev[i, 0] = y[i, 0]
-                y_prev[i, 1] = y[i, 1]
-                y_prev[i, 2] = y[i, 2]
+            y_prev[:ln] = y[:ln]
             _transform(x, r, t, ln, y)
             if not settled:
-                for i in range(ln):
-                    c = cur[i]
-                    f0 = math.floor((y[i, 0] - flat[c, 0]) * inv_cell + _G / 2.0)
-                    f1 = math.floor((y[i, 1] - flat[c, 1]) * inv_cell + _G / 2.0)
-                    f2 = math.floor((y[i, 2] - flat[c, 2]) * inv_cell + _G / 2.0)
-                    far = (min(f0, f1, f2) < 0.0) or (max(f0, f1, f2) > _G - 1.0)
-                    f0 = min(max(f0, 0.0), _G - 1.0)
-                    f1 = min(max(f1, 0.0), _G - 1.0)
-                    f2 = min(max(f2, 0.0), _G - 1.0)
-                    lin = c * g3 + int(f0) * _G * _G + int(f1) * _G + int(f2)
-                    a0 = local_table[lin, 0]
-                    a1 = local_table[lin, 1]
-                    q0, q1, q2 = y[i, 0], y[i, 1], y[i, 2]
-                    c = a1 if _d2(flat, a1, q0, q1, q2) < _d2(flat, a0, q0, q1, q2) else a0
-                    if far:
-                        c, _a = _greedy_step(flat, nbr, k_near, c, q0, q1, q2)
-                    cur[i] = c
+                _rematch_local(y, cur, ln, flat, nbr, k_near, local_table, local_inv_cell[tt])
             else:
-                for i in range(ln):
-                    dx = y[i, 0] - y_prev[i, 0]
-                    dy = y[i, 1] - y_prev[i, 1]
-                    dz = y[i, 2] - y_prev[i, 2]
-                    slack[i] -= math.sqrt(dx * dx + dy * dy + dz * dz)
-                    if slack[i] < 0.0:
-                        c, gap = _greedy_margin(flat, nbr, inv_sep, k_step, cur[i],
-                                                y[i, 0], y[i, 1], y[i, 2])
-                        cur[i] = c
-                        slack[i] = gap - eps
+                _rematch_settled(y, y_prev, cur, slack, ln, flat, nbr, inv_sep, k_step,
+                                 _MARGIN_EPS * sp)
             prev_rmse, prev_fit = rmse, fit
             cnt, rmse, fit = _metrics(flat, y, cur, ln, gate2, w)
             crit = abs(rmse - prev_rmse) < tol and abs(fit - prev_fit) < tol and settled
@@ -548,10 +556,8 @@ def icp_kernel(xc, lens, tid, r0, t0, caps, flat, normals, nbr, k_near, inv_sep,
             done_conv = crit and not failed
             if done_conv or failed or it >= cap:
                 break
-        for a in range(3):
-            out_t[p, a] = t[a]
-            for e in range(3):
-                out_r[p, a, e] = r[a, e]
+        out_t[p, :] = t
+        out_r[p, :, :] = r
         out_rmse[p] = rmse
         out_fit[p] = fit
         out_conv[p] = done_conv
