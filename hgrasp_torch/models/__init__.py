@@ -8,7 +8,13 @@
   ``posterior(X)`` is that moment-matched Gaussian (one grasp type / all grasp types).
 """
 
-from hgrasp_torch.models.moment_matching import SEGPStats, UncertainPrediction, moment_match
+from hgrasp_torch.models.moment_matching import (
+    SEGPStats,
+    UncertainMoments,
+    UncertainPrediction,
+    moment_match,
+    moment_parts,
+)
 from hgrasp_torch.models.return_gp import (
     FitReport,
     GPHyperparameters,
@@ -29,8 +35,10 @@ __all__ = [
     "FitReport",
     "GPHyperparameters",
     "UncertainPrediction",
+    "UncertainMoments",
     "SEGPStats",
     "moment_match",
+    "moment_parts",
     "UncertainInputModel",
     "GraspTypeReturnModel",
     "theta_block_covariance",

@@ -92,6 +92,7 @@ from torch import Tensor
 
 __all__ = [
     "UncertainPrediction",
+    "UncertainMoments",
     "SEGPStats",
     "MomentTerms",
     "SharedFactors",
@@ -99,6 +100,7 @@ __all__ = [
     "moment_terms",
     "cross_covariance",
     "moment_match",
+    "moment_parts",
 ]
 
 #: Largest number of ``n x n`` elements held at once for per-candidate covariances (small
@@ -117,6 +119,29 @@ class UncertainPrediction(NamedTuple):
 
     mean: Tensor
     variance: Tensor
+
+
+class UncertainMoments(NamedTuple):
+    """The moment-matched prediction with its variance split into its parts.
+
+    Attributes:
+        mean: ``batch`` expected return :math:`E[R^*]` (raw return units).
+        expected_variance: ``batch`` ``E_z[v(z)]``, the GP's variance averaged over the
+            input distribution (raw units squared).
+        variance_of_mean: ``batch`` ``Var_z[m(z)]``, the spread of the GP mean over it.
+        variance_of_expectation: ``batch`` ``Var_f[E_z f(z)]``, the uncertainty of the
+            expected return itself (see :func:`moment_terms`).
+    """
+
+    mean: Tensor
+    expected_variance: Tensor
+    variance_of_mean: Tensor
+    variance_of_expectation: Tensor
+
+    @property
+    def variance(self) -> Tensor:
+        """The moment-matched variance of the latent return (eq. 17)."""
+        return self.expected_variance + self.variance_of_mean
 
 
 @dataclass(frozen=True)
@@ -178,12 +203,16 @@ class MomentTerms(NamedTuple):
         expected_variance: ``c`` ``E_z[v(z)]`` (clamped at 0).
         variance_of_mean: ``c`` ``Var_z[m(z)]`` (clamped at 0).
         q: ``c x n`` the vector ``q`` of eq. 18 for each candidate.
+        variance_of_expectation: ``c`` ``Var_f[E_z f(z)]`` (clamped at 0): the model's
+            uncertainty about the *expected* return of the candidate, without the spread
+            that the policy's exploration noise induces (see :func:`moment_terms`).
     """
 
     mean: Tensor
     expected_variance: Tensor
     variance_of_mean: Tensor
     q: Tensor
+    variance_of_expectation: Tensor
 
 
 def _inv_logdet(b: Tensor) -> tuple[Tensor, Tensor]:
@@ -239,6 +268,13 @@ def moment_terms(
 ) -> MomentTerms:
     """Moment-matching terms for ``c`` candidates in whitened coordinates.
 
+    The moment-matched variance of the return is ``expected_variance + variance_of_mean``:
+    the spread of ``f(z)`` when both the GP and the input are random. Its first term holds
+    the model's uncertainty at the inputs the policy may draw, its second the spread of the
+    posterior mean over those draws, which no amount of data removes. The uncertainty of the
+    candidate's *expected* return, ``Var_f[E_z f(z)] = variance_of_expectation``, is at most
+    their sum (Jensen) and goes to 0 as the data around the input distribution grows.
+
     Args:
         stats: the fitted GP's statistics.
         mean_w: ``c x d`` whitened input means.
@@ -278,7 +314,10 @@ def moment_terms(
         quad_m, quad_k = _per_candidate_quads(x, t, cov_w, e, wb, kinv)
     var_mean = (c2 * quad_m - qbeta.square()).clamp_min(0.0)
     exp_var = (sf2 - c2 * quad_k).clamp_min(0.0)
-    return MomentTerms(stats.constant + qbeta, exp_var, var_mean, q)
+    # Var_f[E_z f] = E_{z,z'}[k(z, z')] - q^T (K + s2 I)^-1 q with z, z' independent draws:
+    # E[k(z, z')] = sf2 |I + 2S|^-1/2 (the cross covariance of two draws at the same mean)
+    var_exp = (c2 / sf2 - ((q @ kinv) * q).sum(-1)).clamp_min(0.0)
+    return MomentTerms(stats.constant + qbeta, exp_var, var_mean, q, var_exp)
 
 
 def _per_candidate_quads(
@@ -367,3 +406,13 @@ def moment_match(
         var = var + stats.noise
     return UncertainPrediction(stats.y_mean + stats.y_std * terms.mean,
                                stats.y_std.square() * var)
+
+
+def moment_parts(stats: SEGPStats, mean: Tensor, cov: Tensor) -> UncertainMoments:
+    """As :func:`moment_match` (latent return), with the variance's parts kept apart."""
+    mean_w, cov_w = stats.whiten(mean, cov)
+    terms = moment_terms(stats, mean_w, cov_w)
+    ys2 = stats.y_std.square()
+    return UncertainMoments(stats.y_mean + stats.y_std * terms.mean,
+                            ys2 * terms.expected_variance, ys2 * terms.variance_of_mean,
+                            ys2 * terms.variance_of_expectation)

@@ -7,7 +7,8 @@ uncertainty (eq. 14-19, see :mod:`hgrasp_torch.models.moment_matching`).
 
 Kernel and likelihood
     ``ScaleKernel(RBFKernel)`` (eq. 12), one lengthscale (the paper's) or one per dimension
-    (``ard=True``); a constant or zero prior mean; Gaussian noise with a floor. With
+    (``ard=True``); a learned constant prior mean on standardised returns, or a zero prior
+    mean in raw return units (``mean="zero"``); Gaussian noise with a floor. With
     ``priors=True`` (default) weak priors make the fit a MAP estimate that survives tiny and
     degenerate data sets (lengthscale ``LogNormal(sqrt(2) + log(d) / 2, sqrt(3))`` as in
     BoTorch's default, outputscale ``Gamma(2, 0.15)``, noise ``LogNormal(-4, 1)``);
@@ -16,7 +17,9 @@ Kernel and likelihood
 Normalisation, and why warm starts stay valid
     The GP works on normalised data: inputs are mapped to the unit cube of the training
     data (or of fixed ``input_bounds`` when given; a constant column gets scale 1) and
-    returns are standardised (a constant return vector gets scale 1). The statistics are
+    returns are standardised (a constant return vector gets scale 1; with ``mean="zero"``
+    they are divided by their spread but not shifted, so that zero stays zero). The
+    statistics are
     recomputed from the data on every :meth:`ReturnGP.condition_on`, and the hyperparameters
     are *mapped* so that the model in raw units is unchanged by the renormalisation:
     lengthscale ``l' = l * scale_old / scale_new`` per dimension (for the isotropic kernel
@@ -87,7 +90,13 @@ from hgrasp_torch.models._checks import (
     check_finite,
     check_last_dim,
 )
-from hgrasp_torch.models.moment_matching import SEGPStats, UncertainPrediction, moment_match
+from hgrasp_torch.models.moment_matching import (
+    SEGPStats,
+    UncertainMoments,
+    UncertainPrediction,
+    moment_match,
+    moment_parts,
+)
 
 __all__ = [
     "ReturnGP",
@@ -130,7 +139,10 @@ class ReturnGPConfig:
 
     Attributes:
         ard: one lengthscale per input dimension instead of one shared (eq. 12).
-        mean: ``"constant"`` (learned) or ``"zero"`` prior mean, in standardised units.
+        mean: ``"constant"``: a learned constant prior mean (returns standardised by their
+            mean and spread); ``"zero"``: the prior mean is zero in raw return units (the
+            returns are only scaled), so away from its data the model predicts a return of
+            0, a failed grasp, as the paper's zero-mean GP (eq. 13) does.
         priors: weak MAP priors on lengthscale, outputscale and noise (False: plain ML).
         input_bounds: ``2 x d`` fixed normalisation bounds as nested lists, or None
             (normalise by the training data's range, recomputed on every refit).
@@ -482,7 +494,8 @@ class ReturnGP(ExactGP, GPyTorchModel):
             rng = z.max(0).values - lo
             tiny = 1e-12 * lo.abs().clamp_min(1.0)
             scale = torch.where(rng > tiny, rng, torch.ones_like(rng))
-        y_mean = r.mean()
+        # a zero prior mean is zero in raw return units: the returns are scaled, not shifted
+        y_mean = r.mean() if cfg.mean == "constant" else torch.zeros((), dtype=_DTYPE)
         y_std = r.std(unbiased=False) if r.numel() > 1 else torch.zeros((), dtype=_DTYPE)
         if not bool(y_std > 1e-9 * max(1.0, float(y_mean.abs()))):
             y_std = torch.ones((), dtype=_DTYPE)
@@ -989,6 +1002,28 @@ class ReturnGP(ExactGP, GPyTorchModel):
         pred = moment_match(self.gp_stats(), m2, s2, noisy=noisy)
         return UncertainPrediction(pred.mean.reshape(batch).to(m.dtype),
                                    pred.variance.reshape(batch).to(m.dtype))
+
+    def predict_uncertain_parts(self, mean: Tensor, cov: Tensor) -> UncertainMoments:
+        """:meth:`predict_uncertain` (latent return) with the variance split into
+        ``E_z[v(z)]``, ``Var_z[m(z)]`` and ``Var_f[E_z f(z)]`` (:class:`UncertainMoments`).
+
+        Args:
+            mean: ``n x d`` input means (raw units); cov: ``d x d`` or ``n x d x d``.
+
+        Returns:
+            :class:`UncertainMoments` of shape ``n`` each, in ``mean``'s dtype.
+        """
+        m = as_float_tensor(mean, "mean")
+        s = as_float_tensor(cov, "cov")
+        d = self.dim
+        check_last_dim(m, d, "mean", min_ndim=1)
+        check_finite(m, "mean")
+        s = check_covariance(s, d, "cov")
+        batch = m.shape[:-1]
+        m2 = m.reshape(-1, d)
+        s2 = s if s.ndim == 2 else s.expand(*batch, d, d).reshape(-1, d, d)
+        parts = moment_parts(self.gp_stats(), m2, s2)
+        return UncertainMoments(*(t.reshape(batch).to(m.dtype) for t in parts))
 
     # ------------------------------------------------------------------ checkpoints
     def checkpoint(self) -> ReturnGPCheckpoint:

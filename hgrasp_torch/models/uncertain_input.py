@@ -95,6 +95,12 @@ class UncertainInputModel(Model):
             mapping ``X: batch_shape x q x d`` to ``batch_shape x q x d x d``.
         observation_noise: default for ``posterior``'s flag: add the noise variance
             (variance of one observed return instead of the latent return).
+        variance: what the posterior's variance is: ``"return"`` (default), the
+            moment-matched variance of the latent return ``E_z[v(z)] + Var_z[m(z)]``
+            (eq. 17); or ``"expectation"``, ``Var_f[E_z f(z)]``, the model's uncertainty
+            about the candidate's expected return, without the spread of the return over
+            the policy's draws of theta (which data cannot remove). Off-diagonal
+            covariances are the same either way.
 
     Example:
         >>> sigma = theta_block_covariance(policy_cov, d=22)
@@ -111,8 +117,13 @@ class UncertainInputModel(Model):
         gp: ReturnGP,
         input_covariance: CovarianceLike,
         observation_noise: bool = False,
+        variance: str = "return",
     ) -> None:
         super().__init__()
+        if variance not in ("return", "expectation"):
+            raise InputError(
+                f"variance must be 'return' or 'expectation'; got {variance!r}.")
+        self.variance = variance
         if not isinstance(gp, ReturnGP):
             raise InputError(
                 f"gp must be a hgrasp_torch.models.ReturnGP; got {type(gp).__name__}."
@@ -213,7 +224,10 @@ class UncertainInputModel(Model):
         mean_w, cov_w = stats.whiten(flat, cov_flat)
         factors = self._shared_factors(stats, cov_w) if cov_w.ndim == 2 else None
         terms = moment_terms(stats, mean_w, cov_w, factors)
-        var = terms.expected_variance + terms.variance_of_mean
+        if self.variance == "expectation":
+            var = terms.variance_of_expectation
+        else:
+            var = terms.expected_variance + terms.variance_of_mean
         if noise:
             var = var + stats.noise
         nb = flat.shape[0] // q

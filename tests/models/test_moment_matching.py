@@ -190,3 +190,62 @@ def test_bad_inputs_raise_typed_errors(gp_factory):
         gp.predict_uncertain(ok_m, neg)
     # NotPSDError and the others are InputErrors (and ValueErrors) for callers
     assert issubclass(NotPSDError, ValueError)
+
+
+def _mc_variance_of_expectation(gp, mean, cov, n_pairs, seed=3):
+    """Monte Carlo ``Var_f[E_z f(z)] = E_{z, z'}[k_post(z, z')]`` over independent pairs
+    ``z, z' ~ N(mean_c, cov)``, with the posterior covariance from textbook formulas (no
+    code shared with the moment-matching layer). Returns ``(estimate, s.e.)``, each ``c``."""
+    import math
+
+    g = torch.Generator().manual_seed(seed)
+    c, d = mean.shape
+    evals, evecs = torch.linalg.eigh(cov)
+    root = evecs * evals.clamp_min(0).sqrt().unsqueeze(-2)
+    with torch.no_grad():
+        xt = gp.train_inputs[0]
+        a = gp.covar_module(xt).to_dense() + gp.likelihood.noise * torch.eye(
+            xt.shape[0], dtype=D64)
+        ainv = torch.linalg.inv(a)
+        out, se = [], []
+        for k in range(c):
+            z1 = mean[k] + torch.randn(n_pairs, d, generator=g, dtype=D64) @ root.T
+            z2 = mean[k] + torch.randn(n_pairs, d, generator=g, dtype=D64) @ root.T
+            x1, x2 = gp.transform_inputs(z1), gp.transform_inputs(z2)
+            k12 = gp.covar_module(x1, x2, diag=True)
+            k1, k2 = gp.covar_module(x1, xt).to_dense(), gp.covar_module(x2, xt).to_dense()
+            kp = (k12 - ((k1 @ ainv) * k2).sum(-1)) * gp.y_std ** 2
+            out.append(kp.mean())
+            se.append(kp.std() / math.sqrt(n_pairs))
+    return torch.stack(out), torch.stack(se)
+
+
+@pytest.mark.parametrize("n,d,ard,ls,kind", CONFIGS[:2])
+def test_variance_of_expectation_matches_monte_carlo(gp_factory, n, d, ard, ls, kind):
+    gp = gp_factory(n, d, ard=ard, lengthscale=ls, seed=n)
+    g = torch.Generator().manual_seed(5)
+    mean = torch.rand(4, d, generator=g, dtype=D64) * 1.5 - 0.25
+    cov = _sigma(kind, 4, d, g)
+    parts = gp.predict_uncertain_parts(mean, cov)
+    est, se = _mc_variance_of_expectation(gp, mean, cov, 60_000)
+    assert torch.all((parts.variance_of_expectation - est).abs() <= 5 * se + 1e-10), (
+        parts.variance_of_expectation, est, se)
+    # the parts add up to the moment-matched variance, and Jensen orders the two spreads
+    full = gp.predict_uncertain(mean, cov)
+    assert torch.allclose(parts.variance, full.variance, rtol=1e-10, atol=1e-12)
+    assert torch.allclose(parts.mean, full.mean, rtol=1e-10, atol=1e-12)
+    assert torch.all(parts.variance_of_expectation <= parts.expected_variance + 1e-12)
+    # not vacuous: the input spread makes the expectation's variance smaller than the
+    # posterior variance at the mean
+    at_mean = gp.predict_uncertain(mean, torch.zeros(d, d, dtype=D64)).variance
+    assert torch.all(parts.variance_of_expectation < at_mean - 10 * se)
+
+
+def test_variance_of_expectation_is_the_posterior_variance_without_input_spread(gp_factory,
+                                                                              certain):
+    gp = gp_factory(30, 3, ard=False, lengthscale=0.4)
+    x = torch.rand(6, 3, dtype=D64)
+    parts = gp.predict_uncertain_parts(x, torch.zeros(3, 3, dtype=D64))
+    _, v = certain(gp, x)
+    assert torch.allclose(parts.variance_of_expectation, v, rtol=1e-6, atol=1e-10)
+    assert torch.allclose(parts.variance_of_mean, torch.zeros(6, dtype=D64), atol=1e-10)

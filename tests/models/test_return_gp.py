@@ -306,3 +306,26 @@ def test_objective_of_a_copy_is_the_copy_s_and_follows_a_new_prior():
         val, grad = model._loss_and_grad()
         assert math.isclose(val, float(ref), rel_tol=1e-10)
         assert torch.allclose(torch.as_tensor(grad), ref_grad, rtol=1e-7, atol=1e-9)
+
+
+def test_zero_mean_is_zero_in_raw_units_and_constant_mean_is_the_data_mean():
+    # returns around 3 on a small patch of inputs; far away the two priors disagree
+    g = torch.Generator().manual_seed(4)
+    z = torch.rand(25, 2, generator=g, dtype=D64) * 0.2
+    r = 3.0 + 0.3 * torch.sin(10 * z[:, 0])
+    far = torch.full((1, 1, 2), 5.0, dtype=D64)
+    const = ReturnGP(z, r, mean="constant")
+    const.fit()
+    zero = ReturnGP(z, r, mean="zero")
+    zero.fit()
+    assert abs(float(const.posterior(far).mean) - float(r.mean())) < 0.5
+    assert abs(float(zero.posterior(far).mean)) < 1e-6
+    # near the data both fit it
+    near = z[:5].unsqueeze(-2)
+    for gp in (const, zero):
+        assert torch.allclose(gp.posterior(near).mean.reshape(-1), r[:5], atol=0.1)
+    # the zero mean survives a refit after new data (its returns are scaled, not shifted)
+    zero.condition_on(torch.rand(3, 2, generator=g, dtype=D64) * 0.2,
+                      torch.tensor([2.0, 3.5, 3.1], dtype=D64))
+    assert abs(float(zero.posterior(far).mean)) < 1e-6
+    assert float(zero.y_mean) == 0.0

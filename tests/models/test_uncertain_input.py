@@ -202,3 +202,23 @@ def test_bad_inputs(gp_factory):
         GraspTypeReturnModel({0: model, 1: other})
     with pytest.raises(ShapeError):
         theta_block_covariance(torch.eye(3, dtype=D64), 2)
+
+
+def test_expectation_variance_is_what_the_posterior_reports(gp_factory):
+    gp = gp_factory(30, 3, ard=True, lengthscale=[0.3, 0.5, 0.8])
+    cov = _cov(3, scale=0.3)
+    x = torch.rand(5, 1, 3, dtype=D64)
+    parts = gp.predict_uncertain_parts(x.squeeze(-2), cov)
+    ret = UncertainInputModel(gp, cov).posterior(x)
+    exp = UncertainInputModel(gp, cov, variance="expectation").posterior(x)
+    assert torch.allclose(ret.variance.reshape(-1), parts.variance, rtol=1e-9, atol=1e-12)
+    assert torch.allclose(exp.variance.reshape(-1), parts.variance_of_expectation, rtol=1e-9,
+                          atol=1e-12)
+    assert torch.allclose(exp.mean, ret.mean)
+    # UCB on the expectation's spread: a smaller bonus wherever the input spread matters
+    u_ret = UpperConfidenceBound(UncertainInputModel(gp, cov), beta=1.0)(x)
+    u_exp = UpperConfidenceBound(UncertainInputModel(gp, cov, variance="expectation"),
+                                 beta=1.0)(x)
+    assert torch.all(u_exp < u_ret)
+    with pytest.raises(InputError, match="variance"):
+        UncertainInputModel(gp, cov, variance="latent")
