@@ -79,9 +79,11 @@ def floor_covariance(cov: Tensor, min_variance: Tensor) -> Tensor:
 
 
 def weighted_ridge_regression(
-    phi: Tensor, targets: Tensor, weights: Tensor, ridge: float
+    phi: Tensor, targets: Tensor, weights: Tensor, ridge: float,
+    prior: Tensor | None = None, prior_weight: float = 0.0,
 ) -> Tensor:
-    """``argmin_W sum_i d_i ||y_i - phi_i^T W||^2 + ridge ||W||_F^2``.
+    """``argmin_W sum_i d_i ||y_i - phi_i^T W||^2 + ridge ||W||_F^2
+    + prior_weight ||W - W_prior||_F^2``.
 
     Args:
         phi: ``n x F`` features.
@@ -89,14 +91,20 @@ def weighted_ridge_regression(
         weights: ``n`` non-negative sample weights ``d`` (Osa's code scales them to mean 1, which
             sets the ridge's strength relative to the data).
         ridge: ``>= 0``.
+        prior: ``F x dtheta`` weights the fit is pulled towards (e.g. the previous policy's),
+            or None.
+        prior_weight: ``>= 0`` strength of that pull (ignored without ``prior``).
 
     Returns:
         ``F x dtheta`` weights ``W``.
     """
     wphi = phi * weights.unsqueeze(1)
     a = phi.T @ wphi
-    a = 0.5 * (a + a.T) + ridge * torch.eye(phi.shape[1], dtype=phi.dtype)
+    lam = ridge + (prior_weight if prior is not None else 0.0)
+    a = 0.5 * (a + a.T) + lam * torch.eye(phi.shape[1], dtype=phi.dtype)
     b = wphi.T @ targets
+    if prior is not None and prior_weight > 0:
+        b = b + prior_weight * prior
     chol, info = torch.linalg.cholesky_ex(a)
     if int(info) == 0:
         return torch.cholesky_solve(b, chol)

@@ -226,6 +226,12 @@ class EpisodicPolicySearch(abc.ABC):
             paper's algorithm) reports that KL without bounding it. The sample-based REPS
             bound does not bound it: with few rollouts per feature the ridge fit of ``w``
             can move the mean far more than the weights do.
+        prior_weight: ridge towards the *old* policy's mean weights in the weighted ML fit
+            (``+ prior_weight ||w - w_old||^2``, sample weights with mean 1). The window of
+            rollouts covers only the contexts seen lately; without this pull (0, the
+            paper's algorithm) the mean function elsewhere is whatever the refit on the
+            window extrapolates, so what the policy knew about other contexts (its
+            demonstrations) is lost once they leave the window.
     """
 
     def __init__(
@@ -235,7 +241,9 @@ class EpisodicPolicySearch(abc.ABC):
         covariance_blend: float = 0.5,
         min_variance: float | Tensor | Any = 0.0,
         max_policy_kl: float | None = None,
+        prior_weight: float = 0.0,
     ) -> None:
+        self.prior_weight = check_positive(prior_weight, "prior_weight", strict=False)
         self.max_policy_kl = (None if max_policy_kl is None
                               else check_positive(max_policy_kl, "max_policy_kl"))
         self.ridge = check_positive(ridge, "ridge", strict=False)
@@ -370,7 +378,8 @@ class EpisodicPolicySearch(abc.ABC):
         n = s.shape[0]
         d = p * n  # mean 1, as in Osa's code (sets the ridge's scale)
         phi = policy.features(s)
-        w = weighted_ridge_regression(phi, th, d, self.ridge)
+        w = weighted_ridge_regression(phi, th, d, self.ridge, prior=policy.mean_weights,
+                                      prior_weight=self.prior_weight)
         old = policy.covariance
         z = float(n - d.square().sum() / n)  # sum d - sum d^2 / sum d
         note = ""
@@ -462,7 +471,7 @@ class REPS(EpisodicPolicySearch):
             value parameter), ``None`` all (Osa's code), or an int cap.
         min_eta: lower bound on ``eta`` for normalised returns in ``[-1, 0]`` (Osa: 1e-8).
         max_iterations: iteration limit of the Newton solve on v and of Brent's method.
-        ridge, covariance_blend, min_variance, max_policy_kl: see
+        ridge, covariance_blend, min_variance, max_policy_kl, prior_weight: see
             :class:`EpisodicPolicySearch`.
     """
 
@@ -478,9 +487,11 @@ class REPS(EpisodicPolicySearch):
         covariance_blend: float = 0.5,
         min_variance: float | Tensor | Any = 0.0,
         max_policy_kl: float | None = None,
+        prior_weight: float = 0.0,
     ) -> None:
         super().__init__(ridge=ridge, covariance_blend=covariance_blend,
-                         min_variance=min_variance, max_policy_kl=max_policy_kl)
+                         min_variance=min_variance, max_policy_kl=max_policy_kl,
+                         prior_weight=prior_weight)
         self.epsilon = check_positive(epsilon, "epsilon")
         self.min_eta = check_positive(min_eta, "min_eta")
         if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) or \
@@ -652,7 +663,7 @@ class RWR(EpisodicPolicySearch):
     Args:
         beta: sharpness of the weights (> 0); the equivalent temperature is
             ``eta = (R_max - R_min) / beta`` in return units.
-        ridge, covariance_blend, min_variance, max_policy_kl: see
+        ridge, covariance_blend, min_variance, max_policy_kl, prior_weight: see
             :class:`EpisodicPolicySearch`.
     """
 
@@ -664,9 +675,11 @@ class RWR(EpisodicPolicySearch):
         covariance_blend: float = 0.5,
         min_variance: float | Tensor | Any = 0.0,
         max_policy_kl: float | None = None,
+        prior_weight: float = 0.0,
     ) -> None:
         super().__init__(ridge=ridge, covariance_blend=covariance_blend,
-                         min_variance=min_variance, max_policy_kl=max_policy_kl)
+                         min_variance=min_variance, max_policy_kl=max_policy_kl,
+                         prior_weight=prior_weight)
         self.beta = check_positive(beta, "beta")
 
     def sample_weights(

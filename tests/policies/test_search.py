@@ -201,6 +201,48 @@ def test_mean_update_is_the_weighted_ridge_regression():
     np.testing.assert_allclose(out.policy.mean_weights.numpy(), w, rtol=1e-8, atol=1e-10)
 
 
+@pytest.mark.parametrize("algorithm", [REPS, RWR])
+def test_prior_weight_is_a_ridge_towards_the_old_mean_weights(algorithm):
+    pi, s, th, ret = _problem(5, n=60, ds=2, dt=2)
+    lam = 7.5
+    out = algorithm(ridge=1e-3, prior_weight=lam).update(pi, s, th, ret)
+    f = pi.features(s).numpy()
+    d = out.weights.numpy() * len(ret)
+    w0 = pi.mean_weights.numpy()
+    # the normal equations of sum d ||th - f w||^2 + ridge ||w||^2 + lam ||w - w0||^2
+    w = np.linalg.solve(f.T @ (d[:, None] * f) + (1e-3 + lam) * np.eye(f.shape[1]),
+                        f.T @ (d[:, None] * th) + lam * w0)
+    np.testing.assert_allclose(out.policy.mean_weights.numpy(), w, rtol=1e-8, atol=1e-10)
+    # the limits: no pull is the plain update, an overwhelming pull keeps the old mean
+    plain = algorithm(ridge=1e-3).update(pi, s, th, ret)
+    zero = algorithm(ridge=1e-3, prior_weight=0.0).update(pi, s, th, ret)
+    np.testing.assert_array_equal(zero.policy.mean_weights.numpy(),
+                                  plain.policy.mean_weights.numpy())
+    stiff = algorithm(ridge=0.0, prior_weight=1e12).update(pi, s, th, ret)
+    np.testing.assert_allclose(stiff.policy.mean_weights.numpy(), w0, atol=1e-6)
+
+
+def test_prior_weight_keeps_the_mean_where_the_window_has_no_rollouts():
+    # a policy that knows two context regions; the window holds rollouts of only one
+    rng = np.random.default_rng(0)
+    left, right = rng.normal(-3, 0.3, (40, 1)), rng.normal(3, 0.3, (40, 1))
+    phi = SquaredExponentialFeatures.from_data(np.vstack([left, right]), 12,
+                                               generator=torch.Generator().manual_seed(0))
+    target = lambda x: np.where(x < 0, 1.0, -1.0)  # noqa: E731
+    pi = ContextualGaussianPolicy.from_demonstrations(
+        np.vstack([left, right]), target(np.vstack([left, right])), phi, ridge=1e-6,
+        min_variance=0.01)
+    th = pi.sample(left, torch.Generator().manual_seed(1)).numpy()
+    ret = -np.abs(th - 1.0).ravel()
+    far = np.full((1, 1), 3.0)
+    before = float(pi.mean(far))
+    plain = REPS(epsilon=0.3).update(pi, left, th, ret).policy
+    kept = REPS(epsilon=0.3, prior_weight=5.0).update(pi, left, th, ret).policy
+    assert abs(before + 1.0) < 0.05
+    assert abs(float(kept.mean(far)) - before) < 0.05
+    assert abs(float(plain.mean(far)) - before) > 0.3  # what the pull prevents
+
+
 # ---------------------------------------------------------------------------- RWR
 def test_rwr_weights_are_osas_closed_form_and_may_exceed_the_bound():
     rng = np.random.default_rng(5)
