@@ -99,6 +99,9 @@ class Observation:
         obstacles: axis-aligned/oriented boxes known to the planner, each a ``10`` vector
             ``[cx, cy, cz, hx, hy, hz, qw, qx, qy, qz]`` (centre, half extents, orientation);
             shape ``k x 10``.
+        own_grasp_type: the grasp type the object was designed for, when the environment
+            knows one (the training objects), else ``None``. For reports and the
+            ``diagnostic.own_type_given`` mode only: a learner must not use it to choose.
     """
 
     points: np.ndarray
@@ -107,6 +110,7 @@ class Observation:
     object_name: str = ""
     object_pose: np.ndarray | None = None
     obstacles: np.ndarray = field(default_factory=lambda: np.zeros((0, 10)))
+    own_grasp_type: GraspType | None = None
 
 
 @dataclass(frozen=True)

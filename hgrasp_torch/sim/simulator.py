@@ -169,6 +169,7 @@ class GraspSimulator:
             points=cap.points, normals=cap.normals, camera_position=cap.camera_position,
             object_name=self.scene.obj.spec.name, object_pose=self.scene.object_pose(),
             obstacles=self.scene.obstacle_boxes.copy(),
+            own_grasp_type=self.scene.obj.spec.grasp_type,
         )
 
     def execute(
