@@ -30,6 +30,7 @@ The tree (defaults are the paper's where it gives them, Section 4.1):
 - ``demos``: demonstrations per grasp type (12)
 - ``record``: Rerun recording and traces
 - ``eval``: evaluation of a learned policy (object set, poses per object)
+- ``diagnostic``: modes that tell the learner more than it may know (``own_type_given``)
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ __all__ = [
     "DemoConfig",
     "RecordConfig",
     "EvalConfig",
+    "DiagnosticConfig",
     "LearnConfig",
     "load_config",
     "config_from_dict",
@@ -102,6 +104,11 @@ class PolicyConfig:
             about 2.3 degrees).
         min_std: floor on the standard deviation kept by every policy update (all theta
             dimensions), so that exploration never collapses to zero.
+        prior_weight: weight of the previous policy in each update's mean fit: the weighted
+            ML regression is pulled towards the old mean weights with this ridge (sample
+            weights have mean 1), so the mean function changes where the window's rollouts
+            are and keeps what it knew elsewhere. 0: each update refits the mean from the
+            window alone (Osa's code).
     """
 
     method: str = field(default="reps", metadata=_choices("reps", "rwr"))
@@ -115,6 +122,7 @@ class PolicyConfig:
     init_std: float = field(default=0.01, metadata=_range(0.0, None, lo_open=True))
     init_std_rotation: float = field(default=0.02, metadata=_range(0.0, None, lo_open=True))
     min_std: float = field(default=0.001, metadata=_range(0.0, None))
+    prior_weight: float = field(default=0.0, metadata=_range(0.0, None))
 
 
 @dataclass(frozen=True)
@@ -126,11 +134,16 @@ class AcquisitionConfig:
             BoTorch analytic acquisition class (e.g. ``ProbabilityOfImprovement``).
         beta: UCB exploration weight (U = mean + beta * std).
         epsilon: exploration probability of epsilon-greedy (0.05 in the paper).
+        variance: the spread the acquisition sees (``std`` of UCB): ``"return"``, the
+            moment-matched variance of the return under the policy's theta (eq. 17), or
+            ``"expectation"``, the GP's uncertainty about the candidate's expected return
+            (see :class:`hgrasp_torch.models.UncertainInputModel`).
     """
 
     name: str = "ucb"
     beta: float = field(default=1.0, metadata=_range(0.0, None))
     epsilon: float = field(default=0.05, metadata=_range(0.0, 1.0))
+    variance: str = field(default="return", metadata=_choices("return", "expectation"))
 
 
 @dataclass(frozen=True)
@@ -165,8 +178,9 @@ class PerceptionConfig:
     Attributes:
         num_candidates: N, candidates searched per grasp type each trial.
         fingers: fingers whose contact centre and normal make the context s (eq. 9).
-        frame: ``"translation"`` (candidate frame with the world's axes) or ``"yaw"`` (also
-            rotated to thumb -> index); see :func:`hgrasp_torch.learning.learner.make_frames`.
+        frame: ``"translation"`` (candidate frame with the world's axes), ``"yaw"`` (also
+            rotated to thumb -> index) or ``"object"`` (world axes, origin under the observed
+            cloud's centroid); see :func:`hgrasp_torch.learning.learner.make_frames`.
         patch_radius: object points within this distance of a finger's contacts form its
             contact patch in the database (m).
         contact_snap: a contact the camera did not see (no observed point within
@@ -181,7 +195,7 @@ class PerceptionConfig:
 
     num_candidates: int = field(default=5, metadata=_range(1, None))
     fingers: tuple[str, ...] = ("thumb", "index")
-    frame: str = field(default="translation", metadata=_choices("translation", "yaw"))
+    frame: str = field(default="translation", metadata=_choices("translation", "yaw", "object"))
     patch_radius: float = field(default=0.012, metadata=_range(0.0, None, lo_open=True))
     contact_snap: float = field(default=0.04, metadata=_range(0.0, None))
     max_patches_per_type: int = field(default=32, metadata=_range(1, None))
@@ -194,9 +208,26 @@ class GPConfig:
 
     Attributes:
         ard: one lengthscale per input dimension instead of the paper's single bandwidth.
+        mean: prior mean: ``"constant"`` (learned, on standardised returns) or ``"zero"``
+            (zero in raw return units, as eq. 13: away from its data a grasp type is
+            predicted to fail).
+        input_scale: how ``z = [theta, s]`` is scaled before the kernel: ``"data"``, to the
+            unit cube of the training data (recomputed on every refit: a dimension that
+            varies little, such as a quaternion component under small exploration noise,
+            is stretched as much as one that separates objects); or ``"physical"``, by fixed
+            scales: ``position_scale`` metres for every position (grasp and via point,
+            contact centres) and ``direction_scale`` for every unit-vector component
+            (quaternion, contact normals), so a lengthscale of 1 means that much change.
+        position_scale: metres per unit of a position coordinate (``"physical"``).
+        direction_scale: unit-vector change per unit of a quaternion or normal component
+            (``"physical"``).
     """
 
     ard: bool = False
+    mean: str = field(default="constant", metadata=_choices("constant", "zero"))
+    input_scale: str = field(default="data", metadata=_choices("data", "physical"))
+    position_scale: float = field(default=0.01, metadata=_range(0.0, None, lo_open=True))
+    direction_scale: float = field(default=0.1, metadata=_range(0.0, None, lo_open=True))
 
 
 @dataclass(frozen=True)
@@ -228,10 +259,19 @@ class DemoConfig:
     Attributes:
         per_type: demonstrations per grasp type (12 in the paper).
         successful_only: use only demonstrations that succeeded for the policies.
+        candidates: Algorithm 1 candidates searched on each demonstration's own cloud with
+            the demonstrations' contact database. Each candidate of the demonstrated type is
+            one more example of that demonstration: the same world-frame theta, expressed in
+            the candidate's frame, with the candidate's context and the demonstration's
+            return. The policies, GPs and windows then start from the contexts that
+            perception produces in trials, not only from the contexts of the contacts the
+            demonstration made (which Algorithm 1 does not reproduce: on a sphere a patch
+            fits anywhere). 0: only the contacts' contexts.
     """
 
     per_type: int = field(default=12, metadata=_range(2, None))
     successful_only: bool = True
+    candidates: int = field(default=0, metadata=_range(0, None))
 
 
 @dataclass(frozen=True)
@@ -271,6 +311,21 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class DiagnosticConfig:
+    """Diagnostic modes that change what the learner is told (all off in real runs).
+
+    Attributes:
+        own_type_given: the upper level is told the object's own grasp type (the one the
+            environment says the object was designed for) and chooses only among that
+            type's candidates. This measures the lower level apart from the grasp-type
+            selection; it is not learning the selection. Objects without an own type are
+            handled as usual.
+    """
+
+    own_type_given: bool = False
+
+
+@dataclass(frozen=True)
 class LearnConfig:
     """The whole configuration of a learning run.
 
@@ -297,6 +352,7 @@ class LearnConfig:
     demos: DemoConfig = DemoConfig()
     record: RecordConfig = RecordConfig()
     eval: EvalConfig = EvalConfig()
+    diagnostic: DiagnosticConfig = DiagnosticConfig()
 
 
 # ----------------------------------------------------------------------------- validation

@@ -67,7 +67,7 @@ from hgrasp_torch.exceptions import ConfigError, HGraspError, InputError
 from hgrasp_torch.learning.artifacts import TrialArtifacts
 from hgrasp_torch.learning.config import LearnConfig
 from hgrasp_torch.learning.seeding import INIT_TRIAL, torch_generator, trial_seeds
-from hgrasp_torch.learning.store import PHASES, TrialRecord
+from hgrasp_torch.learning.store import PHASES, CandidateRecord, TrialRecord
 
 __all__ = [
     "HierarchicalLearner",
@@ -77,6 +77,7 @@ __all__ = [
     "normalise_theta_quaternion",
     "CollisionCostFactory",
     "make_frames",
+    "gp_input_bounds",
 ]
 
 #: ``(thetas_world N x 10, grasp_types N, observation) -> N`` collision costs (eq. 24).
@@ -168,6 +169,12 @@ class _Selection:
     pred_mean: float
     pred_std: float
     mu_theta_local: torch.Tensor
+    #: per candidate: E[R], the std the acquisition saw, and the variance's parts
+    #: ``[E_z v(z), Var_z m(z), Var_f E_z f(z)]`` (``N x 3``); the policy means (``N x 10``)
+    means: np.ndarray
+    stds: np.ndarray
+    variance_parts: np.ndarray
+    mu_theta_all: np.ndarray
 
 
 class HierarchicalLearner:
@@ -248,7 +255,8 @@ class HierarchicalLearner:
         counts: dict[int, int] = {}
         successes: dict[int, int] = {}
         added = 0
-        for demo in demonstrations:
+        per_index: dict[int, dict[int, tuple[torch.Tensor, torch.Tensor, float, bool]]] = {}
+        for k, demo in enumerate(demonstrations):
             g = int(GraspType.parse(demo.grasp_type))
             counts[g] = counts.get(g, 0) + 1
             res: RolloutResult = demo.result
@@ -269,11 +277,12 @@ class HierarchicalLearner:
             if not np.all(np.isfinite(s_world)):
                 continue
             frame = make_frames(torch.as_tensor(s_world).reshape(1, -1), fingers,
-                                config.perception.frame)
+                                config.perception.frame, obs.points)
             s_local = _t(frame.context_to_local(torch.as_tensor(s_world).reshape(1, -1)))
             th_local = _t(frame.theta_to_local(
                 torch.as_tensor(np.asarray(demo.theta, dtype=float)).reshape(1, -1)))
             per.setdefault(g, []).append((s_local, th_local, float(res.ret), res.success))
+            per_index.setdefault(g, {})[k] = per[g][-1]
             if res.success:
                 try:
                     database.add(GraspType(g), obs.points, contacts,
@@ -285,6 +294,8 @@ class HierarchicalLearner:
         models: dict[int, _TypeModel] = {}
         used: dict[int, int] = {}
         pc = config.policy
+        perceived = (_perceived_demonstrations(demonstrations, database, config, seeds.perception)
+                     if config.demos.candidates > 0 else {})
         for g in (int(t) for t in env.grasp_types):
             rows = per.get(g, [])
             ok = [r for r in rows if r[3]] if config.demos.successful_only else rows
@@ -294,6 +305,16 @@ class HierarchicalLearner:
                     f"demonstration(s) (successful, with contacts on {list(fingers)}); at "
                     "least 2 are needed to initialise its policy"
                 )
+            seen = perceived.get(g, {})
+            # the GP: one row per demonstration (its rollouts are independent), at the first
+            # context perception found for it (the contacts' context when it found none)
+            gp_rows = [seen[k][0] if seen.get(k) else per_index[g][k]
+                       for k in sorted(set(per_index.get(g, {}))
+                                       | {k for k, v in seen.items() if v})]
+            # policy and window: every perceived example (interleaved across demonstrations)
+            extra = _interleave(list(seen.values()))
+            ok = ok + ([r for r in extra if r[3]] if config.demos.successful_only else extra)
+            rows = rows + extra
             s_all = torch.stack([r[0] for r in rows])
             th_all = torch.stack([r[1] for r in rows])
             ref = th_all[0, _Q]
@@ -309,8 +330,12 @@ class HierarchicalLearner:
                                  dtype=torch.float64)
             policy = ContextualGaussianPolicy.from_demonstrations(
                 s_ok, th_ok, features, ridge=pc.ridge, min_variance=floor)
-            z = torch.cat([th_all, s_all], dim=1)
-            gp = ReturnGP(z, r_all, ard=config.gp.ard, seed=int(seeds.update % 2**31) + g)
+            z = torch.cat([normalise_theta_quaternion(torch.stack([r[1] for r in gp_rows]), ref),
+                           torch.stack([r[0] for r in gp_rows])], dim=1)
+            gp = ReturnGP(z, torch.tensor([r[2] for r in gp_rows], dtype=torch.float64),
+                          ard=config.gp.ard, mean=config.gp.mean,
+                          input_bounds=gp_input_bounds(config, z.shape[1]),
+                          seed=int(seeds.update % 2**31) + g)
             gp.fit()
             window = RolloutWindow(s_ok.shape[1], THETA_DIM, maxlen=pc.window)
             window.extend(s_all, th_all, r_all)
@@ -417,6 +442,8 @@ class HierarchicalLearner:
         try:
             obs = self.env.reset(object_name, seed=seeds.env if env_seed is None else env_seed)
             fields["object"] = obs.object_name
+            if obs.own_grasp_type is not None:
+                fields["own_grasp_type"] = int(obs.own_grasp_type)
             if obs.object_pose is not None:
                 fields["pose"] = tuple(float(v) for v in np.asarray(obs.object_pose).reshape(-1))
         except Exception as exc:  # noqa: BLE001 - one failed trial, not a crashed run
@@ -448,7 +475,11 @@ class HierarchicalLearner:
                 candidate_types=tuple(int(v) for v in cands.grasp_types),
                 pred_mean=sel.pred_mean, pred_std=sel.pred_std,
                 context=tuple(float(v) for v in cands.contexts_local[i]),
-                context_world=tuple(float(v) for v in cands.contexts_world[i]))
+                context_world=tuple(float(v) for v in cands.contexts_world[i]),
+                candidates=_candidate_records(cands, sel),
+                policy_covariances={
+                    int(t): tuple(float(v) for v in m.policy.covariance.reshape(-1))
+                    for t, m in self.models.items()})
         except Exception as exc:  # noqa: BLE001
             times["selection"] = time.perf_counter() - t0
             return finish("selection", exc)
@@ -458,7 +489,7 @@ class HierarchicalLearner:
         t0 = time.perf_counter()
         model = self.models[g]
         frame = make_frames(torch.as_tensor(cands.contexts_world[i:i + 1]), self.fingers,
-                            self.config.perception.frame)
+                            self.config.perception.frame, obs.points)
         s_local = torch.as_tensor(cands.contexts_local[i], dtype=torch.float64)
         try:
             if greedy:
@@ -519,17 +550,22 @@ class HierarchicalLearner:
         ds = 6 * len(self.fingers)
         types, ctx_w, resid = [], [], []
         errors = []
+        searched = [g for g in self.models
+                    if not (self.config.diagnostic.own_type_given
+                            and obs.own_grasp_type is not None
+                            and int(obs.own_grasp_type) in self.models
+                            and g != int(obs.own_grasp_type))]
         try:  # all grasp types in one search (one batched ICP per stage)
             found_all = find_candidates_by_type(
                 cloud, self.database, self.config.perception.num_candidates,
-                [GraspType(g) for g in self.models], fingers=self.fingers,
+                [GraspType(g) for g in searched], fingers=self.fingers,
                 generator=torch_generator(seed), normals=normals,
                 camera_position=obs.camera_position,
                 screen_keep=self.config.perception.screen_keep)
         except HGraspError as exc:  # e.g. a cloud too small to search
             errors.append(_one_line(exc))
             found_all = {}
-        for g in self.models:
+        for g in searched:
             if GraspType(g) not in found_all:
                 continue
             found = found_all[GraspType(g)]
@@ -544,7 +580,7 @@ class HierarchicalLearner:
         ctx_w_arr = np.concatenate(ctx_w).reshape(-1, ds) if ctx_w else np.zeros((0, ds))
         if len(ctx_w_arr):
             frames = make_frames(torch.as_tensor(ctx_w_arr), self.fingers,
-                                 self.config.perception.frame)
+                                 self.config.perception.frame, obs.points)
             ctx_l = _np(frames.context_to_local(torch.as_tensor(ctx_w_arr))).reshape(-1, ds)
         else:
             frames, ctx_l = None, np.zeros((0, ds))
@@ -570,8 +606,10 @@ class HierarchicalLearner:
                 mu_theta[mask] = normalise_theta_quaternion(mu)
         mu_z = torch.cat([mu_theta, s_local], dim=1)
         d = mu_z.shape[1]
+        spread = self.config.acquisition.variance
         model = GraspTypeReturnModel({
-            g: UncertainInputModel(m.gp, theta_block_covariance(m.policy.covariance, d))
+            g: UncertainInputModel(m.gp, theta_block_covariance(m.policy.covariance, d),
+                                   variance=spread)
             for g, m in self.models.items()})
         X = torch.cat([torch.as_tensor(cands.grasp_types, dtype=torch.float64).reshape(-1, 1),
                        mu_z], dim=1)
@@ -584,13 +622,22 @@ class HierarchicalLearner:
         chosen = select(acqf, X, q=1)
         values = chosen.all_values.detach().reshape(-1).numpy().astype(float)
         idx = int(torch.as_tensor(chosen.indices).reshape(-1)[0])
-        g = int(cands.grasp_types[idx])
-        cov = theta_block_covariance(self.models[g].policy.covariance, d)
-        with torch.no_grad():
-            pred = self.models[g].gp.predict_uncertain(mu_z[idx:idx + 1], cov)
-        return _Selection(idx, values, float(pred.mean.reshape(-1)[0]),
-                          float(pred.variance.reshape(-1)[0].clamp_min(0.0).sqrt()),
-                          mu_theta[idx])
+        means = np.full(n, np.nan)
+        parts = np.full((n, 3), np.nan)
+        with torch.no_grad():  # every candidate's prediction, for the run store
+            for g, m in self.models.items():
+                mask = cands.grasp_types == g
+                if not mask.any():
+                    continue
+                pred = m.gp.predict_uncertain_parts(
+                    mu_z[torch.as_tensor(mask)], theta_block_covariance(m.policy.covariance, d))
+                means[mask] = _np(pred.mean)
+                parts[mask] = np.stack([_np(pred.expected_variance), _np(pred.variance_of_mean),
+                                        _np(pred.variance_of_expectation)], axis=1)
+        var = parts[:, 2] if spread == "expectation" else parts[:, 0] + parts[:, 1]
+        stds = np.sqrt(np.clip(var, 0.0, None))
+        return _Selection(idx, values, float(means[idx]), float(stds[idx]), mu_theta[idx],
+                          means, stds, parts, _np(mu_theta))
 
     def _collision_costs(self, cands: CandidateSet, mu_theta_local: torch.Tensor,
                          obs: Observation) -> np.ndarray:
@@ -633,6 +680,22 @@ class HierarchicalLearner:
                     pass
 
 
+def _candidate_records(cands: CandidateSet, sel: _Selection) -> tuple[CandidateRecord, ...]:
+    """What the run store keeps of every scored candidate."""
+    def tup(x: np.ndarray) -> tuple[float, ...]:
+        return tuple(float(v) for v in np.asarray(x, dtype=float).reshape(-1))
+
+    return tuple(
+        CandidateRecord(
+            grasp_type=int(cands.grasp_types[k]), context=tup(cands.contexts_local[k]),
+            context_world=tup(cands.contexts_world[k]), mu_theta=tup(sel.mu_theta_all[k]),
+            mean=float(sel.means[k]), std=float(sel.stds[k]),
+            var_model=float(sel.variance_parts[k, 0]),
+            var_policy=float(sel.variance_parts[k, 1]),
+            var_expectation=float(sel.variance_parts[k, 2]), acq_value=float(sel.values[k]))
+        for k in range(len(cands.grasp_types)))
+
+
 class _NoCandidates(HGraspError):
     """No grasp candidate was found (a failed trial, never raised out of run_trial)."""
 
@@ -668,9 +731,9 @@ def _make_policy_search(config: LearnConfig) -> Any:
     floor = pc.min_std**2
     if pc.method == "reps":
         return REPS(epsilon=pc.kl_bound, ridge=pc.ridge, covariance_blend=pc.covariance_blend,
-                    min_variance=floor)
+                    min_variance=floor, prior_weight=pc.prior_weight)
     return RWR(beta=pc.rwr_temperature, ridge=pc.ridge, covariance_blend=pc.covariance_blend,
-               min_variance=floor)
+               min_variance=floor, prior_weight=pc.prior_weight)
 
 
 def _default_collision_cost(env: Environment, config: LearnConfig) -> CollisionCostFactory:
@@ -763,17 +826,27 @@ def _accepts_record_trace(env: Environment) -> bool:
         return False
 
 
-def make_frames(contexts_world: torch.Tensor, fingers: Sequence[str], mode: str) -> Any:
+def make_frames(contexts_world: torch.Tensor, fingers: Sequence[str], mode: str,
+                points: Any = None) -> Any:
     """Candidate frames of ``N x 6F`` world contexts (perception.frames.CandidateFrame).
 
     ``mode="yaw"``: the perception module's frame (translation + yaw from thumb -> index).
     ``mode="translation"``: the same origin with the world's axes (yaw 0): policies and GPs
-    generalise over object position but keep world orientations. This is the default
-    because the arm reaches only a narrow range of approach azimuths, and on rotationally
-    symmetric objects (spheres, cylinders) the thumb -> index direction of a candidate is
-    arbitrary (measured: candidate yaws spread over +-2 rad on the W and M objects while the
+    generalise over object position but keep world orientations. World axes, because the
+    arm reaches only a narrow range of approach azimuths, and on rotationally symmetric
+    objects (spheres, cylinders) the thumb -> index direction of a candidate is arbitrary
+    (measured: candidate yaws spread over +-2 rad on the W and M objects while the
     demonstrations' were consistent), so rotating theta by it turns most approaches
     unreachable.
+    ``mode="object"``: world axes, origin under the horizontal centroid of the observed
+    cloud ``points`` (``n x 3``) at table height, the same for every candidate of an
+    observation. Then theta is the grasp relative to the object, whichever candidate it
+    was chosen for, and s says where on the object the candidate lies. Algorithm 1 places a
+    patch wherever it fits (on a sphere, anywhere), so in the translation frame the same
+    physical grasp has a different theta for every candidate: measured on the training
+    objects, a policy fitted to the demonstrations misses the scripted grasp at the
+    candidates the learner chose by 2.2-3.0 cm for power in the translation frame, by
+    0.3-0.4 cm in this one.
     """
     from hgrasp_torch.perception.frames import CandidateFrame
 
@@ -781,7 +854,94 @@ def make_frames(contexts_world: torch.Tensor, fingers: Sequence[str], mode: str)
     if mode == "translation":
         frames = CandidateFrame(origin=frames.origin, yaw=torch.zeros_like(frames.yaw),
                                 fingers=frames.fingers)
+    elif mode == "object":
+        if points is None:
+            raise InputError("the object frame needs the observed cloud (points)")
+        pts = torch.as_tensor(np.asarray(points, dtype=float), dtype=frames.origin.dtype)
+        if pts.ndim != 2 or pts.shape[-1] != 3 or len(pts) == 0:
+            raise InputError(f"points: expected an n x 3 cloud with n >= 1, got "
+                             f"{tuple(pts.shape)}")
+        xy = pts[:, :2].mean(0)
+        origin = torch.cat([xy, torch.zeros(1, dtype=pts.dtype)]).expand_as(frames.origin)
+        frames = CandidateFrame(origin=origin.clone(), yaw=torch.zeros_like(frames.yaw),
+                                fingers=frames.fingers)
     return frames
+
+
+def gp_input_bounds(config: LearnConfig, d: int) -> torch.Tensor | None:
+    """Fixed normalisation bounds of the GP input ``z = [theta, s]`` (``2 x d``), or None.
+
+    With ``gp.input_scale = "physical"`` each dimension's width is its physical scale:
+    ``gp.position_scale`` for the grasp and via positions of theta and each finger's contact
+    centre in s, ``gp.direction_scale`` for the quaternion of theta and each finger's
+    normal (eq. 9, 26). The lower bound is 0: the SE kernel depends on differences only.
+    """
+    if config.gp.input_scale != "physical":
+        return None
+    pos, dirs = config.gp.position_scale, config.gp.direction_scale
+    widths = [pos] * 6 + [dirs] * 4  # theta = [x_grasp, x_via, q_grasp]
+    while len(widths) < d:  # s = [x_center^f, n_center^f] per finger
+        widths += [pos] * 3 + [dirs] * 3
+    w = torch.tensor(widths[:d], dtype=torch.float64)
+    return torch.stack([torch.zeros(d, dtype=torch.float64), w])
+
+
+def _perceived_demonstrations(
+    demonstrations: Sequence[Any], database: Any, config: LearnConfig, seed: int,
+) -> dict[int, list[tuple[torch.Tensor, torch.Tensor, float, bool]]]:
+    """Each demonstration seen as a trial sees it: its candidates from Algorithm 1.
+
+    Algorithm 1 runs on every demonstration's own cloud with ``database`` (the
+    demonstrations' contact patches) and ``config.demos.candidates`` seed points, for the
+    demonstrated grasp type only. Every candidate found becomes one example
+    ``(s_local, theta_local, R, success)`` of that demonstration: the demonstrated world-frame
+    theta expressed in the candidate's frame, with the candidate's context. The rollout is
+    the same physical grasp, so its return is the demonstration's.
+
+    Returns:
+        Per grasp type value, per demonstration index (in ``demonstrations``), its examples.
+    """
+    from hgrasp_torch.perception import find_candidates_by_type
+
+    fingers = tuple(config.perception.fingers)
+    ds = 6 * len(fingers)
+    out: dict[int, dict[int, list[tuple[torch.Tensor, torch.Tensor, float, bool]]]] = {}
+    for k, demo in enumerate(demonstrations):
+        g = GraspType.parse(demo.grasp_type)
+        obs: Observation = demo.observation
+        normals = None if obs.normals is None else torch.as_tensor(
+            np.asarray(obs.normals, dtype=float))
+        try:
+            found = find_candidates_by_type(
+                torch.as_tensor(np.asarray(obs.points, dtype=float)), database,
+                config.demos.candidates, [g], fingers=fingers,
+                generator=torch_generator(seed + k), normals=normals,
+                camera_position=obs.camera_position,
+                screen_keep=config.perception.screen_keep)
+        except HGraspError:  # a cloud Algorithm 1 cannot search: no extra examples
+            continue
+        if g not in found:
+            continue
+        ctx = np.asarray(_np(found[g].contexts), dtype=float).reshape(-1, ds)
+        ctx = ctx[np.all(np.isfinite(ctx), axis=1)]
+        if len(ctx) == 0:
+            continue
+        frames = make_frames(torch.as_tensor(ctx), fingers, config.perception.frame, obs.points)
+        s_local = frames.context_to_local(torch.as_tensor(ctx)).reshape(len(ctx), ds)
+        theta = torch.as_tensor(np.asarray(demo.theta, dtype=float)).reshape(1, -1)
+        th_local = frames.theta_to_local(theta.expand(len(ctx), -1)).reshape(len(ctx), -1)
+        res: RolloutResult = demo.result
+        out.setdefault(int(g), {})[k] = [
+            (s_local[i].to(torch.float64).clone(), th_local[i].to(torch.float64).clone(),
+             float(res.ret), bool(res.success)) for i in range(len(ctx))]
+    return out
+
+
+def _interleave(lists: Sequence[Sequence[Any]]) -> list[Any]:
+    """The first item of every list, then the second, ...: any suffix of the result (what
+    a bounded window keeps) draws from all the lists."""
+    rounds = max((len(x) for x in lists), default=0)
+    return [x[i] for i in range(rounds) for x in lists if i < len(x)]
 
 
 def _finger_contacts(result: RolloutResult) -> dict[str, np.ndarray]:

@@ -3,7 +3,9 @@
 Layout of a run directory ``RUN/``::
 
     RUN/config.yaml            the run's configuration (what `hgrasp learn` ran)
-    RUN/trials.db              SQLite: tables meta, trials, demonstrations
+    RUN/trials.db              SQLite: tables meta, trials, candidates (every candidate a
+                               trial scored: context, policy mean, prediction, acquisition
+                               value), demonstrations
     RUN/checkpoints/init.pt    learner state after initialisation from demonstrations
     RUN/checkpoints/ckpt_000041.pt   learner state after trial 41 (policies, GPs, contact
                                database, RNG-free: every trial re-derives its generators)
@@ -17,7 +19,8 @@ Commit protocol (what makes ``kill -9`` at any instant safe):
 2. after every ``record.checkpoint_every``-th trial, the checkpoint ``ckpt_{i}.pt`` is
    written to a temporary file, flushed, fsynced and renamed over its final name
    (``os.replace`` is atomic): a checkpoint file is either absent or complete;
-3. the trial row ``i`` is inserted in one SQLite transaction: **this is the commit point**;
+3. the trial row ``i`` and its candidate rows are inserted in one SQLite transaction:
+   **this is the commit point**;
 4. after a checkpoint, checkpoints older than ``i - 1`` are deleted.
 
 On resume, ``n`` = the number of committed rows (which must be ``0 .. n-1``); the state is
@@ -42,7 +45,7 @@ import pathlib
 import re
 import sqlite3
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -50,13 +53,16 @@ import torch
 
 from hgrasp_torch.exceptions import RunStoreError
 
-__all__ = ["PHASES", "TrialRecord", "RunStore", "read_trials", "SCHEMA_VERSION"]
+__all__ = ["PHASES", "TrialRecord", "CandidateRecord", "RunStore", "read_trials",
+           "SCHEMA_VERSION"]
 
 #: Phases timed in every trial (seconds). ``physics`` is the part of ``execution`` the
 #: environment reports as physics stepping.
 PHASES: tuple[str, ...] = ("observe", "perception", "selection", "execution", "physics", "update")
 
-SCHEMA_VERSION = 1
+#: 2 added the ``candidates`` table; version-1 stores are read (with no candidates) and
+#: resumed (the table is created).
+SCHEMA_VERSION = 2
 
 _CKPT_RE = re.compile(r"^ckpt_(\d{6,})\.pt$")
 
@@ -65,6 +71,35 @@ def _json_list(x: Any) -> str | None:
     if x is None:
         return None
     return json.dumps(np.asarray(x, dtype=float).tolist())
+
+
+@dataclass(frozen=True)
+class CandidateRecord:
+    """One candidate a trial's selection scored (a row of ``candidates``).
+
+    Attributes:
+        grasp_type: the candidate's grasp type value.
+        context: ``ds`` context in the candidate's frame (what policy and GP see).
+        context_world: ``ds`` the same in the world frame.
+        mu_theta: ``10`` the policy's mean theta for it, candidate frame.
+        mean: the GP's expected return under the policy (eq. 16).
+        std: the standard deviation the acquisition used (``acquisition.variance``).
+        var_model: ``E_z[v(z)]``, the GP's variance averaged over the policy's theta.
+        var_policy: ``Var_z[m(z)]``, the spread of the GP mean over the policy's theta.
+        var_expectation: ``Var_f[E_z f(z)]``, the uncertainty of the expected return.
+        acq_value: its acquisition value.
+    """
+
+    grasp_type: int
+    context: tuple[float, ...]
+    context_world: tuple[float, ...]
+    mu_theta: tuple[float, ...]
+    mean: float = float("nan")
+    std: float = float("nan")
+    var_model: float = float("nan")
+    var_policy: float = float("nan")
+    var_expectation: float = float("nan")
+    acq_value: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -96,6 +131,13 @@ class TrialRecord:
         lift_height: how far the object rose (m).
         timings: seconds per phase (keys from :data:`PHASES`, plus ``total``).
         env_timings: the environment's own per-phase timings.
+        candidates: every candidate the selection scored, in scoring order (empty for
+            trials that failed before selection, and in stores written before schema 2).
+        own_grasp_type: the grasp type the object was designed for, as the environment
+            reported it (-1: none, or a store written before schema 2).
+        policy_covariances: grasp type value -> its policy's ``10 x 10`` covariance at the
+            selection (row-major, 100 values), which the candidates' predictions used
+            (empty before schema 2).
     """
 
     trial: int
@@ -122,6 +164,9 @@ class TrialRecord:
     lift_height: float = 0.0
     timings: Mapping[str, float] = field(default_factory=dict)
     env_timings: Mapping[str, float] = field(default_factory=dict)
+    candidates: tuple[CandidateRecord, ...] = ()
+    own_grasp_type: int = -1
+    policy_covariances: Mapping[int, tuple[float, ...]] = field(default_factory=dict)
 
 
 _COLUMNS: tuple[tuple[str, str], ...] = (
@@ -152,7 +197,54 @@ _COLUMNS: tuple[tuple[str, str], ...] = (
     ("t_total", "REAL"),
     ("env_timings", "TEXT"),
     ("committed_at", "TEXT"),
+    ("own_g", "INTEGER"),
+    ("policy_cov", "TEXT"),
 )
+
+
+_CANDIDATE_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("trial", "INTEGER"),
+    ("idx", "INTEGER"),
+    ("g", "INTEGER"),
+    ("s", "TEXT"),
+    ("s_world", "TEXT"),
+    ("mu_theta", "TEXT"),
+    ("mean", "REAL"),
+    ("std", "REAL"),
+    ("var_model", "REAL"),
+    ("var_policy", "REAL"),
+    ("var_expectation", "REAL"),
+    ("acq_value", "REAL"),
+)
+
+_CANDIDATES_DDL = (
+    "CREATE TABLE IF NOT EXISTS candidates ("
+    + ", ".join(f"{n} {t}" for n, t in _CANDIDATE_COLUMNS)
+    + ", PRIMARY KEY (trial, idx))"
+)
+
+
+def _candidate_rows(r: TrialRecord) -> list[tuple[Any, ...]]:
+    return [
+        (int(r.trial), i, int(c.grasp_type), _json_list(c.context), _json_list(c.context_world),
+         _json_list(c.mu_theta), _nan_to_none(c.mean), _nan_to_none(c.std),
+         _nan_to_none(c.var_model), _nan_to_none(c.var_policy),
+         _nan_to_none(c.var_expectation), _nan_to_none(c.acq_value))
+        for i, c in enumerate(r.candidates)
+    ]
+
+
+def _row_to_candidate(row: sqlite3.Row) -> CandidateRecord:
+    def num(key: str) -> float:
+        v = row[key]
+        return float("nan") if v is None else float(v)
+
+    return CandidateRecord(
+        grasp_type=int(row["g"]), context=_tuple(row["s"]) or (),
+        context_world=_tuple(row["s_world"]) or (), mu_theta=_tuple(row["mu_theta"]) or (),
+        mean=num("mean"), std=num("std"), var_model=num("var_model"),
+        var_policy=num("var_policy"), var_expectation=num("var_expectation"),
+        acq_value=num("acq_value"))
 
 
 def _g_label(g: int) -> str:
@@ -198,6 +290,9 @@ def _record_to_row(r: TrialRecord) -> tuple[Any, ...]:
         float(t.get("total", sum(t.get(p, 0.0) for p in PHASES if p != "physics"))),
         json.dumps({k: float(v) for k, v in r.env_timings.items()}),
         _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds"),
+        int(r.own_grasp_type),
+        json.dumps({str(int(g)): [float(v) for v in c] for g, c in r.policy_covariances.items()})
+        if r.policy_covariances else None,
     )
 
 
@@ -236,6 +331,11 @@ def _row_to_record(row: sqlite3.Row) -> TrialRecord:
         lift_height=float(row["lift_height"]),
         timings=timings,
         env_timings={k: float(v) for k, v in json.loads(row["env_timings"]).items()},
+        own_grasp_type=(int(row["own_g"]) if "own_g" in row.keys() and row["own_g"] is not None
+                        else -1),
+        policy_covariances=({int(g): tuple(float(x) for x in v)
+                             for g, v in json.loads(row["policy_cov"]).items()}
+                            if "policy_cov" in row.keys() and row["policy_cov"] else {}),
     )
 
 
@@ -286,6 +386,7 @@ class RunStore:
             conn.execute("CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT)")
             cols = ", ".join(f"{n} {t}" for n, t in _COLUMNS)
             conn.execute(f"CREATE TABLE IF NOT EXISTS trials ({cols})")
+            conn.execute(_CANDIDATES_DDL)
             conn.execute(
                 "CREATE TABLE IF NOT EXISTS demonstrations (idx INTEGER PRIMARY KEY, "
                 "object TEXT, g INTEGER, g_label TEXT, theta TEXT, R REAL, Q REAL, "
@@ -328,6 +429,16 @@ class RunStore:
                 f"{str(db)!r} has schema version {version and version[0]}; this hgrasp "
                 f"reads version {SCHEMA_VERSION} or older"
             )
+        if write:  # a version-1 store continues with the candidates table and own_g
+            try:
+                with conn:
+                    conn.execute(_CANDIDATES_DDL)
+                    have = {r[1] for r in conn.execute("PRAGMA table_info(trials)")}
+                    for name, kind in (("own_g", "INTEGER"), ("policy_cov", "TEXT")):
+                        if name not in have:
+                            conn.execute(f"ALTER TABLE trials ADD COLUMN {name} {kind}")
+            except sqlite3.DatabaseError as exc:
+                raise RunStoreError(f"{str(db)!r} cannot be written: {exc}") from None
         store = cls(root, conn, lock)
         store.check_contiguous()
         return store
@@ -421,20 +532,42 @@ class RunStore:
         if checkpoint is not None:
             self.save_checkpoint(record.trial, checkpoint)
         placeholders = ", ".join("?" for _ in _COLUMNS)
+        cand = ", ".join("?" for _ in _CANDIDATE_COLUMNS)
         with self._conn:
             self._conn.execute(f"INSERT INTO trials VALUES ({placeholders})",
                                _record_to_row(record))
+            if record.candidates:
+                self._conn.executemany(f"INSERT INTO candidates VALUES ({cand})",
+                                       _candidate_rows(record))
         if checkpoint is not None:
             self.prune_checkpoints(keep_from=record.trial - 1)
 
-    def trials(self) -> list[TrialRecord]:
-        """All committed trials in index order."""
+    def trials(self, candidates: bool = True) -> list[TrialRecord]:
+        """All committed trials in index order (with their candidates unless told not to)."""
         rows = self._conn.execute("SELECT * FROM trials ORDER BY trial").fetchall()
-        return [_row_to_record(r) for r in rows]
+        records = [_row_to_record(r) for r in rows]
+        if not candidates:
+            return records
+        per = self._candidates_by_trial()
+        return [replace(r, candidates=per.get(r.trial, ())) if r.trial in per else r
+                for r in records]
 
     def iter_trials(self) -> Iterator[TrialRecord]:
+        per = self._candidates_by_trial()
         for r in self._conn.execute("SELECT * FROM trials ORDER BY trial"):
-            yield _row_to_record(r)
+            rec = _row_to_record(r)
+            yield replace(rec, candidates=per[rec.trial]) if rec.trial in per else rec
+
+    def _candidates_by_trial(self) -> dict[int, tuple[CandidateRecord, ...]]:
+        try:
+            rows = self._conn.execute(
+                "SELECT * FROM candidates ORDER BY trial, idx").fetchall()
+        except sqlite3.OperationalError:  # a version-1 store: no such table
+            return {}
+        out: dict[int, list[CandidateRecord]] = {}
+        for row in rows:
+            out.setdefault(int(row["trial"]), []).append(_row_to_candidate(row))
+        return {k: tuple(v) for k, v in out.items()}
 
     def add_demonstrations(self, demos: Sequence[Mapping[str, Any]]) -> None:
         """Stores the demonstrations (idempotent: replaces what is there)."""
@@ -540,7 +673,8 @@ class RunStore:
         names = [n for n, _ in _COLUMNS]
         row = _record_to_row(record)
         return tuple(v for n, v in zip(names, row, strict=True)
-                     if not n.startswith("t_") and n not in ("env_timings", "committed_at"))
+                     if not n.startswith("t_")
+                     and n not in ("env_timings", "committed_at", "own_g", "policy_cov"))
 
     def stored_row(self, trial: int) -> tuple[Any, ...]:
         """:meth:`row_of` the committed trial ``trial``."""

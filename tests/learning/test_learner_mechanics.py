@@ -208,3 +208,112 @@ def test_a_run_from_before_the_checkpoint_interval_resumes_from_its_last_trial(t
     assert again.trials == 6 and again.trials_this_process == 3
     with RunStore.open(tmp_path / "old") as s1, RunStore.open(tmp_path / "ref") as s2:
         assert all(_same(x, y) for x, y in zip(s1.trials(), s2.trials(), strict=True))
+
+
+def test_own_type_given_scores_only_the_objects_own_type(demos):
+    cfg = load_config(None, ["perception.num_candidates=3", "trials=6", "record.rerun=false",
+                             "demos.per_type=4", "policy.window=10",
+                             "diagnostic.own_type_given=true"])
+    env = ToyEnvironment()
+    learner, _ = HierarchicalLearner.from_demonstrations(env, cfg, demos)
+    for i in range(8):
+        rec = learner.run_trial(i).record
+        assert rec.own_grasp_type >= 0
+        assert rec.candidate_types and set(rec.candidate_types) == {rec.own_grasp_type}
+        assert rec.grasp_type == rec.own_grasp_type
+        assert {c.grasp_type for c in rec.candidates} == {rec.own_grasp_type}
+    # without the mode both types compete
+    free, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
+    assert any(len(set(free.run_trial(i).record.candidate_types)) > 1 for i in range(4))
+
+
+def test_every_candidate_is_stored_with_its_prediction(demos):
+    learner, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
+    rec = learner.run_trial(0).record
+    assert len(rec.candidates) == rec.num_candidates == len(rec.acq_values)
+    chosen = [c for c in rec.candidates if c.acq_value == rec.acq_value]
+    assert chosen and chosen[0].mean == pytest.approx(rec.pred_mean)
+    for c in rec.candidates:
+        assert math.isfinite(c.mean) and c.std >= 0 and len(c.mu_theta) == 10
+        # the acquisition is UCB with beta 1 on the moment-matched spread
+        assert c.acq_value == pytest.approx(c.mean + c.std, rel=1e-6, abs=1e-9)
+        assert c.std == pytest.approx(math.sqrt(c.var_model + c.var_policy), rel=1e-6, abs=1e-9)
+        assert 0 <= c.var_expectation <= c.var_model + c.var_policy + 1e-12
+
+
+def test_perceived_demonstrations_are_the_same_grasp_in_each_candidates_frame(demos):
+    from hgrasp_torch.learning.learner import _perceived_demonstrations, make_frames
+    from hgrasp_torch.perception import ContactDatabase
+
+    cfg = load_config(None, ["perception.num_candidates=3", "demos.per_type=4",
+                             "demos.candidates=4"])
+    learner, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
+    db: ContactDatabase = learner.database
+    seen = _perceived_demonstrations(demos, db, cfg, seed=7)
+    assert set(seen) == {int(d.grasp_type) for d in demos}
+    n = 0
+    for g, per_demo in seen.items():
+        for k, examples in per_demo.items():
+            demo = demos[k]
+            assert int(demo.grasp_type) == g and 1 <= len(examples) <= 4
+            for s_local, th_local, ret, ok in examples:
+                # the context's frame: origin under the thumb-index centre at table height
+                frame = make_frames(s_local.reshape(1, -1), cfg.perception.fingers,
+                                    cfg.perception.frame)
+                assert torch.allclose(frame.origin[..., :2], torch.zeros(2, dtype=torch.float64),
+                                      atol=1e-12)
+                assert ret == demo.result.ret and ok == demo.result.success
+                # the same world-frame grasp: the frame only translates, so the grasp-to-via
+                # offset and the orientation are the demonstration's
+                theta = torch.as_tensor(demo.theta, dtype=torch.float64)
+                assert torch.allclose(th_local[:3] - th_local[3:6], theta[:3] - theta[3:6],
+                                      atol=1e-12)
+                assert torch.allclose(th_local[6:], theta[6:], atol=1e-12)
+                # and the frame's origin puts the candidate's contacts on the demo's cloud
+                origin = theta[:3] - th_local[:3]
+                cloud = torch.as_tensor(demo.observation.points, dtype=torch.float64)
+                for f in (slice(0, 3), slice(6, 9)):
+                    gap = (cloud - (s_local[f] + origin)).norm(dim=1).min()
+                    assert gap < 0.01, gap
+                n += 1
+    assert n > len(demos)
+    # with the examples, the learner starts from them: one GP row per demonstration, and
+    # a policy whose window holds the perceived contexts
+    cfg_a = dataclasses.replace(CFG, demos=dataclasses.replace(CFG.demos, candidates=4))
+    aug, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), cfg_a, demos)
+    for g, m in aug.models.items():
+        assert m.gp.n_train == sum(int(d.grasp_type) == g for d in demos)
+        assert len(m.window) == CFG.policy.window  # filled by the extra examples
+
+
+def test_object_frame_is_the_clouds_centroid_for_every_candidate():
+    from hgrasp_torch.exceptions import InputError
+    from hgrasp_torch.learning.learner import make_frames
+
+    g = torch.Generator().manual_seed(3)
+    cloud = torch.rand(200, 3, generator=g, dtype=torch.float64) * 0.05 + torch.tensor(
+        [0.6, -0.02, 0.0], dtype=torch.float64)
+    ctx = torch.rand(5, 12, generator=g, dtype=torch.float64)
+    frames = make_frames(ctx, ("thumb", "index"), "object", cloud.numpy())
+    expected = torch.tensor([*cloud[:, :2].mean(0), 0.0], dtype=torch.float64)
+    assert torch.allclose(frames.origin, expected.expand(5, 3), atol=1e-15)
+    assert torch.equal(frames.yaw, torch.zeros(5, dtype=torch.float64))
+    # a pure translation: grasp-to-via offsets, normals and orientations are unchanged
+    theta = torch.rand(5, 10, generator=g, dtype=torch.float64)
+    theta[:, 6:] = theta[:, 6:] / theta[:, 6:].norm(dim=1, keepdim=True)
+    local = frames.theta_to_local(theta)
+    assert torch.allclose(local[:, :3], theta[:, :3] - expected, atol=1e-15)
+    assert torch.allclose(local[:, 6:], theta[:, 6:], atol=1e-15)
+    assert torch.allclose(frames.theta_to_world(local), theta, atol=1e-14)
+    s_local = frames.context_to_local(ctx)
+    assert torch.allclose(s_local[:, 3:6], ctx[:, 3:6], atol=1e-15)
+    assert torch.allclose(s_local[:, 6:9], ctx[:, 6:9] - expected, atol=1e-15)
+    # moving the object (cloud and contacts together) leaves everything local unchanged
+    shift = torch.tensor([0.013, -0.007, 0.0], dtype=torch.float64)
+    moved = ctx.clone()
+    moved[:, 0:3] += shift
+    moved[:, 6:9] += shift
+    f2 = make_frames(moved, ("thumb", "index"), "object", (cloud + shift).numpy())
+    assert torch.allclose(f2.context_to_local(moved), s_local, atol=1e-14)
+    with pytest.raises(InputError, match="cloud"):
+        make_frames(ctx, ("thumb", "index"), "object")

@@ -147,3 +147,76 @@ def test_resume_state_on_a_checkpoint_grid(tmp_path):
     with pytest.raises(RunStoreError):
         store.resume_state(0)
     store.close()
+
+
+def _with_candidates(rec: TrialRecord) -> TrialRecord:
+    from hgrasp_torch.learning.store import CandidateRecord
+
+    cands = tuple(
+        CandidateRecord(grasp_type=k % 3, context=tuple(0.01 * k + j for j in range(12)),
+                        context_world=tuple(float(j) for j in range(12)),
+                        mu_theta=tuple(1 / 3 + k + 1e-16 * j for j in range(10)),
+                        mean=0.5 + k, std=0.1 * k, var_model=0.2, var_policy=1 / 7,
+                        var_expectation=float("nan") if k == 2 else 0.05,
+                        acq_value=0.7 + k)
+        for k in range(4))
+    cov = {g: tuple(0.1 * g + 1e-3 * k + 1 / 3 for k in range(100)) for g in range(3)}
+    return dataclasses.replace(rec, candidates=cands, own_grasp_type=rec.trial % 3,
+                               policy_covariances=cov)
+
+
+def test_candidates_and_own_type_round_trip_exactly(tmp_path):
+    store = RunStore.create(tmp_path / "run", "seed: 0\n")
+    recs = [_with_candidates(_record(i)) for i in range(3)] + [_record(3)]
+    for r in recs:
+        store.commit_trial(r, None)
+    back = store.trials()
+    store.close()
+    for a, b in zip(recs, back, strict=True):
+        assert b.own_grasp_type == a.own_grasp_type
+        assert dict(b.policy_covariances) == dict(a.policy_covariances)
+        assert len(b.candidates) == len(a.candidates)
+        for ca, cb in zip(a.candidates, b.candidates, strict=True):
+            for f in dataclasses.fields(ca):
+                x, y = getattr(ca, f.name), getattr(cb, f.name)
+                assert (math.isnan(x) and math.isnan(y)) if isinstance(x, float) and \
+                    math.isnan(x) else x == y, f.name
+    assert back[3].candidates == () and back[3].own_grasp_type == -1
+    assert [len(r.candidates) for r in read_trials(tmp_path / "run")] == [4, 4, 4, 0]
+    # trial and candidates commit in one transaction: a candidate row that cannot be
+    # written (here a conflicting row planted by hand) leaves no trial row behind
+    con = sqlite3.connect(tmp_path / "run" / "trials.db")
+    con.execute("INSERT INTO candidates (trial, idx, g) VALUES (4, 1, 0)")
+    con.commit()
+    con.close()
+    with RunStore.open(tmp_path / "run", write=True) as again:
+        with pytest.raises(sqlite3.IntegrityError):
+            again.commit_trial(_with_candidates(_record(4)), None)
+        assert again.num_committed() == 4
+
+
+def test_a_version_1_store_is_read_and_resumed(tmp_path):
+    from hgrasp_torch.learning.store import _COLUMNS
+
+    root = tmp_path / "old"
+    store = RunStore.create(root, "seed: 0\n")
+    store.commit_trial(_record(0), None)
+    store.close()
+    # rebuild it as schema 1 wrote it: no candidates table, no own_g and policy_cov columns
+    con = sqlite3.connect(root / "trials.db")
+    old_cols = [n for n, _ in _COLUMNS if n not in ("own_g", "policy_cov")]
+    con.execute("DROP TABLE candidates")
+    con.execute(f"CREATE TABLE t1 AS SELECT {', '.join(old_cols)} FROM trials")
+    con.execute("DROP TABLE trials")
+    con.execute("ALTER TABLE t1 RENAME TO trials")
+    con.execute("UPDATE meta SET value='1' WHERE key='schema_version'")
+    con.commit()
+    con.close()
+    recs = read_trials(root)
+    assert len(recs) == 1 and recs[0].candidates == () and recs[0].own_grasp_type == -1
+    with RunStore.open(root, write=True) as again:  # resuming adds what schema 2 needs
+        again.commit_trial(_with_candidates(_record(1)), None)
+    recs = read_trials(root)
+    assert [len(r.candidates) for r in recs] == [0, 4]
+    assert recs[1].own_grasp_type == 1 and len(recs[1].policy_covariances) == 3
+    assert recs[0].policy_covariances == {}

@@ -79,7 +79,8 @@ class ToyEnvironment:
         nrm = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], 1)
         q = np.array([np.cos(sc.yaw / 2), 0, 0, np.sin(sc.yaw / 2)])
         return Observation(points=pts, normals=nrm, camera_position=np.array([0.0, 0.0, 1.0]),
-                           object_name=sc.name, object_pose=np.concatenate([sc.centre, q]))
+                           object_name=sc.name, object_pose=np.concatenate([sc.centre, q]),
+                           own_grasp_type=sc.kind)
 
     def target(self) -> np.ndarray:
         sc = self.scene
