@@ -5,7 +5,8 @@ Subcommands::
     hgrasp learn [--config FILE] [--set key=value ...] [--trials N] [--seed S]
                  [--out RUN] [--resume RUN] [--no-rerun] [--no-progress]
     hgrasp eval RUN [--object PATH ...] [--objects SET] [--poses K] [--seed S]
-    hgrasp report RUN [RUN ...] [--out DIR] [--window W]
+    hgrasp report RUN [RUN ...] [--out DIR] [--window W] [--block B]
+    hgrasp check-gp RUN [RUN ...] [--set key=value ...] [--start T] [--block B]
     hgrasp review RUN [--print-only]
 
 Every error the package raises on purpose (bad configuration, missing assets, a run that
@@ -71,6 +72,19 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", metavar="DIR", help="output directory (default: RUN/report for "
                      "one run, ./report for several)")
     rep.add_argument("--window", type=int, default=20, help="moving-average window (trials)")
+    rep.add_argument("--block", type=int, default=50, help="trials per row of the selection "
+                     "and own-type tables, and per point of the seeds' curve (default 50)")
+
+    chk = sub.add_parser("check-gp", help="offline check of the upper level: refit the return "
+                         "models of stored runs with other choices and score their predictions "
+                         "and selections, no physics")
+    chk.add_argument("runs", nargs="+", metavar="RUN")
+    chk.add_argument("--set", dest="overrides", action="append", default=[],
+                     metavar="KEY=VALUE", help="a modelling choice to check (repeatable): "
+                     "gp.mean, gp.ard, acquisition.variance, acquisition.beta")
+    chk.add_argument("--start", type=int, default=0, help="first trial scored (default 0)")
+    chk.add_argument("--block", type=int, default=10,
+                     help="trials per refit of the models (default 10)")
 
     rev = sub.add_parser("review", help="open the run's Rerun recording in the viewer")
     rev.add_argument("run", metavar="RUN")
@@ -189,7 +203,19 @@ def _cmd_report(args: argparse.Namespace) -> int:
         out = pathlib.Path(args.runs[0]) / "report"
     else:
         out = pathlib.Path("report")
+    if args.block < 1:
+        raise ConfigError(f"--block: expected a number >= 1, got {args.block}")
+    from hgrasp_torch.learning.diagnostics import (
+        format_diagnostics,
+        format_seed_table,
+        seed_table,
+        write_diagnostics_csv,
+    )
+    from hgrasp_torch.viz.plots import write_seed_band
+
     files = write_report(runs, out, window=args.window)
+    written = [files.success_png, files.gp_error_png, files.csv,
+               *write_diagnostics_csv(runs, out, block=args.block)]
     for label, recs in runs.items():
         c = learning_curves(recs, window=args.window)
         first = c.success[: args.window].mean() * 100
@@ -197,7 +223,28 @@ def _cmd_report(args: argparse.Namespace) -> int:
         print(f"{label}: {len(recs)} trials, success {c.success.mean() * 100:.1f}% overall, "
               f"first {min(args.window, len(recs))} {first:.1f}%, last "
               f"{min(args.window, len(recs))} {last:.1f}%")
-    print(f"wrote {files.success_png}, {files.gp_error_png}, {files.csv}")
+        if len(runs) == 1:
+            print(format_diagnostics(recs, block=args.block))
+    if len(runs) > 1:
+        print(format_seed_table(seed_table(runs)))
+        written.append(write_seed_band({f"{len(runs)} runs": list(runs.values())},
+                                       out / "success_over_seeds.png",
+                                       block=min(args.block, 20)))
+    print("wrote " + ", ".join(str(f) for f in written))
+    return 0
+
+
+# ---------------------------------------------------------------------------- check-gp
+
+
+def _cmd_check_gp(args: argparse.Namespace) -> int:
+    from hgrasp_torch.learning.offline import check_upper_level
+
+    if args.block < 1:
+        raise ConfigError(f"--block: expected a number >= 1, got {args.block}")
+    for run in args.runs:
+        print(check_upper_level(run, args.overrides, start=args.start, block=args.block)
+              .format())
     return 0
 
 
@@ -236,7 +283,7 @@ def _cmd_review(args: argparse.Namespace) -> int:
 
 
 _COMMANDS = {"learn": _cmd_learn, "eval": _cmd_eval, "report": _cmd_report,
-             "review": _cmd_review}
+             "check-gp": _cmd_check_gp, "review": _cmd_review}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

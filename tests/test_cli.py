@@ -94,6 +94,27 @@ def test_report_writes_png_and_csv(capsys, tmp_path):
     rates = [float(r["success_rate"]) for r in rows if r["run"] == "a"][4:]
     assert set(round(x, 6) for x in rates) <= {0.4, 0.6}
     assert all(abs(float(r["abs_error"]) - 0.5) < 1e-12 for r in rows)
+    # several runs: the seed table and the curve over seeds, plus the selection tables
+    assert "mean of 2" in text
+    for name in ("success_over_seeds.png", "selection.csv", "own_type.csv"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_report_of_one_run_prints_its_diagnostics(capsys, tmp_path):
+    a = _fake_run(tmp_path / "a", 12)
+    assert main(["report", str(a), "--block", "5"]) == 0
+    text = capsys.readouterr().out
+    assert "chosen grasp type against the object's own type, per 5 trials" in text
+    assert "calibration" in text
+    assert main(["report", str(a), "--block", "0"]) == 2
+
+
+def test_check_gp_refuses_other_keys_and_needs_the_initial_checkpoint(capsys, tmp_path):
+    a = _fake_run(tmp_path / "a", 3)
+    assert main(["check-gp", str(a), "--set", "policy.method=rwr"]) == 2
+    assert "changes only" in capsys.readouterr().err
+    assert main(["check-gp", str(a)]) == 2  # the fake run has no init.pt
+    assert "init.pt" in capsys.readouterr().err
 
 
 def test_report_of_an_empty_run_fails_cleanly(capsys, tmp_path):

@@ -21,6 +21,7 @@ import csv
 import math
 import os
 import pathlib
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
@@ -35,6 +36,8 @@ __all__ = [
     "learning_curves",
     "write_report",
     "plot_curves",
+    "block_success",
+    "write_seed_band",
 ]
 
 
@@ -183,3 +186,70 @@ def write_report(
 
 def _fmt(x: float) -> str:
     return "" if not math.isfinite(float(x)) else f"{float(x):.6g}"
+
+
+def block_success(records: Sequence[TrialRecord], block: int = 20,
+                  trials: int | None = None) -> np.ndarray:
+    """Success rate per consecutive block of ``block`` trials (``ceil(trials / block)``;
+    NaN for blocks the run has not reached)."""
+    if block < 1:
+        raise ValueError(f"block must be >= 1, got {block}")
+    n = trials if trials is not None else max((r.trial for r in records), default=-1) + 1
+    k = max(1, math.ceil(n / block))
+    hits, count = np.zeros(k), np.zeros(k)
+    for r in records:
+        if 0 <= r.trial < n:
+            hits[r.trial // block] += float(r.success)
+            count[r.trial // block] += 1
+    with np.errstate(invalid="ignore"):
+        return np.where(count > 0, hits / np.maximum(count, 1), np.nan)
+
+
+def write_seed_band(
+    groups: Mapping[str, Sequence[Sequence[TrialRecord]]],
+    path: str | os.PathLike[str],
+    block: int = 20,
+    paper: tuple[float, float] | None = (67.5, 94.1),
+) -> pathlib.Path:
+    """Fig. 4(b) over seeds: per configuration, the mean success rate per block of trials
+    across its runs, a band of one standard deviation and the seeds' minimum and maximum.
+
+    Args:
+        groups: configuration label -> the trials of each of its runs (one list per seed).
+        path: PNG to write.
+        block: trials per point.
+        paper: the paper's success at the start and after 400 trials (drawn as markers), or
+            None.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for label, runs in groups.items():
+        n = max((max((r.trial for r in recs), default=-1) + 1 for recs in runs), default=0)
+        rates = np.stack([block_success(recs, block, n) for recs in runs]) * 100
+        x = (np.arange(rates.shape[1]) + 0.5) * block
+        with warnings.catch_warnings():  # blocks no seed has reached are all NaN
+            warnings.simplefilter("ignore", RuntimeWarning)
+            mean, sd = np.nanmean(rates, 0), np.nanstd(rates, 0)
+            lo, hi = np.nanmin(rates, 0), np.nanmax(rates, 0)
+        (line,) = ax.plot(x, mean, lw=2, label=f"{label} (mean of {len(runs)} seeds)")
+        ax.fill_between(x, mean - sd, mean + sd, color=line.get_color(), alpha=0.2, lw=0)
+        ax.plot(x, lo, color=line.get_color(), lw=0.8, ls=":")
+        ax.plot(x, hi, color=line.get_color(), lw=0.8, ls=":")
+    if paper is not None:
+        ax.plot([0, 400], list(paper), "k*", ms=10, label=f"paper: {paper[0]} -> {paper[1]} %")
+    ax.set_xlabel("trial")
+    ax.set_ylabel(f"success rate per {block} trials (%)")
+    ax.set_ylim(0, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_title("Grasp success rate over seeds (band: 1 sd; dotted: min / max)")
+    fig.tight_layout()
+    out = pathlib.Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out

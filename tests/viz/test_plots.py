@@ -37,3 +37,26 @@ def test_learning_curves_and_report(tmp_path):
     files = write_report({"a": recs}, tmp_path / "r", window=5)
     assert files.success_png.read_bytes()[:4] == b"\x89PNG"
     assert files.csv.read_text().count("\n") == 21
+
+
+def test_block_success_counts_each_block():
+    from hgrasp_torch.viz.plots import block_success
+
+    recs = [TrialRecord(trial=i, success=(i % 4 == 0)) for i in range(10)]
+    np.testing.assert_allclose(block_success(recs, block=4), [0.25, 0.25, 0.5])
+    # blocks a shorter run has not reached are NaN
+    out = block_success(recs[:5], block=4, trials=12)
+    assert out[0] == 0.25 and out[1] == 1.0 and math.isnan(out[2])
+
+
+def test_seed_band_png(tmp_path):
+    import matplotlib.image as mpimg
+
+    from hgrasp_torch.viz.plots import write_seed_band
+
+    runs = [[TrialRecord(trial=i, success=bool((i + k) % 3)) for i in range(60)]
+            for k in range(3)]
+    path = write_seed_band({"cfg": runs, "short": [runs[0][:30]]}, tmp_path / "b.png",
+                           block=10)
+    img = mpimg.imread(path)
+    assert img.ndim == 3 and img.shape[0] > 100 and img.std() > 0.01

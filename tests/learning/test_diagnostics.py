@@ -1,0 +1,105 @@
+"""The run store's diagnostics, from hand-made trial records with known counts."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from hgrasp_torch.environment import GraspType
+from hgrasp_torch.learning.diagnostics import (
+    calibration,
+    format_diagnostics,
+    format_seed_table,
+    own_type_of,
+    own_type_success,
+    seed_table,
+    selection_by_block,
+    type_by_object,
+    write_diagnostics_csv,
+)
+from hgrasp_torch.learning.store import TrialRecord
+
+P, W, M = int(GraspType.PRECISION), int(GraspType.POWER), int(GraspType.MEDIUM_WRAP)
+
+
+def _rec(i, obj, g, success, pred=math.nan, std=math.nan, ret=None, own=-1):
+    r = 2.0 if success else 0.0
+    return TrialRecord(trial=i, object=obj, grasp_type=g, success=success,
+                       ret=r if ret is None else ret, pred_mean=pred, pred_std=std,
+                       own_grasp_type=own)
+
+
+def _run():
+    # 10 trials: P1 (own precision) and W1 (own power), alternating; the first five choose
+    # power everywhere, the last five the own type; trial 7 failed before selection
+    recs = []
+    for i in range(10):
+        obj, own = ("P1", P) if i % 2 == 0 else ("W1", W)
+        g = W if i < 5 else own
+        if i == 7:
+            recs.append(TrialRecord(trial=i, object=obj, own_grasp_type=own))
+            continue
+        recs.append(_rec(i, obj, g, success=(g == own and i != 9), own=own))
+    return recs
+
+
+def test_selection_blocks_count_own_type_choices():
+    blocks = selection_by_block(_run(), block=5)
+    assert [(b.start, b.stop) for b in blocks] == [(0, 5), (5, 10)]
+    first, second = blocks
+    assert (first.trials, first.own_chosen) == (5, 2)  # trials 1 and 3 are on W1
+    assert first.chosen == {"power": 5}
+    assert (second.trials, second.own_chosen) == (4, 4)  # trial 7 never selected
+    assert second.chosen == {"precision": 2, "power": 2}
+    assert first.success == 2 and second.success == 3 and second.total == 5
+    assert first.own_rate == pytest.approx(0.4) and second.success_rate == pytest.approx(0.6)
+
+
+def test_type_by_object_and_own_type_success():
+    cells = {(c.object, c.grasp_type): c for c in type_by_object(_run())}
+    assert (cells["P1", "power"].tries, cells["P1", "power"].successes) == (3, 0)
+    assert not cells["P1", "power"].own and cells["P1", "precision"].own
+    assert (cells["W1", "power"].tries, cells["W1", "power"].successes) == (4, 3)
+    own = {(o.grasp_type, o.start): o for o in own_type_success(_run(), block=5)}
+    assert (own["power", 0].successes, own["power", 0].tries) == (2, 2)
+    assert (own["power", 5].successes, own["power", 5].tries) == (1, 2)  # trial 9 failed
+    assert (own["precision", 5].successes, own["precision", 5].tries) == (2, 2)
+    assert math.isnan(own["precision", 0].rate)
+
+
+def test_own_type_falls_back_to_the_object_table_for_old_stores():
+    assert own_type_of(TrialRecord(trial=0, object="M2")) == M
+    assert own_type_of(TrialRecord(trial=0, object="duck")) == -1
+    assert own_type_of(TrialRecord(trial=0, object="duck", own_grasp_type=P)) == P
+
+
+def test_calibration_bins_and_coverage():
+    recs = [_rec(0, "P1", P, True, pred=2.0, std=1.0, ret=2.5),   # z = 0.5
+            _rec(1, "P1", P, False, pred=0.2, std=0.1, ret=0.0),  # z = -2
+            _rec(2, "P1", P, True, pred=2.2, std=0.1, ret=3.0),   # z = 8
+            _rec(3, "P1", P, False)]                              # no prediction
+    cal = calibration(recs)
+    assert cal.count == 3
+    assert cal.mean_abs_error == pytest.approx((0.5 + 0.2 + 0.8) / 3)
+    assert cal.within_1sd == pytest.approx(1 / 3) and cal.within_2sd == pytest.approx(2 / 3)
+    assert cal.mean_z == pytest.approx((0.5 - 2.0 + 8.0) / 3)
+    bins = {(b.lo, b.hi): b for b in cal.bins}
+    assert bins[(-math.inf, 0.5)].count == 1 and bins[(2.0, 3.0)].count == 2
+    assert bins[(2.0, 3.0)].mean_observed == pytest.approx(2.75)
+    assert bins[(2.0, 3.0)].success_rate == 1.0
+
+
+def test_seed_table_and_text(tmp_path):
+    def run(k):  # 400 trials, success on multiples of k, own type chosen in the last 100
+        return [_rec(i, "P1", P if i >= 300 or i % 2 else W, i % k == 0, own=P)
+                for i in range(400)]
+
+    rows = seed_table({"a": run(2), "b": run(4)})
+    assert rows[0].first_50 == pytest.approx(25 / 50) and rows[1].last_100 == pytest.approx(0.25)
+    assert rows[0].overall == pytest.approx(0.5) and rows[0].own_type_last_100 == 1.0
+    text = format_seed_table(rows)
+    assert "mean of 2" in text and "37.5%" in text  # mean of 50 % and 25 % in the last 100
+    assert "own type" in format_diagnostics(_run(), block=5)
+    sel, own = write_diagnostics_csv({"x": _run()}, tmp_path, block=5)
+    assert sel.read_text().count("\n") == 3 and own.is_file()
