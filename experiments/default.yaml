@@ -17,10 +17,12 @@ policy:
   init_std: 0.01        # initial exploration (m) on x_grasp, x_via
   init_std_rotation: 0.02
   min_std: 0.001
+  prior_weight: 5.0     # pull of each mean update towards the previous policy
 acquisition:
   name: ucb             # ucb | epsilon_greedy | ei | logei | pi | a BoTorch analytic class
-  beta: 1.0
+  beta: 0.5
   epsilon: 0.05         # epsilon-greedy (the paper's value)
+  variance: return      # return | expectation (the spread UCB adds)
 collision:
   enabled: false
   weight: 1.0
@@ -29,12 +31,16 @@ collision:
   reduction: mean       # mean | sum over body points (eq. 24)
 perception:
   num_candidates: 5     # per grasp type
-  frame: translation    # translation | yaw (candidate frame of policies and GPs)
+  frame: object         # object | translation | yaw (frame of policies and GPs)
   fingers: [thumb, index]
   patch_radius: 0.012   # contact patch radius (m)
   contact_snap: 0.04    # unseen contacts move to the nearest observed point within this (m)
 gp:
   ard: false
+  mean: zero            # zero (raw returns) | constant (learned)
+  input_scale: physical # physical | data (unit cube of the training data)
+  position_scale: 0.01  # m per unit (physical)
+  direction_scale: 0.1  # unit-vector change per unit (physical)
 env:
   objects: training     # training | unseen | [list of URDF or mesh paths]
   obstacles: false
@@ -45,6 +51,7 @@ env:
 demos:
   per_type: 12
   successful_only: true
+  candidates: 10        # Algorithm 1 candidates on each demonstration's own cloud
 record:
   rerun: true
   trace: true
@@ -52,3 +59,5 @@ record:
 eval:
   objects: unseen
   poses: 5
+diagnostic:
+  own_type_given: false # true only to measure the lower level (experiments/own_type_given.yaml)

@@ -7,7 +7,7 @@ policy:
   method: rwr
 acquisition:
   name: epsilon_greedy
-  beta: 1.0
+  beta: 0.5
   epsilon: 0.05
 collision:
   enabled: false

@@ -67,7 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--poses", type=int, help="poses per object (default: eval.poses, 5)")
     ev.add_argument("--seed", type=int, default=12345, help="seed of the evaluation poses")
 
-    rep = sub.add_parser("report", help="learning curves (Fig. 4b, 4c) as PNG and CSV")
+    rep = sub.add_parser("report", help="learning curves (Fig. 4b, 4c) as PNG and CSV, the "
+                         "selection's tables; for several runs the seed table (runs in "
+                         "different directories are different configurations)")
     rep.add_argument("runs", nargs="+", metavar="RUN")
     rep.add_argument("--out", metavar="DIR", help="output directory (default: RUN/report for "
                      "one run, ./report for several)")
@@ -226,9 +228,17 @@ def _cmd_report(args: argparse.Namespace) -> int:
         if len(runs) == 1:
             print(format_diagnostics(recs, block=args.block))
     if len(runs) > 1:
-        print(format_seed_table(seed_table(runs)))
-        written.append(write_seed_band({f"{len(runs)} runs": list(runs.values())},
-                                       out / "success_over_seeds.png",
+        # runs in different directories are different configurations (one sweep folder each)
+        groups: dict[str, list[str]] = {}
+        for run, label in zip(args.runs, runs, strict=True):
+            groups.setdefault(pathlib.Path(run).resolve().parent.name, []).append(label)
+        for name, labels in groups.items():
+            if len(groups) > 1:
+                print(f"{name}:")
+            print(format_seed_table(seed_table({k: runs[k] for k in labels})))
+        bands = {(f"{len(v)} runs" if len(groups) == 1 else k): [runs[x] for x in v]
+                 for k, v in groups.items()}
+        written.append(write_seed_band(bands, out / "success_over_seeds.png",
                                        block=min(args.block, 20)))
     print("wrote " + ", ".join(str(f) for f in written))
     return 0

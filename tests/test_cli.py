@@ -100,6 +100,13 @@ def test_report_writes_png_and_csv(capsys, tmp_path):
         assert (out / name).stat().st_size > 0
 
 
+def test_report_groups_runs_by_their_directory(capsys, tmp_path):
+    runs = [_fake_run(tmp_path / cfg / f"s{k}", 20) for cfg in ("before", "after") for k in (0, 1)]
+    assert main(["report", *map(str, runs), "--out", str(tmp_path / "rep")]) == 0
+    text = capsys.readouterr().out
+    assert "before:" in text and "after:" in text and text.count("mean of 2") == 2
+
+
 def test_report_of_one_run_prints_its_diagnostics(capsys, tmp_path):
     a = _fake_run(tmp_path / "a", 12)
     assert main(["report", str(a), "--block", "5"]) == 0

@@ -14,7 +14,8 @@ Example::
     cfg.policy.method        # "reps"
     dump_config(cfg)         # YAML text that load_config() reads back to an equal config
 
-The tree (defaults are the paper's where it gives them, Section 4.1):
+The tree (defaults are the paper's where it gives them, Section 4.1; where the paper is
+silent or a choice departs from it, EXPERIMENTS.md has the measurement behind the default):
 
 - ``seed``, ``trials`` (400), ``name``
 - ``policy``: lower-level policy search (``method``: reps | rwr, ``kl_bound`` 0.3,
@@ -24,7 +25,7 @@ The tree (defaults are the paper's where it gives them, Section 4.1):
 - ``collision``: CHOMP collision cost in the acquisition (eq. 23): ``enabled``, ``weight``,
   ``margin``
 - ``perception``: Algorithm 1 (``num_candidates`` per grasp type, ``fingers``)
-- ``gp``: return model options (``ard``)
+- ``gp``: return model options (``ard``, ``mean``, ``input_scale``)
 - ``env``: simulator (``objects``: training | unseen | list of URDF/mesh paths;
   ``obstacles``; ``robot``; ``gui``; ``time_step``)
 - ``demos``: demonstrations per grasp type (12)
@@ -108,7 +109,7 @@ class PolicyConfig:
             ML regression is pulled towards the old mean weights with this ridge (sample
             weights have mean 1), so the mean function changes where the window's rollouts
             are and keeps what it knew elsewhere. 0: each update refits the mean from the
-            window alone (Osa's code).
+            window alone (Osa's code). The default 5 is EXPERIMENTS.md's measured choice.
     """
 
     method: str = field(default="reps", metadata=_choices("reps", "rwr"))
@@ -122,7 +123,7 @@ class PolicyConfig:
     init_std: float = field(default=0.01, metadata=_range(0.0, None, lo_open=True))
     init_std_rotation: float = field(default=0.02, metadata=_range(0.0, None, lo_open=True))
     min_std: float = field(default=0.001, metadata=_range(0.0, None))
-    prior_weight: float = field(default=0.0, metadata=_range(0.0, None))
+    prior_weight: float = field(default=5.0, metadata=_range(0.0, None))
 
 
 @dataclass(frozen=True)
@@ -132,7 +133,8 @@ class AcquisitionConfig:
     Attributes:
         name: ``ucb`` | ``epsilon_greedy`` | ``ei`` | ``logei`` | ``pi`` | the name of any
             BoTorch analytic acquisition class (e.g. ``ProbabilityOfImprovement``).
-        beta: UCB exploration weight (U = mean + beta * std).
+        beta: UCB exploration weight (U = mean + beta * std). The paper gives no value;
+            0.5 chose the object's own grasp type more often than 1 (EXPERIMENTS.md).
         epsilon: exploration probability of epsilon-greedy (0.05 in the paper).
         variance: the spread the acquisition sees (``std`` of UCB): ``"return"``, the
             moment-matched variance of the return under the policy's theta (eq. 17), or
@@ -141,7 +143,7 @@ class AcquisitionConfig:
     """
 
     name: str = "ucb"
-    beta: float = field(default=1.0, metadata=_range(0.0, None))
+    beta: float = field(default=0.5, metadata=_range(0.0, None))
     epsilon: float = field(default=0.05, metadata=_range(0.0, 1.0))
     variance: str = field(default="return", metadata=_choices("return", "expectation"))
 
@@ -178,9 +180,10 @@ class PerceptionConfig:
     Attributes:
         num_candidates: N, candidates searched per grasp type each trial.
         fingers: fingers whose contact centre and normal make the context s (eq. 9).
-        frame: ``"translation"`` (candidate frame with the world's axes), ``"yaw"`` (also
-            rotated to thumb -> index) or ``"object"`` (world axes, origin under the observed
-            cloud's centroid); see :func:`hgrasp_torch.learning.learner.make_frames`.
+        frame: ``"object"`` (default: world axes, origin under the observed cloud's
+            centroid), ``"translation"`` (world axes, origin under the candidate's contact
+            centroid) or ``"yaw"`` (also rotated to thumb -> index); see
+            :func:`hgrasp_torch.learning.learner.make_frames`.
         patch_radius: object points within this distance of a finger's contacts form its
             contact patch in the database (m).
         contact_snap: a contact the camera did not see (no observed point within
@@ -195,7 +198,7 @@ class PerceptionConfig:
 
     num_candidates: int = field(default=5, metadata=_range(1, None))
     fingers: tuple[str, ...] = ("thumb", "index")
-    frame: str = field(default="translation", metadata=_choices("translation", "yaw", "object"))
+    frame: str = field(default="object", metadata=_choices("translation", "yaw", "object"))
     patch_radius: float = field(default=0.012, metadata=_range(0.0, None, lo_open=True))
     contact_snap: float = field(default=0.04, metadata=_range(0.0, None))
     max_patches_per_type: int = field(default=32, metadata=_range(1, None))
@@ -224,8 +227,8 @@ class GPConfig:
     """
 
     ard: bool = False
-    mean: str = field(default="constant", metadata=_choices("constant", "zero"))
-    input_scale: str = field(default="data", metadata=_choices("data", "physical"))
+    mean: str = field(default="zero", metadata=_choices("constant", "zero"))
+    input_scale: str = field(default="physical", metadata=_choices("data", "physical"))
     position_scale: float = field(default=0.01, metadata=_range(0.0, None, lo_open=True))
     direction_scale: float = field(default=0.1, metadata=_range(0.0, None, lo_open=True))
 
@@ -266,12 +269,12 @@ class DemoConfig:
             return. The policies, GPs and windows then start from the contexts that
             perception produces in trials, not only from the contexts of the contacts the
             demonstration made (which Algorithm 1 does not reproduce: on a sphere a patch
-            fits anywhere). 0: only the contacts' contexts.
+            fits anywhere). 0: only the contacts' contexts. Default 10 (EXPERIMENTS.md).
     """
 
     per_type: int = field(default=12, metadata=_range(2, None))
     successful_only: bool = True
-    candidates: int = field(default=0, metadata=_range(0, None))
+    candidates: int = field(default=10, metadata=_range(0, None))
 
 
 @dataclass(frozen=True)

@@ -8,14 +8,23 @@ window of its last ``K`` rollouts; and one contact database over all types
 :class:`~hgrasp_torch.environment.Environment` protocol.
 
 Frames
-    Policies and GPs live in a candidate frame built by
-    :class:`hgrasp_torch.perception.frames.CandidateFrame`: origin under the contact
-    centroid of the context fingers at table height, z up; its x axis is the world's
-    (``perception.frame = "translation"``, the default, see :func:`make_frames` for why) or
-    thumb -> index projected on the horizontal plane (``"yaw"``). ``s`` and ``theta`` are
-    converted to that frame before they reach a policy or a GP, and ``theta`` back to the
-    world frame before execution, so what is learned generalises over object position (and
-    yaw, with ``"yaw"``). The database stores both.
+    Policies and GPs live in a frame built by :func:`make_frames`
+    (:class:`hgrasp_torch.perception.frames.CandidateFrame`), z up at table height: by
+    default (``perception.frame = "object"``) with the world's axes and its origin under the
+    centroid of the observed cloud, the same for every candidate of an observation; or under
+    the candidate's contact centroid, with the world's axes (``"translation"``) or turned to
+    thumb -> index (``"yaw"``). ``s`` and ``theta`` are converted to that frame before they
+    reach a policy or a GP, and ``theta`` back to the world frame before execution, so what
+    is learned generalises over object position (and yaw, with ``"yaw"``). The run store
+    keeps both.
+
+Initialisation from demonstrations
+    Each demonstration's context is computed from its finger contacts on its cloud, as
+    perception computes a candidate's. With ``demos.candidates > 0`` Algorithm 1 also runs on
+    every demonstration's own cloud, and each candidate of the demonstrated type becomes one
+    more example of it (the demonstrated world-frame theta in that candidate's frame): the
+    policy is fitted to, and the window starts with, contexts as perception produces them,
+    and the GP takes one row per demonstration at such a context.
 
 One trial (:meth:`HierarchicalLearner.run_trial`)
     1. observe: ``env.reset(seed=...)`` places an object and returns its point cloud;

@@ -119,6 +119,13 @@ def test_experiment_configs_load():
     assert load_config(root / "fig4_rwr_eps.yaml").acquisition.name == "epsilon_greedy"
     coll = load_config(root / "fig5_reps_ucb_coll.yaml")
     assert coll.collision.enabled and coll.env.obstacles
+    # the main job's file says what the built-in defaults are
+    assert dataclasses.replace(load_config(root / "default.yaml"), name="run") == LearnConfig()
+    # the Fig. 4 configurations differ from the defaults only where their names say
+    ucb = load_config(root / "fig4_reps_ucb.yaml")
+    assert dataclasses.replace(ucb, name="run") == LearnConfig()
+    own = load_config(root / "own_type_given.yaml")
+    assert own.diagnostic.own_type_given and own.trials == 200
 
 
 def test_limit_threads_caps_torch_and_every_blas_pool():

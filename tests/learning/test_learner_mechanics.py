@@ -235,18 +235,20 @@ def test_every_candidate_is_stored_with_its_prediction(demos):
     assert chosen and chosen[0].mean == pytest.approx(rec.pred_mean)
     for c in rec.candidates:
         assert math.isfinite(c.mean) and c.std >= 0 and len(c.mu_theta) == 10
-        # the acquisition is UCB with beta 1 on the moment-matched spread
-        assert c.acq_value == pytest.approx(c.mean + c.std, rel=1e-6, abs=1e-9)
+        # the acquisition is UCB on the moment-matched spread
+        beta = CFG.acquisition.beta
+        assert c.acq_value == pytest.approx(c.mean + beta * c.std, rel=1e-6, abs=1e-9)
         assert c.std == pytest.approx(math.sqrt(c.var_model + c.var_policy), rel=1e-6, abs=1e-9)
         assert 0 <= c.var_expectation <= c.var_model + c.var_policy + 1e-12
 
 
-def test_perceived_demonstrations_are_the_same_grasp_in_each_candidates_frame(demos):
+@pytest.mark.parametrize("frame", ["translation", "object"])
+def test_perceived_demonstrations_are_the_same_grasp_in_each_candidates_frame(demos, frame):
     from hgrasp_torch.learning.learner import _perceived_demonstrations, make_frames
     from hgrasp_torch.perception import ContactDatabase
 
     cfg = load_config(None, ["perception.num_candidates=3", "demos.per_type=4",
-                             "demos.candidates=4"])
+                             "demos.candidates=4", f"perception.frame={frame}"])
     learner, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
     db: ContactDatabase = learner.database
     seen = _perceived_demonstrations(demos, db, cfg, seed=7)
@@ -257,11 +259,11 @@ def test_perceived_demonstrations_are_the_same_grasp_in_each_candidates_frame(de
             demo = demos[k]
             assert int(demo.grasp_type) == g and 1 <= len(examples) <= 4
             for s_local, th_local, ret, ok in examples:
-                # the context's frame: origin under the thumb-index centre at table height
-                frame = make_frames(s_local.reshape(1, -1), cfg.perception.fingers,
-                                    cfg.perception.frame)
-                assert torch.allclose(frame.origin[..., :2], torch.zeros(2, dtype=torch.float64),
-                                      atol=1e-12)
+                cloud = torch.as_tensor(demo.observation.points, dtype=torch.float64)
+                if frame == "translation":  # origin under the thumb-index centre
+                    f = make_frames(s_local.reshape(1, -1), cfg.perception.fingers, frame)
+                    assert torch.allclose(f.origin[..., :2],
+                                          torch.zeros(2, dtype=torch.float64), atol=1e-12)
                 assert ret == demo.result.ret and ok == demo.result.success
                 # the same world-frame grasp: the frame only translates, so the grasp-to-via
                 # offset and the orientation are the demonstration's
@@ -271,9 +273,11 @@ def test_perceived_demonstrations_are_the_same_grasp_in_each_candidates_frame(de
                 assert torch.allclose(th_local[6:], theta[6:], atol=1e-12)
                 # and the frame's origin puts the candidate's contacts on the demo's cloud
                 origin = theta[:3] - th_local[:3]
-                cloud = torch.as_tensor(demo.observation.points, dtype=torch.float64)
-                for f in (slice(0, 3), slice(6, 9)):
-                    gap = (cloud - (s_local[f] + origin)).norm(dim=1).min()
+                if frame == "object":  # origin under the cloud's centroid, for all
+                    assert torch.allclose(origin[:2], cloud[:, :2].mean(0), atol=1e-12)
+                    assert abs(float(origin[2])) < 1e-12
+                for sl in (slice(0, 3), slice(6, 9)):
+                    gap = (cloud - (s_local[sl] + origin)).norm(dim=1).min()
                     assert gap < 0.01, gap
                 n += 1
     assert n > len(demos)
