@@ -981,25 +981,9 @@ class ReturnGP(ExactGP, GPyTorchModel):
             ShapeError, NonFiniteError, InputError: malformed inputs.
             NotPSDError: ``cov`` is not symmetric positive semi-definite.
         """
-        m = as_float_tensor(mean, "mean")
-        s = as_float_tensor(cov, "cov")
-        d = self.dim
-        check_last_dim(m, d, "mean", min_ndim=1)
-        check_finite(m, "mean")
-        s = check_covariance(s, d, "cov")
-        batch = m.shape[:-1]
-        m2 = m.reshape(-1, d)
-        if s.ndim == 2:
-            s2 = s
-        else:
-            try:
-                s2 = s.expand(*batch, d, d).reshape(-1, d, d)
-            except RuntimeError as exc:
-                raise ShapeError(
-                    f"cov of shape {tuple(s.shape)} does not broadcast to the batch shape "
-                    f"{tuple(batch)} of mean; pass d x d or {tuple(batch)} x d x d."
-                ) from exc
+        m, m2, s2 = self._uncertain_inputs(mean, cov)
         pred = moment_match(self.gp_stats(), m2, s2, noisy=noisy)
+        batch = m.shape[:-1]
         return UncertainPrediction(pred.mean.reshape(batch).to(m.dtype),
                                    pred.variance.reshape(batch).to(m.dtype))
 
@@ -1013,6 +997,16 @@ class ReturnGP(ExactGP, GPyTorchModel):
         Returns:
             :class:`UncertainMoments` of shape ``n`` each, in ``mean``'s dtype.
         """
+        m, m2, s2 = self._uncertain_inputs(mean, cov)
+        parts = moment_parts(self.gp_stats(), m2, s2)
+        return UncertainMoments(*(t.reshape(m.shape[:-1]).to(m.dtype) for t in parts))
+
+    def _uncertain_inputs(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Validated ``(mean, mean as c x d, cov as d x d or c x d x d)`` for moment matching.
+
+        Raises:
+            ShapeError, NonFiniteError, InputError, NotPSDError: as :meth:`predict_uncertain`.
+        """
         m = as_float_tensor(mean, "mean")
         s = as_float_tensor(cov, "cov")
         d = self.dim
@@ -1020,10 +1014,15 @@ class ReturnGP(ExactGP, GPyTorchModel):
         check_finite(m, "mean")
         s = check_covariance(s, d, "cov")
         batch = m.shape[:-1]
-        m2 = m.reshape(-1, d)
-        s2 = s if s.ndim == 2 else s.expand(*batch, d, d).reshape(-1, d, d)
-        parts = moment_parts(self.gp_stats(), m2, s2)
-        return UncertainMoments(*(t.reshape(batch).to(m.dtype) for t in parts))
+        if s.ndim == 2:
+            return m, m.reshape(-1, d), s
+        try:
+            return m, m.reshape(-1, d), s.expand(*batch, d, d).reshape(-1, d, d)
+        except RuntimeError as exc:
+            raise ShapeError(
+                f"cov of shape {tuple(s.shape)} does not broadcast to the batch shape "
+                f"{tuple(batch)} of mean; pass d x d or {tuple(batch)} x d x d."
+            ) from exc
 
     # ------------------------------------------------------------------ checkpoints
     def checkpoint(self) -> ReturnGPCheckpoint:
