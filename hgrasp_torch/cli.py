@@ -83,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     chk.add_argument("runs", nargs="+", metavar="RUN")
     chk.add_argument("--set", dest="overrides", action="append", default=[],
                      metavar="KEY=VALUE", help="a modelling choice to check (repeatable): "
-                     "gp.mean, gp.ard, acquisition.variance, acquisition.beta")
+                     "gp.mean, gp.ard, gp.input_scale, gp.position_scale, "
+                     "gp.direction_scale, acquisition.variance, acquisition.beta")
     chk.add_argument("--start", type=int, default=0, help="first trial scored (default 0)")
     chk.add_argument("--block", type=int, default=10,
                      help="trials per refit of the models (default 10)")
@@ -228,10 +229,11 @@ def _cmd_report(args: argparse.Namespace) -> int:
         if len(runs) == 1:
             print(format_diagnostics(recs, block=args.block))
     if len(runs) > 1:
-        # runs in different directories are different configurations (one sweep folder each)
+        # runs in different directories are different configurations (one sweep folder each);
+        # a directory of links to runs elsewhere is a group of its own
         groups: dict[str, list[str]] = {}
         for run, label in zip(args.runs, runs, strict=True):
-            groups.setdefault(pathlib.Path(run).resolve().parent.name, []).append(label)
+            groups.setdefault(pathlib.Path(run).absolute().parent.name, []).append(label)
         for name, labels in groups.items():
             if len(groups) > 1:
                 print(f"{name}:")

@@ -105,6 +105,15 @@ def test_report_groups_runs_by_their_directory(capsys, tmp_path):
     assert main(["report", *map(str, runs), "--out", str(tmp_path / "rep")]) == 0
     text = capsys.readouterr().out
     assert "before:" in text and "after:" in text and text.count("mean of 2") == 2
+    # links gathered into one directory form one group, whatever they point to
+    (tmp_path / "picked").mkdir()
+    links = []
+    for run in runs[1:3]:
+        links.append(tmp_path / "picked" / f"{run.parent.name}_{run.name}")
+        links[-1].symlink_to(run, target_is_directory=True)
+    assert main(["report", *map(str, links), "--out", str(tmp_path / "rep2")]) == 0
+    text = capsys.readouterr().out
+    assert "before:" not in text and text.count("mean of 2") == 1
 
 
 def test_report_of_one_run_prints_its_diagnostics(capsys, tmp_path):
