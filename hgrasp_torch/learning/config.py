@@ -26,7 +26,7 @@ silent or a choice departs from it, EXPERIMENTS.md has the measurement behind th
   ``margin``
 - ``perception``: Algorithm 1 (``num_candidates`` per grasp type, ``fingers``)
 - ``gp``: return model options (``ard``, ``mean``, ``input_scale``)
-- ``env``: simulator (``objects``: training | unseen | list of URDF/mesh paths;
+- ``env``: simulator (``objects``: training | unseen | unseen_wide | list of URDF/mesh paths;
   ``obstacles``; ``robot``; ``gui``; ``time_step``)
 - ``demos``: demonstrations per grasp type (12)
 - ``record``: Rerun recording and traces
@@ -239,7 +239,8 @@ class EnvConfig:
 
     Attributes:
         objects: ``"training"`` (the six objects of Fig. 3), ``"unseen"`` (the ten of
-            Table 1), or a list of URDF / mesh paths.
+            Table 1), ``"unseen_wide"`` (the wider unseen set), or a list of URDF / mesh
+            paths.
         obstacles: place obstacles near the object (the Fig. 5 experiment).
         num_obstacles: how many boxes when ``obstacles`` is on.
         robot: robot description name or path (empty: the simulator's default).

@@ -61,8 +61,9 @@ METRIC_WINDOW = 20
 
 def resolve_objects(objects: str | Sequence[str]) -> list[Any] | None:
     """Object specs for ``env.objects``: ``"training"`` (None: the simulator's default
-    six), ``"unseen"`` (the ten transfer objects), or a list of built-in names and URDF /
-    mesh (``.obj``) paths.
+    six), ``"unseen"`` (the ten transfer objects), ``"unseen_wide"`` (the wider unseen set,
+    :data:`~hgrasp_torch.sim.objects.UNSEEN_WIDE_OBJECTS`), or a list of built-in names and
+    URDF / mesh (``.obj``) paths.
 
     Raises:
         ConfigError: an unknown set name or built-in object name.
@@ -70,12 +71,15 @@ def resolve_objects(objects: str | Sequence[str]) -> list[Any] | None:
     """
     from hgrasp_torch.exceptions import AssetError, ConfigError
     from hgrasp_torch.sim import TRANSFER_OBJECTS, ObjectSpec, get_object
+    from hgrasp_torch.sim.objects import UNSEEN_WIDE_OBJECTS
 
     if isinstance(objects, str):
         if objects == "training":
             return None
         if objects == "unseen":
             return list(TRANSFER_OBJECTS)
+        if objects == "unseen_wide":
+            return list(UNSEEN_WIDE_OBJECTS)
         objects = (objects,)
     out: list[Any] = []
     for item in objects:
@@ -93,8 +97,9 @@ def resolve_objects(objects: str | Sequence[str]) -> list[Any] | None:
             try:
                 out.append(get_object(item))
             except ConfigError:
-                raise ConfigError(f"env.objects: {item!r} is not 'training', 'unseen', a "
-                                  "built-in object name or a URDF / mesh path") from None
+                raise ConfigError(f"env.objects: {item!r} is not 'training', 'unseen', "
+                                  "'unseen_wide', a built-in object name or a URDF / mesh "
+                                  "path") from None
     return out
 
 

@@ -24,6 +24,69 @@ Friction values are the object's; Bullet multiplies them with the hand's and the
 
 The ten transfer objects (paper Table 1) are different shapes and sizes: boxes, cylinders,
 spheres, a flat box and two ``pybullet_data`` meshes (duck, mug).
+
+The wider unseen set ``unseen_wide`` (:data:`UNSEEN_WIDE_OBJECTS`, names ``U_*``) adds
+sixteen objects of other shapes, sizes, masses and frictions: boxes standing and lying, a
+lying cylinder, tall boxes and rods, a wide jar, heavier and lighter balls, and
+``pybullet_data`` toys (domino, Lego brick, Stanford bunny at two scales). Each is one that
+the Shadow Hand can hold with one of the three grasp types, :data:`UNSEEN_WIDE_TYPES` says
+which: precision for small objects (a fingertip pinch from above fits them and the palm
+stays clear of the table), medium wrap for long or tall ones (the side wrap holds the palm
+9 cm above the table, so it needs an object that reaches up to the fingers), power for
+balls on the pedestal and for bulky objects whose top the palm can cover. As for every
+unseen object, the objects' own ``grasp_type`` is ``None``. Sizes are extents in cm (box
+x y z, cylinder diameter x height), masses in g; the last column is the stated type's
+scripted success (the demonstrations' rule with its natural variation) on ten random
+placements, as ``experiments/exclusivity_matrix.py --trials 10 --types TYPE --objects
+NAME`` measures it, with "(n u.)" when n of the failures were ``unreachable`` (the rule
+snaps its finger direction to a box face, which can point where the arm cannot reach):
+
+==============  ==================================  ==========  ===================  =====
+name            object                              type        why                  rule
+==============  ==================================  ==========  ===================  =====
+U_box_standing  box 2.2 x 2.8 x 5.4, 60, mu 0.9     precision   small, narrow faces  6/10
+                (standing on its small face)                    fit the pinch        (4 u.)
+U_box_lying     box 3.6 x 2.4 x 2.8, 50, mu 1.0     precision   low and small: a     7/10
+                (lying: long axis horizontal)                   pinch across a face  (2 u.)
+U_cyl_lying     cylinder 2.6 x 3 lying, 30, mu 1.2  precision   too low for a wrap;  5/10
+                                                                pinched across
+U_cyl_dense     cylinder 2.6 x 4.5, 120, mu 1.0     precision   about P1's size,     10/10
+                                                                2.5 times as dense
+U_domino        domino mesh at 1.3: 3.8 x 1.3 x     precision   thin: the pinch      9/10
+                7.2 (on its edge), 40, mu 0.8                   closes across it
+U_lego          Lego brick (box collision           precision   small brick          4/10
+                3.2 x 3.2 x 2.3), 30, mu 0.9
+U_box_tall      box 3 x 3 x 14, 500, mu 0.6         medium      tall and heavy:      6/10
+                                                    wrap        fingers wrap around  (4 u.)
+U_rod_thin      cylinder 2.4 x 14, 250, mu 0.5      medium      long and slippery    10/10
+                                                    wrap
+U_rod_long      cylinder 2.6 x 16, 400, mu 0.7      medium      long                 10/10
+                                                    wrap
+U_can           cylinder 5.6 x 7, 200, mu 0.8       medium      wide: only a wrap    9/10
+                                                    wrap        spans it
+U_bunny         bunny mesh, scale 0.035             medium      upright, 7 cm tall;  9/10
+                (3.6 x 5.5 x 7.3), 80, mu 0.9       wrap        the wrap encloses it
+U_ball_heavy    sphere d 7.8 on the pedestal,       power       heavy ball: caged    7/10
+                800, mu 1.0                                     below its equator
+U_ball_small    sphere d 6.8 on the pedestal,       power       ball                 10/10
+                500, mu 0.9
+U_ball_light    sphere d 7.4 on the pedestal,       power       light ball           7/10
+                250, mu 0.8
+U_jar           cylinder 7 x 9, 150, mu 1.0         power       too wide for the     10/10
+                                                                pinch and the wrap
+U_bunny_big     bunny mesh, scale 0.05              power       bulky and heavy:     7/10
+                (5 x 7.6 x 10.3), 400, mu 1.0                   the palm covers it
+==============  ==================================  ==========  ===================  =====
+
+The stated type is not always the only one that holds an object. On five placements each
+(ten for U_bunny_big by precision), the other types held U_rod_long by power 5/5 and by
+precision 3/5, U_bunny by precision 4/5, U_domino by medium wrap 4/5 and by power 2/5,
+U_box_standing and U_ball_small by medium wrap 3/5, U_box_tall by power 3/5, U_cyl_dense
+by power 2/5, and U_bunny_big by precision 5/10 and by medium wrap 2/5; every other pair at
+most 1/5. The mesh objects collide with their convex hulls, close to what the camera sees;
+only the balls rest on a pedestal. The lying cylinder has a little rolling friction
+(:attr:`ObjectSpec.rolling_friction`): without it, Bullet's contacts on its curved side
+roll it away from rest by about a centimetre a second.
 """
 
 from __future__ import annotations
@@ -43,6 +106,8 @@ __all__ = [
     "PedestalSpec",
     "TRAINING_OBJECTS",
     "TRANSFER_OBJECTS",
+    "UNSEEN_WIDE_OBJECTS",
+    "UNSEEN_WIDE_TYPES",
     "ALL_OBJECTS",
     "training_objects",
     "get_object",
@@ -86,6 +151,9 @@ class ObjectSpec:
             standing.
         grasp_type: the type the object is designed for (training objects), else ``None``.
         color: RGBA used in GUI and camera images.
+        rolling_friction: rolling friction (Bullet's rolling resistance, m): 0 for most
+            objects; a lying cylinder needs a little, else Bullet's contacts on its curved
+            side roll it away from rest.
     """
 
     name: str
@@ -100,6 +168,7 @@ class ObjectSpec:
     lying: bool = False
     grasp_type: GraspType | None = None
     color: tuple[float, float, float, float] = (0.85, 0.45, 0.2, 1.0)
+    rolling_friction: float = 0.0
 
     def __post_init__(self) -> None:
         if self.shape not in _SHAPES:
@@ -127,6 +196,9 @@ class ObjectSpec:
             raise ConfigError(f"object {self.name!r}: mass must be > 0, got {self.mass}")
         if self.friction is not None and not (math.isfinite(self.friction) and self.friction >= 0):
             raise ConfigError(f"object {self.name!r}: friction must be >= 0, got {self.friction}")
+        if not (math.isfinite(self.rolling_friction) and self.rolling_friction >= 0):
+            raise ConfigError(f"object {self.name!r}: rolling friction must be >= 0, got "
+                              f"{self.rolling_friction}")
         if not (math.isfinite(self.scale) and self.scale > 0):
             raise ConfigError(f"object {self.name!r}: scale must be > 0, got {self.scale}")
 
@@ -285,7 +357,61 @@ def _transfer() -> tuple[ObjectSpec, ...]:
 #: Ten unseen objects for transfer (paper Table 1).
 TRANSFER_OBJECTS: tuple[ObjectSpec, ...] = _transfer()
 
-ALL_OBJECTS: dict[str, ObjectSpec] = {o.name: o for o in TRAINING_OBJECTS + TRANSFER_OBJECTS}
+
+def _unseen_wide() -> tuple[tuple[ObjectSpec, GraspType], ...]:
+    blue = (0.55, 0.62, 0.75, 1.0)
+    prim = [  # (spec, stated type); sizes: box half extents, cylinder (radius, height)
+        (ObjectSpec("U_box_standing", "box", (0.011, 0.014, 0.027), 0.06, 0.9, color=blue), _P),
+        (ObjectSpec("U_box_lying", "box", (0.018, 0.012, 0.014), 0.05, 1.0, color=blue), _P),
+        (ObjectSpec("U_cyl_lying", "cylinder", (0.013, 0.03), 0.03, 1.2, lying=True,
+                    rolling_friction=0.0005, color=blue), _P),
+        (ObjectSpec("U_cyl_dense", "cylinder", (0.013, 0.045), 0.12, 1.0, color=blue), _P),
+        (ObjectSpec("U_box_tall", "box", (0.015, 0.015, 0.07), 0.5, 0.6, color=blue), _M),
+        (ObjectSpec("U_rod_thin", "cylinder", (0.012, 0.14), 0.25, 0.5, color=blue), _M),
+        (ObjectSpec("U_rod_long", "cylinder", (0.013, 0.16), 0.4, 0.7, color=blue), _M),
+        (ObjectSpec("U_can", "cylinder", (0.028, 0.07), 0.2, 0.8, color=blue), _M),
+        (ObjectSpec("U_ball_heavy", "sphere", (0.039,), 0.8, 1.0, pedestal=_PED, color=blue),
+         _W),
+        (ObjectSpec("U_ball_small", "sphere", (0.034,), 0.5, 0.9, pedestal=_PED, color=blue),
+         _W),
+        (ObjectSpec("U_ball_light", "sphere", (0.037,), 0.25, 0.8, pedestal=_PED, color=blue),
+         _W),
+        (ObjectSpec("U_jar", "cylinder", (0.035, 0.09), 0.15, 1.0, color=blue), _W),
+    ]
+    files = [  # (name, pybullet_data file, kind, scale, mass, friction, stated type)
+        ("U_domino", "domino/domino.obj", "mesh", 1.3, 0.04, 0.8, _P),
+        ("U_lego", "lego/lego.urdf", "urdf", 1.0, 0.03, 0.9, _P),
+        ("U_bunny", "bunny.obj", "mesh", 0.035, 0.08, 0.9, _M),
+        ("U_bunny_big", "bunny.obj", "mesh", 0.05, 0.4, 1.0, _W),
+    ]
+    out = list(prim)
+    for name, rel, kind, scale, mass, mu, g in files:
+        path = _pb_data(rel)
+        if not path.is_file():
+            continue
+        if kind == "urdf":
+            spec = ObjectSpec.from_urdf(path, name, scale=scale, mass=mass, friction=mu,
+                                        color=blue)
+        else:
+            spec = ObjectSpec.from_mesh(path, mass, name, scale=scale, friction=mu, color=blue)
+        out.append((spec, g))
+    return tuple(out)
+
+
+_WIDE = _unseen_wide()
+
+#: The wider unseen set (``unseen_wide``): sixteen objects of other shapes, sizes, masses and
+#: frictions than the training and transfer objects; see the module docstring.
+UNSEEN_WIDE_OBJECTS: tuple[ObjectSpec, ...] = tuple(o for o, _ in _WIDE)
+
+#: The grasp type stated to work on each object of :data:`UNSEEN_WIDE_OBJECTS` (checked
+#: with the scripted operator's rule; the objects' own ``grasp_type`` stays ``None``, as for
+#: every unseen object, so no diagnostic mode tells a learner the type).
+UNSEEN_WIDE_TYPES: dict[str, GraspType] = {o.name: g for o, g in _WIDE}
+
+ALL_OBJECTS: dict[str, ObjectSpec] = {
+    o.name: o for o in TRAINING_OBJECTS + TRANSFER_OBJECTS + UNSEEN_WIDE_OBJECTS
+}
 
 
 def training_objects(grasp_type: GraspType | int | str | None = None) -> tuple[ObjectSpec, ...]:

@@ -398,9 +398,14 @@ class RolloutEngine:
         if speed > self.physics.blowup_speed or abs(pos[2]) > 10:
             raise _Stop(Outcome.PHYSICS_BLOWUP, f"object exploded: speed {speed:.1f} m/s at "
                                                 f"{np.round(pos, 2).tolist()}")
-        # tilt: angle between the object's z axis and the world's
+        # tilt: angle between the world's up direction seen in the object's frame now and
+        # at placement (for an upright object, whose placement is a pure yaw, this is the
+        # angle between the object's z axis and the world's; a lying one is not tilted by
+        # lying, nor by turning about the vertical)
         x, y, z, w = q
-        cos_tilt = 1 - 2 * (x * x + y * y)
+        up = (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+        up0 = quat_to_matrix(self.scene.obj.quaternion)[2]  # at placement, (w, x, y, z)
+        cos_tilt = float(up0[0] * up[0] + up0[1] * up[1] + up0[2] * up[2])
         return pos, lin, math.acos(max(-1.0, min(1.0, cos_tilt)))
 
     def _palm_z(self) -> float:

@@ -306,7 +306,8 @@ class Scene:
             raise AssetError(f"object {spec.name!r}: PyBullet could not load it ({exc})") from exc
         if body < 0:
             raise AssetError(f"object {spec.name!r}: PyBullet could not load {spec.path}")
-        dyn = {"spinningFriction": spec.spinning_friction, "rollingFriction": 0.0}
+        dyn = {"spinningFriction": spec.spinning_friction,
+               "rollingFriction": spec.rolling_friction}
         if spec.friction is not None:
             dyn["lateralFriction"] = spec.friction
         if spec.mass is not None and spec.shape == "urdf":
