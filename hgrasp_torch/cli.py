@@ -5,6 +5,7 @@ Subcommands::
     hgrasp learn [--config FILE] [--set key=value ...] [--trials N] [--seed S]
                  [--out RUN] [--resume RUN] [--no-rerun] [--no-progress]
     hgrasp eval RUN [--object PATH ...] [--objects SET] [--poses K] [--seed S]
+                [--sheet | --contact-sheet PNG] [--rerun] [--json FILE]
     hgrasp report RUN [RUN ...] [--out DIR] [--window W] [--block B]
     hgrasp check-gp RUN [RUN ...] [--set key=value ...] [--start T] [--block B]
     hgrasp review RUN [--print-only]
@@ -57,15 +58,36 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("--no-rerun", action="store_true", help="do not write RUN/run.rrd")
     learn.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    ev = sub.add_parser("eval", help="evaluate a learned policy without learning (Table 1)")
+    ev = sub.add_parser(
+        "eval", help="evaluate a learned policy without learning (Table 1)",
+        description="Evaluate the run's final policy on an object set without learning "
+                    "(greedy selection, the policy's mean theta) and print, per object, the "
+                    "outcomes, the grasp types chosen and offered, and the quality of the "
+                    "chosen candidates. <set> in the default output names is the object "
+                    "set's name (unseen, unseen_wide, training), a single object file's stem, or "
+                    "custom.")
     ev.add_argument("run", metavar="RUN")
     ev.add_argument("--object", dest="objects_paths", action="append", default=[],
                     metavar="PATH", help="a URDF or mesh file to evaluate on (repeatable); "
                     "default: the run's eval.objects (the unseen set)")
     ev.add_argument("--objects", dest="object_set", metavar="SET",
-                    help="object set name instead (training | unseen)")
+                    help="object set name instead: training (the six of Fig. 3), unseen "
+                    "(the ten of Table 1) or unseen_wide (sixteen more shapes, sizes, masses "
+                    "and frictions; see hgrasp_torch/sim/objects.py)")
     ev.add_argument("--poses", type=int, help="poses per object (default: eval.poses, 5)")
     ev.add_argument("--seed", type=int, default=12345, help="seed of the evaluation poses")
+    sheet = ev.add_mutually_exclusive_group()
+    sheet.add_argument("--sheet", action="store_true", help="write a contact sheet: a picture "
+                       "of every trial as the rollout left it (rows objects, columns poses, "
+                       "captions green for success, red otherwise) to "
+                       "RUN/eval_<set>_contact_sheet.png")
+    sheet.add_argument("--contact-sheet", metavar="PNG", help="write the contact sheet to PNG "
+                       "instead")
+    ev.add_argument("--rerun", action="store_true", help="write a Rerun recording of the "
+                    "evaluation trials, logged as the learning run logs its trials, to "
+                    "RUN/eval_<set>.rrd (replaced if it exists)")
+    ev.add_argument("--json", metavar="FILE", help="also write the result (per object and per "
+                    "trial) as JSON to FILE")
 
     rep = sub.add_parser("report", help="learning curves (Fig. 4b, 4c) as PNG and CSV, the "
                          "selection's tables; for several runs the seed table (runs in "
@@ -176,8 +198,25 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         objects = args.object_set
     if args.poses is not None and args.poses < 1:
         raise ConfigError(f"--poses: expected a number >= 1, got {args.poses}")
-    result = evaluate_run(args.run, objects=objects, poses=args.poses, seed=args.seed)
+    if args.json is not None and pathlib.Path(args.json).is_dir():
+        raise ConfigError(f"--json {args.json!r} is a directory; expected a file name")
+    sheet: bool | str = args.contact_sheet if args.contact_sheet else bool(args.sheet)
+    result = evaluate_run(args.run, objects=objects, poses=args.poses, seed=args.seed,
+                          contact_sheet=sheet, record=bool(args.rerun))
     print(result.format(paper_overall=PAPER_UNSEEN_SUCCESS))
+    written = [p for p in (result.contact_sheet, result.recording) if p is not None]
+    if args.json:
+        import json
+
+        path = pathlib.Path(args.json)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(result.to_dict(), indent=1, allow_nan=False) + "\n")
+        except OSError as exc:
+            raise ConfigError(f"--json {args.json!r}: cannot write it ({exc.strerror})") from None
+        written.append(path)
+    if written:
+        print("wrote " + ", ".join(str(p) for p in written))
     return 0
 
 
