@@ -35,12 +35,14 @@ perception:
   fingers: [thumb, index]
   patch_radius: 0.012   # contact patch radius (m)
   contact_snap: 0.04    # unseen contacts move to the nearest observed point within this (m)
+  descriptors: []       # shape descriptors of the cloud appended to s (height, width)
 gp:
   ard: false
   mean: zero            # zero (raw returns) | constant (learned)
   input_scale: physical # physical | data (unit cube of the training data)
   position_scale: 0.01  # m per unit (physical)
   direction_scale: 0.1  # unit-vector change per unit (physical)
+  descriptor_scale: 0.02 # m per unit of a descriptor (physical)
 env:
   objects: training     # training | unseen | [list of URDF or mesh paths]
   obstacles: false

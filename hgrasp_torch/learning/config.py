@@ -194,6 +194,11 @@ class PerceptionConfig:
         screen_keep: Algorithm 1 screens every (patch, yaw) hypothesis with a short ICP on a
             16-point subsample and fits only each subset's ``screen_keep`` best; 0 fits
             every hypothesis (slower: see the README).
+        descriptors: shape descriptors of the observed cloud appended to every context s
+            after the fingers' contact features (names from
+            :data:`hgrasp_torch.perception.descriptors.DESCRIPTORS`: ``height``, ``width``).
+            The contact features say where the fingers touch, not what they touch; see
+            :mod:`hgrasp_torch.perception.descriptors`. Empty: s is eq. 9's alone.
     """
 
     num_candidates: int = field(default=5, metadata=_range(1, None))
@@ -203,6 +208,7 @@ class PerceptionConfig:
     contact_snap: float = field(default=0.04, metadata=_range(0.0, None))
     max_patches_per_type: int = field(default=32, metadata=_range(1, None))
     screen_keep: int = field(default=3, metadata=_range(0, None))
+    descriptors: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -224,6 +230,9 @@ class GPConfig:
         position_scale: metres per unit of a position coordinate (``"physical"``).
         direction_scale: unit-vector change per unit of a quaternion or normal component
             (``"physical"``).
+        descriptor_scale: metres per unit of a cloud descriptor at the end of s
+            (``perception.descriptors``, ``"physical"``). Coarser than ``position_scale``:
+            objects of one grasp type differ in size by a few centimetres (EXPERIMENTS.md).
     """
 
     ard: bool = False
@@ -231,6 +240,7 @@ class GPConfig:
     input_scale: str = field(default="physical", metadata=_choices("data", "physical"))
     position_scale: float = field(default=0.01, metadata=_range(0.0, None, lo_open=True))
     direction_scale: float = field(default=0.1, metadata=_range(0.0, None, lo_open=True))
+    descriptor_scale: float = field(default=0.02, metadata=_range(0.0, None, lo_open=True))
 
 
 @dataclass(frozen=True)
@@ -491,6 +501,18 @@ def _check_fingers(cfg: LearnConfig) -> None:
         raise ConfigError(f"perception.fingers: finger names must be distinct, got {list(fingers)}")
 
 
+def _check_descriptors(cfg: LearnConfig) -> None:
+    from hgrasp_torch.perception.descriptors import DESCRIPTORS
+
+    names = cfg.perception.descriptors
+    for n in names:
+        if n not in DESCRIPTORS:
+            raise ConfigError(f"perception.descriptors: expected names from "
+                              f"{sorted(DESCRIPTORS)}, got {n!r}")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"perception.descriptors: names must be distinct, got {list(names)}")
+
+
 def config_from_dict(data: Mapping[str, Any] | None) -> LearnConfig:
     """Builds and validates a :class:`LearnConfig` from a nested mapping.
 
@@ -501,6 +523,7 @@ def config_from_dict(data: Mapping[str, Any] | None) -> LearnConfig:
     cfg = _from_mapping(LearnConfig, data or {})
     _check_acquisition(cfg)
     _check_fingers(cfg)
+    _check_descriptors(cfg)
     return cfg
 
 

@@ -287,7 +287,8 @@ class HierarchicalLearner:
                 continue
             frame = make_frames(torch.as_tensor(s_world).reshape(1, -1), fingers,
                                 config.perception.frame, obs.points)
-            s_local = _t(frame.context_to_local(torch.as_tensor(s_world).reshape(1, -1)))
+            s_local = _t(local_contexts(frame, torch.as_tensor(s_world).reshape(1, -1),
+                                        config, obs.points))
             th_local = _t(frame.theta_to_local(
                 torch.as_tensor(np.asarray(demo.theta, dtype=float)).reshape(1, -1)))
             per.setdefault(g, []).append((s_local, th_local, float(res.ret), res.success))
@@ -590,9 +591,11 @@ class HierarchicalLearner:
         if len(ctx_w_arr):
             frames = make_frames(torch.as_tensor(ctx_w_arr), self.fingers,
                                  self.config.perception.frame, obs.points)
-            ctx_l = _np(frames.context_to_local(torch.as_tensor(ctx_w_arr))).reshape(-1, ds)
+            ctx_l = _np(local_contexts(frames, torch.as_tensor(ctx_w_arr), self.config,
+                                       obs.points))
         else:
-            frames, ctx_l = None, np.zeros((0, ds))
+            frames = None
+            ctx_l = np.zeros((0, ds + len(self.config.perception.descriptors)))
         return CandidateSet(np.asarray(types, dtype=int), ctx_w_arr, np.asarray(ctx_l, float),
                             frames, np.concatenate(resid) if resid else np.zeros(0))
 
@@ -877,20 +880,43 @@ def make_frames(contexts_world: torch.Tensor, fingers: Sequence[str], mode: str,
     return frames
 
 
+def local_contexts(frames: Any, contexts_world: torch.Tensor, config: LearnConfig,
+                   points: Any) -> torch.Tensor:
+    """The contexts s the policies and GPs see: ``N x (6F + k)``.
+
+    Each world-frame context (``N x 6F``, eq. 9) in its candidate frame, followed by the
+    ``k`` descriptors of the observed cloud ``points`` named in
+    ``config.perception.descriptors`` (the same for every row: they describe the object,
+    not the candidate).
+    """
+    s = frames.context_to_local(contexts_world).reshape(len(contexts_world), -1)
+    names = config.perception.descriptors
+    if not names:
+        return s
+    from hgrasp_torch.perception.descriptors import cloud_descriptors
+
+    d = torch.as_tensor(cloud_descriptors(points, names), dtype=s.dtype)
+    return torch.cat([s, d.expand(len(s), -1)], dim=1)
+
+
 def gp_input_bounds(config: LearnConfig, d: int) -> torch.Tensor | None:
     """Fixed normalisation bounds of the GP input ``z = [theta, s]`` (``2 x d``), or None.
 
     With ``gp.input_scale = "physical"`` each dimension's width is its physical scale:
-    ``gp.position_scale`` for the grasp and via positions of theta and each finger's contact
-    centre in s, ``gp.direction_scale`` for the quaternion of theta and each finger's
-    normal (eq. 9, 26). The lower bound is 0: the SE kernel depends on differences only.
+    ``gp.position_scale`` for the grasp and via positions of theta, each finger's contact
+    centre in s, ``gp.descriptor_scale`` for the cloud descriptors that end s
+    (``perception.descriptors``), ``gp.direction_scale`` for the quaternion of theta and
+    each finger's normal (eq. 9, 26). The lower bound is 0: the SE kernel depends on
+    differences only.
     """
     if config.gp.input_scale != "physical":
         return None
     pos, dirs = config.gp.position_scale, config.gp.direction_scale
+    extra = len(config.perception.descriptors)
     widths = [pos] * 6 + [dirs] * 4  # theta = [x_grasp, x_via, q_grasp]
-    while len(widths) < d:  # s = [x_center^f, n_center^f] per finger
+    while len(widths) < d - extra:  # s = [x_center^f, n_center^f] per finger
         widths += [pos] * 3 + [dirs] * 3
+    widths = widths[:max(d - extra, 0)] + [config.gp.descriptor_scale] * extra
     w = torch.tensor(widths[:d], dtype=torch.float64)
     return torch.stack([torch.zeros(d, dtype=torch.float64), w])
 
@@ -936,7 +962,7 @@ def _perceived_demonstrations(
         if len(ctx) == 0:
             continue
         frames = make_frames(torch.as_tensor(ctx), fingers, config.perception.frame, obs.points)
-        s_local = frames.context_to_local(torch.as_tensor(ctx)).reshape(len(ctx), ds)
+        s_local = local_contexts(frames, torch.as_tensor(ctx), config, obs.points)
         theta = torch.as_tensor(np.asarray(demo.theta, dtype=float)).reshape(1, -1)
         th_local = frames.theta_to_local(theta.expand(len(ctx), -1)).reshape(len(ctx), -1)
         res: RolloutResult = demo.result

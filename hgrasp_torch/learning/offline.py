@@ -4,7 +4,8 @@ A learning run's store holds every trial's executed ``z = [theta, s]`` (candidat
 its return, the grasp type chosen and, since schema 2, every candidate the selection
 scored (its context and the policy's mean theta). :func:`check_upper_level` replays the
 run's data through return models built with *other* modelling choices (``gp.mean``,
-``gp.ard``, ``gp.input_scale`` and its scales, ``acquisition.variance``,
+``gp.ard``, ``gp.input_scale`` and its scales (``gp.descriptor_scale`` for a run with
+``perception.descriptors``), ``acquisition.variance``,
 ``acquisition.beta``) and asks, trial by trial, what they would have predicted from the
 trials before:
 
@@ -48,7 +49,8 @@ __all__ = ["UpperLevelScore", "check_upper_level", "CHECKED_KEYS"]
 
 #: The configuration keys the check lets you change (the rest is the run's own).
 CHECKED_KEYS: tuple[str, ...] = ("gp.mean", "gp.ard", "gp.input_scale", "gp.position_scale",
-                                 "gp.direction_scale", "acquisition.variance",
+                                 "gp.direction_scale", "gp.descriptor_scale",
+                                 "acquisition.variance",
                                  "acquisition.beta")
 
 _LOG2PI = math.log(2.0 * math.pi)

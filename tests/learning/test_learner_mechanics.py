@@ -261,7 +261,8 @@ def test_perceived_demonstrations_are_the_same_grasp_in_each_candidates_frame(de
             for s_local, th_local, ret, ok in examples:
                 cloud = torch.as_tensor(demo.observation.points, dtype=torch.float64)
                 if frame == "translation":  # origin under the thumb-index centre
-                    f = make_frames(s_local.reshape(1, -1), cfg.perception.fingers, frame)
+                    nf = 6 * len(cfg.perception.fingers)  # the contact features of s
+                    f = make_frames(s_local[:nf].reshape(1, -1), cfg.perception.fingers, frame)
                     assert torch.allclose(f.origin[..., :2],
                                           torch.zeros(2, dtype=torch.float64), atol=1e-12)
                 assert ret == demo.result.ret and ok == demo.result.success
@@ -321,3 +322,37 @@ def test_object_frame_is_the_clouds_centroid_for_every_candidate():
     assert torch.allclose(f2.context_to_local(moved), s_local, atol=1e-14)
     with pytest.raises(InputError, match="cloud"):
         make_frames(ctx, ("thumb", "index"), "object")
+
+
+def test_cloud_descriptors_end_every_context_the_policies_and_gps_see(demos):
+    from hgrasp_torch.exceptions import ConfigError
+    from hgrasp_torch.learning.learner import gp_input_bounds
+    from hgrasp_torch.perception.descriptors import cloud_descriptors
+
+    base = ["perception.num_candidates=3", "trials=6", "record.rerun=false",
+            "demos.per_type=4", "policy.window=10"]
+    cfg = load_config(None, [*base, "perception.descriptors=[height, width]"])
+    cfg0 = load_config(None, [*base, "perception.descriptors=[]"])
+    plain, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), cfg0, demos)
+    learner, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), cfg, demos)
+    for g, m in learner.models.items():
+        base = plain.models[g]
+        assert m.policy.context_dim == base.policy.context_dim + 2
+        assert m.gp.dim == base.gp.dim + 2
+    env = ToyEnvironment()
+    obs = env.reset(None, seed=5)
+    cands = learner._candidates(obs, seed=3)
+    ref = plain._candidates(obs, seed=3)
+    desc = cloud_descriptors(obs.points, ["height", "width"])
+    # the contact features are unchanged and the object's descriptors follow on every row
+    assert np.array_equal(cands.contexts_local[:, :-2], ref.contexts_local)
+    assert np.allclose(cands.contexts_local[:, -2:], desc, rtol=0, atol=0)
+    rec = learner.run_trial(0).record
+    assert len(rec.context) == len(plain.run_trial(0).record.context) + 2
+    # the return model scales the descriptors as lengths
+    b = gp_input_bounds(cfg, 10 + 12 + 2)
+    assert torch.equal(b[1, -2:], torch.full((2,), cfg.gp.descriptor_scale,
+                                              dtype=torch.float64))
+    assert torch.equal(b[1, :-2], gp_input_bounds(cfg0, 22)[1])
+    with pytest.raises(ConfigError, match="descriptors"):
+        load_config(None, ["perception.descriptors=[volume]"])
