@@ -35,7 +35,7 @@ perception:
   fingers: [thumb, index]
   patch_radius: 0.012   # contact patch radius (m)
   contact_snap: 0.04    # unseen contacts move to the nearest observed point within this (m)
-  descriptors: []       # shape descriptors of the cloud appended to s (height, width)
+  descriptors: [height] # the cloud's top above the table, appended to s ([]: eq. 9 alone)
 gp:
   ard: false
   mean: zero            # zero (raw returns) | constant (learned)

@@ -198,7 +198,8 @@ class PerceptionConfig:
             after the fingers' contact features (names from
             :data:`hgrasp_torch.perception.descriptors.DESCRIPTORS`: ``height``, ``width``).
             The contact features say where the fingers touch, not what they touch; see
-            :mod:`hgrasp_torch.perception.descriptors`. Empty: s is eq. 9's alone.
+            :mod:`hgrasp_torch.perception.descriptors`. Default ``("height",)``, the
+            cloud's top above the table (EXPERIMENTS.md); empty: s is eq. 9's alone.
     """
 
     num_candidates: int = field(default=5, metadata=_range(1, None))
@@ -208,7 +209,7 @@ class PerceptionConfig:
     contact_snap: float = field(default=0.04, metadata=_range(0.0, None))
     max_patches_per_type: int = field(default=32, metadata=_range(1, None))
     screen_keep: int = field(default=3, metadata=_range(0, None))
-    descriptors: tuple[str, ...] = ()
+    descriptors: tuple[str, ...] = ("height",)
 
 
 @dataclass(frozen=True)
