@@ -183,7 +183,7 @@ def _cmd_learn(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from hgrasp_torch.learning.evaluation import evaluate_run
+    from hgrasp_torch.learning.evaluation import evaluate_run, output_path
 
     objects: str | tuple[str, ...] | None = None
     if args.objects_paths:
@@ -199,19 +199,17 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         objects = args.object_set
     if args.poses is not None and args.poses < 1:
         raise ConfigError(f"--poses: expected a number >= 1, got {args.poses}")
-    if args.json is not None and pathlib.Path(args.json).is_dir():
-        raise ConfigError(f"--json {args.json!r} is a directory; expected a file name")
+    json_path = output_path(args.json or False, pathlib.Path(), "--json")  # before the trials
     sheet: bool | str = args.contact_sheet if args.contact_sheet else bool(args.sheet)
     result = evaluate_run(args.run, objects=objects, poses=args.poses, seed=args.seed,
                           contact_sheet=sheet, record=bool(args.rerun))
     print(result.format(paper_overall=PAPER_UNSEEN_SUCCESS))
     written = [p for p in (result.contact_sheet, result.recording) if p is not None]
-    if args.json:
+    if json_path is not None:
         import json
 
-        path = pathlib.Path(args.json)
+        path = json_path
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(result.to_dict(), indent=1, allow_nan=False) + "\n")
         except OSError as exc:
             raise ConfigError(f"--json {args.json!r}: cannot write it ({exc.strerror})") from None

@@ -63,7 +63,7 @@ from hgrasp_torch.learning.learner import HierarchicalLearner
 from hgrasp_torch.learning.store import RunStore, TrialRecord
 
 __all__ = ["EvalRow", "EvalResult", "evaluate_run", "evaluate_learner", "object_set_label",
-           "finger_cloud_distances", "OFF_CLOUD_DISTANCE"]
+           "finger_cloud_distances", "output_path", "OFF_CLOUD_DISTANCE"]
 
 #: A chosen candidate whose farthest finger contact lies more than this (m) from the nearest
 #: observed cloud point is counted as "finger off the cloud".
@@ -573,7 +573,7 @@ class _SheetCapture:
         return write_contact_sheet(tiles, path, title=title, tile_size=self.tile_size).path
 
 
-def _output_path(value: bool | str | os.PathLike[str], default: pathlib.Path, what: str
+def output_path(value: bool | str | os.PathLike[str], default: pathlib.Path, what: str
                  ) -> pathlib.Path | None:
     """The file to write for an output option (``False``: none, ``True``: ``default``),
     checked before any trial runs: its folder is created and must be writable."""
@@ -641,9 +641,9 @@ def evaluate_run(run: str | os.PathLike[str], *, objects: str | Sequence[str] | 
     if isinstance(objs, list):
         objs = tuple(objs)
     label = object_set_label(objs)
-    sheet_path = _output_path(contact_sheet, run / f"eval_{label}_contact_sheet.png",
+    sheet_path = output_path(contact_sheet, run / f"eval_{label}_contact_sheet.png",
                               "contact sheet")
-    rrd_path = _output_path(record, run / f"eval_{label}.rrd", "recording")
+    rrd_path = output_path(record, run / f"eval_{label}.rrd", "recording")
     k = config.eval.poses if poses is None else poses
     recording = rrd_path is not None
     cfg = replace(config, env=replace(config.env, objects=objs, obstacles=False),
