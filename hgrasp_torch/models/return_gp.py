@@ -43,6 +43,17 @@ Fitting
     is recorded in the returned :class:`FitReport` (and :attr:`ReturnGP.fit_history`) —
     a bad fit never raises.
 
+Growing data sets
+    Up to ``full_refit_until`` points (500 by default: every run of a few hundred trials)
+    each :meth:`ReturnGP.condition_on` refits the hyperparameters. Beyond it they are
+    refitted when the data has grown by ``refit_growth`` (10 %) since the last fit; the
+    points in between condition the GP exactly under the hyperparameters it has, and the
+    factors moment matching needs (the Cholesky factor and inverse of the kernel matrix)
+    are extended by the new rows in O(n^2) instead of refactorised in O(n^3). At 2,000
+    points a new point then costs milliseconds instead of seconds, with predictions that
+    differ from a model refitted every time by a small fraction of their standard deviation
+    (``benchmarks/bench_gp_scale.py`` measures both).
+
 Checkpoints
     :meth:`ReturnGP.checkpoint` returns a :class:`ReturnGPCheckpoint` (configuration,
     training data, state dict); its :meth:`~ReturnGPCheckpoint.as_dict` holds only tensors
@@ -154,6 +165,12 @@ class ReturnGPConfig:
         poor_fit_tol: a warm fit whose loss (per datum) exceeds the default start's loss by
             more than this triggers a cold fit.
         seed: seed of the restart generator.
+        full_refit_until: up to this many training points every :meth:`ReturnGP.condition_on`
+            refits the hyperparameters.
+        refit_growth: beyond ``full_refit_until``, the hyperparameters are refitted once the
+            data has grown by this fraction since the last fit; the points in between
+            condition the GP under the hyperparameters it has (exact conditioning, factors
+            extended in O(n^2)).
     """
 
     ard: bool = False
@@ -167,6 +184,8 @@ class ReturnGPConfig:
     restarts: int = 3
     poor_fit_tol: float = 0.05
     seed: int = 0
+    full_refit_until: int = 500
+    refit_growth: float = 0.1
 
     def __post_init__(self) -> None:
         if self.mean not in ("constant", "zero"):
@@ -176,6 +195,11 @@ class ReturnGPConfig:
         for name in ("warm_maxiter", "cold_maxiter"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"{name} must be >= 1; got {getattr(self, name)}.")
+        if int(self.full_refit_until) < 1:
+            raise ConfigError(f"full_refit_until must be >= 1; got {self.full_refit_until}.")
+        if not (self.refit_growth > 0 and math.isfinite(self.refit_growth)):
+            raise ConfigError(f"refit_growth must be a finite number > 0; got "
+                              f"{self.refit_growth}.")
         if self.restarts < 0:
             raise ConfigError(f"restarts must be >= 0; got {self.restarts}.")
         if not (self.noise_floor > 0 and math.isfinite(self.noise_floor)):
@@ -236,6 +260,8 @@ class ReturnGPCheckpoint:
         train_Z: ``n x d`` raw training inputs; train_R: ``n`` raw returns.
         state_dict: the module's state (hyperparameters and normalisation statistics).
         fitted: whether the model has been fitted at least once.
+        n_at_fit: training points at the last hyperparameter fit (None: all of them, as
+            in checkpoints written when every new point refitted).
     """
 
     config: ReturnGPConfig
@@ -243,6 +269,7 @@ class ReturnGPCheckpoint:
     train_R: Tensor
     state_dict: Mapping[str, Tensor]
     fitted: bool = False
+    n_at_fit: int | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """Plain tensors and Python values only (safe for ``torch.load(weights_only=True)``)."""
@@ -252,6 +279,7 @@ class ReturnGPCheckpoint:
             "train_R": self.train_R,
             "state_dict": dict(self.state_dict),
             "fitted": self.fitted,
+            "n_at_fit": self.n_at_fit,
         }
 
     @classmethod
@@ -266,6 +294,7 @@ class ReturnGPCheckpoint:
             train_R=data["train_R"],
             state_dict=data["state_dict"],
             fitted=bool(data.get("fitted", False)),
+            n_at_fit=None if data.get("n_at_fit") is None else int(data["n_at_fit"]),
         )
 
 
@@ -289,6 +318,22 @@ class _Normalisation:
     extra: dict = field(default_factory=dict)
 
 
+#: Largest return magnitude a ReturnGP accepts: its predictive variances are in squared
+#: return units, and float64 overflows above about 1.8e308.
+MAX_ABS_RETURN = 1e150
+
+
+class _Factors(NamedTuple):
+    """Cholesky factor and inverse of the noisy kernel matrix, for one hyperparameter
+    vector ``vec``; ``extended``: grown by rows since it was computed in full."""
+
+    vec: Tensor
+    chol: Tensor
+    kinv: Tensor
+    jitter: float
+    extended: bool = False
+
+
 def _check_train_data(train_Z: object, train_R: object) -> tuple[Tensor, Tensor]:
     z = as_float_tensor(train_Z, "train_Z")
     r = as_float_tensor(train_R, "train_R")
@@ -306,6 +351,12 @@ def _check_train_data(train_Z: object, train_R: object) -> tuple[Tensor, Tensor]
         )
     check_finite(z, "train_Z")
     check_finite(r, "train_R")
+    big = float(r.abs().max()) if r.numel() else 0.0
+    if big > MAX_ABS_RETURN:
+        raise InputError(
+            f"train_R holds a return of magnitude {big:.3g}; the model's variances are squares "
+            f"of returns and must stay finite in float64, so returns must be at most "
+            f"{MAX_ABS_RETURN:.0e} in magnitude. Rescale them (e.g. divide by their maximum).")
     return z.detach().to(_DTYPE).clone(), r.detach().to(_DTYPE).clone()
 
 
@@ -411,6 +462,8 @@ class ReturnGP(ExactGP, GPyTorchModel):
         self._fitted = False
         self._stats_key: Tensor | None = None
         self._stats_cache: SEGPStats | None = None
+        self._factors: _Factors | None = None
+        self._n_at_fit = int(z.shape[0])
         self._jitter = 0.0
         self._ls0: float | None = None
         self._restart_gen = torch.Generator().manual_seed(int(config.seed))
@@ -775,6 +828,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
         return report
 
     def _fit(self, mode: str) -> FitReport:
+        self._n_at_fit = self.n_train
         previous = self._get_vector()
         was_training = self.training
         self.train()
@@ -836,6 +890,10 @@ class ReturnGP(ExactGP, GPyTorchModel):
         z, r = _check_train_data(z, r)
         zz = torch.cat([self.train_Z_raw, z])
         rr = torch.cat([self.train_R_raw, r])
+        if refit and not self.refit_due(len(zz)):
+            refit = False  # between scheduled refits: exact conditioning, factors extended
+            self._install_data(zz, rr, appended=True)
+            return None
         if refit:
             self._renormalise(self._normalisation_for(zz, rr))
         self._install_data(zz, rr)
@@ -843,17 +901,30 @@ class ReturnGP(ExactGP, GPyTorchModel):
             return None
         return self.fit("warm" if self._fitted else "cold")
 
-    def _install_data(self, z: Tensor, r: Tensor) -> None:
+    def refit_due(self, n: int) -> bool:
+        """Whether :meth:`condition_on` refits the hyperparameters when the data reaches
+        ``n`` points: always up to ``full_refit_until``, then once it has grown by
+        ``refit_growth`` since the last fit."""
+        cfg = self.config
+        return (not self._fitted or n <= cfg.full_refit_until
+                or n >= (1.0 + cfg.refit_growth) * self._n_at_fit)
+
+    def _install_data(self, z: Tensor, r: Tensor, appended: bool = False) -> None:
+        """Sets the training data; ``appended``: rows were only added at the end, with
+        hyperparameters and normalisation unchanged, so the kernel factors can be extended."""
         self.train_Z_raw = z
         self.train_R_raw = r
         self.set_train_data(((z - self.x_offset) / self.x_scale,),
                             (r - self.y_mean) / self.y_std, strict=False)
+        factors = self._factors if appended else None
         self._clear_cache()
+        self._factors = factors
 
     def _clear_cache(self) -> None:
         self.prediction_strategy = None
         self._stats_key = None
         self._stats_cache = None
+        self._factors = None
 
     # ------------------------------------------------------------------ prediction
     def posterior(
@@ -937,11 +1008,16 @@ class ReturnGP(ExactGP, GPyTorchModel):
                 key, self._stats_key):
             return self._stats_cache
         with torch.no_grad():
-            a_mat = self._kernel_matrix().to(_DTYPE)
-            chol, jit = self._cholesky(a_mat)
-            kinv = torch.cholesky_inverse(chol)
+            factors = self._extended_factors(key[:-1])
+            if factors is None:
+                a_mat = self._kernel_matrix().to(_DTYPE)
+                chol, jit = self._cholesky(a_mat)
+                factors = _Factors(key[:-1].clone(), chol, torch.cholesky_inverse(chol), jit)
+            self._factors = factors
+            chol, kinv, jit = factors.chol, factors.kinv, factors.jitter
             c = self._constant().to(_DTYPE)
-            beta = torch.cholesky_solve((self.train_targets - c).unsqueeze(-1), chol).squeeze(-1)
+            beta = kinv @ (self.train_targets - c) if factors.extended else torch.cholesky_solve(
+                (self.train_targets - c).unsqueeze(-1), chol).squeeze(-1)
             ls = self.covar_module.base_kernel.lengthscale.reshape(-1).to(_DTYPE)
             a = self.x_scale * ls.expand(self.dim)
             center = self.train_Z_raw.mean(0)
@@ -959,6 +1035,47 @@ class ReturnGP(ExactGP, GPyTorchModel):
             )
         self._stats_key, self._stats_cache = key, stats
         return stats
+
+    def _extended_factors(self, vec: Tensor) -> _Factors | None:
+        """The factors of the previous (smaller) training set extended by the rows appended
+        since, when the hyperparameters are the same; None when they must be recomputed.
+
+        With ``K = [[A, b], [b^T, c]]`` (noise and the factor's jitter on the diagonal):
+        ``L = [[L_A, 0], [(L_A^-1 b)^T, chol(S)]]`` and ``K^-1 = [[A^-1 + u S^-1 u^T,
+        -u S^-1], [-S^-1 u^T, S^-1]]`` with ``u = A^-1 b``, ``S = c - b^T u``.
+        """
+        f = self._factors
+        n = self.n_train
+        if f is None or not torch.equal(f.vec, vec) or f.chol.shape[0] >= n:
+            return None
+        m0 = f.chol.shape[0]
+        x = self.train_inputs[0].to(_DTYPE)
+        ls = self.covar_module.base_kernel.lengthscale.reshape(1, -1).to(_DTYPE)
+        xs = (x - x.mean(0, keepdim=True)) / ls
+        os2 = self.covar_module.outputscale.detach().to(_DTYPE).reshape(())
+        noise = self.likelihood.noise.detach().to(_DTYPE).reshape(())
+        old, new = xs[:m0], xs[m0:]
+        b = os2 * torch.exp(-0.5 * torch.cdist(old, new).square())
+        c = os2 * torch.exp(-0.5 * torch.cdist(new, new).square())
+        c = c + (noise + f.jitter) * torch.eye(n - m0, dtype=_DTYPE)
+        l21 = torch.linalg.solve_triangular(f.chol, b, upper=False).transpose(-2, -1)
+        s_mat = c - l21 @ l21.transpose(-2, -1)
+        l22, info = torch.linalg.cholesky_ex(s_mat)
+        if int(info) != 0 or not bool(torch.isfinite(l22).all()):
+            return None  # lost positive definiteness in the update: refactorise
+        u = f.kinv @ b
+        s_inv = torch.cholesky_inverse(l22)
+        us = u @ s_inv
+        kinv = torch.empty(n, n, dtype=_DTYPE)
+        kinv[:m0, :m0] = f.kinv + us @ u.transpose(-2, -1)
+        kinv[:m0, m0:] = -us
+        kinv[m0:, :m0] = -us.transpose(-2, -1)
+        kinv[m0:, m0:] = s_inv
+        chol = torch.zeros(n, n, dtype=_DTYPE)
+        chol[:m0, :m0] = f.chol
+        chol[m0:, :m0] = l21
+        chol[m0:, m0:] = l22
+        return _Factors(f.vec, chol, kinv, f.jitter, extended=True)
 
     def predict_uncertain(
         self, mean: Tensor, cov: Tensor, noisy: bool = False
@@ -1033,6 +1150,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
             train_R=self.train_R_raw.detach().clone(),
             state_dict={k: v.detach().clone() for k, v in self.state_dict().items()},
             fitted=self._fitted,
+            n_at_fit=self._n_at_fit,
         )
 
     @classmethod
@@ -1044,6 +1162,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
         gp.load_state_dict(dict(ckpt.state_dict))
         gp._install_data(gp.train_Z_raw.clone(), gp.train_R_raw.clone())
         gp._fitted = ckpt.fitted
+        gp._n_at_fit = gp.n_train if ckpt.n_at_fit is None else int(ckpt.n_at_fit)
         return gp
 
 

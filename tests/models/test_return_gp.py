@@ -329,3 +329,64 @@ def test_zero_mean_is_zero_in_raw_units_and_constant_mean_is_the_data_mean():
                       torch.tensor([2.0, 3.5, 3.1], dtype=D64))
     assert abs(float(zero.posterior(far).mean)) < 1e-6
     assert float(zero.y_mean) == 0.0
+
+
+def test_returns_beyond_float64_squares_are_refused_and_large_ones_still_predict():
+    """Predictive variances are in squared return units: returns whose squares overflow
+    float64 are a typed error, not a NaN posterior; just below the bound the model
+    predicts finite values, and a rescaled copy of the data predicts the same (scaled)."""
+    z = torch.rand(12, 2, dtype=D64, generator=torch.Generator().manual_seed(3))
+    r = torch.sin(6 * z[:, 0]) + z[:, 1]
+    with pytest.raises(InputError, match="magnitude"):
+        ReturnGP(z, r * 1e160)
+    big, unit = ReturnGP(z, r * 1e140), ReturnGP(z, r)
+    x = torch.rand(5, 1, 2, dtype=D64)
+    pb, pu = big.posterior(x), unit.posterior(x)
+    assert torch.isfinite(pb.mean).all() and torch.isfinite(pb.variance).all()
+    assert torch.allclose(pb.mean / 1e140, pu.mean, rtol=1e-4, atol=1e-6)
+    assert torch.allclose(pb.variance / 1e280, pu.variance, rtol=1e-3, atol=1e-8)
+
+
+def test_beyond_full_refit_until_points_condition_exactly_with_extended_factors():
+    """Past ``full_refit_until`` the hyperparameters are refitted only when the data has
+    grown by ``refit_growth``; the points in between condition the GP exactly. Oracle: the
+    same model rebuilt from its checkpoint, whose factors are computed from scratch."""
+    g = torch.Generator().manual_seed(5)
+    z = torch.rand(40, 3, dtype=D64, generator=g)
+    r = torch.sin(4 * z[:, 0]) + z[:, 1] ** 2 + 0.05 * torch.randn(40, dtype=D64, generator=g)
+    gp = ReturnGP(z[:20], r[:20], full_refit_until=20, refit_growth=0.5)
+    gp.fit()
+    fits = []
+    for i in range(20, 36):
+        before = len(gp.fit_history)
+        gp.condition_on(z[i:i + 1], r[i:i + 1])
+        fits.append(len(gp.fit_history) > before)
+        gp.predict_uncertain(z[:4], 1e-3 * torch.eye(3, dtype=D64))  # uses the factors
+    # refits when n reaches 1.5 x the size of the last fit: 30 (from 20), then none to 36
+    assert [20 + k + 1 for k, f in enumerate(fits) if f] == [30]
+    live = gp.gp_stats()
+    rebuilt = ReturnGP.from_checkpoint(gp.checkpoint())
+    fresh = rebuilt.gp_stats()
+    assert torch.allclose(live.kinv, fresh.kinv, rtol=1e-7, atol=1e-8)
+    assert torch.allclose(live.beta, fresh.beta, rtol=1e-7, atol=1e-8)
+    mean = torch.rand(6, 3, dtype=D64, generator=g)
+    cov = 1e-3 * torch.eye(3, dtype=D64)
+    a, b = gp.predict_uncertain(mean, cov), rebuilt.predict_uncertain(mean, cov)
+    assert torch.allclose(a.mean, b.mean, atol=1e-9) and torch.allclose(a.variance, b.variance,
+                                                                         atol=1e-9)
+    # the schedule survives the checkpoint: both refit at the same size
+    assert rebuilt.refit_due(45) and not rebuilt.refit_due(44)
+    assert gp.refit_due(45) and not gp.refit_due(44)
+
+
+def test_up_to_full_refit_until_every_point_refits():
+    g = torch.Generator().manual_seed(6)
+    z = torch.rand(30, 2, dtype=D64, generator=g)
+    r = z.sum(-1)
+    gp = ReturnGP(z[:10], r[:10])
+    gp.fit()
+    for i in range(10, 30):
+        assert gp.condition_on(z[i:i + 1], r[i:i + 1]) is not None
+    assert len(gp.fit_history) == 21
+    with pytest.raises(ConfigError, match="refit_growth"):
+        ReturnGP(z, r, refit_growth=0.0)
