@@ -9,10 +9,12 @@ Subcommands::
     hgrasp report RUN [RUN ...] [--out DIR] [--window W] [--block B]
     hgrasp check-gp RUN [RUN ...] [--set key=value ...] [--start T] [--block B]
     hgrasp review RUN [--print-only]
+    hgrasp salvage RUN --out NEW
 
 Every error the package raises on purpose (bad configuration, missing assets, a run that
-cannot be opened) ends the command with one line on stderr and exit status 2; an
-interrupted run (Ctrl-C) exits with 130 and can be resumed with ``--resume``.
+cannot be opened or written) and every fault of the machine (a full disk, a read-only file
+system) ends the command with one line on stderr and exit status 2; an interrupted run
+(Ctrl-C) exits with 130 and can be resumed with ``--resume``.
 """
 
 from __future__ import annotations
@@ -116,6 +118,11 @@ def build_parser() -> argparse.ArgumentParser:
     rev.add_argument("run", metavar="RUN")
     rev.add_argument("--print-only", action="store_true",
                      help="only print the recording's path(s)")
+
+    sal = sub.add_parser("salvage", help="copy the readable trials of a damaged run into a "
+                                         "new run that can be resumed")
+    sal.add_argument("run", metavar="RUN")
+    sal.add_argument("--out", metavar="NEW", required=True, help="the new run directory")
     return p
 
 
@@ -131,9 +138,6 @@ def _cmd_learn(args: argparse.Namespace) -> int:
         raise ConfigError("--resume continues a run with its own configuration; only --trials "
                           "may be given with it (not --config, --set, --seed, --out or "
                           "--demos-from)")
-    if args.demos_from and not (pathlib.Path(args.demos_from) / "demonstrations.pt").is_file() \
-            and not pathlib.Path(args.demos_from).is_file():
-        raise RunStoreError(f"--demos-from {args.demos_from!r}: no RUN/demonstrations.pt there")
     if args.trials is not None and args.trials < 0:
         raise ConfigError(f"--trials: expected a number >= 0, got {args.trials}")
     if args.resume:
@@ -172,11 +176,27 @@ def _cmd_learn(args: argparse.Namespace) -> int:
     try:
         summary = run_learning(out, config=config, resume=bool(args.resume), options=opts,
                                observers=observers)
-    finally:
-        for close in closers:
-            close()
+    except BaseException:
+        _close_recordings(closers, quiet=True)  # the run's own error is the one to report
+        raise
+    _close_recordings(closers, quiet=False)
     print(summary.format())
     return 0
+
+
+def _close_recordings(closers: Sequence, *, quiet: bool) -> None:
+    """Closes the run's Rerun recording. A failure to close (the disk filled up) is an
+    error of its own after a finished run; after a failed one it is a note on stderr, so
+    that it does not hide the fault that stopped the run."""
+    for close in closers:
+        try:
+            close()
+        except Exception as exc:  # noqa: BLE001 - Rerun raises RuntimeError from its writer
+            msg = (f"the Rerun recording could not be closed ({type(exc).__name__}: {exc}); "
+                   "the committed trials are kept")
+            if not quiet:
+                raise RunStoreError(msg) from None
+            print(f"hgrasp learn: note: {msg}", file=sys.stderr)
 
 
 # ---------------------------------------------------------------------------- eval
@@ -246,6 +266,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
         out = pathlib.Path("report")
     if args.block < 1:
         raise ConfigError(f"--block: expected a number >= 1, got {args.block}")
+    _writable_folder(out, "the report's folder (--out)")
     from hgrasp_torch.learning.diagnostics import (
         format_diagnostics,
         format_seed_table,
@@ -284,6 +305,18 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _writable_folder(folder: pathlib.Path, what: str) -> None:
+    """Creates ``folder`` and checks it can be written, before any work is done."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{what} {str(folder)!r} cannot be created ({exc.strerror}); give "
+                          "another with --out") from None
+    if not os.access(folder, os.W_OK):
+        raise ConfigError(f"{what} {str(folder)!r} cannot be written (a read-only file "
+                          "system or no permission); give another with --out")
+
+
 # ---------------------------------------------------------------------------- check-gp
 
 
@@ -315,25 +348,50 @@ def _cmd_review(args: argparse.Namespace) -> int:
         return 0
     exe = shutil.which("rerun")
     if exe is None:
-        print(f"cannot start the Rerun viewer (no `rerun` executable on PATH); recording: {shown}")
+        print(f"hgrasp review: cannot start the Rerun viewer (no `rerun` executable on PATH); "
+              f"recording: {shown}", file=sys.stderr)
         return 1
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
                                                  or os.environ.get("WAYLAND_DISPLAY")):
-        print(f"cannot start the Rerun viewer (no display); open it elsewhere with "
-              f"`rerun {shown}` or serve it with `rerun --web-viewer {shown}`")
+        print(f"hgrasp review: cannot start the Rerun viewer (no display); open it elsewhere "
+              f"with `rerun {shown}` or serve it with `rerun --web-viewer {shown}`",
+              file=sys.stderr)
         return 1
     try:
-        subprocess.Popen([exe, *map(str, paths)], stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL, start_new_session=True)
+        proc = subprocess.Popen([exe, *map(str, paths)], stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, start_new_session=True)
     except OSError as exc:
-        print(f"cannot start the Rerun viewer ({exc.strerror}); recording: {shown}")
+        print(f"hgrasp review: cannot start the Rerun viewer ({exc.strerror}); recording: "
+              f"{shown}", file=sys.stderr)
         return 1
-    print(f"opened {shown} in the Rerun viewer")
+    try:
+        # a viewer that cannot open a window exits at once; one that runs is still up
+        code = proc.wait(timeout=REVIEW_START_WAIT)
+    except subprocess.TimeoutExpired:
+        print(f"opened {shown} in the Rerun viewer")
+        return 0
+    err = (proc.stderr.read().decode(errors="replace").strip().splitlines() or [""])[-1]
+    if code == 0:  # the recording went to a viewer that was already running
+        print(f"sent {shown} to the running Rerun viewer")
+        return 0
+    print(f"hgrasp review: the Rerun viewer exited with status {code} ({err}); recording: "
+          f"{shown}", file=sys.stderr)
+    return 1
+
+
+#: Seconds ``hgrasp review`` waits to see the viewer it started stay up.
+REVIEW_START_WAIT = 3.0
+
+
+def _cmd_salvage(args: argparse.Namespace) -> int:
+    from hgrasp_torch.learning.store import salvage_run
+
+    print(salvage_run(args.run, args.out).format())
     return 0
 
 
 _COMMANDS = {"learn": _cmd_learn, "eval": _cmd_eval, "report": _cmd_report,
-             "check-gp": _cmd_check_gp, "review": _cmd_review}
+             "check-gp": _cmd_check_gp, "review": _cmd_review, "salvage": _cmd_salvage}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -346,6 +404,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except HGraspError as exc:
         msg = " ".join(str(exc).split()) or type(exc).__name__
         print(f"hgrasp {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:  # the reader of stdout went away (`hgrasp report RUN | head`)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
+    except OSError as exc:  # a fault of the machine (disk full, read-only), not of hgrasp
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"hgrasp {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"hgrasp {args.command}: interrupted; committed trials are kept "

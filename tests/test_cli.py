@@ -147,6 +147,42 @@ def test_review_without_recording_and_print_only(capsys, tmp_path, monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     code = main(["review", str(run)])
-    out = capsys.readouterr().out.strip().splitlines()
-    assert code == 1 and len(out) == 1 and "cannot start the Rerun viewer" in out[0]
-    assert str(run / "run.rrd") in out[0]
+    cap = capsys.readouterr()
+    err = cap.err.strip().splitlines()
+    assert code == 1 and cap.out == "" and len(err) == 1
+    assert "cannot start the Rerun viewer" in err[0] and str(run / "run.rrd") in err[0]
+
+
+@pytest.mark.parametrize(("script", "code", "stream", "needle"), [
+    ("echo 'no display server' >&2; exit 3", 1, "err", "exited with status 3 (no display"),
+    ("sleep 20", 0, "out", "opened"),
+])
+def test_review_says_whether_the_viewer_it_started_is_running(capsys, tmp_path, monkeypatch,
+                                                              script, code, stream, needle):
+    """A viewer that exits at once (it could not open a window) is reported as a failure
+    with its own message on stderr, not as opened; one that stays up is opened."""
+    run = _fake_run(tmp_path / "r", 2)
+    (run / "run.rrd").write_bytes(b"")
+    bindir = tmp_path / "bin"
+    bindir.mkdir()
+    exe = bindir / "rerun"
+    exe.write_text(f"#!/bin/sh\n{script}\n")
+    exe.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bindir}{os.pathsep}{os.environ['PATH']}")
+    monkeypatch.setenv("DISPLAY", ":99")
+    monkeypatch.setattr("hgrasp_torch.cli.REVIEW_START_WAIT", 1.0)
+    assert main(["review", str(run)]) == code
+    cap = capsys.readouterr()
+    text = getattr(cap, stream)
+    assert needle in text and str(run / "run.rrd") in text
+    assert (cap.out if stream == "err" else cap.err) == ""
+
+
+def test_salvage_of_a_healthy_run_and_of_a_missing_one(capsys, tmp_path):
+    run = _fake_run(tmp_path / "r", 5)
+    assert main(["salvage", str(run), "--out", str(tmp_path / "copy")]) == 0
+    assert "salvaged 5 trials" in capsys.readouterr().out
+    with RunStore.open(tmp_path / "copy") as store:
+        assert store.num_committed() == 5
+    assert "not a run directory" in _one_error_line(
+        capsys, ["salvage", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")])

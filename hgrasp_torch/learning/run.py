@@ -17,6 +17,8 @@ raises is reported once and dropped, never stopping the run.
 from __future__ import annotations
 
 import collections
+import contextlib
+import io
 import math
 import os
 import pathlib
@@ -41,6 +43,7 @@ from hgrasp_torch.learning.store import PHASES, RunStore, TrialRecord
 __all__ = [
     "save_demonstrations",
     "load_demonstrations",
+    "demonstrations_file",
     "resolve_objects",
     "RunOptions",
     "RunSummary",
@@ -145,20 +148,57 @@ def make_environment(config: LearnConfig, *, seed: int | None = None,
 
 def save_demonstrations(path: pathlib.Path, demos: Sequence[Any]) -> None:
     """Writes demonstrations (``torch.save``, atomically) for reuse by other runs."""
-    import io
-
     from hgrasp_torch.learning.store import _atomic_write_bytes
 
+    _atomic_write_bytes(pathlib.Path(path), _demonstration_bytes(demos))
+
+
+def _demonstration_bytes(demos: Sequence[Any]) -> bytes:
     buf = io.BytesIO()
     torch.save(list(demos), buf)
-    _atomic_write_bytes(pathlib.Path(path), buf.getvalue())
+    return buf.getvalue()
 
 
 def load_demonstrations(run: str | os.PathLike[str]) -> list[Any]:
     """The demonstrations saved by run ``run`` (a run directory or the ``.pt`` file).
 
+    Each must look like a :class:`~hgrasp_torch.sim.demonstrations.Demonstration`: an
+    object name, an observation, a ``10``-vector theta, a grasp type and a rollout result.
+
     Raises:
-        RunStoreError: no such file, or unreadable.
+        RunStoreError: no such file, unreadable, or not a list of demonstrations.
+    """
+    p = demonstrations_file(run)
+    try:
+        demos = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001
+        raise RunStoreError(f"demonstrations {str(p)!r} are unreadable: {exc}") from None
+    if not isinstance(demos, list | tuple) or not demos:
+        raise RunStoreError(f"demonstrations {str(p)!r} hold {type(demos).__name__}, not a "
+                            "non-empty list of demonstrations")
+    for i, d in enumerate(demos):
+        missing = [a for a in ("object_name", "observation", "theta", "grasp_type", "result")
+                   if not hasattr(d, a)]
+        if missing:
+            raise RunStoreError(f"demonstrations {str(p)!r}: item {i} ({type(d).__name__}) "
+                                f"has no {', '.join(missing)}")
+        theta = np.asarray(d.theta, dtype=float)
+        if theta.shape != (10,) or not np.isfinite(theta).all():
+            raise RunStoreError(f"demonstrations {str(p)!r}: item {i} has theta of shape "
+                                f"{theta.shape} (or non-finite values); expected 10 numbers")
+        try:
+            GraspType.parse(d.grasp_type)
+        except Exception:  # noqa: BLE001
+            raise RunStoreError(f"demonstrations {str(p)!r}: item {i} has an unknown grasp "
+                                f"type {d.grasp_type!r}") from None
+    return list(demos)
+
+
+def demonstrations_file(run: str | os.PathLike[str]) -> pathlib.Path:
+    """The demonstrations file of ``run`` (a run directory or the ``.pt`` file itself).
+
+    Raises:
+        RunStoreError: there is none.
     """
     p = pathlib.Path(run)
     if p.is_dir():
@@ -166,11 +206,13 @@ def load_demonstrations(run: str | os.PathLike[str]) -> list[Any]:
     if not p.is_file():
         raise RunStoreError(f"no saved demonstrations at {str(p)!r} (runs save theirs as "
                             "RUN/demonstrations.pt)")
-    try:
-        demos = torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001
-        raise RunStoreError(f"demonstrations {str(p)!r} are unreadable: {exc}") from None
-    return list(demos)
+    return p
+
+
+def _sha256(path: pathlib.Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def make_demonstrations(env: Environment, config: LearnConfig) -> list[Any]:
@@ -330,6 +372,8 @@ def run_learning(
     """
     t_wall = time.perf_counter()
     run_dir = pathlib.Path(run_dir)
+    env: Environment | None = None
+    given_demos: list[Any] | None = None
     if resume:
         store = RunStore.open(run_dir, write=True)
         import yaml
@@ -343,31 +387,42 @@ def run_learning(
             store.get_meta("target_trials") or config.trials)
         if options.trials is not None:
             store.set_meta("target_trials", str(target))
+        limit_threads(config.threads)
     else:
+        # every input is checked before anything is written: a bad demonstrations file or
+        # object asset must not leave a half-made run behind
         config = config if config is not None else LearnConfig()
-        store = RunStore.create(run_dir, dump_config(config),
-                                meta={"target_trials": str(config.trials),
-                                      "recording_id": f"hgrasp-{run_dir.resolve().name}-"
-                                                      f"{config.seed}-{time.time_ns()}",
-                                      **options.extra_meta})
+        meta = {"target_trials": str(config.trials),
+                "recording_id": f"hgrasp-{run_dir.resolve().name}-{config.seed}-"
+                                f"{time.time_ns()}",
+                **options.extra_meta}
+        if options.demos_from is not None:
+            source = demonstrations_file(options.demos_from).resolve()
+            given_demos = load_demonstrations(source)
+            meta.update(demos_from=str(source), demos_sha256=_sha256(source))
+        limit_threads(config.threads)
+        env = (options.env_factory or make_environment)(config)
+        try:
+            store = RunStore.create(run_dir, dump_config(config), meta=meta)
+        except BaseException:
+            _close_env(env)
+            raise
         target = config.trials
-    limit_threads(config.threads)
     from hgrasp_torch.perception import warm_up
 
-    warm_up()  # compile the ICP kernels here, not in the first trial's perception
     try:
-        env = (options.env_factory or make_environment)(config)
+        warm_up()  # compile the ICP kernels here, not in the first trial's perception
+        if env is None:
+            env = (options.env_factory or make_environment)(config)
         every = config.record.checkpoint_every
         if resume and (store.num_committed() > 0 or store.checkpoint_path(None).is_file()):
             n_done, last_ckpt, state = store.resume_state(every)
             learner = HierarchicalLearner.from_state_dict(env, config, state)
-            _replay(store, learner, last_ckpt + 1, n_done, options.progress)
-        else:  # a new run, or one killed before its initial checkpoint: (re)initialise
-            if options.demos_from is not None:
-                demos = load_demonstrations(options.demos_from)
-            else:
-                demos = (options.demo_factory or make_demonstrations)(env, config)
-            save_demonstrations(store.root / "demonstrations.pt", demos)
+            _replay(store, learner, last_ckpt + 1, n_done, every, options.progress)
+        else:  # a new run, or one stopped before its initial checkpoint: initialise
+            demos = given_demos if given_demos is not None else _setup_demonstrations(
+                store, env, config, options, resume)
+            store.write_file("demonstrations.pt", _demonstration_bytes(demos))
             store.add_demonstrations([
                 {"object": d.object_name, "g": int(GraspType.parse(d.grasp_type)),
                  "theta": np.asarray(d.theta, float), "ret": d.result.ret,
@@ -430,20 +485,58 @@ def run_learning(
         all_records = store.trials()
         store.set_meta("status", "finished" if len(all_records) >= target else "partial")
     finally:
-        close = getattr(locals().get("env"), "close", None)
-        if callable(close):
-            try:
-                close()
-            except Exception:  # noqa: BLE001
-                pass
+        _close_env(env)
         store.close()
     return _summary(run_dir, config, all_records, this, time.perf_counter() - t_wall)
 
 
+def _close_env(env: Environment | None) -> None:
+    close = getattr(env, "close", None)
+    if callable(close):
+        with contextlib.suppress(Exception):
+            close()
+
+
+def _setup_demonstrations(store: RunStore, env: Environment, config: LearnConfig,
+                          options: RunOptions, resume: bool) -> list[Any]:
+    """The demonstrations a run initialises from when it has no initial checkpoint yet.
+
+    A new run generates them. A run stopped during its setup uses what its first process
+    used: the ``RUN/demonstrations.pt`` it saved (atomically: complete or absent), else the
+    ``--demos-from`` file it was started from (checked against the digest recorded then),
+    else the same generation (deterministic in the seed).
+
+    Raises:
+        RunStoreError: the run was started from another run's demonstrations that are gone
+            or have changed since: it cannot be initialised as it was.
+    """
+    saved = store.root / "demonstrations.pt"
+    if resume and saved.is_file():
+        return load_demonstrations(saved)
+    source = store.get_meta("demos_from") if resume else None
+    if source:
+        path = pathlib.Path(source)
+        if not path.is_file():
+            raise RunStoreError(
+                f"run {str(store.root)!r} was started from the demonstrations {source!r}, "
+                "which are gone, and stopped before it saved its own: it cannot be "
+                "initialised as it was started (start a new run)")
+        if _sha256(path) != store.get_meta("demos_sha256"):
+            raise RunStoreError(
+                f"run {str(store.root)!r} was started from the demonstrations {source!r}, "
+                "which have changed since (their SHA-256 differs), and stopped before it "
+                "saved its own: it cannot be initialised as it was started (start a new run)")
+        return load_demonstrations(path)
+    return list((options.demo_factory or make_demonstrations)(env, config))
+
+
 def _replay(store: RunStore, learner: HierarchicalLearner, start: int, stop: int,
-            progress: bool) -> None:
+            every: int, progress: bool) -> None:
     """Re-runs the committed trials ``start .. stop - 1`` after the checkpoint the learner
     was rebuilt from, as the run computed them, checking each against its row.
+
+    A replay that crosses the checkpoint grid (a salvaged run whose later checkpoints were
+    lost) rebuilds the learner there, as the run did, and writes the checkpoint it lacks.
 
     Raises:
         RunStoreError: a replayed trial differs from its committed row (the run is not
@@ -462,6 +555,8 @@ def _replay(store: RunStore, learner: HierarchicalLearner, start: int, stop: int
                     f"run {str(store.root)!r}: replaying trial {j} after the checkpoint of "
                     f"trial {start - 1} did not reproduce its committed row (a different "
                     f"machine, library or code version?); it cannot be resumed exactly")
+            if (j + 1) % every == 0:
+                store.save_checkpoint(j, learner.checkpoint())
             if bar is not None:
                 bar.update(1)
     finally:

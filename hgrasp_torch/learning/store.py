@@ -54,7 +54,7 @@ import torch
 from hgrasp_torch.exceptions import RunStoreError
 
 __all__ = ["PHASES", "TrialRecord", "CandidateRecord", "RunStore", "read_trials",
-           "SCHEMA_VERSION"]
+           "SCHEMA_VERSION", "SalvageReport", "salvage_run"]
 
 #: Phases timed in every trial (seconds). ``physics`` is the part of ``execution`` the
 #: environment reports as physics stepping.
@@ -368,18 +368,33 @@ class RunStore:
             RunStoreError: the directory already holds a run, or cannot be created.
         """
         root = pathlib.Path(root)
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RunStoreError(
+                f"cannot create run directory {str(root)!r}: {exc.strerror}") from None
+        # the lock comes before the check: of two processes creating the same run, the
+        # second finds the first's database (or its lock), never an empty directory
+        lock = cls._acquire_lock(root)
         if (root / "trials.db").exists():
+            _release(lock)
             raise RunStoreError(
                 f"run directory {str(root)!r} already holds a run; resume it with "
                 f"`hgrasp learn --resume {root}` or choose another --out"
             )
         try:
-            root.mkdir(parents=True, exist_ok=True)
             (root / "checkpoints").mkdir(exist_ok=True)
-        except OSError as exc:
-            raise RunStoreError(
-                f"cannot create run directory {str(root)!r}: {exc.strerror}") from None
-        lock = cls._acquire_lock(root)
+            return cls._initialise(root, lock, config_yaml, meta)
+        except BaseException as exc:
+            _release(lock)
+            if isinstance(exc, OSError | sqlite3.Error):
+                raise RunStoreError(
+                    f"cannot create the run in {str(root)!r}: {_why(exc)}") from None
+            raise
+
+    @classmethod
+    def _initialise(cls, root: pathlib.Path, lock: io.TextIOBase, config_yaml: str,
+                    meta: Mapping[str, str] | None) -> RunStore:
         _atomic_write_bytes(root / "config.yaml", config_yaml.encode())
         conn = cls._connect(root / "trials.db")
         with conn:
@@ -421,24 +436,32 @@ class RunStore:
         lock = cls._acquire_lock(root) if write else None
         try:
             conn = cls._connect(db)
-            version = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
-        except sqlite3.DatabaseError as exc:
-            raise RunStoreError(f"{str(db)!r} is not a readable run database: {exc}") from None
-        if version is None or int(version[0]) > SCHEMA_VERSION:
-            raise RunStoreError(
-                f"{str(db)!r} has schema version {version and version[0]}; this hgrasp "
-                f"reads version {SCHEMA_VERSION} or older"
-            )
-        if write:  # a version-1 store continues with the candidates table and own_g
             try:
-                with conn:
-                    conn.execute(_CANDIDATES_DDL)
-                    have = {r[1] for r in conn.execute("PRAGMA table_info(trials)")}
-                    for name, kind in (("own_g", "INTEGER"), ("policy_cov", "TEXT")):
-                        if name not in have:
-                            conn.execute(f"ALTER TABLE trials ADD COLUMN {name} {kind}")
+                _check_integrity(conn, root)
+                version = conn.execute(
+                    "SELECT value FROM meta WHERE key='schema_version'").fetchone()
             except sqlite3.DatabaseError as exc:
-                raise RunStoreError(f"{str(db)!r} cannot be written: {exc}") from None
+                raise RunStoreError(
+                    f"{str(db)!r} is not a readable run database: {exc}") from None
+            if version is None or int(version[0]) > SCHEMA_VERSION:
+                raise RunStoreError(
+                    f"{str(db)!r} has schema version {version and version[0]}; this hgrasp "
+                    f"reads version {SCHEMA_VERSION} or older"
+                )
+            if write:  # a version-1 store continues with the candidates table and own_g
+                try:
+                    with conn:
+                        conn.execute(_CANDIDATES_DDL)
+                        have = {r[1] for r in conn.execute("PRAGMA table_info(trials)")}
+                        for name, kind in (("own_g", "INTEGER"), ("policy_cov", "TEXT")):
+                            if name not in have:
+                                conn.execute(f"ALTER TABLE trials ADD COLUMN {name} {kind}")
+                except sqlite3.DatabaseError as exc:
+                    raise RunStoreError(f"{str(db)!r} cannot be written: {exc}") from None
+        except BaseException:
+            if lock is not None:
+                _release(lock)
+            raise
         store = cls(root, conn, lock)
         store.check_contiguous()
         return store
@@ -450,12 +473,21 @@ class RunStore:
         except sqlite3.Error as exc:
             raise RunStoreError(f"cannot open {str(db)!r}: {exc}") from None
         conn.row_factory = sqlite3.Row
-        conn.execute("PRAGMA synchronous=FULL")
+        try:
+            conn.execute("PRAGMA synchronous=FULL")
+        except sqlite3.DatabaseError as exc:
+            conn.close()
+            raise RunStoreError(f"{str(db)!r} is not a readable run database: {exc}") from None
         return conn
 
     @staticmethod
     def _acquire_lock(root: pathlib.Path) -> io.TextIOBase:
-        f = open(root / ".lock", "a+")  # noqa: SIM115 - held for the store's lifetime
+        try:
+            f = open(root / ".lock", "a+")  # noqa: SIM115 - held for the store's lifetime
+        except OSError as exc:
+            raise RunStoreError(
+                f"run {str(root)!r} cannot be written: its lock file RUN/.lock cannot be "
+                f"opened ({_why(exc)})") from None
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -470,9 +502,7 @@ class RunStore:
         with contextlib.suppress(sqlite3.Error):
             self._conn.close()
         if self._lock is not None:
-            with contextlib.suppress(OSError):
-                fcntl.flock(self._lock.fileno(), fcntl.LOCK_UN)
-                self._lock.close()
+            _release(self._lock)
             self._lock = None
 
     def __enter__(self) -> RunStore:
@@ -492,8 +522,20 @@ class RunStore:
         return None if row is None else row[0]
 
     def set_meta(self, key: str, value: str) -> None:
-        with self._conn:
+        with self._writing(f"meta {key!r}"), self._conn:
             self._conn.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
+
+    @contextlib.contextmanager
+    def _writing(self, what: str) -> Iterator[None]:
+        """Turns an operating-system or SQLite fault while writing ``what`` (a full disk, a
+        read-only file system) into a RunStoreError that says the committed trials stay."""
+        try:
+            yield
+        except (OSError, sqlite3.Error) as exc:
+            raise RunStoreError(
+                f"run {str(self.root)!r}: {what} could not be written ({_why(exc)}); the "
+                f"committed trials are kept, and `hgrasp learn --resume {self.root}` "
+                "continues once this is fixed") from None
 
     # ------------------------------------------------------------------ trials
     def num_committed(self) -> int:
@@ -533,7 +575,8 @@ class RunStore:
             self.save_checkpoint(record.trial, checkpoint)
         placeholders = ", ".join("?" for _ in _COLUMNS)
         cand = ", ".join("?" for _ in _CANDIDATE_COLUMNS)
-        with self._conn:
+        # a failed transaction is rolled back: trials 0 .. i-1 stay as they were
+        with self._writing(f"trial {record.trial}"), self._conn:
             self._conn.execute(f"INSERT INTO trials VALUES ({placeholders})",
                                _record_to_row(record))
             if record.candidates:
@@ -571,7 +614,7 @@ class RunStore:
 
     def add_demonstrations(self, demos: Sequence[Mapping[str, Any]]) -> None:
         """Stores the demonstrations (idempotent: replaces what is there)."""
-        with self._conn:
+        with self._writing("the demonstrations"), self._conn:
             self._conn.execute("DELETE FROM demonstrations")
             self._conn.executemany(
                 "INSERT INTO demonstrations VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -607,8 +650,17 @@ class RunStore:
         """Writes ``state`` atomically (temporary file, fsync, ``os.replace``)."""
         buf = io.BytesIO()
         torch.save(dict(state), buf)
-        self.checkpoint_dir.mkdir(exist_ok=True)
-        _atomic_write_bytes(self.checkpoint_path(trial), buf.getvalue())
+        path = self.checkpoint_path(trial)
+        with self._writing(f"checkpoint {path.name}"):
+            self.checkpoint_dir.mkdir(exist_ok=True)
+            _atomic_write_bytes(path, buf.getvalue())
+
+    def write_file(self, name: str, data: bytes) -> pathlib.Path:
+        """Writes ``RUN/name`` atomically (a full disk is a RunStoreError)."""
+        path = self.root / name
+        with self._writing(name):
+            _atomic_write_bytes(path, data)
+        return path
 
     def load_checkpoint(self, trial: int | None) -> dict[str, Any]:
         """Reads the checkpoint after ``trial`` (``None``: the initial one).
@@ -695,23 +747,109 @@ class RunStore:
 
     def recording_paths(self) -> list[pathlib.Path]:
         """The run's recording segments in the order they were written."""
-        out = []
-        if (self.root / "run.rrd").exists():
-            out.append(self.root / "run.rrd")
-        k = 1
-        while (self.root / f"run.{k}.rrd").exists():
-            out.append(self.root / f"run.{k}.rrd")
-            k += 1
-        return out
+        return _recording_paths(self.root)
+
+
+def _recording_paths(root: pathlib.Path) -> list[pathlib.Path]:
+    out = []
+    if (root / "run.rrd").exists():
+        out.append(root / "run.rrd")
+    k = 1
+    while (root / f"run.{k}.rrd").exists():
+        out.append(root / f"run.{k}.rrd")
+        k += 1
+    return out
+
+
+def _readable_trials(conn: sqlite3.Connection
+                     ) -> tuple[list[sqlite3.Row], list[list[sqlite3.Row]], str]:
+    """The longest prefix of trials ``0 .. k-1`` whose trial and candidate rows all read
+    back, with their candidate rows, and why it ends there ("" when every trial read)."""
+    rows: list[sqlite3.Row] = []
+    cands: list[list[sqlite3.Row]] = []
+    try:
+        while True:
+            row = conn.execute("SELECT * FROM trials WHERE trial=?", (len(rows),)).fetchone()
+            if row is None:
+                return rows, cands, ""
+            try:
+                c = conn.execute("SELECT * FROM candidates WHERE trial=? ORDER BY idx",
+                                 (len(rows),)).fetchall()
+            except sqlite3.OperationalError as exc:
+                if "no such table" not in str(exc):  # a version-1 store has none
+                    raise
+                c = []
+            rows.append(row)
+            cands.append(c)
+    except sqlite3.DatabaseError as exc:
+        return rows, cands, f"trial {len(rows)} and later unreadable ({exc})"
+
+
+def _readable(conn: sqlite3.Connection) -> dict[str, str]:
+    """What of a damaged database can still be read, table by table, in words."""
+    conn.row_factory = sqlite3.Row
+    out: dict[str, str] = {}
+    try:
+        n = int(conn.execute("SELECT MAX(trial) FROM trials").fetchone()[0] or -1) + 1
+    except sqlite3.DatabaseError:
+        n = None
+    k = len(_readable_trials(conn)[0])
+    out["trials"] = (f"trials 0..{k - 1} readable with their candidates" if k
+                     else "no trial readable")
+    if n is not None and n > k:
+        out["trials"] += f" (of {n})"
+    for table in ("meta", "demonstrations"):
+        try:
+            c = len(conn.execute(f"SELECT * FROM {table}").fetchall())
+            out[table] = f"{table} readable ({c} rows)"
+        except sqlite3.DatabaseError as exc:
+            out[table] = f"{table} unreadable ({exc})"
+    return out
+
+
+def _check_integrity(conn: sqlite3.Connection, root: pathlib.Path) -> None:
+    """Raises RunStoreError, saying what is still readable, unless SQLite's integrity check
+    passes (a store with damaged pages must not be read as if whole, nor appended to)."""
+    try:
+        problems = [r[0] for r in conn.execute("PRAGMA integrity_check(5)").fetchall()]
+    except sqlite3.DatabaseError as exc:
+        problems = [str(exc)]
+    if problems == ["ok"]:
+        return
+    parts = "; ".join(_readable(conn).values())
+    first = " ".join(problems[0].split())
+    first = first if len(first) <= 100 else first[:100] + " ..."
+    raise RunStoreError(
+        f"run database {str(root / 'trials.db')!r} is damaged (SQLite: {first}); "
+        f"{parts}. `hgrasp salvage {root} --out NEW` copies the readable trials into a new "
+        "run that can be resumed")
+
+
+def _release(lock: io.TextIOBase) -> None:
+    with contextlib.suppress(OSError):
+        fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
+        lock.close()
+
+
+def _why(exc: BaseException) -> str:
+    """An operating-system or SQLite error in a few words (``No space left on device``)."""
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc.strerror + (f": {exc.filename}" if exc.filename else "")
+    return str(exc) or type(exc).__name__
 
 
 def _atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
     tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):  # a full disk keeps no half-written file
+            tmp.unlink()
+        raise
     with contextlib.suppress(OSError):
         dfd = os.open(path.parent, os.O_RDONLY)
         try:
@@ -728,3 +866,116 @@ def read_trials(run: str | os.PathLike[str]) -> list[TrialRecord]:
 
 # Keep the field list of TrialRecord and the column list in step (checked by the tests).
 TRIAL_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(TrialRecord))
+
+
+@dataclass(frozen=True)
+class SalvageReport:
+    """What :func:`salvage_run` recovered.
+
+    Attributes:
+        source: the damaged run.
+        target: the new run.
+        trials: trials copied (they are ``0 .. trials-1`` of the source, unchanged).
+        notes: what could not be copied, in words.
+    """
+
+    source: pathlib.Path
+    target: pathlib.Path
+    trials: int
+    notes: tuple[str, ...] = ()
+
+    def format(self) -> str:
+        lines = [f"salvaged {self.trials} trials of {self.source} into {self.target}"]
+        lines += [f"  {n}" for n in self.notes]
+        lines.append(f"continue it with `hgrasp learn --resume {self.target}`")
+        return "\n".join(lines)
+
+
+def salvage_run(source: str | os.PathLike[str], target: str | os.PathLike[str]
+                ) -> SalvageReport:
+    """Copies what is readable of a (damaged) run into a new run directory.
+
+    The trials ``0 .. k-1`` are copied for the largest ``k`` whose trial rows and candidate
+    rows all read back; the configuration, meta data, demonstrations, the checkpoints of
+    those trials (and ``init.pt``), the demonstrations file and the recording segments come
+    along. The new run resumes like any other: from its newest checkpoint on the grid,
+    replaying (and checking) the copied trials after it.
+
+    Raises:
+        RunStoreError: the source has no readable configuration, or the target exists.
+    """
+    import shutil
+
+    src, dst = pathlib.Path(source), pathlib.Path(target)
+    db = src / "trials.db"
+    if not db.is_file():
+        raise RunStoreError(f"{str(src)!r} is not a run directory (no trials.db)")
+    notes: list[str] = []
+    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    conn.row_factory = sqlite3.Row
+    try:
+        meta: dict[str, str] = {}
+        try:
+            meta = {r[0]: r[1] for r in conn.execute("SELECT key, value FROM meta")}
+        except sqlite3.DatabaseError as exc:
+            notes.append(f"meta table unreadable ({exc}); the configuration comes from "
+                         "config.yaml")
+        config_yaml = meta.get("config")
+        if not config_yaml:
+            try:
+                config_yaml = (src / "config.yaml").read_text()
+            except OSError:
+                raise RunStoreError(f"run {str(src)!r}: neither its meta table nor its "
+                                    "config.yaml can be read; nothing to salvage") from None
+        names = [n for n, _ in _COLUMNS]
+        cand_names = [n for n, _ in _CANDIDATE_COLUMNS]
+        trials, cands, why = _readable_trials(conn)
+        if why:
+            notes.append(why)
+        try:
+            demos = conn.execute("SELECT * FROM demonstrations ORDER BY idx").fetchall()
+        except sqlite3.DatabaseError as exc:
+            demos = []
+            notes.append(f"demonstrations table unreadable ({exc}); "
+                         "RUN/demonstrations.pt is copied")
+    finally:
+        conn.close()
+    keep = {k: v for k, v in meta.items()
+            if k not in ("schema_version", "created_at", "config", "status")}
+    keep.update(salvaged_from=str(src.resolve()), salvaged_trials=str(len(trials)))
+    store = RunStore.create(dst, config_yaml, meta=keep)
+    try:
+        with store._writing("the salvaged trials"), store._conn as c:
+            for row, cs in zip(trials, cands, strict=True):
+                have = [n for n in names if n in row.keys()]
+                c.execute(f"INSERT INTO trials ({', '.join(have)}) VALUES "
+                          f"({', '.join('?' for _ in have)})", [row[n] for n in have])
+                c.executemany(f"INSERT INTO candidates VALUES "
+                              f"({', '.join('?' for _ in cand_names)})",
+                              [[r[n] for n in cand_names] for r in cs])
+            if demos:
+                cols = demos[0].keys()
+                c.executemany(f"INSERT INTO demonstrations ({', '.join(cols)}) VALUES "
+                              f"({', '.join('?' for _ in cols)})", [tuple(r) for r in demos])
+        k = len(trials)
+        copied = 0
+        for p in sorted((src / "checkpoints").glob("*.pt")):
+            m = _CKPT_RE.match(p.name)
+            if p.name == "init.pt" or (m and int(m.group(1)) < k):
+                with store._writing(f"checkpoint {p.name}"):
+                    shutil.copy2(p, store.checkpoint_dir / p.name)
+                copied += p.name != "init.pt"
+        if not (store.checkpoint_dir / "init.pt").is_file():
+            notes.append("no initial checkpoint: the new run cannot be resumed")
+        notes.append(f"{copied} trial checkpoints copied (a resume replays the trials after "
+                     "the newest)")
+        for name in ("demonstrations.pt", "contact_db.npz"):
+            if (src / name).is_file():
+                with store._writing(name):
+                    shutil.copy2(src / name, dst / name)
+        for seg in _recording_paths(src):
+            with store._writing(seg.name):
+                shutil.copy2(seg, dst / seg.name)
+    finally:
+        store.close()
+    return SalvageReport(src, dst, len(trials), tuple(notes))

@@ -101,6 +101,94 @@ import numpy as np
 from hgrasp_torch.environment import GraspType
 from hgrasp_torch.exceptions import AssetError, ConfigError
 
+#: Mesh formats whose contents :func:`check_mesh_file` reads (others: present, non-empty).
+_PARSED_MESHES = (".obj",)
+
+
+def check_mesh_file(path: str | Path) -> None:
+    """Checks that a mesh file can give a body a shape, before anything is simulated.
+
+    An ``.obj`` must hold at least four vertices, all finite, not all in one plane, and at
+    least one face whose indices name them (PyBullet turns a file without them into an
+    empty or degenerate shape that falls through the table or cannot be touched, which a
+    learning run would read as a failed grasp). Other formats (``.stl``, ``.dae``) must be
+    present and non-empty.
+
+    Raises:
+        AssetError: it is not.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise AssetError(f"mesh {p} does not exist")
+    if p.suffix.lower() not in _PARSED_MESHES:
+        if p.stat().st_size == 0:
+            raise AssetError(f"mesh {p} is empty")
+        return
+    verts: list[list[float]] = []
+    faces: list[list[int]] = []
+    try:
+        text = p.read_text(errors="strict")
+    except (UnicodeDecodeError, OSError) as exc:
+        raise AssetError(f"mesh {p} is not a readable Wavefront OBJ file ({exc})") from None
+    for lineno, line in enumerate(text.splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        try:
+            if parts[0] == "v":
+                verts.append([float(x) for x in parts[1:4]])
+                if len(verts[-1]) != 3:
+                    raise ValueError("a vertex needs three coordinates")
+            elif parts[0] == "f":
+                faces.append([int(x.split("/")[0]) for x in parts[1:]])
+        except ValueError as exc:
+            raise AssetError(f"mesh {p}, line {lineno}: not Wavefront OBJ ({exc})") from None
+    v = np.asarray(verts, dtype=float).reshape(-1, 3)
+    if len(v) < 4 or not faces:
+        raise AssetError(f"mesh {p} holds {len(v)} vertices and {len(faces)} faces; a solid "
+                         "needs at least four vertices and one face")
+    if not np.isfinite(v).all():
+        raise AssetError(f"mesh {p} has non-finite vertex coordinates")
+    n = len(v)
+    for f in faces:
+        if len(f) < 3 or any(not (1 <= i <= n or -n <= i <= -1) for i in f):
+            raise AssetError(f"mesh {p} has a face {f} whose vertex indices are not those of "
+                             f"its {n} vertices")
+    spread = np.linalg.svd(v - v.mean(0), compute_uv=False)
+    if spread[2] <= 1e-9 * max(spread[0], 1e-12):
+        raise AssetError(f"mesh {p} is flat (all vertices in one plane): it has no volume")
+
+
+def check_urdf_file(path: str | Path) -> None:
+    """Checks that a URDF file describes a body, before anything is simulated: XML whose
+    root is ``<robot>`` with at least one ``<link>``, every mesh it names present (relative
+    to the URDF's folder, or absolute; ``package://`` names are left to PyBullet) and, for
+    ``.obj`` meshes, a solid (:func:`check_mesh_file`).
+
+    Raises:
+        AssetError: it does not.
+    """
+    import xml.etree.ElementTree as ET
+
+    p = Path(path)
+    try:
+        root = ET.parse(p).getroot()
+    except (ET.ParseError, OSError) as exc:
+        raise AssetError(f"URDF {p} is not readable XML ({exc})") from None
+    if root.tag != "robot":
+        raise AssetError(f"URDF {p}: the root element is <{root.tag}>, not <robot>")
+    if root.find("link") is None:
+        raise AssetError(f"URDF {p} has no <link>: there is no body to load")
+    for mesh in root.iter("mesh"):
+        name = mesh.get("filename", "")
+        if not name or name.startswith("package://"):
+            continue
+        mp = Path(name) if Path(name).is_absolute() else p.parent / name
+        if not mp.is_file():
+            raise AssetError(f"URDF {p} names the mesh {name!r}, which does not exist "
+                             f"({mp})")
+        check_mesh_file(mp)
+
 __all__ = [
     "ObjectSpec",
     "PedestalSpec",
@@ -217,11 +305,13 @@ class ObjectSpec:
         """An object loaded from a URDF file (its own masses and friction unless given).
 
         Raises:
-            AssetError: the file does not exist.
+            AssetError: the file does not exist, is not a URDF with at least one link, or
+                names a mesh that does not exist or holds no solid (:func:`check_urdf_file`).
         """
         p = Path(path).expanduser()
         if not p.is_file():
             raise AssetError(f"object URDF {p} does not exist; give an existing .urdf file")
+        check_urdf_file(p)
         return cls(name or p.stem, "urdf", (), mass, friction, path=p.resolve(), scale=scale,
                    **kwargs)
 
@@ -240,11 +330,12 @@ class ObjectSpec:
         its convex hull for collisions of a moving body).
 
         Raises:
-            AssetError: the file does not exist.
+            AssetError: the file does not exist or holds no solid (:func:`check_mesh_file`).
         """
         p = Path(path).expanduser()
         if not p.is_file():
             raise AssetError(f"object mesh {p} does not exist; give an existing .obj file")
+        check_mesh_file(p)
         return cls(name or p.stem, "mesh", (), mass, friction, path=p.resolve(), scale=scale,
                    **kwargs)
 
@@ -435,3 +526,4 @@ def get_object(name: str) -> ObjectSpec:
 
 
 _ = field  # keep dataclasses.field importable for subclasses
+

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -203,6 +204,11 @@ def test_kill9_and_resume_lose_and_duplicate_nothing(base_run, tmp_path):
     with RunStore.open(run) as store:
         segments = store.recording_paths()
     assert [p.name for p in segments] == ["run.rrd", "run.1.rrd", "run.2.rrd"]
+    # the two segments cut by the kills were repaired by the processes that resumed
+    from hgrasp_torch.viz.session import segment_is_whole
+
+    assert all(segment_is_whole(p) for p in segments)
+    assert (run / "run.rrd.cut").is_file() and (run / "run.1.rrd.cut").is_file()
     from hgrasp_torch.viz.readback import read_recording
 
     logged = {t for t, _ in read_recording(segments).values("/metrics/R", "Scalars:scalars")}
@@ -251,3 +257,110 @@ def test_eval_of_the_base_run_on_a_user_object(base_run, capsys):
     assert "duck_vhacd" in out and "overall" in out and "90%" in out
     line = next(ln for ln in out.splitlines() if ln.startswith("duck_vhacd"))
     assert "/1" in line
+
+
+def _one_line_error(res: subprocess.CompletedProcess, needle: str) -> None:
+    assert res.returncode == 2, (res.returncode, res.stderr[-2000:])
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("hgrasp ")]
+    assert lines and needle in lines[-1], res.stderr[-2000:]
+    assert "Traceback" not in res.stderr, res.stderr[-3000:]
+
+
+def _cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "hgrasp_torch.cli", *args],
+                          env=dict(os.environ, RERUN_ANALYTICS="off"), capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_a_kill_during_setup_resumes_to_the_uninterrupted_trials(base_run, tmp_path):
+    """SIGKILL while the learner initialises (RUN/demonstrations.pt written, init.pt not
+    yet): the resume starts from those demonstrations. They are a subset of the base run's
+    (three per type), so a resume that generated its own (four per type, from the seed)
+    would give other trials than the uninterrupted run from the same file."""
+    import torch
+
+    demos = torch.load(base_run / "demonstrations.pt", weights_only=False)
+    seen: dict = {}
+    subset = [d for d in demos if seen.setdefault(d.grasp_type, 0) < 3
+              and not seen.__setitem__(d.grasp_type, seen[d.grasp_type] + 1)]
+    torch.save(subset, tmp_path / "subset.pt")
+    trials = ["--trials", "3"]
+    common = ["--demos-from", str(tmp_path / "subset.pt"), "--no-progress", "--no-rerun",
+              *trials, *(x for s in SETTINGS for x in ("--set", s))]
+    ref = _cli("learn", "--out", str(tmp_path / "ref"), *common)
+    assert ref.returncode == 0, ref.stderr[-2000:]
+    run = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "hgrasp_torch.cli", "learn", "--out",
+                             str(run), *common], env=dict(os.environ, RERUN_ANALYTICS="off"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        while not (run / "demonstrations.pt").exists():
+            assert proc.poll() is None and time.monotonic() - t0 < 300
+            time.sleep(0.01)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    if (run / "checkpoints" / "init.pt").exists():
+        pytest.skip("the kill came after the initial checkpoint (a slow poll)")
+    done = _cli("learn", "--resume", str(run), "--no-progress", "--no-rerun")
+    assert done.returncode == 0, done.stderr[-2000:]
+    names = _columns(run)
+    assert [_without_times(r, names) for r in _rows(run)] == \
+        [_without_times(r, names) for r in _rows(tmp_path / "ref")]
+
+
+@pytest.fixture()
+def small_disk(tmp_path):
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if shutil.which("mount") is None or subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=96m", "hgrasp-e2e", str(disk)],
+            capture_output=True).returncode != 0:
+        pytest.skip("mounting a tmpfs needs root (a real full disk and read-only file system)")
+    yield disk
+    subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+def test_a_full_disk_and_a_read_only_run_end_in_one_line(base_run, small_disk, tmp_path):
+    """The base run copied to a small file system: resuming it there with the disk full,
+    and then with the file system read-only, ends with one line and status 2 (no
+    traceback, no Rerun error hiding the cause); its trials stay readable throughout, and
+    `report` reads the read-only run into another folder."""
+    run = small_disk / "run"
+    shutil.copytree(base_run, run)
+    before = _rows(run)
+    filler = small_disk / "filler"
+    with open(filler, "wb", buffering=0) as f:
+        for chunk in (1 << 20, 4096, 1):
+            try:
+                while True:
+                    f.write(b"\0" * chunk)
+            except OSError:
+                pass
+    full = _cli("learn", "--resume", str(run), "--trials", str(BASE_TRIALS + 2), "--no-progress")
+    _one_line_error(full, "could not be written")
+    assert "disk is full" in full.stderr or "No space left" in full.stderr
+    assert _rows(run) == before
+    filler.unlink()
+    subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
+    _one_line_error(_cli("learn", "--resume", str(run), "--trials", str(BASE_TRIALS + 2)),
+                    "cannot be written")
+    _one_line_error(_cli("report", str(run)), "Read-only file system")
+    rep = _cli("report", str(run), "--out", str(tmp_path / "rep"))
+    assert rep.returncode == 0 and (tmp_path / "rep" / "success_rate.png").is_file(), rep.stderr
+    assert _rows(run) == before
+
+
+def test_eval_refuses_a_bad_asset_before_any_trial(base_run, tmp_path):
+    (tmp_path / "junk.urdf").write_bytes(os.urandom(400))
+    (tmp_path / "junk.obj").write_text("not a mesh\n")
+    (tmp_path / "nomesh.urdf").write_text(
+        '<robot name="x"><link name="b"><visual><geometry><mesh filename="gone.obj"/>'
+        '</geometry></visual></link></robot>')
+    for name, needle in (("junk.urdf", "not readable XML"), ("junk.obj", "vertices"),
+                         ("nomesh.urdf", "does not exist")):
+        res = _cli("eval", str(base_run), "--object", str(tmp_path / name), "--poses", "1",
+                   timeout=120)
+        _one_line_error(res, needle)
+        assert res.stdout == ""

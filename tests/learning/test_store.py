@@ -190,7 +190,7 @@ def test_candidates_and_own_type_round_trip_exactly(tmp_path):
     con.commit()
     con.close()
     with RunStore.open(tmp_path / "run", write=True) as again:
-        with pytest.raises(sqlite3.IntegrityError):
+        with pytest.raises(RunStoreError, match="trial 4 could not be written.*UNIQUE"):
             again.commit_trial(_with_candidates(_record(4)), None)
         assert again.num_committed() == 4
 
