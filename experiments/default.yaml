@@ -58,6 +58,8 @@ record:
   rerun: true
   trace: true
   trace_stride: 1
+  segment_trials: 500   # trials per recording segment RUN/run.K.rrd (memory; review only)
+  checkpoint_every: 10  # the learner continues from a checkpoint after every 10th trial
 eval:
   objects: unseen
   poses: 5

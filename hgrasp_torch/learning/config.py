@@ -298,6 +298,10 @@ class RecordConfig:
         trace: ask the environment for link traces (robot animation in Rerun).
         trace_stride: keep every n-th trace sample in the recording (the simulator samples
             its trace at 30 Hz).
+        segment_trials: trials per Rerun recording segment (``RUN/run.K.rrd``); a process
+            closes its segment and starts the next after this many (Rerun's file sink keeps
+            an index of every chunk in memory until the file is closed, about 0.2 MB a
+            trial). Review only: the trials do not depend on it.
         checkpoint_every: the learner continues from a checkpoint (its state written to
             ``RUN/checkpoints`` and the live objects rebuilt from it) after every n-th
             trial; a resumed run replays the committed trials since its last checkpoint
@@ -309,6 +313,7 @@ class RecordConfig:
     rerun: bool = True
     trace: bool = True
     trace_stride: int = field(default=1, metadata=_range(1, None))
+    segment_trials: int = field(default=500, metadata=_range(1, None))
     checkpoint_every: int = field(default=10, metadata=_range(1, None))
 
 

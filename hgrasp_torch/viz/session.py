@@ -1,7 +1,9 @@
 """The Rerun recording of a run directory (what ``hgrasp learn`` writes).
 
-One recording per run: every process that runs (or resumes) the run writes one segment,
-``RUN/run.rrd`` first, then ``RUN/run.1.rrd``, ``RUN/run.2.rrd``, ... All segments share the
+One recording per run, in segments: every process that runs (or resumes) the run starts a
+new one, and so does every ``record.segment_trials``-th trial (Rerun's file sink holds an
+index of the file's chunks in memory until it closes the file); ``RUN/run.rrd`` first,
+then ``RUN/run.1.rrd``, ``RUN/run.2.rrd``, ... All segments share the
 run's recording id (``meta.recording_id`` in ``trials.db``), so opening them together
 (``hgrasp review RUN`` or ``rerun RUN/run*.rrd``) shows one recording whose ``trial``
 timeline runs over the whole run. A segment cut short by ``kill -9`` lacks its footer and
@@ -25,11 +27,12 @@ import warnings
 from collections.abc import Callable
 
 from hgrasp_torch.environment import Environment
+from hgrasp_torch.learning.artifacts import TrialArtifacts
 from hgrasp_torch.learning.config import LearnConfig
 from hgrasp_torch.learning.store import RunStore
 from hgrasp_torch.viz.rerun_logger import RerunTrialLogger, open_run_recording
 
-__all__ = ["open_run_logger", "repair_cut_segment", "segment_is_whole"]
+__all__ = ["open_run_logger", "SegmentedRunLogger", "repair_cut_segment", "segment_is_whole"]
 
 
 def _rerun_cli() -> list[str]:
@@ -71,9 +74,70 @@ def repair_cut_segment(path: str | os.PathLike[str]) -> pathlib.Path | None:
     return cut
 
 
+class SegmentedRunLogger:
+    """The run's trial logger, writing a new recording segment every ``segment_trials``
+    trials (``record.segment_trials``).
+
+    Rerun's file sink keeps an index of every chunk it wrote until the file is closed (the
+    segment's footer), about 0.2 MB a trial here: a process that wrote one file for
+    thousands of trials grew by that much. Closing a segment writes its footer and frees
+    the index; each segment starts with the static scene and the robot's meshes, so it can
+    also be opened alone. Call :meth:`close` at the end.
+    """
+
+    def __init__(self, store: RunStore, config: LearnConfig, env: Environment | None,
+                 segment_trials: int | None = None) -> None:
+        self.store = store
+        self.config = config
+        self.env = env
+        self.segment_trials = int(segment_trials or config.record.segment_trials)
+        self.recording_id = store.get_meta("recording_id") or f"hgrasp-{store.root.name}"
+        self.logger: RerunTrialLogger | None = None
+        self._rec: object | None = None
+        self._in_segment = 0
+        self.paths: list[pathlib.Path] = []
+        self._open()
+
+    def _open(self) -> None:
+        path = self.store.next_recording_path()
+        rec = open_run_recording(str(path), self.recording_id)
+        logger = RerunTrialLogger(rec, trace_stride=self.config.record.trace_stride,
+                                  robot=_robot_of(self.env, self.config))
+        if self.logger is not None:  # the robot's meshes, read once per process
+            logger._visuals = self.logger._visuals
+        if self.env is not None:
+            logger.log_setup(list(self.env.grasp_types))
+        else:
+            logger.log_setup()
+        if self.config.record.trace:
+            logger.log_robot()  # meshes logged now, not inside the segment's first trial
+        self.logger, self._rec, self._in_segment = logger, rec, 0
+        self.paths.append(path)
+
+    def __call__(self, art: TrialArtifacts) -> None:
+        if self._in_segment >= self.segment_trials:
+            self._close_segment()
+            self._open()
+        assert self.logger is not None
+        self.logger(art)
+        self._in_segment += 1
+
+    def _close_segment(self) -> None:
+        rec = self._rec
+        if rec is not None:
+            rec.flush()
+            rec.disconnect()
+        self._rec = None
+
+    def close(self) -> None:
+        """Closes the current segment (writes its footer)."""
+        self._close_segment()
+
+
 def open_run_logger(store: RunStore, config: LearnConfig, env: Environment | None = None
-                    ) -> tuple[RerunTrialLogger, Callable[[], None]]:
-    """A logger writing the run's next recording segment, and a function that closes it.
+                    ) -> tuple[SegmentedRunLogger, Callable[[], None]]:
+    """A logger writing the run's next recording segments (a new one every
+    ``record.segment_trials`` trials), and a function that closes the last.
 
     The previous segment, when its process was killed, is repaired first
     (:func:`repair_cut_segment`)."""
@@ -84,24 +148,8 @@ def open_run_logger(store: RunStore, config: LearnConfig, env: Environment | Non
             print(f"hgrasp: the recording segment {previous[-1].name} was cut short when its "
                   f"process ended; rewritten from its readable chunks (the original kept as "
                   f"{cut.name})", file=sys.stderr)
-    path = store.next_recording_path()
-    rec_id = store.get_meta("recording_id") or f"hgrasp-{store.root.name}"
-    rec = open_run_recording(str(path), rec_id)
-    logger = RerunTrialLogger(rec, trace_stride=config.record.trace_stride,
-                              robot=_robot_of(env, config))
-    types = list(env.grasp_types) if env is not None else None
-    if types is not None:
-        logger.log_setup(types)
-    else:
-        logger.log_setup()
-    if config.record.trace:
-        logger.log_robot()  # meshes read and logged now, not inside the first trial
-
-    def close() -> None:
-        rec.flush()
-        rec.disconnect()
-
-    return logger, close
+    logger = SegmentedRunLogger(store, config, env)
+    return logger, logger.close
 
 
 def _robot_of(env: Environment | None, config: LearnConfig) -> object | None:

@@ -55,3 +55,29 @@ def test_a_cut_segment_is_rewritten_from_its_readable_chunks(tmp_path):
     assert segment_is_whole(path)
     logged = [t for t, _ in read_recording(path).values("/metrics/R", "Scalars:scalars")]
     assert logged == trials[:len(logged)] and 0 < len(logged) < len(trials)
+
+
+def test_a_run_logger_starts_a_new_whole_segment_every_segment_trials(tmp_path):
+    """Every ``segment_trials`` trials the logger closes its segment (footer written: Rerun
+    verifies it) and starts the next with the static scene; together the segments hold
+    every trial once, in order."""
+    from hgrasp_torch.learning.config import load_config
+    from hgrasp_torch.learning.store import RunStore
+    from hgrasp_torch.viz.session import SegmentedRunLogger
+
+    cfg = load_config(None, ["record.segment_trials=4", "record.trace=false"])
+    store = RunStore.create(tmp_path / "run", "seed: 0\n", meta={"recording_id": "seg"})
+    logger = SegmentedRunLogger(store, cfg, None)
+    rng = np.random.default_rng(1)
+    for i in range(10):
+        logger(_artifacts(i, rng))
+    logger.close()
+    paths = store.recording_paths()
+    store.close()
+    assert [p.name for p in paths] == ["run.rrd", "run.1.rrd", "run.2.rrd"] == \
+        [p.name for p in logger.paths]
+    assert all(segment_is_whole(p) for p in paths)
+    per = [[t for t, _ in read_recording(p).values("/metrics/R", "Scalars:scalars")]
+           for p in paths]
+    assert per == [[0, 1, 2, 3], [4, 5, 6, 7], [8, 9]]
+    assert all("/world/table" in read_recording(p).static for p in paths)
