@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import gc
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -226,6 +227,7 @@ class HierarchicalLearner:
         self._clean_db: dict[str, Any] | None = None
         # likewise each grasp type's state (policy, GP, window) while no update changed it
         self._clean_types: dict[int, dict[str, Any]] = {}
+        self._garbage = 0  # bytes of replaced GP factors not yet collected (estimate)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -382,11 +384,20 @@ class HierarchicalLearner:
         state = self.state_dict()
         for g, entry in state["types"].items():
             if g not in self._clean_types:
+                n = int(self.models[g].gp.n_train)
                 self.models[g] = _type_from_state(copy.deepcopy(entry))
                 self._clean_types[g] = entry
+                self._garbage += _GP_FACTOR_BYTES * n * n
         if self._clean_db is None:
             self.database = _database_from_state(state["database"])
             self._clean_db = state["database"]
+        if self._garbage > GARBAGE_BUDGET:
+            # a replaced GPyTorch model is a cycle of modules that reference counting does
+            # not free, holding its n x n factors; left to the cyclic collector's rare full
+            # passes they piled up by about 1 MB a trial at 700 points a type. A full pass
+            # costs about 0.2 s, so it runs once that much could be waiting
+            gc.collect()
+            self._garbage = 0
         return state
 
     @classmethod
@@ -1049,6 +1060,15 @@ def _type_state(m: _TypeModel) -> dict[str, Any]:
     if isinstance(gen, torch.Generator):
         entry["gp_restart_gen"] = gen.get_state()
     return entry
+
+
+#: Bytes of n x n float64 matrices a replaced grasp type's GP holds (kernel factor, its
+#: inverse, the moment-matching factors of its policy covariance): an estimate per n^2.
+_GP_FACTOR_BYTES = 5 * 8
+
+#: Estimated bytes of replaced models after which :meth:`HierarchicalLearner.checkpoint`
+#: runs a full garbage collection.
+GARBAGE_BUDGET = 64 * 2**20
 
 
 def _type_from_state(entry: Mapping[str, Any]) -> _TypeModel:

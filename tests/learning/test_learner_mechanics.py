@@ -356,3 +356,27 @@ def test_cloud_descriptors_end_every_context_the_policies_and_gps_see(demos):
     assert torch.equal(b[1, :-2], gp_input_bounds(cfg0, 22)[1])
     with pytest.raises(ConfigError, match="descriptors"):
         load_config(None, ["perception.descriptors=[volume]"])
+
+
+def test_checkpoint_frees_the_models_it_replaces(demos, monkeypatch):
+    """A replaced GP is a reference cycle: it stays in memory until a full garbage
+    collection, which checkpoint() runs once the replaced models' estimated size passes
+    GARBAGE_BUDGET (without it, a 2,000-trial run grew by about 1 MB a trial)."""
+    import gc
+    import weakref
+
+    from hgrasp_torch.learning import learner as learner_module
+
+    gc.collect()
+    gc.disable()  # only the collections checkpoint() runs
+    try:
+        for budget, freed in ((10**12, False), (0, True)):
+            monkeypatch.setattr(learner_module, "GARBAGE_BUDGET", budget)
+            learner, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
+            rec = learner.run_trial(0).record
+            old = weakref.ref(learner.models[rec.grasp_type].gp)
+            learner.checkpoint()
+            assert learner.models[rec.grasp_type].gp is not old()
+            assert (old() is None) == freed
+    finally:
+        gc.enable()
