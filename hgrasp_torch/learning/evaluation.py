@@ -23,7 +23,12 @@ What goes wrong, per object (:class:`EvalRow`, printed by :meth:`EvalResult.form
   contact position, the position half of the finger's ``[x, n]`` pair in the world-frame
   context, lies more than :data:`OFF_CLOUD_DISTANCE`, 5 mm, from the nearest point of the
   observed cloud); and for the chosen candidate the fingers' distances to the cloud: the
-  mean, and how many trials have the farthest finger more than 5 mm off.
+  mean, and how many trials have the farthest finger more than 5 mm off;
+- the lower level's reach: how far the chosen candidate's context lies from the contexts
+  the chosen type was trained on (the nearest context in its return model's data, in
+  units of the policy's feature bandwidths), and the policy's largest squared-exponential
+  feature there (1 at a feature centre; near 0 the policy's mean is its bias alone, the
+  same theta whatever the object). :func:`policy_context_fit` computes both.
 
 Optional outputs of :func:`evaluate_run` (and ``hgrasp eval``):
 
@@ -63,7 +68,8 @@ from hgrasp_torch.learning.learner import HierarchicalLearner
 from hgrasp_torch.learning.store import RunStore, TrialRecord
 
 __all__ = ["EvalRow", "EvalResult", "evaluate_run", "evaluate_learner", "object_set_label",
-           "finger_cloud_distances", "output_path", "OFF_CLOUD_DISTANCE"]
+           "finger_cloud_distances", "policy_context_fit", "output_path",
+           "OFF_CLOUD_DISTANCE"]
 
 #: A chosen candidate whose farthest finger contact lies more than this (m) from the nearest
 #: observed cloud point is counted as "finger off the cloud".
@@ -103,6 +109,40 @@ def finger_cloud_distances(context_world: Sequence[float], cloud: np.ndarray) ->
     return np.asarray(dist, dtype=np.float64).reshape(-1)
 
 
+def policy_context_fit(features: Any, train_contexts: Any, context: Sequence[float]
+                       ) -> tuple[float, float]:
+    """How well a grasp type's lower level knows a context.
+
+    Args:
+        features: the type's policy features (squared-exponential: ``centres`` ``M x ds``
+            and ``bandwidths`` ``ds``).
+        train_contexts: ``n x ds`` contexts the type was trained on (its return model's
+            data after theta).
+        context: ``ds`` the context (candidate frame, as the policy sees it).
+
+    Returns:
+        ``(distance, activation)``: the distance to the nearest training context in units
+        of the feature bandwidths (``sqrt(sum(((s - s_j) / h)^2))``), and the largest
+        feature ``exp(-0.5 sum(((s - c_i) / h)^2))`` over the centres; NaN where the
+        features have no bandwidths or centres.
+    """
+    h = getattr(features, "bandwidths", None)
+    s = np.asarray(context, dtype=np.float64).reshape(-1)
+    if h is None:
+        return math.nan, math.nan
+    h = np.asarray(h, dtype=np.float64).reshape(-1)
+    if h.shape != s.shape:
+        raise InputError(f"policy_context_fit: context has {s.size} entries, the features "
+                         f"{h.size} bandwidths")
+    train = np.asarray(train_contexts, dtype=np.float64).reshape(-1, s.size)
+    dist = float(np.sqrt((((train - s) / h) ** 2).sum(1)).min()) if len(train) else math.nan
+    centres = np.asarray(getattr(features, "centres", np.zeros((0, s.size))),
+                         dtype=np.float64).reshape(-1, s.size)
+    act = float(np.exp(-0.5 * (((centres - s) / h) ** 2).sum(1)).max()) if len(centres) \
+        else math.nan
+    return dist, act
+
+
 def _type_label(g: int) -> str:
     try:
         return GraspType(int(g)).label
@@ -134,6 +174,11 @@ class EvalRow:
         best_candidate_distances: per pose, over all of Algorithm 1's candidates, the
             smallest distance (m) of a candidate's farthest finger to the observed cloud
             (NaN when there was no candidate, no cloud, or no candidates were given).
+        context_distances: per pose, the chosen candidate's context's distance to the
+            chosen type's nearest training context, in feature bandwidths
+            (:func:`policy_context_fit`; NaN when none was chosen or not computed).
+        feature_activations: per pose, the chosen type's largest policy feature at that
+            context (NaN likewise).
     """
 
     object: str
@@ -146,12 +191,15 @@ class EvalRow:
     no_candidates: int = 0
     finger_distances: tuple[tuple[float, ...], ...] = ()
     best_candidate_distances: tuple[float, ...] = ()
+    context_distances: tuple[float, ...] = ()
+    feature_activations: tuple[float, ...] = ()
 
     @classmethod
     def from_records(cls, name: str, records: Sequence[TrialRecord],
                      clouds: Sequence[np.ndarray | None] | None = None,
                      grasp_types: Sequence[GraspType | int] | None = None,
-                     candidate_contexts: Sequence[np.ndarray | None] | None = None
+                     candidate_contexts: Sequence[np.ndarray | None] | None = None,
+                     context_fit: Sequence[tuple[float, float]] | None = None
                      ) -> EvalRow:
         """The row of one object's evaluation trials.
 
@@ -165,11 +213,15 @@ class EvalRow:
             candidate_contexts: per record, the world-frame contexts of all of Algorithm 1's
                 candidates (``c x 6F``, ``c`` may be 0) or ``None``; with ``clouds``, they
                 give ``best_candidate_distances``.
+            context_fit: per record, :func:`policy_context_fit` of the chosen candidate
+                (NaNs when none was chosen).
 
         Raises:
-            InputError: ``clouds`` or ``candidate_contexts`` not aligned with ``records``.
+            InputError: ``clouds``, ``candidate_contexts`` or ``context_fit`` not aligned
+                with ``records``.
         """
-        for what, seq in (("clouds", clouds), ("candidate_contexts", candidate_contexts)):
+        for what, seq in (("clouds", clouds), ("candidate_contexts", candidate_contexts),
+                          ("context_fit", context_fit)):
             if seq is not None and len(seq) != len(records):
                 raise InputError(f"{what}: expected one per record ({len(records)}), got "
                                  f"{len(seq)}")
@@ -213,7 +265,9 @@ class EvalRow:
             outcomes=tuple(r.outcome for r in records), offered=offered,
             mean_candidates=mean_c,
             no_candidates=sum(r.failed_phase == "perception" for r in records),
-            finger_distances=tuple(dists), best_candidate_distances=tuple(best))
+            finger_distances=tuple(dists), best_candidate_distances=tuple(best),
+            context_distances=tuple(float(d) for d, _ in (context_fit or ())),
+            feature_activations=tuple(float(a) for _, a in (context_fit or ())))
 
     @property
     def success_rate(self) -> float:
@@ -263,6 +317,18 @@ class EvalRow:
         return sum(math.isfinite(d) and d > OFF_CLOUD_DISTANCE
                    for d in self.best_candidate_distances)
 
+    @property
+    def median_context_distance(self) -> float:
+        """Median of the finite :attr:`context_distances` (NaN when none)."""
+        v = [d for d in self.context_distances if math.isfinite(d)]
+        return float(np.median(v)) if v else math.nan
+
+    @property
+    def median_feature_activation(self) -> float:
+        """Median of the finite :attr:`feature_activations` (NaN when none)."""
+        v = [a for a in self.feature_activations if math.isfinite(a)]
+        return float(np.median(v)) if v else math.nan
+
     def to_dict(self) -> dict[str, Any]:
         """The row as JSON-compatible data (:meth:`from_dict` reads it back)."""
         return {
@@ -280,6 +346,10 @@ class EvalRow:
                                          for v in self.best_candidate_distances],
             "candidates_measured": self.candidates_measured,
             "all_off_cloud": self.all_off_cloud,
+            "context_distances": [_finite_or_none(v) for v in self.context_distances],
+            "feature_activations": [_finite_or_none(v) for v in self.feature_activations],
+            "median_context_distance": _finite_or_none(self.median_context_distance),
+            "median_feature_activation": _finite_or_none(self.median_feature_activation),
         }
 
     @classmethod
@@ -303,7 +373,11 @@ class EvalRow:
                                        for x in d.get("finger_distances", ())),
                 best_candidate_distances=tuple(
                     math.nan if v is None else float(v)
-                    for v in d.get("best_candidate_distances", ())))
+                    for v in d.get("best_candidate_distances", ())),
+                context_distances=tuple(math.nan if v is None else float(v)
+                                        for v in d.get("context_distances", ())),
+                feature_activations=tuple(math.nan if v is None else float(v)
+                                          for v in d.get("feature_activations", ())))
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise InputError(f"not an evaluation row: {type(exc).__name__}: {exc}") from None
 
@@ -402,6 +476,18 @@ class EvalResult:
                 else "-"
             lines.append(f"{name:<{width}}  {f'{r.no_candidates}/{r.trials}':>12}  "
                          f"{every:>13}  {dist:>13}  {off:>16}")
+
+        # the lower level's reach
+        if any(r.context_distances for r in self.rows):
+            lines += ["", "the chosen candidate's context against the chosen type's training "
+                          "contexts: distance to", "the nearest (in the policy's feature "
+                          "bandwidths) and the policy's largest feature there", "(1 at a "
+                          "centre; near 0 its mean is its bias alone), medians over the poses",
+                      f"{'object':<{width}}  {'distance':>8}  {'largest feature':>15}"]
+            for name, r in zip(names, self.rows, strict=True):
+                d, a = r.median_context_distance, r.median_feature_activation
+                lines.append(f"{name:<{width}}  {d:8.2f}  {a:15.3f}" if math.isfinite(d)
+                             else f"{name:<{width}}  {'-':>8}  {'-':>15}")
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
@@ -504,6 +590,7 @@ def evaluate_learner(learner: HierarchicalLearner, object_names: Sequence[str], 
         outs: list[TrialRecord] = []
         clouds: list[np.ndarray | None] = []
         cand_ctx: list[np.ndarray | None] = []
+        fits: list[tuple[float, float]] = []
         for k in range(poses):
             env_seed = int(np.random.SeedSequence([int(seed), j, k]).generate_state(1)[0] >> 1)
             out = learner.run_trial(k_trial, learn=False, greedy=True, object_name=name,
@@ -513,6 +600,7 @@ def evaluate_learner(learner: HierarchicalLearner, object_names: Sequence[str], 
             obs = out.artifacts.observation
             clouds.append(None if obs is None else np.asarray(obs.points, dtype=np.float64))
             cand_ctx.append(np.asarray(out.artifacts.candidate_contexts, dtype=np.float64))
+            fits.append(_context_fit(learner, rec))
             if math.isfinite(rec.pred_mean):
                 errors.append(abs(rec.pred_mean - rec.ret))
             if live:
@@ -530,8 +618,20 @@ def evaluate_learner(learner: HierarchicalLearner, object_names: Sequence[str], 
                         live.remove(ob)
             k_trial += 1
         records.extend(outs)
-        rows.append(EvalRow.from_records(name, outs, clouds, types, cand_ctx))
+        rows.append(EvalRow.from_records(name, outs, clouds, types, cand_ctx, fits))
     return tuple(rows), tuple(records)
+
+
+def _context_fit(learner: HierarchicalLearner, rec: TrialRecord) -> tuple[float, float]:
+    """:func:`policy_context_fit` of a trial's chosen candidate under its type's policy and
+    return-model data (NaNs when no candidate was chosen)."""
+    model = learner.models.get(int(rec.grasp_type)) if rec.grasp_type >= 0 else None
+    if model is None or rec.context is None:
+        return math.nan, math.nan
+    from hgrasp_torch.environment import THETA_DIM
+
+    train = model.gp.train_Z_raw[:, THETA_DIM:].detach().cpu().numpy()
+    return policy_context_fit(model.policy.features, train, rec.context)
 
 
 class _SheetCapture:

@@ -246,8 +246,8 @@ def test_eval_writes_sheet_recording_and_json(tiny_run, tmp_path, capsys):
         argv += ["--object", o]
     assert hgrasp(argv) == 0
     text = capsys.readouterr().out
-    for name in ("duck_vhacd", "sphere_small"):
-        assert sum(ln.startswith(name + " ") for ln in text.splitlines()) == 3, text
+    for name in ("duck_vhacd", "sphere_small"):  # one line in each of the four tables
+        assert sum(ln.startswith(name + " ") for ln in text.splitlines()) == 4, text
 
     sheet = tiny_run / "eval_custom_contact_sheet.png"
     rrd = tiny_run / "eval_custom.rrd"
@@ -288,3 +288,43 @@ def test_eval_refuses_a_directory_as_the_sheet(tiny_run, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "is a directory" in err[0], err
     assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_policy_context_fit_against_the_features_own_values():
+    """The largest feature is what the policy's own features give at the context (their
+    non-bias entries); the distance is the nearest training context by brute force."""
+    import torch
+
+    from hgrasp_torch.learning.evaluation import policy_context_fit
+    from hgrasp_torch.policies.features import SquaredExponentialFeatures
+
+    rng = np.random.default_rng(4)
+    train = rng.normal(size=(40, 5))
+    feats = SquaredExponentialFeatures.from_data(torch.tensor(train), num_centres=8,
+                                                 generator=torch.Generator().manual_seed(0))
+    h = feats.bandwidths.numpy()
+    for s in (train[3], train[3] + 0.1 * h, rng.normal(size=5) * 10):
+        dist, act = policy_context_fit(feats, train, s)
+        phi = feats(torch.tensor(s).reshape(1, -1))[0, 1:].numpy()
+        assert math.isclose(act, phi.max(), rel_tol=1e-12, abs_tol=1e-300)
+        brute = min(math.sqrt(sum(((s[k] - t[k]) / h[k]) ** 2 for k in range(5)))
+                    for t in train)
+        assert math.isclose(dist, brute, rel_tol=1e-12, abs_tol=1e-12)
+    assert policy_context_fit(feats, train, train[3])[0] == 0.0
+    far = policy_context_fit(feats, train, rng.normal(size=5) * 100)
+    assert far[1] < 1e-6 and far[0] > 10
+    with pytest.raises(InputError):
+        policy_context_fit(feats, train, np.zeros(4))
+
+
+def test_context_fit_in_rows_text_and_json(trials):
+    res = _result(trials)
+    fit = [(0.5, 0.9), (2.0, 0.1), (math.nan, math.nan)]
+    row = EvalRow.from_records("x", list(res.records[:3]), context_fit=fit)
+    assert row.median_context_distance == 1.25 and row.median_feature_activation == 0.5
+    back = EvalRow.from_dict(json.loads(json.dumps(row.to_dict(), allow_nan=False)))
+    assert back.context_distances[:2] == (0.5, 2.0) and math.isnan(back.context_distances[2])
+    text = EvalResult(pathlib.Path("r"), (row,), ()).format()
+    assert "largest feature" in text and "1.25" in text
+    with pytest.raises(InputError, match="context_fit"):
+        EvalRow.from_records("x", list(res.records[:3]), context_fit=fit[:2])
