@@ -27,11 +27,11 @@ Run: ``python benchmarks/bench_gp_scale.py [--refits K] [--sizes 400 1000 2000]`
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import time
 
 import torch
+from bench_gp_refit import data as refit_data  # the script's folder is on sys.path
 
 from hgrasp_torch.models import ReturnGP
 
@@ -40,13 +40,8 @@ D_THETA, D_S = 10, 13
 
 
 def data(n: int, seed: int = 0):
-    d = D_THETA + D_S
-    g = torch.Generator().manual_seed(seed)
-    z = torch.rand(n, d, generator=g, dtype=D64)
-    w = torch.randn(d, generator=g, dtype=D64)
-    r = (torch.sin(3.0 * z @ w / math.sqrt(d)) + (z[:, :3] - 0.5).square().sum(-1)
-         + 0.05 * torch.randn(n, generator=g, dtype=D64))
-    return z, r
+    """The refit benchmark's synthetic returns (``bench_gp_refit.data``) at d = 23."""
+    return refit_data(n, D_THETA + D_S, seed)
 
 
 def policy_cov() -> torch.Tensor:
