@@ -1,4 +1,4 @@
-"""Collision cost of 60 candidates x 32 time steps x all body points (issue 6).
+"""Collision cost of 60 candidates x 32 time steps x all body points.
 
 Target: the cost evaluation (signed distances + eq. 24-25 over the body-point paths) in 20 ms
 or less on this machine. Printed separately: the planning (task paths + joint paths by IK),

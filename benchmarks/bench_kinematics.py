@@ -114,7 +114,7 @@ def main() -> None:
     # heavily damped and reset to rest after each call, so it effectively moves the arm only;
     # the solution is fed back as the next call's start (up to 5 calls, PyBullet's usual
     # refinement). With the base placed by load_in_pybullet (centre-of-mass pose set
-    # explicitly) no target offset was needed here: without that reset FACTS measured 0.12 m.
+    # explicitly) no target offset is needed: without that reset the tool lands 0.12 m off.
     palm_from_tool = torch.linalg.inv(model._tool_offset)
     tt = torch.eye(4, dtype=DT).repeat(k, 1, 1)
     tt[:, :3, :3] = quat_to_matrix(quat)

@@ -1,4 +1,4 @@
-"""Learning overhead: the share of wall time spent outside physics stepping (issue 7).
+"""Learning overhead: the share of wall time spent outside physics stepping.
 
 Runs a real learning run (the simulator, the default configuration: REPS + UCB on the six
 training objects) and prints the per-phase breakdown of the trials plus the share of time

@@ -13,7 +13,7 @@ arm:
   home: [-0.803, 0.73, 0.412, -1.117, 0.599, 1.778, -0.433]
   # Rest pose the IK's null-space term pulls towards: palm down at (0.6, 0, 0.12), fingers
   # towards +y (palm-down grasps reach fingers-towards +-y and the diagonals in front of the
-  # base, not fingers pointing straight away from or towards the base: FACTS, probe 3).
+  # base, not fingers pointing straight away from or towards the base).
   rest: [-0.724, 1.077, 0.363, -1.092, 0.517, 1.523, -0.63]
 
 # Pose of the arm's base link (URDF frame, not PyBullet's centre of mass) in the world: the
@@ -27,7 +27,7 @@ hand:
   urdf: deformable_gym://assets/robots/urdf/shadow_hand.urdf
   root_link: rh_forearm
   # Rest posture (rad); joints not listed rest at 0. Wrist flexion WRJ1 -0.6 keeps the
-  # forearm and iiwa links 5-6 off the table in palm-down grasps (FACTS, probe 3).
+  # forearm and iiwa links 5-6 off the table in palm-down grasps.
   rest:
     rh_WRJ1: -0.6
 
@@ -68,7 +68,7 @@ fingers:
 palm_links: [rh_palm, rh_lfmetacarpal]
 
 # Collisions of these links with table, objects and obstacles are switched off in simulation
-# (FACTS, probe 1 and 3: the forearm's 15.5 x 15.5 x 23 cm mesh otherwise hits first).
+# (the forearm's 15.5 x 15.5 x 23 cm mesh otherwise hits first).
 collision_filtered_links: [rh_forearm, rh_wrist]
 
 # Per-hand grasp file (finger synergies per grasp type); owned by the simulation.

@@ -13,7 +13,7 @@ base:
 hand:
   urdf: deformable_gym://assets/robots/urdf/shadow_hand.urdf
   root_link: rh_forearm
-  # Rest posture (rad); joints not listed rest at 0 (FACTS, probe 1: wrist held at 0).
+  # Rest posture (rad); joints not listed rest at 0.
   rest: {}
 
 # The frame theta = [x_grasp, x_via, q_grasp] refers to.
@@ -46,7 +46,7 @@ fingers:
 palm_links: [rh_palm, rh_lfmetacarpal]
 
 # Collisions of these links with table, objects and obstacles are switched off in simulation
-# (FACTS, probe 1 and 3: the forearm's 15.5 x 15.5 x 23 cm mesh otherwise hits first).
+# (the forearm's 15.5 x 15.5 x 23 cm mesh otherwise hits first).
 collision_filtered_links: [rh_forearm, rh_wrist]
 
 # Per-hand grasp file (finger synergies per grasp type); owned by the simulation.

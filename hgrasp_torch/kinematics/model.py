@@ -493,7 +493,7 @@ class RobotModel:
         """The root's centre-of-mass pose PyBullet uses for the base (xyz, xyzw quaternion).
 
         ``resetBasePositionAndOrientation``, ``getBasePositionAndOrientation`` and base
-        constraints use the base's inertial frame, not its URDF frame (FACTS: the iiwa's is
+        constraints use the base's inertial frame, not its URDF frame (the iiwa's is
         offset (-0.1, 0, 0.07), the Shadow forearm's (0, 0, 0.09)). This returns the pose to
         give PyBullet so that the URDF frame lands on ``base_pose`` (``7``: ``[x, y, z, qw,
         qx, qy, qz]``, e.g. from :meth:`base_pose_for_tool`), or on the description's base.

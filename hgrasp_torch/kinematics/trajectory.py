@@ -261,10 +261,10 @@ def solve_joint_path(
     ``q_seed``; then every ``stride``-th time step (and the last) is seeded at the previous
     key step's solution and refined by ``iterations_per_step`` damped-least-squares iterations
     with a null-space pull to that previous solution (the step is small, so few iterations
-    suffice and the solution stays on one IK branch: probe 4's recipe, vectorised over the
-    batch). The points between key steps start from joint-space interpolation of their
-    neighbours, and a final batched pass of ``polish_iterations`` over all points (null-space
-    pull to their start) removes the residual error. Branch jumps show up as a large
+    suffice and the solution stays on one IK branch; vectorised over the batch). The points
+    between key steps start from joint-space interpolation of their neighbours, and a final
+    batched pass of ``polish_iterations`` over all points (null-space pull to their start)
+    removes the residual error. Branch jumps show up as a large
     ``max_joint_step`` and fail the path.
 
     Args:

@@ -33,7 +33,7 @@ class PhysicsConfig:
     """The physics setting (one for all grasp types).
 
     Attributes:
-        time_step: simulation step (s). 1/480 s: at 1/240 s pinches and wraps fail (FACTS).
+        time_step: simulation step (s). 1/480 s: at 1/240 s pinches and wraps fail.
         solver_iterations: PyBullet ``numSolverIterations`` whenever the hand may touch
             something: the closing, lift, hold, shake and settle-back, and the last
             ``RolloutConfig.approach_contact_window`` seconds of the approach.
@@ -50,8 +50,8 @@ class PhysicsConfig:
         gravity: m/s^2 (negative z).
         arm_force: force limit of the arm's position motors (N m).
         base_force: force limit (N) of the JOINT_FIXED constraint that carries a free hand's
-            root (robots without an arm, e.g. ``robots/shadow_hand_free.yaml``; FACTS: 800 N
-            moved the free hand cleanly, without sag).
+            root (robots without an arm, e.g. ``robots/shadow_hand_free.yaml``; 800 N moves the
+            free hand cleanly, without sag).
         arm_position_gain: arm motors' position gain.
         arm_velocity_gain: arm motors' velocity gain (with velocity feed-forward).
         wrist_force: force limit of the wrist joints (N m).

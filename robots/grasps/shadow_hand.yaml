@@ -48,9 +48,9 @@ precision:
 
 power:
   # Palm on top of the object, then staged closing: thumb under, proximal joints (to their
-  # limit under the force limit), then the distal joints wrap below the equator (probe 2's
-  # recipe with shorter stages, stronger motors and deeper proximal flexion: 8/8 on the
-  # 650 g, mu 0.8 spheres, where probe 2's 1.3 rad at 6 N m held 6/8).
+  # limit under the force limit), then the distal joints wrap below the equator (shorter
+  # stages, stronger motors and deeper proximal flexion than a plain staged wrap: 8/8 on
+  # the 650 g, mu 0.8 spheres, where 1.3 rad at 6 N m held 6/8).
   wrist: {rh_WRJ2: 0.0, rh_WRJ1: -0.6}
   efforts: {default: 9.0, WR: 30.0}  # 4.5x the URDF's finger efforts: the 650 g spheres
   preshape: {}
@@ -78,8 +78,8 @@ power:
 
 medium_wrap:
   # Side approach, thumb up, fingers horizontal; the palm stays 9 cm above the table so no
-  # part of the hand touches it (probe 4's recipe leaned on the table and failed at 200
-  # iterations), the object's axis lies 8 cm along the palm, 1.2 cm from the palm surface,
+  # part of the hand touches it (a lower palm leaned on the table and failed at 200
+  # solver iterations), the object's axis lies 8 cm along the palm, 1.2 cm from the palm surface,
   # and every finger wraps to its limit under the force limit.
   wrist: {rh_WRJ2: 0.1745, rh_WRJ1: 0.0}
   efforts: {default: 6.0, WR: 30.0}
