@@ -146,8 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         first += ["--demos-from", args.demos_from]
     rows: list = []
     t0 = time.perf_counter()
-    env = dict(os.environ, RERUN_ANALYTICS="off")
-    os.environ.update(env)
+    os.environ["RERUN_ANALYTICS"] = "off"  # the child processes inherit it
     with open(out / "soak.log", "ab") as log:
         if not (run / "trials.db").exists():
             rc = _watch(first, run, "first", t0, rows, args.sample,

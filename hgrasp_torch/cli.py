@@ -266,7 +266,9 @@ def _cmd_report(args: argparse.Namespace) -> int:
         out = pathlib.Path("report")
     if args.block < 1:
         raise ConfigError(f"--block: expected a number >= 1, got {args.block}")
-    _writable_folder(out, "the report's folder (--out)")
+    from hgrasp_torch.learning.evaluation import writable_folder
+
+    writable_folder(out, "the report's folder (give another with --out)")
     from hgrasp_torch.learning.diagnostics import (
         format_diagnostics,
         format_seed_table,
@@ -303,18 +305,6 @@ def _cmd_report(args: argparse.Namespace) -> int:
                                        block=min(args.block, 20)))
     print("wrote " + ", ".join(str(f) for f in written))
     return 0
-
-
-def _writable_folder(folder: pathlib.Path, what: str) -> None:
-    """Creates ``folder`` and checks it can be written, before any work is done."""
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"{what} {str(folder)!r} cannot be created ({exc.strerror}); give "
-                          "another with --out") from None
-    if not os.access(folder, os.W_OK):
-        raise ConfigError(f"{what} {str(folder)!r} cannot be written (a read-only file "
-                          "system or no permission); give another with --out")
 
 
 # ---------------------------------------------------------------------------- check-gp

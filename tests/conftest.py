@@ -19,3 +19,47 @@ import scipy.optimize  # noqa: E402, F401
 from threadpoolctl import threadpool_limits  # noqa: E402
 
 threadpool_limits(limits=1)
+
+
+import contextlib  # noqa: E402
+import pathlib  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import uuid  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+class SmallDisk:
+    """A tmpfs mounted for one test: a real file system that can be filled to its last
+    byte and remounted read-only (the faults a run must survive)."""
+
+    def __init__(self, path: pathlib.Path) -> None:
+        self.path = path
+
+    def fill(self) -> pathlib.Path:
+        """Writes a file until the file system is full; returns it (unlink to free)."""
+        filler = self.path / "filler"
+        with open(filler, "wb", buffering=0) as f:
+            for chunk in (1 << 20, 4096, 1):
+                with contextlib.suppress(OSError):
+                    while True:
+                        f.write(b"\0" * chunk)
+        return filler
+
+    def read_only(self) -> None:
+        subprocess.run(["mount", "-o", "remount,ro", str(self.path)], check=True)
+
+
+@pytest.fixture()
+def small_disk(tmp_path):
+    """A 96 MB :class:`SmallDisk` at ``tmp_path / "disk"``; skips where mounting is not
+    allowed (it needs root)."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if shutil.which("mount") is None or subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=96m", f"hgrasp-{uuid.uuid4().hex[:6]}",
+             str(disk)], capture_output=True).returncode != 0:
+        pytest.skip("mounting a tmpfs needs root (a real full disk and read-only file system)")
+    yield SmallDisk(disk)
+    subprocess.run(["umount", "-l", str(disk)], capture_output=True)

@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from hgrasp_torch.environment import GraspType, Outcome
+from hgrasp_torch.environment import THETA_DIM, GraspType, Outcome
 from hgrasp_torch.exceptions import InputError, RunStoreError
 from hgrasp_torch.learning.artifacts import TrialArtifacts
 from hgrasp_torch.learning.config import config_from_dict
@@ -68,7 +68,7 @@ from hgrasp_torch.learning.learner import HierarchicalLearner
 from hgrasp_torch.learning.store import RunStore, TrialRecord
 
 __all__ = ["EvalRow", "EvalResult", "evaluate_run", "evaluate_learner", "object_set_label",
-           "finger_cloud_distances", "policy_context_fit", "output_path",
+           "finger_cloud_distances", "policy_context_fit", "output_path", "writable_folder",
            "OFF_CLOUD_DISTANCE"]
 
 #: A chosen candidate whose farthest finger contact lies more than this (m) from the nearest
@@ -628,8 +628,6 @@ def _context_fit(learner: HierarchicalLearner, rec: TrialRecord) -> tuple[float,
     model = learner.models.get(int(rec.grasp_type)) if rec.grasp_type >= 0 else None
     if model is None or rec.context is None:
         return math.nan, math.nan
-    from hgrasp_torch.environment import THETA_DIM
-
     train = model.gp.train_Z_raw[:, THETA_DIM:].detach().cpu().numpy()
     return policy_context_fit(model.policy.features, train, rec.context)
 
@@ -682,14 +680,26 @@ def output_path(value: bool | str | os.PathLike[str], default: pathlib.Path, wha
     path = default if value is True else pathlib.Path(value)
     if path.is_dir():
         raise InputError(f"{what} {str(path)!r} is a directory; expected a file name")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"{what} {str(path)!r}: cannot create its folder "
-                         f"({exc.strerror})") from None
-    if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+    writable_folder(path.parent, f"{what} {str(path)!r}: its folder")
+    if path.exists() and not os.access(path, os.W_OK):
         raise InputError(f"{what} {str(path)!r} cannot be written (permission denied)")
     return path
+
+
+def writable_folder(folder: pathlib.Path, what: str) -> None:
+    """Creates ``folder`` and checks that it can be written, before any work is done.
+
+    Raises:
+        InputError: it cannot be created, or not written (a read-only file system, no
+            permission).
+    """
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{what} {str(folder)!r} cannot be created ({exc.strerror})") from None
+    if not os.access(folder, os.W_OK):
+        raise InputError(f"{what} {str(folder)!r} cannot be written (a read-only file "
+                         "system or no permission)")
 
 
 def evaluate_run(run: str | os.PathLike[str], *, objects: str | Sequence[str] | None = None,

@@ -787,7 +787,6 @@ def _readable_trials(conn: sqlite3.Connection
 
 def _readable(conn: sqlite3.Connection) -> dict[str, str]:
     """What of a damaged database can still be read, table by table, in words."""
-    conn.row_factory = sqlite3.Row
     out: dict[str, str] = {}
     try:
         n = int(conn.execute("SELECT MAX(trial) FROM trials").fetchone()[0] or -1) + 1

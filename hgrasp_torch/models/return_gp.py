@@ -891,7 +891,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
         zz = torch.cat([self.train_Z_raw, z])
         rr = torch.cat([self.train_R_raw, r])
         if refit and not self.refit_due(len(zz)):
-            refit = False  # between scheduled refits: exact conditioning, factors extended
+            # between scheduled refits: exact conditioning, factors extended
             self._install_data(zz, rr, appended=True)
             return None
         if refit:

@@ -95,7 +95,6 @@ class SegmentedRunLogger:
         self.logger: RerunTrialLogger | None = None
         self._rec: object | None = None
         self._in_segment = 0
-        self.paths: list[pathlib.Path] = []
         self._open()
 
     def _open(self) -> None:
@@ -112,7 +111,6 @@ class SegmentedRunLogger:
         if self.config.record.trace:
             logger.log_robot()  # meshes logged now, not inside the segment's first trial
         self.logger, self._rec, self._in_segment = logger, rec, 0
-        self.paths.append(path)
 
     def __call__(self, art: TrialArtifacts) -> None:
         if self._in_segment >= self.segment_trials:

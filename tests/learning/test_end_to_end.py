@@ -310,40 +310,21 @@ def test_a_kill_during_setup_resumes_to_the_uninterrupted_trials(base_run, tmp_p
         [_without_times(r, names) for r in _rows(tmp_path / "ref")]
 
 
-@pytest.fixture()
-def small_disk(tmp_path):
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    if shutil.which("mount") is None or subprocess.run(
-            ["mount", "-t", "tmpfs", "-o", "size=96m", "hgrasp-e2e", str(disk)],
-            capture_output=True).returncode != 0:
-        pytest.skip("mounting a tmpfs needs root (a real full disk and read-only file system)")
-    yield disk
-    subprocess.run(["umount", "-l", str(disk)], capture_output=True)
-
-
 def test_a_full_disk_and_a_read_only_run_end_in_one_line(base_run, small_disk, tmp_path):
     """The base run copied to a small file system: resuming it there with the disk full,
     and then with the file system read-only, ends with one line and status 2 (no
     traceback, no Rerun error hiding the cause); its trials stay readable throughout, and
     `report` reads the read-only run into another folder."""
-    run = small_disk / "run"
+    run = small_disk.path / "run"
     shutil.copytree(base_run, run)
     before = _rows(run)
-    filler = small_disk / "filler"
-    with open(filler, "wb", buffering=0) as f:
-        for chunk in (1 << 20, 4096, 1):
-            try:
-                while True:
-                    f.write(b"\0" * chunk)
-            except OSError:
-                pass
+    filler = small_disk.fill()
     full = _cli("learn", "--resume", str(run), "--trials", str(BASE_TRIALS + 2), "--no-progress")
     _one_line_error(full, "could not be written")
     assert "disk is full" in full.stderr or "No space left" in full.stderr
     assert _rows(run) == before
     filler.unlink()
-    subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
+    small_disk.read_only()
     _one_line_error(_cli("learn", "--resume", str(run), "--trials", str(BASE_TRIALS + 2)),
                     "cannot be written")
     _one_line_error(_cli("report", str(run)), "Read-only file system")

@@ -19,9 +19,7 @@ import os
 import pathlib
 import shutil
 import sqlite3
-import subprocess
 import sys
-import uuid
 
 import pytest
 import torch
@@ -219,63 +217,35 @@ def test_a_valid_mesh_and_urdf_pass_the_asset_checks(tmp_path):
 
 # ------------------------------------------------------------------ faults of the machine
 
-@contextlib.contextmanager
-def _tmpfs(path: pathlib.Path, size: str):
-    """A tmpfs of ``size`` mounted at ``path`` (skips the test where mounting is not
-    allowed), unmounted after."""
-    path.mkdir(parents=True, exist_ok=True)
-    if shutil.which("mount") is None or subprocess.run(
-            ["mount", "-t", "tmpfs", "-o", f"size={size}", f"hgrasp-{uuid.uuid4().hex[:6]}",
-             str(path)], capture_output=True).returncode != 0:
-        pytest.skip("mounting a tmpfs needs root (a real full disk and read-only file system)")
-    try:
-        yield path
-    finally:
-        subprocess.run(["umount", "-l", str(path)], capture_output=True)
-
-
-def _fill(folder: pathlib.Path) -> pathlib.Path:
-    """Fills the file system of ``folder`` to the last byte."""
-    filler = folder / "filler"
-    with open(filler, "wb", buffering=0) as f:
-        for chunk in (65536, 512, 1):
-            with contextlib.suppress(OSError):
-                while True:
-                    f.write(b"\0" * chunk)
-    return filler
-
-
 def test_a_full_disk_stops_the_run_with_a_store_error_and_keeps_its_trials(
-        tmp_path, demos, reference):
+        small_disk, demos, reference):
     source, ref = reference
-    with _tmpfs(tmp_path / "disk", "16m") as disk:
-        run = disk / "run"
-        run_learning(run, config=CFG, options=RunOptions(**_opts(demos_from=source,
-                                                                stop_after=3)))
-        filler = _fill(disk)
-        with pytest.raises(RunStoreError, match="No space left|full") as info:
-            run_learning(run, resume=True, options=RunOptions(**_opts()))
-        assert "committed trials are kept" in str(info.value)
-        with RunStore.open(run) as st:  # the three trials, unharmed
-            assert st.num_committed() == 3
-        assert _rows(run) == ref[:3]
-        assert not [p for p in (run / "checkpoints").iterdir() if ".tmp" in p.name]
-        filler.unlink()
+    run = small_disk.path / "run"
+    run_learning(run, config=CFG, options=RunOptions(**_opts(demos_from=source,
+                                                            stop_after=3)))
+    filler = small_disk.fill()
+    with pytest.raises(RunStoreError, match="No space left|full") as info:
         run_learning(run, resume=True, options=RunOptions(**_opts()))
-        assert _rows(run) == ref
+    assert "committed trials are kept" in str(info.value)
+    with RunStore.open(run) as st:  # the three trials, unharmed
+        assert st.num_committed() == 3
+    assert _rows(run) == ref[:3]
+    assert not [p for p in (run / "checkpoints").iterdir() if ".tmp" in p.name]
+    filler.unlink()
+    run_learning(run, resume=True, options=RunOptions(**_opts()))
+    assert _rows(run) == ref
 
 
-def test_a_read_only_run_is_a_store_error_on_resume_and_still_reads(tmp_path, demos,
+def test_a_read_only_run_is_a_store_error_on_resume_and_still_reads(small_disk, demos,
                                                                      reference):
     source, ref = reference
-    with _tmpfs(tmp_path / "disk", "16m") as disk:
-        run = disk / "run"
-        run_learning(run, config=CFG, options=RunOptions(**_opts(demos_from=source,
-                                                                stop_after=3)))
-        subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True)
-        with pytest.raises(RunStoreError, match="cannot be written"):
-            run_learning(run, resume=True, options=RunOptions(**_opts()))
-        assert _rows(run) == ref[:3]
+    run = small_disk.path / "run"
+    run_learning(run, config=CFG, options=RunOptions(**_opts(demos_from=source,
+                                                            stop_after=3)))
+    small_disk.read_only()
+    with pytest.raises(RunStoreError, match="cannot be written"):
+        run_learning(run, resume=True, options=RunOptions(**_opts()))
+    assert _rows(run) == ref[:3]
 
 
 def test_a_simulated_write_fault_in_a_checkpoint_is_a_store_error(tmp_path, demos, reference,

@@ -74,8 +74,7 @@ def test_a_run_logger_starts_a_new_whole_segment_every_segment_trials(tmp_path):
     logger.close()
     paths = store.recording_paths()
     store.close()
-    assert [p.name for p in paths] == ["run.rrd", "run.1.rrd", "run.2.rrd"] == \
-        [p.name for p in logger.paths]
+    assert [p.name for p in paths] == ["run.rrd", "run.1.rrd", "run.2.rrd"]
     assert all(segment_is_whole(p) for p in paths)
     per = [[t for t, _ in read_recording(p).values("/metrics/R", "Scalars:scalars")]
            for p in paths]
