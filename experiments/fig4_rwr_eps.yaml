@@ -1,6 +1,7 @@
 # Fig. 4: RWR+EPS on the six training objects, 400 trials, no collision cost.
-# Run over seeds: for s in 0 1 2 3 4; do hgrasp learn --config experiments/fig4_rwr_eps.yaml --seed $s --out runs/fig4_rwr_eps_s$s; done
-# then: hgrasp report runs/fig4_*_s0 --out runs/fig4_report
+# All four over seeds, with the t-tests between them:
+#   hgrasp sweep experiments/fig4_r*.yaml --seeds 0-9 --out runs/fig4
+#   hgrasp report runs/fig4
 name: RWR+EPS
 trials: 400
 policy:

@@ -6,7 +6,10 @@ Subcommands::
                  [--out RUN] [--resume RUN] [--no-rerun] [--no-progress]
     hgrasp eval RUN [--object PATH ...] [--objects SET] [--poses K] [--seed S]
                 [--sheet | --contact-sheet PNG] [--rerun] [--json FILE]
-    hgrasp report RUN [RUN ...] [--out DIR] [--window W] [--block B]
+    hgrasp report RUN|DIR [...] [--out DIR] [--window W] [--block B]
+    hgrasp sweep CONFIG [...] --seeds S [...] --out DIR [--backend local|ray]
+                 [--address ADDR] [--workers N] [--trials N] [--set key=value ...]
+                 [--dry-run] [--no-report]
     hgrasp check-gp RUN [RUN ...] [--set key=value ...] [--start T] [--block B]
     hgrasp review RUN [--print-only]
     hgrasp salvage RUN --out NEW
@@ -92,11 +95,16 @@ def build_parser() -> argparse.ArgumentParser:
                     "trial) as JSON to FILE")
 
     rep = sub.add_parser("report", help="learning curves (Fig. 4b, 4c) as PNG and CSV, the "
-                         "selection's tables; for several runs the seed table (runs in "
-                         "different directories are different configurations)")
-    rep.add_argument("runs", nargs="+", metavar="RUN")
-    rep.add_argument("--out", metavar="DIR", help="output directory (default: RUN/report for "
-                     "one run, ./report for several)")
+                         "selection's tables; for several runs, per configuration, the seed "
+                         "table and the curves over seeds, and t-tests between "
+                         "configurations",
+                         description="A RUN is a run directory; a DIR a folder of runs (a "
+                         "sweep's --out). Runs named <config>_s<seed> in one folder are one "
+                         "configuration; two configurations whose settings differ in exactly "
+                         "one key are compared by Welch t-tests of their seeds' success.")
+    rep.add_argument("runs", nargs="+", metavar="RUN|DIR")
+    rep.add_argument("--out", metavar="DIR", help="output directory (default: RUN/report or "
+                     "DIR/report for one argument, ./report for several)")
     rep.add_argument("--window", type=int, default=20, help="moving-average window (trials)")
     rep.add_argument("--block", type=int, default=50, help="trials per row of the selection "
                      "and own-type tables, and per point of the seeds' curve (default 50)")
@@ -118,6 +126,34 @@ def build_parser() -> argparse.ArgumentParser:
     rev.add_argument("run", metavar="RUN")
     rev.add_argument("--print-only", action="store_true",
                      help="only print the recording's path(s)")
+
+    sw = sub.add_parser(
+        "sweep", help="configurations x seeds as independent runs (local processes or Ray)",
+        description="Runs every configuration with every seed, each as its own run "
+                    "OUT/<config>_s<seed>. Finished runs are skipped and interrupted ones "
+                    "resumed, so a sweep is continued by running it again; one run's failure "
+                    "does not stop the others. At the end OUT/report holds the report of "
+                    "all runs (see `hgrasp report`).")
+    sw.add_argument("configs", nargs="+", metavar="CONFIG", help="YAML configuration files")
+    sw.add_argument("--seeds", nargs="+", type=_seed_list, required=True, metavar="S",
+                    help="seeds, e.g. --seeds 0 1 2 or --seeds 0-9")
+    sw.add_argument("--out", required=True, metavar="DIR", help="the sweep's folder (on a "
+                    "Ray cluster: storage every node sees at this path)")
+    sw.add_argument("--backend", choices=("local", "ray"), default="local",
+                    help="local: processes on this machine (default); ray: one Ray task per "
+                    "run")
+    sw.add_argument("--address", metavar="ADDR", help="a running Ray cluster (HOST:PORT or "
+                    "auto); without it --backend ray starts a local Ray instance")
+    sw.add_argument("--workers", type=int, metavar="N", help="runs at once (default: the "
+                    "CPUs here; on a cluster: as many as it schedules)")
+    sw.add_argument("--trials", type=int, help="trials of every run (default: each "
+                    "configuration's own)")
+    sw.add_argument("--set", dest="overrides", action="append", default=[],
+                    metavar="KEY=VALUE", help="override a key in every configuration "
+                    "(repeatable)")
+    sw.add_argument("--dry-run", action="store_true", help="print what each run would do "
+                    "and stop")
+    sw.add_argument("--no-report", action="store_true", help="do not write OUT/report")
 
     sal = sub.add_parser("salvage", help="copy the readable trials of a damaged run into a "
                                          "new run that can be resumed")
@@ -243,68 +279,114 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from hgrasp_torch.learning.store import RunStore
-    from hgrasp_torch.viz.plots import learning_curves, write_report
-
     if args.window < 1:
         raise ConfigError(f"--window: expected a number >= 1, got {args.window}")
-    runs = {}
-    for run in args.runs:
-        with RunStore.open(run) as store:
-            records = store.trials()
-            label = pathlib.Path(run).name
-            if label in runs:
-                label = str(run)
-        if not records:
-            raise RunStoreError(f"run {run!r} has no committed trials yet")
-        runs[label] = records
+    if args.block < 1:
+        raise ConfigError(f"--block: expected a number >= 1, got {args.block}")
+    from hgrasp_torch.learning.compare import expand_runs
+
+    runs = expand_runs(args.runs)
     if args.out:
         out = pathlib.Path(args.out)
-    elif len(args.runs) == 1:
+    elif len(args.runs) == 1:  # a run, or a sweep's folder
         out = pathlib.Path(args.runs[0]) / "report"
     else:
         out = pathlib.Path("report")
-    if args.block < 1:
-        raise ConfigError(f"--block: expected a number >= 1, got {args.block}")
-    from hgrasp_torch.learning.evaluation import writable_folder
+    _write_report(runs, out, window=args.window, block=args.block)
+    return 0
 
-    writable_folder(out, "the report's folder (give another with --out)")
+
+def _write_report(run_dirs: Sequence[pathlib.Path], out: pathlib.Path, *, window: int,
+                  block: int) -> None:
+    """Prints and writes the report of ``run_dirs``: each run's curves and tables, and
+    where there are several, per configuration the seed table, the curves' mean and spread
+    and the t-tests between configurations that differ in one setting."""
+    from hgrasp_torch.learning.compare import (
+        block_curves,
+        compare_groups,
+        format_tests,
+        group_runs,
+        write_block_curves_csv,
+        write_tests_csv,
+    )
     from hgrasp_torch.learning.diagnostics import (
         format_diagnostics,
         format_seed_table,
-        seed_table,
         write_diagnostics_csv,
     )
-    from hgrasp_torch.viz.plots import write_seed_band
+    from hgrasp_torch.learning.evaluation import writable_folder
+    from hgrasp_torch.viz.plots import learning_curves, write_report, write_seed_band
 
-    files = write_report(runs, out, window=args.window)
+    groups = group_runs(run_dirs)
+    runs = {label: recs for g in groups for label, recs in g.runs.items()}
+    writable_folder(out, "the report's folder (give another with --out)")
+    files = write_report(runs, out, window=window)
     written = [files.success_png, files.gp_error_png, files.csv,
-               *write_diagnostics_csv(runs, out, block=args.block)]
+               *write_diagnostics_csv(runs, out, block=block)]
     for label, recs in runs.items():
-        c = learning_curves(recs, window=args.window)
-        first = c.success[: args.window].mean() * 100
-        last = c.success[-args.window:].mean() * 100
+        c = learning_curves(recs, window=window)
+        first = c.success[:window].mean() * 100
+        last = c.success[-window:].mean() * 100
         print(f"{label}: {len(recs)} trials, success {c.success.mean() * 100:.1f}% overall, "
-              f"first {min(args.window, len(recs))} {first:.1f}%, last "
-              f"{min(args.window, len(recs))} {last:.1f}%")
+              f"first {min(window, len(recs))} {first:.1f}%, last "
+              f"{min(window, len(recs))} {last:.1f}%")
         if len(runs) == 1:
-            print(format_diagnostics(recs, block=args.block))
+            print(format_diagnostics(recs, block=block))
     if len(runs) > 1:
-        # runs in different directories are different configurations (one sweep folder each);
-        # a directory of links to runs elsewhere is a group of its own
-        groups: dict[str, list[str]] = {}
-        for run, label in zip(args.runs, runs, strict=True):
-            groups.setdefault(pathlib.Path(run).absolute().parent.name, []).append(label)
-        for name, labels in groups.items():
+        for g in groups:
             if len(groups) > 1:
-                print(f"{name}:")
-            print(format_seed_table(seed_table({k: runs[k] for k in labels})))
-        bands = {(f"{len(v)} runs" if len(groups) == 1 else k): [runs[x] for x in v]
-                 for k, v in groups.items()}
-        written.append(write_seed_band(bands, out / "success_over_seeds.png",
-                                       block=min(args.block, 20)))
+                print(f"{g.label}:")
+            print(format_seed_table(g.rows()))
+        curves = [block_curves(g, block=min(block, 20)) for g in groups]
+        written += [write_seed_band(curves, out / "success_over_seeds.png", "success"),
+                    write_seed_band(curves, out / "gp_error_over_seeds.png", "gp_error"),
+                    write_block_curves_csv(curves, out / "curves_over_seeds.csv")]
+        if len(groups) > 1:
+            tests = compare_groups(groups)
+            print(format_tests(tests))
+            written.append(write_tests_csv(tests, out / "t_tests.csv"))
     print("wrote " + ", ".join(str(f) for f in written))
-    return 0
+
+
+# ---------------------------------------------------------------------------- sweep
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from hgrasp_torch.learning.sweep import plan_sweep, run_sweep
+
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers: expected a number >= 1, got {args.workers}")
+    out = pathlib.Path(args.out)
+    seeds = [s for group in args.seeds for s in group]
+    plan = plan_sweep(args.configs, seeds, out, trials=args.trials,
+                      overrides=args.overrides)
+    if args.dry_run:
+        for run in plan:
+            what = {"start": "start", "resume": f"resume at trial {run.trials_done}",
+                    "skip": "skip (finished)"}[run.action]
+            print(f"{run.name}: {what}, {run.target} trials"
+                  + (f": hgrasp {' '.join(run.argv)}" if run.argv else ""))
+        return 0
+    result = run_sweep(plan, out, backend=args.backend, workers=args.workers,
+                       address=args.address)
+    print(result.format())
+    if result.run_dirs and not args.no_report:
+        _write_report(list(result.run_dirs), out / "report", window=20, block=50)
+    return 1 if result.failed else 0
+
+
+def _seed_list(text: str) -> list[int]:
+    """``"3"`` -> [3]; ``"0-9"`` -> [0, ..., 9]."""
+    try:
+        if "-" in text.strip("-"):
+            lo, hi = text.split("-", 1)
+            if int(hi) < int(lo):
+                raise ValueError
+            return list(range(int(lo), int(hi) + 1))
+        return [int(text)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a seed or a range such as 0-9, got "
+                                         f"{text!r}") from None
 
 
 # ---------------------------------------------------------------------------- check-gp
@@ -380,7 +462,7 @@ def _cmd_salvage(args: argparse.Namespace) -> int:
     return 0
 
 
-_COMMANDS = {"learn": _cmd_learn, "eval": _cmd_eval, "report": _cmd_report,
+_COMMANDS = {"learn": _cmd_learn, "eval": _cmd_eval, "report": _cmd_report, "sweep": _cmd_sweep,
              "check-gp": _cmd_check_gp, "review": _cmd_review, "salvage": _cmd_salvage}
 
 
@@ -404,8 +486,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"hgrasp {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        how = ("run the same sweep again" if args.command == "sweep"
+               else "`hgrasp learn --resume RUN`")
         print(f"hgrasp {args.command}: interrupted; committed trials are kept "
-              "(continue with `hgrasp learn --resume RUN`)", file=sys.stderr)
+              f"(continue with {how})", file=sys.stderr)
         return 130
 
 

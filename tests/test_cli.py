@@ -38,6 +38,9 @@ def _one_error_line(capsys, argv) -> str:
         (["report", "/nonexistent/run"], "does not exist"),
         (["eval", "/nonexistent/run"], "does not exist"),
         (["review", "/nonexistent/run"], "does not exist"),
+        (["sweep", "/nonexistent/c.yaml", "--seeds", "0", "--out", "/tmp/x"], "does not exist"),
+        (["sweep", "--seeds", "0", "--out", "/tmp/x", "--workers", "0", "c.yaml"],
+         "--workers"),
     ],
 )
 def test_bad_input_gives_one_line(capsys, argv, needle):
@@ -80,18 +83,18 @@ def _fake_run(root, n: int):
 
 
 def test_report_writes_png_and_csv(capsys, tmp_path):
-    a = _fake_run(tmp_path / "a", 30)
-    b = _fake_run(tmp_path / "b", 10)
+    a = _fake_run(tmp_path / "cfg_s0", 30)
+    b = _fake_run(tmp_path / "cfg_s1", 10)
     out = tmp_path / "rep"
     assert main(["report", str(a), str(b), "--out", str(out), "--window", "5"]) == 0
     text = capsys.readouterr().out
-    assert "a: 30 trials" in text and "b: 10 trials" in text
+    assert "cfg_s0: 30 trials" in text and "cfg_s1: 10 trials" in text
     for name in ("success_rate.png", "gp_error.png", "curves.csv"):
         assert (out / name).stat().st_size > 0
     rows = list(csv.DictReader(open(out / "curves.csv")))
     assert len(rows) == 40
     # alternating success -> the 5-trial moving average after trial 4 is 2/5 or 3/5
-    rates = [float(r["success_rate"]) for r in rows if r["run"] == "a"][4:]
+    rates = [float(r["success_rate"]) for r in rows if r["run"] == "cfg_s0"][4:]
     assert set(round(x, 6) for x in rates) <= {0.4, 0.6}
     assert all(abs(float(r["abs_error"]) - 0.5) < 1e-12 for r in rows)
     # several runs: the seed table and the curve over seeds, plus the selection tables
@@ -100,20 +103,29 @@ def test_report_writes_png_and_csv(capsys, tmp_path):
         assert (out / name).stat().st_size > 0
 
 
-def test_report_groups_runs_by_their_directory(capsys, tmp_path):
+def test_report_groups_runs_by_configuration(capsys, tmp_path):
+    # folders of seed runs: one configuration per folder
     runs = [_fake_run(tmp_path / cfg / f"s{k}", 20) for cfg in ("before", "after") for k in (0, 1)]
     assert main(["report", *map(str, runs), "--out", str(tmp_path / "rep")]) == 0
     text = capsys.readouterr().out
     assert "before:" in text and "after:" in text and text.count("mean of 2") == 2
-    # links gathered into one directory form one group, whatever they point to
+    # links gathered into one folder under one name form one group, whatever they point to
     (tmp_path / "picked").mkdir()
     links = []
-    for run in runs[1:3]:
-        links.append(tmp_path / "picked" / f"{run.parent.name}_{run.name}")
+    for k, run in enumerate(runs[1:3]):
+        links.append(tmp_path / "picked" / f"mixed_s{k}")
         links[-1].symlink_to(run, target_is_directory=True)
-    assert main(["report", *map(str, links), "--out", str(tmp_path / "rep2")]) == 0
+    assert main(["report", str(tmp_path / "picked"), "--out", str(tmp_path / "rep2")]) == 0
     text = capsys.readouterr().out
     assert "before:" not in text and text.count("mean of 2") == 1
+    # a sweep's folder: <config>_s<seed>, several configurations side by side
+    for cfg in ("a", "b"):
+        for k in (0, 1, 2):
+            _fake_run(tmp_path / "sweep" / f"{cfg}_s{k}", 10)
+    assert main(["report", str(tmp_path / "sweep")]) == 0
+    text = capsys.readouterr().out
+    assert "a:" in text and "b:" in text and text.count("mean of 3") == 2
+    assert (tmp_path / "sweep" / "report" / "curves_over_seeds.csv").is_file()
 
 
 def test_report_of_one_run_prints_its_diagnostics(capsys, tmp_path):

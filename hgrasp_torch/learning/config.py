@@ -66,6 +66,7 @@ __all__ = [
     "config_to_dict",
     "dump_config",
     "apply_overrides",
+    "config_differences",
     "ACQUISITION_ALIASES",
 ]
 
@@ -549,6 +550,32 @@ def config_to_dict(cfg: LearnConfig) -> dict[str, Any]:
 def dump_config(cfg: LearnConfig) -> str:
     """YAML text of ``cfg`` that :func:`load_config` reads back to an equal config."""
     return yaml.safe_dump(config_to_dict(cfg), sort_keys=False)
+
+
+def config_differences(a: LearnConfig, b: LearnConfig,
+                       ignore: Sequence[str] = ("name", "seed", "trials")
+                       ) -> dict[str, tuple[Any, Any]]:
+    """The keys in which two configurations differ: ``{"policy.method": ("reps", "rwr")}``.
+
+    Keys are dotted paths of the YAML form; those in ``ignore`` (a key or a section's
+    prefix, e.g. ``"record"``) are left out.
+    """
+
+    def flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            key = prefix + k
+            if isinstance(v, Mapping):
+                out.update(flat(v, key + "."))
+            else:
+                out[key] = v
+        return out
+
+    fa, fb = flat(config_to_dict(a)), flat(config_to_dict(b))
+    skip = tuple(ignore)
+    return {k: (fa.get(k), fb.get(k)) for k in sorted(set(fa) | set(fb))
+            if fa.get(k) != fb.get(k)
+            and not any(k == i or k.startswith(i + ".") for i in skip)}
 
 
 def _parse_override(text: str) -> tuple[list[str], Any]:

@@ -21,9 +21,8 @@ import csv
 import math
 import os
 import pathlib
-import warnings
 from collections.abc import Mapping, Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -37,6 +36,7 @@ __all__ = [
     "write_report",
     "plot_curves",
     "block_success",
+    "block_gp_error",
     "write_seed_band",
 ]
 
@@ -188,65 +188,90 @@ def _fmt(x: float) -> str:
     return "" if not math.isfinite(float(x)) else f"{float(x):.6g}"
 
 
-def block_success(records: Sequence[TrialRecord], block: int = 20,
-                  trials: int | None = None) -> np.ndarray:
-    """Success rate per consecutive block of ``block`` trials (``ceil(trials / block)``;
-    NaN for blocks the run has not reached)."""
+def _block_mean(records: Sequence[TrialRecord], value, block: int,  # noqa: ANN001
+                trials: int | None) -> np.ndarray:
     if block < 1:
         raise ValueError(f"block must be >= 1, got {block}")
     n = trials if trials is not None else max((r.trial for r in records), default=-1) + 1
     k = max(1, math.ceil(n / block))
-    hits, count = np.zeros(k), np.zeros(k)
+    total, count = np.zeros(k), np.zeros(k)
     for r in records:
-        if 0 <= r.trial < n:
-            hits[r.trial // block] += float(r.success)
+        v = value(r)
+        if 0 <= r.trial < n and math.isfinite(v):
+            total[r.trial // block] += v
             count[r.trial // block] += 1
     with np.errstate(invalid="ignore"):
-        return np.where(count > 0, hits / np.maximum(count, 1), np.nan)
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+
+def block_success(records: Sequence[TrialRecord], block: int = 20,
+                  trials: int | None = None) -> np.ndarray:
+    """Success rate per consecutive block of ``block`` trials (``ceil(trials / block)``;
+    NaN for blocks the run has not reached)."""
+    return _block_mean(records, lambda r: float(r.success), block, trials)
+
+
+def block_gp_error(records: Sequence[TrialRecord], block: int = 20,
+                   trials: int | None = None) -> np.ndarray:
+    """Mean ``|E[R] - R|`` per block of ``block`` trials over the trials that had a
+    prediction (NaN for a block with none)."""
+    return _block_mean(records, lambda r: abs(float(r.pred_mean) - float(r.ret)), block,
+                       trials)
 
 
 def write_seed_band(
-    groups: Mapping[str, Sequence[Sequence[TrialRecord]]],
+    curves: Sequence[Any],
     path: str | os.PathLike[str],
-    block: int = 20,
+    which: str = "success",
     paper: tuple[float, float] | None = (67.5, 94.1),
 ) -> pathlib.Path:
-    """Fig. 4(b) over seeds: per configuration, the mean success rate per block of trials
-    across its runs, a band of one standard deviation and the seeds' minimum and maximum.
+    """Fig. 4(b) (``which="success"``) or 4(c) (``"gp_error"``) over seeds: per
+    configuration, the mean per block of trials across its runs, a band of one standard
+    deviation and (success) the seeds' minimum and maximum.
 
     Args:
-        groups: configuration label -> the trials of each of its runs (one list per seed).
+        curves: one :class:`hgrasp_torch.learning.compare.BlockCurves` per configuration.
         path: PNG to write.
-        block: trials per point.
-        paper: the paper's success at the start and after 400 trials (drawn as markers), or
-            None.
+        which: ``"success"`` or ``"gp_error"``.
+        paper: the paper's success at the start and after 400 trials (drawn as markers on
+            the success plot), or None.
     """
+    if which not in ("success", "gp_error"):
+        raise ValueError(f"which must be 'success' or 'gp_error', got {which!r}")
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    for label, runs in groups.items():
-        n = max((max((r.trial for r in recs), default=-1) + 1 for recs in runs), default=0)
-        rates = np.stack([block_success(recs, block, n) for recs in runs]) * 100
-        x = (np.arange(rates.shape[1]) + 0.5) * block
-        with warnings.catch_warnings():  # blocks no seed has reached are all NaN
-            warnings.simplefilter("ignore", RuntimeWarning)
-            mean, sd = np.nanmean(rates, 0), np.nanstd(rates, 0)
-            lo, hi = np.nanmin(rates, 0), np.nanmax(rates, 0)
-        (line,) = ax.plot(x, mean, lw=2, label=f"{label} (mean of {len(runs)} seeds)")
+    scale = 100.0 if which == "success" else 1.0
+    block = 1
+    for c in curves:
+        x = (c.start + c.stop) / 2.0
+        block = int(c.stop[0] - c.start[0]) if len(c.start) else block
+        mean = getattr(c, f"{which}_mean") * scale
+        sd = getattr(c, f"{which}_sd") * scale
+        (line,) = ax.plot(x, mean, lw=2, label=f"{c.label} (mean of {int(c.seeds.max())} "
+                                                f"seeds)")
         ax.fill_between(x, mean - sd, mean + sd, color=line.get_color(), alpha=0.2, lw=0)
-        ax.plot(x, lo, color=line.get_color(), lw=0.8, ls=":")
-        ax.plot(x, hi, color=line.get_color(), lw=0.8, ls=":")
-    if paper is not None:
-        ax.plot([0, 400], list(paper), "k*", ms=10, label=f"paper: {paper[0]} -> {paper[1]} %")
+        if which == "success":
+            ax.plot(x, c.success_min * scale, color=line.get_color(), lw=0.8, ls=":")
+            ax.plot(x, c.success_max * scale, color=line.get_color(), lw=0.8, ls=":")
     ax.set_xlabel("trial")
-    ax.set_ylabel(f"success rate per {block} trials (%)")
-    ax.set_ylim(0, 102)
+    if which == "success":
+        if paper is not None:
+            ax.plot([0, 400], list(paper), "k*", ms=10,
+                    label=f"paper: {paper[0]} -> {paper[1]} %")
+        ax.set_ylabel(f"success rate per {block} trials (%)")
+        ax.set_ylim(0, 102)
+        ax.set_title("Grasp success rate over seeds (band: 1 sd; dotted: min / max)")
+        ax.legend(loc="lower right", fontsize=8)
+    else:
+        ax.set_ylabel(f"GP error |E[R] - R| per {block} trials")
+        ax.set_ylim(bottom=0)
+        ax.set_title("GP estimation error over seeds (band: 1 sd)")
+        ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
-    ax.set_title("Grasp success rate over seeds (band: 1 sd; dotted: min / max)")
     fig.tight_layout()
     out = pathlib.Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)

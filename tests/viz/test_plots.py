@@ -49,14 +49,30 @@ def test_block_success_counts_each_block():
     assert out[0] == 0.25 and out[1] == 1.0 and math.isnan(out[2])
 
 
-def test_seed_band_png(tmp_path):
+def test_block_gp_error_skips_trials_without_a_prediction():
+    from hgrasp_torch.viz.plots import block_gp_error
+
+    recs = [TrialRecord(trial=i, success=True, ret=1.0,
+                        pred_mean=math.nan if i < 3 else 1.0 - 0.1 * i) for i in range(8)]
+    out = block_gp_error(recs, block=4)
+    np.testing.assert_allclose(out, [0.3, np.mean([0.4, 0.5, 0.6, 0.7])])
+    assert math.isnan(block_gp_error(recs[:2], block=4)[0])
+
+
+def test_seed_bands_png(tmp_path):
     import matplotlib.image as mpimg
 
+    from hgrasp_torch.learning.compare import RunGroup, block_curves
+    from hgrasp_torch.learning.config import LearnConfig
     from hgrasp_torch.viz.plots import write_seed_band
 
-    runs = [[TrialRecord(trial=i, success=bool((i + k) % 3)) for i in range(60)]
-            for k in range(3)]
-    path = write_seed_band({"cfg": runs, "short": [runs[0][:30]]}, tmp_path / "b.png",
-                           block=10)
-    img = mpimg.imread(path)
-    assert img.ndim == 3 and img.shape[0] > 100 and img.std() > 0.01
+    runs = {f"s{k}": [TrialRecord(trial=i, success=bool((i + k) % 3), ret=1.0,
+                                  pred_mean=0.5 + 0.01 * k) for i in range(60)]
+            for k in range(3)}
+    groups = [RunGroup("cfg", runs, LearnConfig()),
+              RunGroup("short", {"s0": runs["s0"][:30]}, LearnConfig())]
+    curves = [block_curves(g, block=10) for g in groups]
+    for which in ("success", "gp_error"):
+        path = write_seed_band(curves, tmp_path / f"{which}.png", which)
+        img = mpimg.imread(path)
+        assert img.ndim == 3 and img.shape[0] > 100 and img.std() > 0.01
