@@ -11,7 +11,8 @@ Subcommands::
                  [--address ADDR] [--workers N] [--trials N] [--set key=value ...]
                  [--dry-run] [--no-report]
     hgrasp check-gp RUN [RUN ...] [--set key=value ...] [--start T] [--block B]
-    hgrasp review RUN [--print-only]
+    hgrasp review RUN [--trial N] [--object NAME] [--outcome LABEL] [--type TYPE]
+                  [--print-only]
     hgrasp salvage RUN --out NEW
 
 Every error the package raises on purpose (bad configuration, missing assets, a run that
@@ -124,6 +125,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     rev = sub.add_parser("review", help="open the run's Rerun recording in the viewer")
     rev.add_argument("run", metavar="RUN")
+    rev.add_argument("--trial", type=int, metavar="N", help="open the viewer at trial N")
+    rev.add_argument("--object", dest="object_name", metavar="NAME", help="the trials of "
+                     "this object (listed; the viewer opens at the first)")
+    rev.add_argument("--outcome", metavar="LABEL", help="the trials with this outcome "
+                     "(success, slipped, no_contact, collision, ...)")
+    rev.add_argument("--type", dest="grasp_type", metavar="TYPE", help="the trials of this "
+                     "grasp type (precision, power, medium_wrap)")
     rev.add_argument("--print-only", action="store_true",
                      help="only print the recording's path(s)")
 
@@ -411,6 +419,7 @@ def _cmd_review(args: argparse.Namespace) -> int:
 
     with RunStore.open(args.run) as store:
         paths = store.recording_paths()
+        trials = _review_selection(store, args)
     if not paths:
         raise RunStoreError(f"run {args.run!r} has no Rerun recording (it ran with --no-rerun "
                             "or record.rerun=false)")
@@ -441,6 +450,8 @@ def _cmd_review(args: argparse.Namespace) -> int:
         code = proc.wait(timeout=REVIEW_START_WAIT)
     except subprocess.TimeoutExpired:
         print(f"opened {shown} in the Rerun viewer")
+        if trials:
+            _viewer_to_trial(trials[0])
         return 0
     err = (proc.stderr.read().decode(errors="replace").strip().splitlines() or [""])[-1]
     if code == 0:  # the recording went to a viewer that was already running
@@ -453,6 +464,52 @@ def _cmd_review(args: argparse.Namespace) -> int:
 
 #: Seconds ``hgrasp review`` waits to see the viewer it started stay up.
 REVIEW_START_WAIT = 3.0
+#: Seconds it then tries to reach the viewer to move its time cursor.
+REVIEW_CONNECT_WAIT = 20.0
+
+
+def _review_selection(store, args: argparse.Namespace) -> list[int]:  # noqa: ANN001
+    """The trials ``--trial``, ``--object``, ``--outcome`` and ``--type`` select (all
+    given filters at once), printed; empty when none was given."""
+    from hgrasp_torch.environment import GraspType
+
+    filters = {k: v for k, v in (("trial", args.trial), ("object", args.object_name),
+                                 ("outcome", args.outcome), ("type", args.grasp_type))
+               if v is not None}
+    if not filters:
+        return []
+    g = GraspType.parse(args.grasp_type) if args.grasp_type is not None else None
+    picked = [r.trial for r in store.iter_trials()
+              if (args.trial is None or r.trial == args.trial)
+              and (args.object_name is None or r.object == args.object_name)
+              and (args.outcome is None or r.outcome == args.outcome)
+              and (g is None or r.grasp_type == int(g))]
+    what = ", ".join(f"{k} {v}" for k, v in filters.items())
+    if not picked:
+        raise ConfigError(f"no committed trial of {str(store.root)!r} has {what}")
+    listed = ", ".join(map(str, picked[:40])) + (" ..." if len(picked) > 40 else "")
+    print(f"{len(picked)} trials with {what}: {listed}")
+    return picked
+
+
+def _viewer_to_trial(trial: int) -> None:
+    """Moves the running viewer's time cursor to ``trial`` (paused)."""
+    import time
+
+    from rerun.experimental import ViewerClient
+
+    t0 = time.monotonic()
+    while True:
+        try:
+            ViewerClient().set_time("trial", sequence=int(trial), play_state="paused")
+            print(f"the viewer is at trial {trial} (step with the time panel's arrows)")
+            return
+        except Exception as exc:  # noqa: BLE001 - the viewer is still loading the recording
+            if time.monotonic() - t0 > REVIEW_CONNECT_WAIT:
+                print(f"hgrasp review: note: could not move the viewer to trial {trial} "
+                      f"({type(exc).__name__}); drag the time cursor there", file=sys.stderr)
+                return
+            time.sleep(0.5)
 
 
 def _cmd_salvage(args: argparse.Namespace) -> int:

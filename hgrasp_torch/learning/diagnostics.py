@@ -158,6 +158,41 @@ def type_by_object(records: Sequence[TrialRecord], start: int = 0, stop: int | N
 
 
 @dataclass(frozen=True)
+class GroupSuccess:
+    """Successes and outcomes of the trials of one object or one chosen grasp type."""
+
+    name: str
+    trials: int
+    successes: int
+    outcomes: Mapping[str, int]
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.trials if self.trials else math.nan
+
+
+def success_by(records: Sequence[TrialRecord], key: str) -> tuple[GroupSuccess, ...]:
+    """Per object (``key="object"``) or per chosen grasp type (``"grasp_type"``; ``none``
+    for trials that chose none): trials, successes and the outcomes, sorted by name."""
+    if key not in ("object", "grasp_type"):
+        raise ValueError(f"key must be 'object' or 'grasp_type', got {key!r}")
+    groups: dict[str, list[TrialRecord]] = {}
+    for r in records:
+        name = r.object if key == "object" else (_label(r.grasp_type) if r.grasp_type >= 0
+                                                  else "none")
+        groups.setdefault(name, []).append(r)
+    out = []
+    for name in sorted(groups):
+        recs = groups[name]
+        outcomes: dict[str, int] = {}
+        for r in recs:
+            outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
+        out.append(GroupSuccess(name, len(recs), sum(bool(r.success) for r in recs),
+                                dict(sorted(outcomes.items(), key=lambda kv: -kv[1]))))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
 class OwnTypeBlock:
     """One grasp type on its own objects in trials ``start .. stop - 1``."""
 
@@ -261,6 +296,12 @@ def format_diagnostics(records: Sequence[TrialRecord], block: int = 50) -> str:
     for g in sorted({o.grasp_type for o in own}):
         cells = [o for o in own if o.grasp_type == g]
         lines.append(f"  {g:11s} " + "  ".join(f"{o.successes:3d}/{o.tries:<3d}" for o in cells))
+    for key, title in (("object", "object"), ("grasp_type", "chosen grasp type")):
+        lines.append(f"success per {title} (all trials):")
+        for gs in success_by(records, key):
+            outs = ", ".join(f"{k} {v}" for k, v in gs.outcomes.items())
+            lines.append(f"  {gs.name:16s} {gs.successes:4d} / {gs.trials:<4d} "
+                         f"{100 * gs.rate:5.1f} %   {outs}")
     lines.append("tries and successes per object and chosen grasp type (own type marked *):")
     for c in type_by_object(records):
         lines.append(f"  {c.object:16s} {c.grasp_type:11s}{'*' if c.own else ' '} "
@@ -280,12 +321,22 @@ def format_diagnostics(records: Sequence[TrialRecord], block: int = 50) -> str:
 
 
 def write_diagnostics_csv(runs: Mapping[str, Sequence[TrialRecord]], out: pathlib.Path,
-                          block: int = 50) -> tuple[pathlib.Path, pathlib.Path]:
-    """``selection.csv`` (per run and block: success, own type chosen, each type's count)
-    and ``own_type.csv`` (per run, grasp type and block: successes and tries on its own
-    objects) in ``out``; returns their paths."""
+                          block: int = 50) -> tuple[pathlib.Path, pathlib.Path, pathlib.Path]:
+    """``selection.csv`` (per run and block: success, own type chosen, each type's count),
+    ``own_type.csv`` (per run, grasp type and block: successes and tries on its own
+    objects) and ``success_by.csv`` (per run, per object and per chosen grasp type:
+    trials, successes, outcomes) in ``out``; returns their paths."""
     out.mkdir(parents=True, exist_ok=True)
     sel_path, own_path = out / "selection.csv", out / "own_type.csv"
+    by_path = out / "success_by.csv"
+    with open(by_path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["run", "by", "name", "trials", "successes", "outcomes"])
+        for run, recs in runs.items():
+            for key in ("object", "grasp_type"):
+                for gs in success_by(recs, key):
+                    w.writerow([run, key, gs.name, gs.trials, gs.successes,
+                                ";".join(f"{k}={v}" for k, v in gs.outcomes.items())])
     with open(sel_path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["run", "first_trial", "last_trial", "trials", "success_rate",
@@ -300,7 +351,7 @@ def write_diagnostics_csv(runs: Mapping[str, Sequence[TrialRecord]], out: pathli
         for run, recs in runs.items():
             for o in own_type_success(recs, block):
                 w.writerow([run, o.grasp_type, o.start + 1, o.stop, o.successes, o.tries])
-    return sel_path, own_path
+    return sel_path, own_path, by_path
 
 
 @dataclass(frozen=True)

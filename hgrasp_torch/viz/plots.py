@@ -110,15 +110,22 @@ def learning_curves(records: Sequence[TrialRecord], window: int = 20) -> Learnin
 
 
 def plot_curves(curves: Mapping[str, LearningCurves], which: str, ax=None,
-                paper: float | None = None):
-    """Draws ``which`` (``"success_rate"`` or ``"gp_error"``) of several runs on ``ax``."""
+                paper: float | None = None, window: int | None = None):
+    """Draws ``which`` (``"success_rate"`` or ``"gp_error"``) of several runs on ``ax``.
+
+    With ``window``, each curve starts at its ``window``-th trial, where the moving window
+    is full: before it the rate of the first few trials (0 or 100 % after one) is noise.
+    """
     import matplotlib.pyplot as plt
 
     if ax is None:
         _, ax = plt.subplots(figsize=(6, 4))
     for label, c in curves.items():
-        y = getattr(c, which)
-        ax.plot(c.trials, 100 * y if which == "success_rate" else y, label=label)
+        y = np.array(getattr(c, which), dtype=float)
+        if window is not None:
+            y[: max(0, min(window, len(y)) - 1)] = np.nan
+        ax.plot(c.trials, 100 * y if which == "success_rate" else y,
+                label=label if len(curves) <= 12 else None)
     ax.set_xlabel("trial")
     if which == "success_rate":
         ax.set_ylabel("success rate (%)")
@@ -128,7 +135,8 @@ def plot_curves(curves: Mapping[str, LearningCurves], which: str, ax=None,
     else:
         ax.set_ylabel("GP mean absolute error |E[R] - R|")
     ax.grid(alpha=0.3)
-    ax.legend()
+    if len(curves) <= 12:  # a sweep's dozens of runs: the curves over seeds are the legend
+        ax.legend(fontsize=8)
     return ax
 
 
@@ -154,16 +162,16 @@ def write_report(
     curves = {label: learning_curves(recs, window) for label, recs in runs.items()}
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    plot_curves(curves, "success_rate", ax=ax, paper=94.1)
-    ax.set_title(f"Grasp success rate (moving window of {window} trials)")
+    plot_curves(curves, "success_rate", ax=ax, paper=94.1, window=window)
+    ax.set_title(f"Grasp success rate (the last {window} trials)")
     fig.tight_layout()
     success_png = out / "success_rate.png"
     fig.savefig(success_png, dpi=120)
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    plot_curves(curves, "gp_error", ax=ax)
-    ax.set_title(f"GP estimation error (moving window of {window} trials)")
+    plot_curves(curves, "gp_error", ax=ax, window=window)
+    ax.set_title(f"GP estimation error (the last {window} trials)")
     fig.tight_layout()
     gp_png = out / "gp_error.png"
     fig.savefig(gp_png, dpi=120)

@@ -28,8 +28,16 @@ entity                          what
                                 given no robot
 ``world/object/body``           the object's pose through the rollout (its cloud moves
                                 with it)
-``world/contacts``              contacts at closure and their normals, coloured by finger
+``world/object/body/contacts``  contacts at closure and their normals, coloured by finger,
+                                in the object's frame (they move with it through the
+                                rollout; ``world/contacts`` in the world frame for a
+                                trial without a trace)
+``world/outcome``               a label above the object: object, grasp type, outcome
+                                (green on success, red otherwise)
 ``trial/outcome``               a text line: object, grasp type, outcome, R, Q, reason
+``trial/summary``               the trial as a Markdown document: object, grasp types
+                                offered and chosen, the chosen candidate's predicted
+                                return and acquisition value, outcome and reason, R, Q
 ``metrics/R``, ``metrics/Q``    scalars per trial
 ``metrics/success_rate``        running success rate
 ``metrics/gp_error``            running mean absolute GP error
@@ -37,7 +45,14 @@ entity                          what
 
 Timelines: ``trial`` (sequence) for everything; the rollout animation also sits on
 ``sim_time`` (duration), with trial ``i``'s rollout starting at ``i * slot`` seconds
-(``slot`` = 20 s by default, longer than any rollout) so rollouts never overlap there.
+(``slot`` = 2.5 s by default: the default rollout settings make rollouts of at most
+1.8 s, so the timeline has little dead time and rollouts never overlap; a longer rollout
+is warned about once).
+
+Layout: :meth:`RerunTrialLogger.log_setup` sends :func:`review_blueprint` with the
+recording: a large 3D view framed on the table's work area, beside it the trial's summary,
+the learning curves and the text log, the time panel on ``trial``. The plan and the body
+points are hidden in that view (not deleted: tick them on in the viewer's entity tree).
 Per-rollout link poses are sent as columns (one ``send_columns`` per link) so a trial costs a
 few dozen calls, not thousands.
 
@@ -61,12 +76,41 @@ from typing import Any
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 
 from hgrasp_torch.environment import GraspType
 from hgrasp_torch.learning.artifacts import TrialArtifacts
 
-__all__ = ["RerunTrialLogger", "open_run_recording", "TYPE_COLORS", "FINGER_COLORS",
-           "RobotMeshWarning"]
+__all__ = ["RerunTrialLogger", "open_run_recording", "review_blueprint", "TYPE_COLORS",
+           "FINGER_COLORS", "RobotMeshWarning"]
+
+#: Where the review's 3D view looks from and at (world frame, m): the table's work area,
+#: where the objects are placed (about 0.6 m in front of the arm's base), seen from the
+#: side the arm does not come from, a little above.
+EYE_POSITION = (0.78, -0.62, 0.30)
+EYE_TARGET = (0.6, 0.0, 0.08)
+SUCCESS_COLOR = (40, 190, 70)
+FAILURE_COLOR = (220, 50, 50)
+
+
+def review_blueprint(eye_position: Sequence[float] = EYE_POSITION,
+                     look_target: Sequence[float] = EYE_TARGET) -> rrb.Blueprint:
+    """The layout a run's recording opens with: one trial's scene large, what was chosen
+    and how it ended beside it, the learning curves and the text log below that."""
+    scene = rrb.Spatial3DView(
+        name="scene", origin="world",
+        overrides={"world/plan": rrb.EntityBehavior(visible=False)},
+        eye_controls=rrb.EyeControls3D(position=list(eye_position),
+                                       look_target=list(look_target), eye_up=[0, 0, 1]))
+    side = rrb.Vertical(
+        rrb.TextDocumentView(origin="trial/summary", name="trial"),
+        rrb.TimeSeriesView(origin="metrics", name="learning curves"),
+        rrb.TextLogView(origin="trial/outcome", name="trials"),
+        row_shares=[1.1, 1.0, 0.8])
+    return rrb.Blueprint(rrb.Horizontal(scene, side, column_shares=[2.6, 1.0]),
+                         rrb.TimePanel(timeline="trial", play_state="paused",
+                                       state="collapsed"),
+                         collapse_panels=True)
 
 
 class RobotMeshWarning(RuntimeWarning):
@@ -120,6 +164,12 @@ def _pose_columns(translation: np.ndarray, quaternion_xyzw: np.ndarray) -> list[
     ]
 
 
+def _quat_inverse(q_wxyz: np.ndarray) -> np.ndarray:
+    q = np.asarray(q_wxyz, float)
+    q = q / (np.linalg.norm(q) or 1.0)
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
 def _quat_rotate(q_wxyz: np.ndarray, v: np.ndarray) -> np.ndarray:
     w, x, y, z = q_wxyz
     r = np.array([
@@ -155,7 +205,7 @@ class RerunTrialLogger:
     """
 
     def __init__(self, recording: rr.RecordingStream, *, trace_stride: int = 8,
-                 sim_time_slot: float = 20.0, link_box: float = 0.012, robot: Any = None,
+                 sim_time_slot: float = 2.5, link_box: float = 0.012, robot: Any = None,
                  max_triangles: int | None = None) -> None:
         self.rec = recording
         self.trace_stride = max(1, int(trace_stride))
@@ -165,6 +215,7 @@ class RerunTrialLogger:
         self._robot_src = robot
         self._visuals: Any = None  # RobotVisuals once read; False when unreadable
         self._links_logged: dict[str, bool] = {}  # link entity -> draws anything
+        self._warned_slot = False
         #: flush the sink after every trial, so a killed run's recording holds every trial
         #: the database committed (up to the one being logged)
         self.flush_each_trial = True
@@ -186,6 +237,7 @@ class RerunTrialLogger:
                                     color=TYPE_COLORS.get(int(g), (200, 200, 200)))
                   for g in grasp_types]
         rec.log("world/candidates", rr.AnnotationContext(labels), static=True)
+        rec.send_blueprint(review_blueprint(), make_active=True, make_default=True)
 
     # ------------------------------------------------------------------ per trial
     def __call__(self, art: TrialArtifacts) -> None:
@@ -215,6 +267,7 @@ class RerunTrialLogger:
         self._log_candidates(art)
         self._log_plan(art)
         self._log_result(art)
+        self._log_summary(art)
         self._log_metrics(art)
 
     def _log_candidates(self, art: TrialArtifacts) -> None:
@@ -241,7 +294,7 @@ class RerunTrialLogger:
             label = GraspType(int(g)).label if int(g) in TYPE_COLORS else str(int(g))
             rec.log(
                 f"world/candidates/{label}",
-                rr.Points3D(centres[m], colors=colors[m], radii=0.004,
+                rr.Points3D(centres[m], colors=colors[m], radii=0.005,
                             class_ids=np.full(int(m.sum()), int(g)),
                             labels=[f"{label} U={v:.3g}" for v in vals[m]], show_labels=False),
             )
@@ -253,8 +306,12 @@ class RerunTrialLogger:
             g = int(types[art.chosen])
             label = GraspType(g).label if g in TYPE_COLORS else str(g)
             cols = [FINGER_COLORS.get(f, (255, 255, 255)) for f in art.fingers]
+            # one label for the chosen candidate (per-finger labels overlap into a smear)
             rec.log("world/chosen", rr.Points3D(c[:, :3], colors=cols, radii=0.006,
-                                                labels=[f"{label}: {f}" for f in art.fingers]))
+                                                show_labels=False))
+            rec.log("world/chosen/label", rr.Points3D(
+                [c[:, :3].mean(axis=0) + [0.0, 0.0, 0.03]], radii=0.0, colors=[cols[0]],
+                labels=[f"chosen: {label} U={vals[art.chosen]:.3g}"], show_labels=True))
             rec.log("world/chosen/normals", rr.Arrows3D(origins=c[:, :3], vectors=0.03 * c[:, 3:6],
                                                         colors=cols))
         else:
@@ -284,18 +341,64 @@ class RerunTrialLogger:
         text = (f"trial {r.trial}: {r.object} {g_label} -> {r.outcome} R={r.ret:.3f} "
                 f"Q={r.quality:.3f}" + (f" ({r.reason})" if r.reason else ""))
         rec.log("trial/outcome", rr.TextLog(text, level=level))
+        obs = art.observation
+        if obs is not None and obs.points is not None and len(obs.points):
+            pts = np.asarray(obs.points, float)
+            top = pts.mean(axis=0)
+            top[2] = pts[:, 2].max() + 0.10
+            rec.log("world/outcome", rr.Points3D(
+                [top], radii=0.0, colors=[SUCCESS_COLOR if r.success else FAILURE_COLOR],
+                labels=[f"{r.object} · {g_label} · {r.outcome}"], show_labels=True))
+        else:
+            rec.log("world/outcome", rr.Clear(recursive=False))
+        moving = res is not None and res.trace is not None and \
+            len(np.asarray(res.trace.object_positions))
         if res is not None and res.contacts is not None and len(res.contacts.points):
             cs = res.contacts
-            cols = [FINGER_COLORS.get(f, (255, 255, 255)) for f in cs.fingers]
             pts = np.asarray(cs.points, float)
-            rec.log("world/contacts", rr.Points3D(pts, colors=cols, radii=0.004,
-                                                  labels=list(cs.fingers), show_labels=False))
-            rec.log("world/contacts/normals", rr.Arrows3D(
-                origins=pts, vectors=0.02 * np.asarray(cs.normals, float), colors=cols))
+            nrm = np.asarray(cs.normals, float)
+            where = "world/contacts"
+            if moving:  # in the object's frame, so they go where the object goes
+                tr = res.trace
+                p0 = np.asarray(tr.object_positions, float)[0]
+                q0 = np.asarray(tr.object_quaternions, float)[0]
+                q0_inv = _quat_inverse(q0)
+                pts, nrm = _quat_rotate(q0_inv, pts - p0), _quat_rotate(q0_inv, nrm)
+                where = "world/object/body/contacts"
+                rec.log("world/contacts", rr.Clear(recursive=True))
+            else:
+                rec.log("world/object/body/contacts", rr.Clear(recursive=True))
+            cols = [FINGER_COLORS.get(f, (255, 255, 255)) for f in cs.fingers]
+            rec.log(where, rr.Points3D(pts, colors=cols, radii=0.004, labels=list(cs.fingers),
+                                       show_labels=False))
+            rec.log(f"{where}/normals", rr.Arrows3D(origins=pts, vectors=0.02 * nrm,
+                                                    colors=cols))
         else:
             rec.log("world/contacts", rr.Clear(recursive=True))
+            rec.log("world/object/body/contacts", rr.Clear(recursive=True))
         if res is not None and res.trace is not None:
             self._log_trace(art)
+
+    def _log_summary(self, art: TrialArtifacts) -> None:
+        r = art.record
+        types = np.asarray(art.candidate_types, dtype=int).reshape(-1)
+        offered = ", ".join(f"{GraspType(int(g)).label} {int((types == g).sum())}"
+                            for g in np.unique(types) if int(g) in TYPE_COLORS) or "none"
+        chosen = GraspType(r.grasp_type).label if r.grasp_type in TYPE_COLORS else "none"
+        verdict = "**success**" if r.success else f"**{r.outcome}**"
+        lines = [
+            f"## trial {r.trial}: {r.object}",
+            "",
+            f"- outcome: {verdict}" + (f" — {r.reason}" if r.reason else ""),
+            f"- grasp type chosen: **{chosen}** (candidates offered: {offered})",
+            f"- predicted return: {_num(r.pred_mean)} ± {_num(r.pred_std)}; acquisition "
+            f"value {_num(r.acq_value)}",
+            f"- return R = {_num(r.ret)}, quality Q = {_num(r.quality)}, force closure: "
+            f"{'yes' if r.force_closure else 'no'}, lifted {100 * float(r.lift_height):.1f} cm",
+            f"- running success rate {_num(100 * art.success_rate, '.1f')} %",
+        ]
+        self.rec.log("trial/summary", rr.TextDocument("\n".join(lines),
+                                                      media_type=rr.MediaType.MARKDOWN))
 
     def _log_trace(self, art: TrialArtifacts) -> None:
         rec = self.rec
@@ -305,6 +408,12 @@ class RerunTrialLogger:
         if len(times) == 0:
             return
         i = int(art.record.trial)
+        if times[-1] - times[0] > self.slot and not self._warned_slot:
+            self._warned_slot = True
+            warnings.warn(f"a rollout of {times[-1] - times[0]:.2f} s is longer than the "
+                          f"recording's sim_time slot of {self.slot:.2f} s: rollouts overlap "
+                          "on sim_time (pass a larger sim_time_slot)", RuntimeWarning,
+                          stacklevel=2)
         t_abs = i * self.slot + (times - times[0])
         index = [rr.TimeColumn("trial", sequence=np.full(len(times), i)),
                  rr.TimeColumn("sim_time", duration=t_abs)]
@@ -334,9 +443,7 @@ class RerunTrialLogger:
             translation=opos, quaternion=_xyzw(oq)))
         if obs is not None and obs.points is not None and len(obs.points) and len(opos):
             # The cloud in the object's frame at the first trace sample, so it moves with it.
-            q0 = oq[0] / (np.linalg.norm(oq[0]) or 1.0)
-            q0_inv = np.array([q0[0], -q0[1], -q0[2], -q0[3]])
-            local = _quat_rotate(q0_inv, np.asarray(obs.points, float) - opos[0])
+            local = _quat_rotate(_quat_inverse(oq[0]), np.asarray(obs.points, float) - opos[0])
             rec.set_time("sim_time", duration=t_abs[0])
             rec.log("world/object/body/cloud", rr.Points3D(local, colors=[(230, 200, 80)],
                                                            radii=0.0025))
@@ -414,6 +521,11 @@ class RerunTrialLogger:
             rec.log("metrics/success_rate", rr.Scalars(float(art.success_rate)))
         if math.isfinite(art.gp_error):
             rec.log("metrics/gp_error", rr.Scalars(float(art.gp_error)))
+
+
+def _num(x: float, fmt: str = ".3g") -> str:
+    x = float(x)
+    return format(x, fmt) if math.isfinite(x) else "–"
 
 
 def _read_visuals(src: Any, max_triangles: int | None) -> Any:

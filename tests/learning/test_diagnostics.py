@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from hgrasp_torch.environment import GraspType
@@ -101,5 +102,35 @@ def test_seed_table_and_text(tmp_path):
     text = format_seed_table(rows)
     assert "mean of 2" in text and "37.5%" in text  # mean of 50 % and 25 % in the last 100
     assert "own type" in format_diagnostics(_run(), block=5)
-    sel, own = write_diagnostics_csv({"x": _run()}, tmp_path, block=5)
+    sel, own, _ = write_diagnostics_csv({"x": _run()}, tmp_path, block=5)
     assert sel.read_text().count("\n") == 3 and own.is_file()
+
+
+def test_success_by_object_and_type_counts_the_store(tmp_path):
+    """The report's per-object and per-type table, against counts taken from the store."""
+    from collections import Counter
+
+    from hgrasp_torch.learning.diagnostics import success_by, write_diagnostics_csv
+    from hgrasp_torch.learning.store import RunStore
+
+    rng = np.random.default_rng(4)
+    objects, outcomes = ["P1", "M2", "W1"], ["success", "slipped", "no_contact", "collision"]
+    with RunStore.create(tmp_path / "run", "seed: 0\n") as store:
+        for i in range(60):
+            out = outcomes[int(rng.integers(4))]
+            store.commit_trial(TrialRecord(trial=i, object=objects[int(rng.integers(3))],
+                                           grasp_type=int(rng.integers(-1, 3)),
+                                           success=out == "success", outcome=out), None)
+        recs = store.trials()
+    for key in ("object", "grasp_type"):
+        rows = {g.name: g for g in success_by(recs, key)}
+        name = (lambda r: r.object) if key == "object" else (
+            lambda r: GraspType(r.grasp_type).label if r.grasp_type >= 0 else "none")
+        assert sum(g.trials for g in rows.values()) == len(recs)
+        for n, g in rows.items():
+            mine = [r for r in recs if name(r) == n]
+            assert g.trials == len(mine) and g.successes == sum(r.success for r in mine)
+            assert g.outcomes == Counter(r.outcome for r in mine)
+    by = write_diagnostics_csv({"run": recs}, tmp_path / "rep")[2]
+    lines = by.read_text().splitlines()
+    assert len(lines) == 1 + len(success_by(recs, "object")) + len(success_by(recs, "grasp_type"))

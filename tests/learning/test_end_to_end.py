@@ -34,7 +34,7 @@ pytest.importorskip("hgrasp_torch.sim")
 
 from hgrasp_torch.cli import main as hgrasp  # noqa: E402
 from hgrasp_torch.learning.config import config_from_dict  # noqa: E402
-from hgrasp_torch.learning.store import RunStore  # noqa: E402
+from hgrasp_torch.learning.store import RunStore, read_trials  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -237,8 +237,14 @@ def test_recording_holds_the_trials(base_run):
     texts = [v[0] for _, v in rec.values("/trial/outcome", "TextLog:text")]
     assert all(t.startswith(f"trial {r.trial}: {r.object}") for t, r in zip(texts, recs,
                                                                            strict=True))
-    if any(r.outcome in ("success", "slipped") for r in recs):
-        assert "/world/contacts" in rec.rows
+    if any(r.outcome in ("success", "slipped") for r in recs):  # held: contacts in its frame
+        assert rec.values("/world/object/body/contacts", "Points3D:positions")
+    # the summary panel of each trial says what the store says
+    docs = [v[0] for _, v in rec.values("/trial/summary", "TextDocument:text")]
+    assert len(docs) == len(recs)
+    for doc, r in zip(docs, recs, strict=True):
+        assert doc.startswith(f"## trial {r.trial}: {r.object}")
+        assert (r.outcome if not r.success else "success") in doc
 
 
 def test_report_and_review_of_the_base_run(base_run, capsys, tmp_path):
@@ -246,6 +252,17 @@ def test_report_and_review_of_the_base_run(base_run, capsys, tmp_path):
     assert (tmp_path / "rep" / "success_rate.png").stat().st_size > 1000
     assert hgrasp(["review", str(base_run), "--print-only"]) == 0
     assert capsys.readouterr().out.strip().endswith("run.rrd")
+    # the trials of one object with one outcome, as the store has them
+    recs = read_trials(base_run)
+    obj, outcome = recs[-1].object, recs[-1].outcome
+    want = [r.trial for r in recs if r.object == obj and r.outcome == outcome]
+    assert hgrasp(["review", str(base_run), "--object", obj, "--outcome", outcome,
+                   "--print-only"]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first == (f"{len(want)} trials with object {obj}, outcome {outcome}: "
+                     + ", ".join(map(str, want)))
+    assert hgrasp(["review", str(base_run), "--object", "no such object"]) == 2
+    assert "no committed trial" in capsys.readouterr().err
 
 
 def test_eval_of_the_base_run_on_a_user_object(base_run, capsys):

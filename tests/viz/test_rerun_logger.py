@@ -6,6 +6,8 @@ tests/learning/test_end_to_end.py checks the recording of a real simulated run.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -26,7 +28,7 @@ from hgrasp_torch.viz.rerun_logger import RerunTrialLogger, _viridis, _xyzw, ope
 def _artifacts(i: int, rng: np.random.Generator, *, with_result: bool = True) -> TrialArtifacts:
     T, L = 40, 5
     trace = RolloutTrace(
-        times=np.linspace(0.0, 4.0, T), link_names=tuple(f"link {k}" for k in range(L)),
+        times=np.linspace(0.0, 1.8, T), link_names=tuple(f"link {k}" for k in range(L)),
         positions=rng.normal(size=(T, L, 3)), quaternions=np.tile([1.0, 0, 0, 0], (T, L, 1)),
         object_positions=rng.normal(size=(T, 3)),
         object_quaternions=np.tile([0.0, 0, 0, 1.0], (T, 1)))
@@ -62,7 +64,8 @@ def test_recording_holds_the_expected_entities(tmp_path):
         "/world/candidates/power", "/world/candidates/medium_wrap", "/world/chosen",
         "/world/chosen/normals", "/world/plan/path", "/world/plan/body_points",
         "/world/robot/link_0", "/world/robot/link_0/shape", "/world/object/body",
-        "/world/contacts", "/world/contacts/normals", "/trial/outcome", "/metrics/R",
+        "/world/object/body/contacts", "/world/object/body/contacts/normals",
+        "/trial/outcome", "/trial/summary", "/world/outcome", "/metrics/R",
         "/metrics/Q", "/metrics/success_rate", "/metrics/gp_error",
     }
     assert expected <= set(c.entity_paths)
@@ -73,13 +76,70 @@ def test_recording_holds_the_expected_entities(tmp_path):
     # link transforms: 10 samples per rollout (stride 4 of 40) for the 3 rollouts
     assert c.rows["/world/robot/link_0"] == 30
     assert {"trial", "sim_time"} <= c.timelines["/world/robot/link_0"]
-    # sim_time slots do not overlap: trial 2's samples start at 2 * 20 s
+    # sim_time slots fit the rollouts and do not overlap: trial 2's samples start at
+    # 2 * 2.5 s, and each rollout of 1.8 s ends before the next slot
+    slot = int(logger.slot * 1e9)
     times = [t for t, _ in c.values("/world/robot/link_0", "Transform3D:translation",
                                     index="sim_time")]
-    assert min(times) == 0 and max(times) < 60e9 and sorted(times) == times
-    assert any(abs(t - 40e9) < 1 for t in times)
+    assert min(times) == 0 and max(times) < 3 * slot and sorted(times) == times
+    assert any(abs(t - 2 * slot) < 1 for t in times)
+    assert all(t % slot <= 1.8e9 + 1 for t in times)
     texts = [v[0] for _, v in c.values("/trial/outcome", "TextLog:text")]
     assert texts[1].startswith("trial 1: P1 power -> success")
+    # the summary of each trial and a label of its outcome in the scene
+    docs = [v[0] for _, v in c.values("/trial/summary", "TextDocument:text")]
+    assert len(docs) == 4 and docs[1].startswith("## trial 1: P1")
+    assert "grasp type chosen: **power**" in docs[1] and "outcome: **success**" in docs[1]
+    labels = [v[0] for _, v in c.values("/world/outcome", "Points3D:labels")]
+    assert labels[1] == "P1 · power · success"
+
+
+def test_contacts_move_with_the_object(tmp_path):
+    """Contacts are logged in the object's frame at the rollout's first sample: put back
+    by that pose they are where the rollout read them (world frame)."""
+    from scipy.spatial.transform import Rotation
+
+    path = tmp_path / "run.rrd"
+    rec = open_run_recording(str(path), "rec-2")
+    logger = RerunTrialLogger(rec, trace_stride=4)
+    art = _artifacts(1, np.random.default_rng(3))
+    q = Rotation.from_euler("xyz", [0.3, -0.2, 1.1]).as_quat()  # x, y, z, w
+    tr = art.result.trace
+    object_q = np.tile([q[3], q[0], q[1], q[2]], (len(tr.times), 1))  # w, x, y, z
+    trace = dataclasses.replace(tr, object_quaternions=object_q)
+    art = dataclasses.replace(art, result=dataclasses.replace(art.result, trace=trace))
+    logger(art)
+    rec.flush()
+    rec.disconnect()
+    c = read_recording(path)
+    (local,) = [np.asarray(v) for _, v in c.values("/world/object/body/contacts",
+                                                   "Points3D:positions")]
+    back = Rotation.from_quat(q).apply(local) + np.asarray(trace.object_positions)[0]
+    np.testing.assert_allclose(back, art.result.contacts.points, atol=1e-5)
+    assert "/world/contacts" not in c.entity_paths or not c.values(
+        "/world/contacts", "Points3D:positions")
+
+
+def test_recording_opens_with_the_review_layout(tmp_path):
+    """The blueprint travels in the recording file (a store of its own kind)."""
+    import subprocess
+
+    from hgrasp_torch.viz.session import _rerun_cli
+
+    path = tmp_path / "run.rrd"
+    rec = open_run_recording(str(path), "rec-bp")
+    RerunTrialLogger(rec).log_setup()
+    rec.flush()
+    rec.disconnect()
+    out = subprocess.run([*_rerun_cli(), "rrd", "print", str(path)], capture_output=True,
+                         text=True, env={**__import__("os").environ, "RERUN_ANALYTICS": "off"})
+    assert out.returncode == 0, out.stderr
+    text = out.stdout
+    assert "BlueprintActivationCommand(StoreId(Blueprint" in text and "make_active: true" in text
+    assert text.count("ViewBlueprint:class_identifier") == 4  # 3D, summary, curves, log
+    assert "/time_panel" in text and "EyeControls3D:position" in text
+    # the plan is hidden in the 3D view, not left out of the recording
+    assert "overrides/world/plan/visualizers - data columns: [EntityBehavior:visible]" in text
 
 
 def test_chosen_and_candidate_colours():
