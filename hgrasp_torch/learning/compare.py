@@ -19,7 +19,7 @@ import pathlib
 import re
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -36,6 +36,7 @@ __all__ = [
     "expand_runs",
     "group_runs",
     "welch_t_test",
+    "paired_t_test",
     "compare_groups",
     "format_tests",
     "write_tests_csv",
@@ -58,11 +59,13 @@ class RunGroup:
         label: the configuration's name in tables and legends.
         runs: run label -> its committed trials.
         config: the configuration of its first run (the runs differ in their seed).
+        seeds: run label -> its seed (empty when not known).
     """
 
     label: str
     runs: Mapping[str, Sequence[TrialRecord]]
     config: LearnConfig
+    seeds: Mapping[str, int] = field(default_factory=dict)
 
     def rows(self) -> tuple[SeedRow, ...]:
         return seed_table(self.runs)
@@ -126,17 +129,19 @@ def group_runs(runs: Sequence[pathlib.Path]) -> list[RunGroup]:
     for (parent, name), members in keyed.items():
         label = name if names.count(name) == 1 else f"{parent.name}/{name}"
         records: dict[str, Sequence[TrialRecord]] = {}
+        seeds: dict[str, int] = {}
         config = None
         for run in members:
             with RunStore.open(run) as store:
                 recs = store.trials()
-                if config is None:
-                    config = config_from_dict(yaml.safe_load(store.config_yaml) or {})
+                own = config_from_dict(yaml.safe_load(store.config_yaml) or {})
+            config = config or own
             if not recs:
                 raise RunStoreError(f"run {str(run)!r} has no committed trials yet")
-            records[run.name if run_names.count(run.name) == 1 else str(run)] = recs
+            key = run.name if run_names.count(run.name) == 1 else str(run)
+            records[key], seeds[key] = recs, own.seed
         assert config is not None
-        groups.append(RunGroup(label, records, config))
+        groups.append(RunGroup(label, records, config, seeds))
     return groups
 
 
@@ -154,6 +159,10 @@ class WelchTest:
         t, df, p: the statistic, the Welch-Satterthwaite degrees of freedom and the
             two-sided p-value (NaN where undefined: fewer than two seeds in a group, or no
             spread in either).
+        paired_n, paired_t, paired_p: the paired t-test over the seeds both groups ran
+            (runs of one seed share demonstrations and scenes, so the seed-by-seed
+            difference removes what the seeds have in common); NaN with fewer than two
+            common seeds or no spread in the differences.
     """
 
     a: str
@@ -165,6 +174,9 @@ class WelchTest:
     t: float
     df: float
     p: float
+    paired_n: int = 0
+    paired_t: float = math.nan
+    paired_p: float = math.nan
 
     def significant(self, level: float = 0.05) -> bool:
         return math.isfinite(self.p) and self.p < level
@@ -186,6 +198,18 @@ def welch_t_test(x: Sequence[float], y: Sequence[float]) -> tuple[float, float, 
     return float(t), float(df), float(2.0 * stats.t.sf(abs(t), df))
 
 
+def paired_t_test(x: Sequence[float], y: Sequence[float]) -> tuple[float, float]:
+    """The two-sided paired t-test of ``x - y``: ``(t, p)`` (NaN when undefined)."""
+    from scipy import stats
+
+    d = np.asarray([a - b for a, b in zip(x, y, strict=True)
+                    if math.isfinite(a) and math.isfinite(b)], dtype=float)
+    if len(d) < 2 or d.std(ddof=1) == 0.0:
+        return math.nan, math.nan
+    t = d.mean() / (d.std(ddof=1) / math.sqrt(len(d)))
+    return float(t), float(2.0 * stats.t.sf(abs(t), len(d) - 1))
+
+
 def compare_groups(groups: Sequence[RunGroup], metrics: Sequence[str] = tuple(METRICS)
                    ) -> list[WelchTest]:
     """Welch t-tests between every two groups whose configurations differ in exactly one
@@ -199,11 +223,16 @@ def compare_groups(groups: Sequence[RunGroup], metrics: Sequence[str] = tuple(ME
                 continue
             ((key, (va, vb)),) = diff.items()
             rows_a, rows_b = ga.rows(), gb.rows()
+            seed_a = {ga.seeds[r.run]: r for r in rows_a if r.run in ga.seeds}
+            seed_b = {gb.seeds[r.run]: r for r in rows_b if r.run in gb.seeds}
+            common = sorted(set(seed_a) & set(seed_b))
             for m in metrics:
                 x = tuple(getattr(r, m) for r in rows_a)
                 y = tuple(getattr(r, m) for r in rows_b)
+                pt, pp = paired_t_test([getattr(seed_a[s], m) for s in common],
+                                       [getattr(seed_b[s], m) for s in common])
                 tests.append(WelchTest(ga.label, gb.label, (key, va, vb), m, x, y,
-                                       *welch_t_test(x, y)))
+                                       *welch_t_test(x, y), len(common), pt, pp))
     return tests
 
 
@@ -225,7 +254,8 @@ def format_tests(tests: Sequence[WelchTest], level: float = 0.05) -> str:
     lines = [f"Welch t-tests between configurations that differ in one setting "
              f"(two-sided, {100 * level:g} % level):",
              f"  {'A':22s} {'B':22s} {'setting':22s} {'figure':9s} {'A mean+-sd':>13s} "
-             f"{'B mean+-sd':>13s} {'t':>7s} {'df':>6s} {'p':>7s}"]
+             f"{'B mean+-sd':>13s} {'t':>7s} {'df':>6s} {'p':>7s}  (Welch; then paired "
+             f"over the common seeds)"]
     for t in tests:
         fig = "last 100" if t.metric == "last_100" else t.metric
         verdict = "significant" if t.significant(level) else "not significant"
@@ -235,7 +265,9 @@ def format_tests(tests: Sequence[WelchTest], level: float = 0.05) -> str:
             f"  {t.a:22s} {t.b:22s} {t.differs[0]:22s} {fig:9s} "
             f"{100 * _mean(t.x):5.1f}+-{100 * _sd(t.x):5.1f} "
             f"{100 * _mean(t.y):5.1f}+-{100 * _sd(t.y):5.1f} {t.t:7.2f} {t.df:6.1f} "
-            f"{t.p:7.4f}  {verdict} (n = {len(t.x)}, {len(t.y)})")
+            f"{t.p:7.4f}  {verdict} (n = {len(t.x)}, {len(t.y)}); paired: "
+            + (f"t {t.paired_t:.2f}, p {t.paired_p:.4f} ({t.paired_n} seeds)"
+               if math.isfinite(t.paired_p) else f"undefined ({t.paired_n} seeds)"))
     return "\n".join(lines)
 
 
@@ -243,11 +275,13 @@ def write_tests_csv(tests: Sequence[WelchTest], path: pathlib.Path) -> pathlib.P
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["a", "b", "setting", "value_a", "value_b", "metric", "n_a", "n_b",
-                    "mean_a", "sd_a", "mean_b", "sd_b", "t", "df", "p"])
+                    "mean_a", "sd_a", "mean_b", "sd_b", "t", "df", "p", "paired_n",
+                    "paired_t", "paired_p"])
         for t in tests:
             w.writerow([t.a, t.b, t.differs[0], t.differs[1], t.differs[2], t.metric,
                         len(t.x), len(t.y), _g(_mean(t.x)), _g(_sd(t.x)), _g(_mean(t.y)),
-                        _g(_sd(t.y)), _g(t.t), _g(t.df), _g(t.p)])
+                        _g(_sd(t.y)), _g(t.t), _g(t.df), _g(t.p),
+                        t.paired_n, _g(t.paired_t), _g(t.paired_p)])
     return path
 
 

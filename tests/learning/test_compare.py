@@ -107,6 +107,11 @@ def test_the_paper_pairs_are_the_configurations_one_setting_apart(sweep_dir):
         ref = stats.ttest_ind(t.x, t.y, equal_var=False)
         np.testing.assert_allclose([t.t, t.p], [ref.statistic, ref.pvalue], rtol=1e-10)
         np.testing.assert_allclose(t.df, ref.df, rtol=1e-10)
+        # the runs are in seed order in both groups: the paired test matches seed to seed
+        paired = stats.ttest_rel(t.x, t.y)
+        assert t.paired_n == SEEDS
+        np.testing.assert_allclose([t.paired_t, t.paired_p],
+                                   [paired.statistic, paired.pvalue], rtol=1e-10)
 
 
 def test_welch_matches_scipy_and_holds_its_level():
@@ -121,6 +126,25 @@ def test_welch_matches_scipy_and_holds_its_level():
     # undefined without two seeds or without spread
     assert all(math.isnan(v) for v in welch_t_test([1.0], [0.0, 1.0]))
     assert all(math.isnan(v) for v in welch_t_test([1.0, 1.0], [0.5, 0.5]))
+
+
+def test_the_paired_test_pairs_by_seed_not_by_position():
+    from hgrasp_torch.learning.compare import RunGroup
+    from hgrasp_torch.learning.config import LearnConfig
+
+    def recs(p):
+        return [TrialRecord(trial=i, success=i < 100 * p) for i in range(100)]
+
+    a = RunGroup("a", {"a_s0": recs(0.9), "a_s1": recs(0.5), "a_s2": recs(0.7)},
+                 LearnConfig(), {"a_s0": 0, "a_s1": 1, "a_s2": 2})
+    b = RunGroup("b", {"b_s2": recs(0.6), "b_s0": recs(0.85), "b_s1": recs(0.41),
+                       "b_s7": recs(0.1)},
+                 load_config(None, ["policy.method=rwr"]),
+                 {"b_s2": 2, "b_s0": 0, "b_s1": 1, "b_s7": 7})
+    (t,) = compare_groups([a, b], metrics=("overall",))
+    assert t.paired_n == 3  # seed 7 has no partner
+    ref = stats.ttest_rel([0.9, 0.5, 0.7], [0.85, 0.41, 0.6])
+    np.testing.assert_allclose([t.paired_t, t.paired_p], [ref.statistic, ref.pvalue])
 
 
 def test_block_curves_are_the_seeds_mean_and_spread(sweep_dir):
