@@ -360,10 +360,9 @@ def _write_report(run_dirs: Sequence[pathlib.Path], out: pathlib.Path, *, window
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from hgrasp_torch.learning.sweep import plan_sweep, run_sweep
+    from hgrasp_torch.learning.sweep import check_backend, plan_sweep, run_sweep
 
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError(f"--workers: expected a number >= 1, got {args.workers}")
+    check_backend(args.backend, args.workers, args.address)
     out = pathlib.Path(args.out)
     seeds = [s for group in args.seeds for s in group]
     plan = plan_sweep(args.configs, seeds, out, trials=args.trials,
@@ -479,7 +478,7 @@ def _review_selection(store, args: argparse.Namespace) -> list[int]:  # noqa: AN
     if not filters:
         return []
     g = GraspType.parse(args.grasp_type) if args.grasp_type is not None else None
-    picked = [r.trial for r in store.iter_trials()
+    picked = [r.trial for r in store.trials(candidates=False)
               if (args.trial is None or r.trial == args.trial)
               and (args.object_name is None or r.object == args.object_name)
               and (args.outcome is None or r.outcome == args.outcome)

@@ -182,32 +182,35 @@ class WelchTest:
         return math.isfinite(self.p) and self.p < level
 
 
+def _finite(v: Sequence[float]) -> np.ndarray:
+    return np.asarray([x for x in v if math.isfinite(x)], dtype=float)
+
+
 def welch_t_test(x: Sequence[float], y: Sequence[float]) -> tuple[float, float, float]:
-    """Welch's unequal-variance t-test of two samples: ``(t, df, two-sided p)``."""
+    """Welch's unequal-variance t-test of two samples (SciPy's ``ttest_ind``):
+    ``(t, df, two-sided p)``, NaN with fewer than two finite values in a sample or no
+    spread in either."""
     from scipy import stats
 
-    a = np.asarray([v for v in x if math.isfinite(v)], dtype=float)
-    b = np.asarray([v for v in y if math.isfinite(v)], dtype=float)
-    if len(a) < 2 or len(b) < 2:
+    a, b = _finite(x), _finite(y)
+    if len(a) < 2 or len(b) < 2 or a.var(ddof=1) + b.var(ddof=1) == 0.0:
         return math.nan, math.nan, math.nan
-    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
-    if va + vb == 0.0:
-        return math.nan, math.nan, math.nan
-    t = (a.mean() - b.mean()) / math.sqrt(va + vb)
-    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
-    return float(t), float(df), float(2.0 * stats.t.sf(abs(t), df))
+    r = stats.ttest_ind(a, b, equal_var=False)
+    return float(r.statistic), float(r.df), float(r.pvalue)
 
 
 def paired_t_test(x: Sequence[float], y: Sequence[float]) -> tuple[float, float]:
-    """The two-sided paired t-test of ``x - y``: ``(t, p)`` (NaN when undefined)."""
+    """The two-sided paired t-test of ``x`` against ``y`` (SciPy's ``ttest_rel``) over the
+    pairs where both are finite: ``(t, p)``, NaN with fewer than two pairs or no spread
+    in the differences."""
     from scipy import stats
 
-    d = np.asarray([a - b for a, b in zip(x, y, strict=True)
-                    if math.isfinite(a) and math.isfinite(b)], dtype=float)
+    pairs = [(a, b) for a, b in zip(x, y, strict=True) if math.isfinite(a) and math.isfinite(b)]
+    d = np.asarray([a - b for a, b in pairs], dtype=float)
     if len(d) < 2 or d.std(ddof=1) == 0.0:
         return math.nan, math.nan
-    t = d.mean() / (d.std(ddof=1) / math.sqrt(len(d)))
-    return float(t), float(2.0 * stats.t.sf(abs(t), len(d) - 1))
+    r = stats.ttest_rel([a for a, _ in pairs], [b for _, b in pairs])
+    return float(r.statistic), float(r.pvalue)
 
 
 def compare_groups(groups: Sequence[RunGroup], metrics: Sequence[str] = tuple(METRICS)
@@ -237,13 +240,13 @@ def compare_groups(groups: Sequence[RunGroup], metrics: Sequence[str] = tuple(ME
 
 
 def _mean(v: Sequence[float]) -> float:
-    f = [x for x in v if math.isfinite(x)]
-    return float(np.mean(f)) if f else math.nan
+    f = _finite(v)
+    return float(f.mean()) if len(f) else math.nan
 
 
 def _sd(v: Sequence[float]) -> float:
-    f = [x for x in v if math.isfinite(x)]
-    return float(np.std(f, ddof=1)) if len(f) > 1 else math.nan
+    f = _finite(v)
+    return float(f.std(ddof=1)) if len(f) > 1 else math.nan
 
 
 def format_tests(tests: Sequence[WelchTest], level: float = 0.05) -> str:
@@ -295,12 +298,14 @@ def _g(x: float) -> str:
 class BlockCurves:
     """A group's success rate and GP error per block of trials over its seeds.
 
-    Every array has one entry per block (NaN where no seed reached it); ``seeds`` counts
+    ``block`` trials a block (the last may be shorter). Every array has one entry per
+    block (NaN where no seed reached it); ``seeds`` counts
     the runs with trials in the block. ``success_*`` are rates in [0, 1]; ``gp_error_*``
     the mean ``|E[R] - R|`` of the block's trials with a prediction.
     """
 
     label: str
+    block: int
     start: np.ndarray
     stop: np.ndarray
     seeds: np.ndarray
@@ -326,7 +331,7 @@ def block_curves(group: RunGroup, block: int = 20) -> BlockCurves:
     with warnings.catch_warnings():  # blocks no seed reached are all NaN
         warnings.simplefilter("ignore", RuntimeWarning)
         return BlockCurves(
-            group.label, start, np.minimum(start + block, n), np.isfinite(succ).sum(0),
+            group.label, block, start, np.minimum(start + block, n), np.isfinite(succ).sum(0),
             np.nanmean(succ, 0), np.nanstd(succ, 0), np.nanmin(succ, 0), np.nanmax(succ, 0),
             np.nanmean(err, 0), np.nanstd(err, 0))
 

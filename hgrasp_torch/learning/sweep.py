@@ -43,7 +43,8 @@ from hgrasp_torch.learning.config import (
     load_config,
 )
 
-__all__ = ["SweepRun", "RunOutcome", "SweepResult", "plan_sweep", "run_sweep", "BACKENDS"]
+__all__ = ["SweepRun", "RunOutcome", "SweepResult", "plan_sweep", "check_backend", "run_sweep",
+           "BACKENDS"]
 
 BACKENDS = ("local", "ray")
 
@@ -247,10 +248,11 @@ def _describe_failure(code: int, tail: str) -> str:
 
 def _finished_line(run: SweepRun) -> str:
     from hgrasp_torch.learning.diagnostics import seed_table
-    from hgrasp_torch.learning.store import read_trials
+    from hgrasp_torch.learning.store import RunStore
 
     try:
-        recs = read_trials(run.run_dir)
+        with RunStore.open(run.run_dir) as store:
+            recs = store.trials(candidates=False)
     except (RunStoreError, OSError) as exc:
         return f"its store cannot be read back ({exc})"
     row = seed_table({run.name: recs})[0]
@@ -261,6 +263,20 @@ def _finished_line(run: SweepRun) -> str:
 
 
 # ------------------------------------------------------------------------- the sweep
+
+def check_backend(backend: str, workers: int | None, address: str | None) -> None:
+    """Checks the options of :func:`run_sweep` (before a sweep is planned).
+
+    Raises:
+        ConfigError: an unknown backend, ``workers < 1``, or ``address`` without Ray.
+    """
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers: expected a number >= 1, got {workers}")
+    if address is not None and backend != "ray":
+        raise ConfigError("--address is the address of a Ray cluster: give --backend ray")
+
 
 def run_sweep(plan: Sequence[SweepRun], out: str | os.PathLike[str], *,
               backend: str = "local", workers: int | None = None,
@@ -282,12 +298,7 @@ def run_sweep(plan: Sequence[SweepRun], out: str | os.PathLike[str], *,
         ConfigError: an unknown backend, ``workers < 1``, ``address`` without Ray, or Ray
             not installed.
     """
-    if backend not in BACKENDS:
-        raise ConfigError(f"--backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
-    if workers is not None and workers < 1:
-        raise ConfigError(f"--workers: expected a number >= 1, got {workers}")
-    if address is not None and backend != "ray":
-        raise ConfigError("--address is the address of a Ray cluster: give --backend ray")
+    check_backend(backend, workers, address)
     say = progress or (lambda line: None)
     t0 = time.perf_counter()
     out = pathlib.Path(out)
@@ -307,7 +318,7 @@ def run_sweep(plan: Sequence[SweepRun], out: str | os.PathLike[str], *,
 
     def finish(run: SweepRun, code: int, seconds: float, tail: str) -> None:
         count[0] += 1
-        log = out / "logs" / f"{run.name}.log"
+        log = _log_of(out, run)
         if code == 0:
             msg = _finished_line(run)
             outcomes[run.name] = RunOutcome(run, "finished", 0, seconds, msg, log)
@@ -327,8 +338,8 @@ def run_sweep(plan: Sequence[SweepRun], out: str | os.PathLike[str], *,
     return SweepResult(ordered, time.perf_counter() - t0)
 
 
-def _log_of(out: pathlib.Path, run: SweepRun) -> str:
-    return str(out / "logs" / f"{run.name}.log")
+def _log_of(out: pathlib.Path, run: SweepRun) -> pathlib.Path:
+    return out / "logs" / f"{run.name}.log"
 
 
 def _run_local(todo: Sequence[SweepRun], out: pathlib.Path, workers: int,
@@ -336,7 +347,7 @@ def _run_local(todo: Sequence[SweepRun], out: pathlib.Path, workers: int,
     # threads suffice: each run is a process of its own, the thread only waits for it (and
     # stays alive while it runs, which the child's parent-death signal needs)
     with cf.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="sweep") as pool:
-        futures = {pool.submit(execute_run, r.argv, _log_of(out, r)): r for r in todo}
+        futures = {pool.submit(execute_run, r.argv, str(_log_of(out, r))): r for r in todo}
         try:
             for fut in cf.as_completed(futures):
                 finish(futures[fut], *fut.result())
@@ -374,7 +385,7 @@ def _run_ray(todo: Sequence[SweepRun], out: pathlib.Path, workers: int | None,
         while queue or pending:
             while queue and len(pending) < limit:
                 run = queue.pop(0)
-                pending[task.remote(run.argv, _log_of(out, run))] = run
+                pending[task.remote(run.argv, str(_log_of(out, run)))] = run
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
                 run = pending.pop(ref)

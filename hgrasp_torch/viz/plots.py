@@ -253,10 +253,9 @@ def write_seed_band(
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
     scale = 100.0 if which == "success" else 1.0
-    block = 1
+    block = curves[0].block if curves else 1
     for c in curves:
         x = (c.start + c.stop) / 2.0
-        block = int(c.stop[0] - c.start[0]) if len(c.start) else block
         mean = getattr(c, f"{which}_mean") * scale
         sd = getattr(c, f"{which}_sd") * scale
         (line,) = ax.plot(x, mean, lw=2, label=f"{c.label} (mean of {int(c.seeds.max())} "

@@ -291,7 +291,7 @@ class RerunTrialLogger:
         colors = _viridis(norm)
         for g in np.unique(types):
             m = types == g
-            label = GraspType(int(g)).label if int(g) in TYPE_COLORS else str(int(g))
+            label = _type_label(g, str(int(g)))
             rec.log(
                 f"world/candidates/{label}",
                 rr.Points3D(centres[m], colors=colors[m], radii=0.005,
@@ -304,7 +304,7 @@ class RerunTrialLogger:
         if 0 <= art.chosen < len(per):
             c = per[art.chosen]
             g = int(types[art.chosen])
-            label = GraspType(g).label if g in TYPE_COLORS else str(g)
+            label = _type_label(g, str(g))
             cols = [FINGER_COLORS.get(f, (255, 255, 255)) for f in art.fingers]
             # one label for the chosen candidate (per-finger labels overlap into a smear)
             rec.log("world/chosen", rr.Points3D(c[:, :3], colors=cols, radii=0.006,
@@ -336,7 +336,7 @@ class RerunTrialLogger:
         r = art.record
         res = art.result
         g = r.grasp_type
-        g_label = GraspType(g).label if g in TYPE_COLORS else "none"
+        g_label = _type_label(g)
         level = "INFO" if r.success else "WARN"
         text = (f"trial {r.trial}: {r.object} {g_label} -> {r.outcome} R={r.ret:.3f} "
                 f"Q={r.quality:.3f}" + (f" ({r.reason})" if r.reason else ""))
@@ -384,7 +384,7 @@ class RerunTrialLogger:
         types = np.asarray(art.candidate_types, dtype=int).reshape(-1)
         offered = ", ".join(f"{GraspType(int(g)).label} {int((types == g).sum())}"
                             for g in np.unique(types) if int(g) in TYPE_COLORS) or "none"
-        chosen = GraspType(r.grasp_type).label if r.grasp_type in TYPE_COLORS else "none"
+        chosen = _type_label(r.grasp_type)
         verdict = "**success**" if r.success else f"**{r.outcome}**"
         lines = [
             f"## trial {r.trial}: {r.object}",
@@ -521,6 +521,11 @@ class RerunTrialLogger:
             rec.log("metrics/success_rate", rr.Scalars(float(art.success_rate)))
         if math.isfinite(art.gp_error):
             rec.log("metrics/gp_error", rr.Scalars(float(art.gp_error)))
+
+
+def _type_label(g: int, other: str = "none") -> str:
+    """A grasp type's name, or ``other`` for a value that is none of the drawn types."""
+    return GraspType(int(g)).label if int(g) in TYPE_COLORS else other
 
 
 def _num(x: float, fmt: str = ".3g") -> str:

@@ -104,9 +104,7 @@ def test_the_paper_pairs_are_the_configurations_one_setting_apart(sweep_dir):
             want = [ok.mean() if t.metric == "overall" else ok[TRIALS - 100:].mean()
                     for ok in seeds]
             np.testing.assert_allclose(values, want)
-        ref = stats.ttest_ind(t.x, t.y, equal_var=False)
-        np.testing.assert_allclose([t.t, t.p], [ref.statistic, ref.pvalue], rtol=1e-10)
-        np.testing.assert_allclose(t.df, ref.df, rtol=1e-10)
+        np.testing.assert_allclose([t.t, t.df, t.p], _welch(t.x, t.y), rtol=1e-10)
         # the runs are in seed order in both groups: the paired test matches seed to seed
         paired = stats.ttest_rel(t.x, t.y)
         assert t.paired_n == SEEDS
@@ -114,11 +112,21 @@ def test_the_paper_pairs_are_the_configurations_one_setting_apart(sweep_dir):
                                    [paired.statistic, paired.pvalue], rtol=1e-10)
 
 
-def test_welch_matches_scipy_and_holds_its_level():
+def _welch(x, y):
+    """Welch's statistic and the Welch-Satterthwaite degrees of freedom in closed form."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    va, vb = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
+    t = (x.mean() - y.mean()) / np.sqrt(va + vb)
+    df = (va + vb) ** 2 / (va ** 2 / (len(x) - 1) + vb ** 2 / (len(y) - 1))
+    return t, df, 2 * stats.t.sf(abs(t), df)
+
+
+def test_welch_matches_its_closed_form_and_holds_its_level():
     rng = np.random.default_rng(0)
     x, y = rng.normal(0, 1, 6), rng.normal(0.5, 3, 9)
-    ref = stats.ttest_ind(x, y, equal_var=False)
-    np.testing.assert_allclose(welch_t_test(x, y), (ref.statistic, ref.df, ref.pvalue))
+    np.testing.assert_allclose(welch_t_test(x, y), _welch(x, y))
+    # values that are not finite (a run too short for the figure) are left out
+    np.testing.assert_allclose(welch_t_test([*x, math.nan], y), _welch(x, y))
     # under the null (equal means, unequal spreads and sizes) p < 0.05 about 5 % of the time
     p = np.array([welch_t_test(rng.normal(0, 1, 5), rng.normal(0, 3, 8))[2]
                   for _ in range(4000)])
