@@ -3,7 +3,9 @@
 Target: the cost evaluation (signed distances + eq. 24-25 over the body-point paths) in 20 ms
 or less on this machine. Printed separately: the planning (task paths + joint paths by IK),
 the body-point forward kinematics along the joint paths, and the rigid-hand approximation
-end to end. Peer: PyBullet's own closest-point queries (a small sphere probe per body point
+end to end, and the learner's cost against the scene (``SceneCollisionCost``: table, the
+object's point cloud, boxes, and each approach's clearance). Peer: PyBullet's own
+closest-point queries (a small sphere probe per body point
 and time step, what one would do without SDFs), timed on a subsample and scaled.
 
 Run: ``python benchmarks/bench_collision_cost.py``.
@@ -30,6 +32,7 @@ from hgrasp_torch.kinematics import (
     solve_joint_path,
     table_sdf,
 )
+from hgrasp_torch.kinematics.collision import SceneCollisionCost
 from hgrasp_torch.kinematics.rotations import quat_multiply
 
 TARGET_MS = 20.0
@@ -140,7 +143,7 @@ def main() -> None:
     )
     print(
         f"  cost (table + 3 boxes)          {t_cost:6.2f} ms (median {m_cost:.2f}) "
-        f"-> target {TARGET_MS:.0f} ms: {'MET' if t_cost <= TARGET_MS else 'MISSED'} "
+        f"-> budget {TARGET_MS:.0f} ms: {'within' if t_cost <= TARGET_MS else 'over'} "
         f"({TARGET_MS / t_cost:.1f}x under)"
     )
     print(f"  cost (+ 500-point object cloud) {t_cost_pc:6.2f} ms (median {m_cost_pc:.2f})")
@@ -154,6 +157,16 @@ def main() -> None:
     print(
         f"  rigid-hand approximation end to end (plan + points + cost): {t_rigid:6.2f} ms "
         f"(median {m_rigid:.2f})"
+    )
+    scene_cost = SceneCollisionCost(model, 0.005, num_points=T, start_height=0.10)
+    box_rows = torch.cat([boxes.centers, boxes.half_extents, boxes.quaternions], -1)
+    t_scene, m_scene, sc = _timeit(
+        lambda: scene_cost(theta, cloud=cloud_pts, normals=cloud_n, boxes=box_rows), 15)
+    print(
+        f"  the learner's scene cost end to end (plan, rigid hand at its pre-shape, table + "
+        f"500-point cloud + 3 boxes, clearance): {t_scene:6.2f} ms (median {m_scene:.2f}) "
+        f"-> {TARGET_MS / t_scene:.1f}x under {TARGET_MS:.0f} ms; "
+        f"{int((sc.clearance < 0).sum())} of {N_CAND} approaches enter the table or a box"
     )
     full = TrajectoryCollisionCost(model, scene, EPS, num_points=T)
     t_full, m_full, _ = _timeit(lambda: full(theta), 3)

@@ -24,11 +24,16 @@ acquisition:
   epsilon: 0.05         # epsilon-greedy (the paper's value)
   variance: return      # return | expectation (the spread UCB adds)
 collision:
-  enabled: false
-  weight: 1.0
-  margin: 0.02
-  body: auto            # auto | full (arm + hand, solved joint path) | hand (no IK)
-  reduction: mean       # mean | sum over body points (eq. 24)
+  enabled: false        # subtract weight * c_obs from the acquisition (eq. 23)
+  weight: 10000.0       # c_obs is in m^2 summed over body points: a table graze ~7e-5
+  margin: 0.005         # epsilon of eq. 25 (m)
+  against: [table, object, boxes]   # the object is its observed point cloud
+  table_height: 0.0
+  body: auto            # auto (= hand) | hand (rigid hand, no IK) | full (arm + hand, IK)
+  reduction: sum        # sum | mean over body points (eq. 24)
+  record: true          # store every candidate's cost and clearance, used or not
+  reject_samples: false # redraw a sampled theta whose approach would enter the table or a box
+  max_draws: 8
 perception:
   num_candidates: 5     # per grasp type
   frame: object         # object | translation | yaw (frame of policies and GPs)

@@ -24,6 +24,10 @@ point may carry a radius ``r_u``; its signed distance is ``d(x_u) - r_u`` (a sph
 :class:`TrajectoryCollisionCost` plans the motion of a batch of candidate thetas (the means
 of the lower-level policies, world frame) and evaluates the cost; :func:`make_cost_hook`
 turns it into the acquisition's cost hook (``X: batch x q x d -> batch x q``).
+:class:`SceneCollisionCost` is the cost against what a grasping scene holds: the table, the
+observed object (its point cloud: the robot knows no more than it sees) and any known boxes,
+with each candidate's approach posture, and the approach's clearance from the table and the
+boxes.
 """
 
 from __future__ import annotations
@@ -38,7 +42,12 @@ from hgrasp_torch.environment import THETA_DIM
 from hgrasp_torch.exceptions import ConfigError, NonFiniteError, ShapeError
 from hgrasp_torch.kinematics.model import RobotModel
 from hgrasp_torch.kinematics.rotations import quat_to_matrix
-from hgrasp_torch.kinematics.sdf import SignedDistance
+from hgrasp_torch.kinematics.sdf import (
+    BoxSDF,
+    PointCloudSDF,
+    SignedDistance,
+    table_sdf,
+)
 from hgrasp_torch.kinematics.trajectory import (
     JointPath,
     plan_grasp_motion,
@@ -51,6 +60,9 @@ __all__ = [
     "chomp_obstacle_cost",
     "BodyPointPaths",
     "TrajectoryCollisionCost",
+    "SceneCollisionCost",
+    "SceneCost",
+    "SCENE_OBSTACLES",
     "make_cost_hook",
 ]
 
@@ -114,6 +126,11 @@ def chomp_obstacle_cost(
         if r.shape != (points.shape[2],):
             raise ShapeError(f"radii: expected {points.shape[2]}, got {tuple(r.shape)}")
         d = d - r
+    return _integrate(d, points, epsilon, reduction)
+
+
+def _integrate(d: Tensor, points: Tensor, epsilon: float, reduction: str) -> Tensor:
+    """Eq. 24 from the signed distances ``d`` (``batch x T x B``) of the body points."""
     c = chomp_local_cost(d, epsilon)  # batch x T x B
     step = torch.linalg.vector_norm(points[:, 1:] - points[:, :-1], dim=-1)  # batch x (T-1) x B
     per_point = 0.5 * (0.5 * (c[:, 1:] + c[:, :-1]) * step).sum(1)  # batch x B (1/2 of eq. 24)
@@ -324,6 +341,183 @@ class TrajectoryCollisionCost:
             raise ShapeError(f"theta: expected batch x {THETA_DIM}, got {tuple(theta.shape)}")
         split_theta(theta)  # validates shape, finiteness, quaternion
         return theta
+
+
+#: What :class:`SceneCollisionCost` can count as obstacles.
+SCENE_OBSTACLES = ("table", "object", "boxes")
+
+
+class SceneCost(NamedTuple):
+    """The collision cost of a batch of planned approaches and their clearance.
+
+    Attributes:
+        cost: ``batch`` eq. 24 against the obstacles counted (``unreachable_cost`` where the
+            joint path could not be solved).
+        clearance: ``batch`` the smallest signed distance (m) of any body point (its radius
+            taken off) from the table and the boxes along the approach: negative where the
+            planned motion would enter them. The object is left out: the hand is meant to
+            reach it. ``inf`` when neither is counted.
+    """
+
+    cost: Tensor
+    clearance: Tensor
+
+
+class SceneCollisionCost:
+    """Eq. 24-25 of grasp approaches against a grasping scene: the table, the object, boxes.
+
+    Each candidate's motion is planned from its (world-frame) theta as the rollout plans it
+    (start ``start_height`` above the via point, via, grasp), its body points carried along
+    it at the candidate's approach posture (the grasp type's pre-shape: the hand holds it
+    until the grasp pose), and the CHOMP cost integrated against the union of
+
+    - ``"table"``: the half-space below ``table_height`` (the robot knows its table), for
+      every body point but the fingers'. The palm, the wrist and the arm must not touch the
+      table (the rollout ends a trial when the arm or a palm link does); fingertips may
+      brush it, as a pinch near the table does;
+    - ``"object"``: the observed point cloud with its outward normals
+      (:class:`~hgrasp_torch.kinematics.sdf.PointCloudSDF`): the object as the camera saw
+      it, nothing more. The arm, the forearm and the wrist count along the whole approach;
+      the palm and the fingers until the via point, after which they are meant to reach
+      the object (a power grasp ends with the palm on it: counting that would price every
+      power grasp as a collision);
+    - ``"boxes"``: the scene's known boxes (``k x 10`` rows, see
+      :meth:`~hgrasp_torch.kinematics.sdf.BoxSDF.from_obstacles`), for every body point.
+
+    ``body="hand"`` (the default) moves the hand's body points rigidly with the tool frame,
+    with no IK: exact for the hand as long as the arm tracks the task path, which the
+    rollout's IK does, and a few milliseconds for a trial's candidates. ``body="full"``
+    solves each joint path and adds the arm's body points (about 5 ms a candidate).
+
+    Args:
+        model: the robot model (its description's ``body_points``).
+        epsilon: the margin of eq. 25 (m).
+        against: which of :data:`SCENE_OBSTACLES` count.
+        table_height: the table top's height (m).
+        body: ``"hand"`` or ``"full"``.
+        num_points: samples of each path.
+        start_height: the path's start above the via point (m), as the rollout plans it.
+        reduction: ``"sum"`` or ``"mean"`` over body points (eq. 24's body integral).
+        unreachable_cost: the cost of a candidate whose joint path fails (``body="full"``).
+        cloud_neighbours: ``k`` of the cloud's signed distance (1: the nearest point).
+    """
+
+    def __init__(
+        self,
+        model: RobotModel,
+        epsilon: float = 0.005,
+        *,
+        against: tuple[str, ...] = SCENE_OBSTACLES,
+        table_height: float = 0.0,
+        body: str = "hand",
+        num_points: int = 32,
+        start_height: float = 0.12,
+        reduction: str = "sum",
+        unreachable_cost: float = float("inf"),
+        cloud_neighbours: int = 1,
+    ) -> None:
+        bad = [a for a in against if a not in SCENE_OBSTACLES]
+        if bad or not against:
+            raise ConfigError(
+                f"against: expected one or more of {SCENE_OBSTACLES}, got {tuple(against)}")
+        if reduction not in ("mean", "sum"):
+            raise ConfigError(f"reduction: expected 'mean' or 'sum', got {reduction!r}")
+        self.against = tuple(against)
+        self.table_height = float(table_height)
+        self.cloud_neighbours = int(cloud_neighbours)
+        # the SDF is given per call; the placeholder is never evaluated
+        self._paths = TrajectoryCollisionCost(
+            model, table_sdf(self.table_height), epsilon, num_points=num_points, body=body,
+            unreachable_cost=unreachable_cost, reduction=reduction,
+            plan_kwargs={"start_height": float(start_height)},
+            solve_kwargs={"generator": torch.Generator().manual_seed(0)} if body == "full"
+            else None)
+        self.epsilon = self._paths.epsilon
+        d = model.description
+        fingers = set()
+        for f in d.fingers.values():
+            fingers.update(f.links)
+            fingers.add(f.tip)
+        links = self._paths._links
+        self._finger = torch.tensor([lk in fingers for lk in links])
+        self._hand = torch.tensor([lk in fingers or lk in d.palm_links for lk in links])
+
+    @property
+    def model(self) -> RobotModel:
+        return self._paths.model
+
+    def __call__(
+        self,
+        theta: Tensor,
+        *,
+        q_hand: Tensor | None = None,
+        cloud: Tensor | None = None,
+        normals: Tensor | None = None,
+        boxes: Tensor | None = None,
+    ) -> SceneCost:
+        """Costs and clearances of ``n x 10`` world-frame thetas.
+
+        Args:
+            theta: ``n x 10``.
+            q_hand: ``J_hand`` or ``n x J_hand`` approach postures (default the hand's rest).
+            cloud, normals: ``m x 3`` the observed object's points and outward normals
+                (required when ``"object"`` counts and the cloud is not empty).
+            boxes: ``k x 10`` known boxes (``None`` or empty: none).
+
+        Raises:
+            ShapeError, NonFiniteError: bad theta; PointCloudError: a cloud without normals.
+        """
+        theta = self._paths._theta(theta)
+        n, dtype = theta.shape[0], theta.dtype
+        if n == 0:
+            empty = theta.new_zeros(0)
+            return SceneCost(empty, empty)
+        boxes_t = None if boxes is None else torch.as_tensor(boxes, dtype=dtype).reshape(-1, 10)
+        bp = self._paths.body_point_paths(theta, q_hand)
+        pts, radii = bp.points, bp.radii.to(dtype)
+        inf = torch.tensor(float("inf"), dtype=dtype)
+        near: list[Tensor] = []  # batch x T x B signed distances of what the clearance counts
+        if "table" in self.against:
+            d = table_sdf(self.table_height)(pts) - radii
+            near.append(torch.where(self._finger.to(pts.device), inf, d))
+        if "boxes" in self.against and boxes_t is not None and len(boxes_t):
+            near.append(BoxSDF.from_obstacles(boxes_t)(pts) - radii)
+        parts = list(near)
+        if "object" in self.against and cloud is not None and len(cloud):
+            if normals is None:
+                from hgrasp_torch.exceptions import PointCloudError
+
+                raise PointCloudError("the object's collision cost needs the cloud's normals")
+            sdf = PointCloudSDF(torch.as_tensor(cloud, dtype=dtype),
+                                torch.as_tensor(normals, dtype=dtype),
+                                k=min(self.cloud_neighbours, len(cloud)), far=2 * self.epsilon)
+            d = sdf(pts) - radii
+            times = torch.linspace(0, 1, pts.shape[1], dtype=dtype)
+            via = self._via_times(theta)
+            after_via = times[None, :, None] > via[:, None, None]  # batch x T x 1
+            parts.append(torch.where(after_via & self._hand.to(pts.device), inf, d))
+        if parts:
+            dist = parts[0]
+            for extra in parts[1:]:
+                dist = torch.minimum(dist, extra)
+            cost = _integrate(dist, pts, self.epsilon, self._paths.reduction)
+        else:
+            cost = theta.new_zeros(n)
+        cost = torch.where(bp.reachable, cost, torch.full_like(cost, self._paths.unreachable_cost))
+        if near:
+            d = near[0]
+            for extra in near[1:]:
+                d = torch.minimum(d, extra)
+            clearance = d.reshape(n, -1).amin(-1)
+        else:
+            clearance = torch.full((n,), float("inf"), dtype=dtype)
+        return SceneCost(cost, clearance)
+
+    def _via_times(self, theta: Tensor) -> Tensor:
+        """``batch`` normalised times at which the planned paths pass their via points."""
+        path = plan_grasp_motion(theta, self._paths.num_points, self._paths.duration,
+                                 **self._paths.plan_kwargs)
+        return path.via_times.to(theta.dtype)
 
 
 def make_cost_hook(

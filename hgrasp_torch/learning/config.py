@@ -22,8 +22,8 @@ silent or a choice departs from it, EXPERIMENTS.md has the measurement behind th
   ``window`` K of last rollouts per grasp type, RWR temperature, ridge, blending, features)
 - ``acquisition``: upper-level objective (``name``: ucb | epsilon_greedy | ei | logei | pi |
   any BoTorch analytic class name; ``beta`` for UCB; ``epsilon`` 0.05 for epsilon-greedy)
-- ``collision``: CHOMP collision cost in the acquisition (eq. 23): ``enabled``, ``weight``,
-  ``margin``
+- ``collision``: CHOMP collision cost against the table, the observed object and boxes
+  (eq. 23-25): ``enabled``, ``weight``, ``margin``, ``against``, ``record``, ``reject_samples``
 - ``perception``: Algorithm 1 (``num_candidates`` per grasp type, ``fingers``)
 - ``gp``: return model options (``ard``, ``mean``, ``input_scale``)
 - ``env``: simulator (``objects``: training | unseen | unseen_wide | list of URDF/mesh paths;
@@ -151,27 +151,50 @@ class AcquisitionConfig:
 
 @dataclass(frozen=True)
 class CollisionConfig:
-    """CHOMP collision cost subtracted from the acquisition (eq. 23-25).
+    """The CHOMP collision cost of eq. 23-25 against the scene, and the approach's clearance.
+
+    Every candidate's approach (the mean theta of its grasp type's policy, planned as the
+    rollout plans it, the hand at the type's pre-shape) is scored against the table, the
+    observed object (its point cloud) and any known boxes
+    (:class:`~hgrasp_torch.kinematics.collision.SceneCollisionCost`). The run store keeps
+    each candidate's cost and its clearance from the table and boxes (``record``), whether
+    or not the selection uses them.
 
     Attributes:
-        enabled: use the cost in selection.
-        weight: multiplier of c_obs in U_col = U - weight * c_obs.
-        margin: epsilon of eq. 25 (m).
-        body: ``"full"`` (arm and hand body points along the solved joint path), ``"hand"``
-            (hand body points carried rigidly along the task path: no IK, cheaper), or
-            ``"auto"`` (full for a robot with an arm).
-        reduction: integral over the body points of eq. 24: their ``"mean"`` (the body
-            measure normalised to 1) or ``"sum"``. Eq. 24 weights each point's cost by its
-            speed, so a point that ends the approach inside an obstacle (where the min-jerk
-            path is slow) costs little: measured ~1e-4 with "mean" for 1.5 cm penetration,
-            so raise ``weight`` (or use "sum") to make the cost matter.
+        enabled: subtract ``weight * c_obs`` from the acquisition (eq. 23).
+        weight: multiplier of c_obs in ``U_col = U - weight * c_obs``. Eq. 24 integrates the
+            local cost along each body point's path, in m^2 summed over body points: a
+            medium wrap whose little-finger metacarpal grazes the table costs about 7e-5
+            at the default margin, one that clears it by 5 mm or more 0. The default weight
+            makes such a graze cost about 0.7, a third of the type's typical return.
+        margin: epsilon of eq. 25 (m): body points nearer than this start to cost.
+        against: what counts as an obstacle: ``table``, ``object`` (the observed cloud),
+            ``boxes`` (``Observation.obstacles``).
+        table_height: the table top's height in the world frame (m).
+        body: ``"hand"`` (the hand's body points carried rigidly along the task path: no
+            IK; exact while the arm tracks the path), ``"full"`` (the arm's too, along the
+            solved joint path: ~5 ms a candidate), ``"auto"`` (``hand``).
+        reduction: eq. 24's integral over the body points: their ``"sum"`` or ``"mean"``.
+        record: compute and store every candidate's cost and clearance even when the
+            selection does not use them (a few milliseconds a trial; what a run without
+            the cost is compared on).
+        reject_samples: redraw the lower-level policy's sampled theta (up to
+            ``max_draws`` draws in all) while its planned approach would enter the table
+            or a box (clearance < 0); the last draw is executed if none clears. Beyond the
+            paper, which executes every sample.
+        max_draws: draws per trial when ``reject_samples`` is on.
     """
 
     enabled: bool = False
-    weight: float = field(default=1.0, metadata=_range(0.0, None))
-    margin: float = field(default=0.02, metadata=_range(0.0, None, lo_open=True))
+    weight: float = field(default=1.0e4, metadata=_range(0.0, None))
+    margin: float = field(default=0.005, metadata=_range(0.0, None, lo_open=True))
+    against: tuple[str, ...] = ("table", "object", "boxes")
+    table_height: float = 0.0
     body: str = field(default="auto", metadata=_choices("auto", "full", "hand"))
-    reduction: str = field(default="mean", metadata=_choices("mean", "sum"))
+    reduction: str = field(default="sum", metadata=_choices("mean", "sum"))
+    record: bool = True
+    reject_samples: bool = False
+    max_draws: int = field(default=8, metadata=_range(1, None))
 
 
 @dataclass(frozen=True)
@@ -520,6 +543,15 @@ def _check_descriptors(cfg: LearnConfig) -> None:
         raise ConfigError(f"perception.descriptors: names must be distinct, got {list(names)}")
 
 
+def _check_collision(cfg: LearnConfig) -> None:
+    from hgrasp_torch.kinematics.collision import SCENE_OBSTACLES
+
+    names = cfg.collision.against
+    if not names or any(n not in SCENE_OBSTACLES for n in names):
+        raise ConfigError(f"collision.against: expected one or more of {list(SCENE_OBSTACLES)}, "
+                          f"got {list(names)}")
+
+
 def config_from_dict(data: Mapping[str, Any] | None) -> LearnConfig:
     """Builds and validates a :class:`LearnConfig` from a nested mapping.
 
@@ -531,6 +563,7 @@ def config_from_dict(data: Mapping[str, Any] | None) -> LearnConfig:
     _check_acquisition(cfg)
     _check_fingers(cfg)
     _check_descriptors(cfg)
+    _check_collision(cfg)
     return cfg
 
 

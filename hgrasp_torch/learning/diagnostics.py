@@ -41,6 +41,8 @@ __all__ = [
     "type_by_object",
     "OwnTypeBlock",
     "own_type_success",
+    "CollisionRow",
+    "collision_readback",
     "CalibrationBin",
     "Calibration",
     "calibration",
@@ -193,6 +195,49 @@ def success_by(records: Sequence[TrialRecord], key: str) -> tuple[GroupSuccess, 
 
 
 @dataclass(frozen=True)
+class CollisionRow:
+    """Trials of one collision reading: how many, how many collided, how many succeeded."""
+
+    reading: str
+    trials: int
+    collisions: int
+    successes: int
+
+    @property
+    def collision_rate(self) -> float:
+        return self.collisions / self.trials if self.trials else math.nan
+
+
+def collision_readback(records: Sequence[TrialRecord], start: int = 0,
+                       stop: int | None = None) -> tuple[CollisionRow, ...]:
+    """What the collision cost said against what happened, trials ``start .. stop - 1``.
+
+    Rows: the chosen candidate's cost (``collision_cost``) zero or positive, and the
+    executed theta's planned clearance from the table and boxes below 0, 0-5 mm and from
+    5 mm. Trials without the readings (stores from before they were recorded, trials that
+    failed before execution) are left out; no rows when none has them.
+    """
+    hi = math.inf if stop is None else stop
+    sub = [r for r in records if start <= r.trial < hi]
+
+    def row(name: str, keep: Sequence[TrialRecord]) -> CollisionRow:
+        return CollisionRow(name, len(keep), sum(r.outcome == "collision" for r in keep),
+                            sum(bool(r.success) for r in keep))
+
+    cost = [r for r in sub if math.isfinite(r.collision_cost)]
+    clear = [r for r in sub if not math.isnan(r.clearance)]
+    out = []
+    if cost:
+        out += [row("chosen cost = 0", [r for r in cost if r.collision_cost == 0]),
+                row("chosen cost > 0", [r for r in cost if r.collision_cost > 0])]
+    if clear:
+        out += [row("clearance < 0", [r for r in clear if r.clearance < 0]),
+                row("clearance 0-5 mm", [r for r in clear if 0 <= r.clearance < 0.005]),
+                row("clearance >= 5 mm", [r for r in clear if r.clearance >= 0.005])]
+    return tuple(out)
+
+
+@dataclass(frozen=True)
 class OwnTypeBlock:
     """One grasp type on its own objects in trials ``start .. stop - 1``."""
 
@@ -307,6 +352,13 @@ def format_diagnostics(records: Sequence[TrialRecord], block: int = 50) -> str:
         lines.append(f"  {c.object:16s} {c.grasp_type:11s}{'*' if c.own else ' '} "
                      f"{c.successes:4d} / {c.tries}")
     n = max((r.trial for r in records), default=-1) + 1
+    coll = collision_readback(records)
+    if coll:
+        lines.append("the collision cost against the outcome (the chosen candidate's cost; the "
+                     "executed approach's planned clearance from the table and boxes):")
+        for c in coll:
+            lines.append(f"  {c.reading:18s} {c.trials:4d} trials, {c.collisions:3d} collided "
+                         f"({100 * c.collision_rate:5.1f} %), {c.successes:4d} succeeded")
     for lo, hi in ((0, min(50, n)), (max(0, n - 100), n)):
         cal = calibration(records, lo, hi)
         lines.append(
@@ -324,8 +376,9 @@ def write_diagnostics_csv(runs: Mapping[str, Sequence[TrialRecord]], out: pathli
                           block: int = 50) -> tuple[pathlib.Path, pathlib.Path, pathlib.Path]:
     """``selection.csv`` (per run and block: success, own type chosen, each type's count),
     ``own_type.csv`` (per run, grasp type and block: successes and tries on its own
-    objects) and ``success_by.csv`` (per run, per object and per chosen grasp type:
-    trials, successes, outcomes) in ``out``; returns their paths."""
+    objects), ``success_by.csv`` (per run, per object and per chosen grasp type:
+    trials, successes, outcomes) and ``collision.csv`` (per run, :func:`collision_readback`)
+    in ``out``; returns the first three's paths."""
     out.mkdir(parents=True, exist_ok=True)
     sel_path, own_path = out / "selection.csv", out / "own_type.csv"
     by_path = out / "success_by.csv"
@@ -337,6 +390,12 @@ def write_diagnostics_csv(runs: Mapping[str, Sequence[TrialRecord]], out: pathli
                 for gs in success_by(recs, key):
                     w.writerow([run, key, gs.name, gs.trials, gs.successes,
                                 ";".join(f"{k}={v}" for k, v in gs.outcomes.items())])
+    with open(out / "collision.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["run", "reading", "trials", "collisions", "successes"])
+        for run, recs in runs.items():
+            for c in collision_readback(recs):
+                w.writerow([run, c.reading, c.trials, c.collisions, c.successes])
     with open(sel_path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["run", "first_trial", "last_trial", "trials", "success_rate",
@@ -364,11 +423,13 @@ class SeedRow:
     last_100: float
     overall: float
     own_type_last_100: float
+    collisions_last_100: float = math.nan
 
 
 def seed_table(runs: Mapping[str, Sequence[TrialRecord]]) -> tuple[SeedRow, ...]:
     """Per run: success in trials 1-50, in the last 100 (301-400 of a 400-trial run) and
-    overall, and how often the object's own grasp type was chosen in the last 100."""
+    overall, how often the object's own grasp type was chosen in the last 100, and the
+    share of the last 100 that ended as ``collision``."""
     rows = []
     for name, recs in runs.items():
         n = max((r.trial for r in recs), default=-1) + 1
@@ -384,26 +445,27 @@ def seed_table(runs: Mapping[str, Sequence[TrialRecord]]) -> tuple[SeedRow, ...]
             rate(n - 100, n, lambda r: r.success) if n >= 100 else math.nan,
             rate(0, n, lambda r: r.success),
             float(np.mean([r.grasp_type == own_type_of(r) for r in last]))
-            if last and n >= 100 else math.nan))
+            if last and n >= 100 else math.nan,
+            rate(n - 100, n, lambda r: r.outcome == "collision") if n >= 100 else math.nan))
     return tuple(rows)
 
 
 def format_seed_table(rows: Sequence[SeedRow]) -> str:
     """The seed table with the mean, standard deviation and minimum over runs (percent)."""
     head = f"  {'run':28s} {'trials':>6s} {'1-50':>7s} {'last 100':>9s} {'overall':>8s} " \
-           f"{'own type (last 100)':>20s}"
+           f"{'own type (last 100)':>20s} {'collision (last 100)':>21s}"
     lines = [head]
     for r in rows:
         lines.append(f"  {r.run:28s} {r.trials:6d} {100 * r.first_50:6.1f}% "
                      f"{100 * r.last_100:8.1f}% {100 * r.overall:7.1f}% "
-                     f"{100 * r.own_type_last_100:19.1f}%")
+                     f"{100 * r.own_type_last_100:19.1f}% {100 * r.collisions_last_100:20.1f}%")
     if len(rows) > 1:
-        cols = np.array([[r.first_50, r.last_100, r.overall, r.own_type_last_100]
-                         for r in rows], dtype=float) * 100
+        cols = np.array([[r.first_50, r.last_100, r.overall, r.own_type_last_100,
+                          r.collisions_last_100] for r in rows], dtype=float) * 100
         for name, f in (("mean", np.nanmean), ("std", np.nanstd), ("min", np.nanmin)):
             with warnings.catch_warnings():  # a column of short runs is all NaN
                 warnings.simplefilter("ignore", RuntimeWarning)
                 v = f(cols, axis=0)
             lines.append(f"  {name + f' of {len(rows)}':28s} {'':6s} {v[0]:6.1f}% {v[1]:8.1f}% "
-                         f"{v[2]:7.1f}% {v[3]:19.1f}%")
+                         f"{v[2]:7.1f}% {v[3]:19.1f}% {v[4]:20.1f}%")
     return "\n".join(lines)

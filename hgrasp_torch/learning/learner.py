@@ -91,8 +91,9 @@ __all__ = [
     "gp_input_bounds",
 ]
 
-#: ``(thetas_world N x 10, grasp_types N, observation) -> N`` collision costs (eq. 24).
-CollisionCostFactory = Callable[[np.ndarray, np.ndarray, Observation], np.ndarray]
+#: ``(thetas_world N x 10, grasp_types N, observation) -> N`` collision costs (eq. 24), or a
+#: :class:`~hgrasp_torch.kinematics.collision.SceneCost` of costs and clearances.
+CollisionCostFactory = Callable[[np.ndarray, np.ndarray, Observation], Any]
 
 _Q = slice(6, 10)  # quaternion part of theta (eq. 26)
 
@@ -186,6 +187,10 @@ class _Selection:
     stds: np.ndarray
     variance_parts: np.ndarray
     mu_theta_all: np.ndarray
+    #: per candidate: the collision cost c_obs of its mean approach and its clearance from
+    #: the table and boxes (m); NaN where not computed
+    costs: np.ndarray
+    clearances: np.ndarray
 
 
 class HierarchicalLearner:
@@ -500,6 +505,7 @@ class HierarchicalLearner:
                 context=tuple(float(v) for v in cands.contexts_local[i]),
                 context_world=tuple(float(v) for v in cands.contexts_world[i]),
                 candidates=_candidate_records(cands, sel),
+                collision_cost=float(sel.costs[i]),
                 policy_covariances={
                     int(t): tuple(float(v) for v in m.policy.covariance.reshape(-1))
                     for t, m in self.models.items()})
@@ -515,17 +521,11 @@ class HierarchicalLearner:
                             self.config.perception.frame, obs.points)
         s_local = torch.as_tensor(cands.contexts_local[i], dtype=torch.float64)
         try:
-            if greedy:
-                th = sel.mu_theta_local.reshape(1, -1)
-            else:
-                th = model.policy.sample(s_local.reshape(1, -1),
-                                         generator=torch_generator(seeds.policy))
-            ref = model.window.batch().thetas[-1, _Q] if len(model.window) else None
-            theta_local = normalise_theta_quaternion(th[0], ref)
-            theta_world = _np(frame.theta_to_world(theta_local.reshape(1, -1))).reshape(-1)
-            theta_world = normalise_theta_quaternion(torch.as_tensor(theta_world)).numpy()
+            theta_local, theta_world, clearance = self._draw_theta(
+                model, g, s_local, frame, obs, seeds.policy, greedy, sel)
             fields["theta_local"] = tuple(float(v) for v in theta_local)
             fields["theta"] = tuple(float(v) for v in theta_world)
+            fields["clearance"] = clearance
             if self.record_trace and _accepts_record_trace(self.env):
                 with _base_safe_link_states():
                     result = self.env.execute(theta_world, GraspType(g), record_trace=True)
@@ -640,10 +640,17 @@ class HierarchicalLearner:
                        mu_z], dim=1)
         acqf = _build_acquisition("mean" if greedy else self.config.acquisition.name, model,
                                   self.config, torch_generator(seed))
-        if self.config.collision.enabled and not greedy:
-            costs = self._collision_costs(cands, mu_theta, obs)
+        cc = self.config.collision
+        costs = clearances = np.full(n, np.nan)
+        if cc.enabled:
+            costs, clearances = self._collision_costs(cands, mu_theta, obs)
             acqf = CostPenalizedAcquisition(acqf, TabulatedCost(X, torch.as_tensor(costs)),
-                                            weight=self.config.collision.weight)
+                                            weight=cc.weight)
+        elif cc.record:
+            try:  # for the run store only: a failure here costs the trial nothing
+                costs, clearances = self._collision_costs(cands, mu_theta, obs)
+            except Exception:  # noqa: BLE001
+                pass
         chosen = select(acqf, X, q=1)
         values = chosen.all_values.detach().reshape(-1).numpy().astype(float)
         idx = int(torch.as_tensor(chosen.indices).reshape(-1)[0])
@@ -662,21 +669,61 @@ class HierarchicalLearner:
         var = parts[:, 2] if spread == "expectation" else parts[:, 0] + parts[:, 1]
         stds = np.sqrt(np.clip(var, 0.0, None))
         return _Selection(idx, values, float(means[idx]), float(stds[idx]), mu_theta[idx],
-                          means, stds, parts, _np(mu_theta))
+                          means, stds, parts, _np(mu_theta), costs, clearances)
 
     def _collision_costs(self, cands: CandidateSet, mu_theta_local: torch.Tensor,
-                         obs: Observation) -> np.ndarray:
+                         obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """Each candidate's collision cost and clearance (NaN: the factory gives none)."""
         thetas_world = normalise_theta_quaternion(
             torch.as_tensor(_np(cands.frames.theta_to_world(mu_theta_local)))).numpy()
+        return self._scene_cost(thetas_world, cands.grasp_types, obs)
+
+    def _scene_cost(self, thetas_world: np.ndarray, grasp_types: np.ndarray,
+                    obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         if self._collision_cost is None:
             self._collision_cost = _default_collision_cost(self.env, self.config)
-        costs = np.asarray(self._collision_cost(thetas_world, cands.grasp_types, obs),
-                           dtype=float).reshape(-1)
-        if costs.shape != (len(cands.grasp_types),) or not np.all(np.isfinite(costs)):
+        out = self._collision_cost(thetas_world, grasp_types, obs)
+        n = len(grasp_types)
+        if isinstance(out, tuple) and len(out) == 2:
+            costs, clear = (np.asarray(_np(v), dtype=float).reshape(-1) for v in out)
+        else:
+            costs, clear = np.asarray(_np(out), dtype=float).reshape(-1), np.full(n, np.nan)
+        if costs.shape != (n,) or clear.shape != (n,) or not np.all(np.isfinite(costs)):
             raise InputError(f"the collision cost returned {costs.shape} values (finite: "
-                             f"{bool(np.all(np.isfinite(costs)))}); expected "
-                             f"{len(cands.grasp_types)} finite costs")
-        return costs
+                             f"{bool(np.all(np.isfinite(costs)))}); expected {n} finite costs")
+        return costs, clear
+
+    def _draw_theta(self, model: _TypeModel, g: int, s_local: torch.Tensor,
+                    frame: Any, obs: Observation, seed: int,
+                    greedy: bool, sel: _Selection) -> tuple[torch.Tensor, np.ndarray, float]:
+        """The trial's theta (candidate frame and world) and its approach's clearance.
+
+        With ``collision.reject_samples`` a draw whose planned approach would enter the table
+        or a box is drawn again from the same generator, up to ``collision.max_draws``.
+        """
+        cc = self.config.collision
+        ref = model.window.batch().thetas[-1, _Q] if len(model.window) else None
+        gen = torch_generator(seed)
+        draws = 1 if greedy or not cc.reject_samples else cc.max_draws
+        for k in range(draws):
+            if greedy:
+                th = sel.mu_theta_local.reshape(1, -1)
+            else:
+                th = model.policy.sample(s_local.reshape(1, -1), generator=gen)
+            theta_local = normalise_theta_quaternion(th[0], ref)
+            theta_world = _np(frame.theta_to_world(theta_local.reshape(1, -1))).reshape(-1)
+            theta_world = normalise_theta_quaternion(torch.as_tensor(theta_world)).numpy()
+            clearance = float("nan")
+            if cc.reject_samples or cc.record:
+                try:
+                    clearance = float(self._scene_cost(
+                        theta_world.reshape(1, -1), np.array([g]), obs)[1][0])
+                except Exception:  # noqa: BLE001 - then the draw is executed as it is
+                    if cc.reject_samples and not cc.record:
+                        raise
+            if not (cc.reject_samples and clearance < 0 and k + 1 < draws):
+                return theta_local, theta_world, clearance
+        raise AssertionError("unreachable")  # pragma: no cover
 
     def _update(self, g: int, s_local: torch.Tensor, theta_local: torch.Tensor,
                 result: RolloutResult, obs: Observation) -> None:
@@ -717,7 +764,8 @@ def _candidate_records(cands: CandidateSet, sel: _Selection) -> tuple[CandidateR
             mean=float(sel.means[k]), std=float(sel.stds[k]),
             var_model=float(sel.variance_parts[k, 0]),
             var_policy=float(sel.variance_parts[k, 1]),
-            var_expectation=float(sel.variance_parts[k, 2]), acq_value=float(sel.values[k]))
+            var_expectation=float(sel.variance_parts[k, 2]), acq_value=float(sel.values[k]),
+            cost=float(sel.costs[k]), clearance=float(sel.clearances[k]))
         for k in range(len(cands.grasp_types)))
 
 
@@ -762,34 +810,49 @@ def _make_policy_search(config: LearnConfig) -> Any:
 
 
 def _default_collision_cost(env: Environment, config: LearnConfig) -> CollisionCostFactory:
-    """CHOMP obstacle cost (eq. 24-25) of each candidate's planned motion among the scene's
-    obstacles (``Observation.obstacles``), from the robot's kinematics.
+    """Eq. 24-25 of each candidate's planned approach against the scene
+    (:class:`~hgrasp_torch.kinematics.collision.SceneCollisionCost`): the table, the observed
+    cloud and ``Observation.obstacles``, the hand at each grasp type's pre-shape.
 
     The robot model is the environment's (``env.robot_model``) when it exposes one, else
-    the configured description. Candidates whose joint path cannot be solved cost
+    the configured description; the pre-shapes come from the environment's grasp recipes
+    (``env.recipes``) when it has them, else the hand's rest posture; the approach's start
+    height from its rollout settings (``env.config.rollout.start_height``) when it has
+    them. Candidates whose joint path cannot be solved (``body="full"``) cost
     ``UNREACHABLE_COST`` (finite, so that a scene where nothing is reachable still selects).
-    Scenes without obstacles cost 0 everywhere (no planning is done).
     """
     from hgrasp_torch.kinematics import DEFAULT_ROBOT, RobotModel
-    from hgrasp_torch.kinematics.collision import TrajectoryCollisionCost
-    from hgrasp_torch.kinematics.sdf import BoxSDF
+    from hgrasp_torch.kinematics.collision import SceneCollisionCost
 
     cc = config.collision
     model = _robot_model(env)
     if model is None:
         model = RobotModel(config.env.robot or DEFAULT_ROBOT)
-    body = None if cc.body == "auto" else cc.body
+    rollout = getattr(getattr(env, "config", None), "rollout", None)
+    start = float(getattr(rollout, "start_height", 0.12))
+    fn = SceneCollisionCost(model, cc.margin, against=tuple(cc.against),
+                            table_height=cc.table_height,
+                            body="full" if cc.body == "full" else "hand",
+                            start_height=start, reduction=cc.reduction,
+                            unreachable_cost=UNREACHABLE_COST)
+    recipes = getattr(env, "recipes", None) or {}
+    shapes = {int(g): torch.as_tensor(np.asarray(r.preshape, dtype=float), dtype=model.dtype)
+              for g, r in recipes.items()}
 
-    def cost(thetas_world: np.ndarray, grasp_types: np.ndarray, obs: Observation) -> np.ndarray:
-        boxes = np.asarray(obs.obstacles, dtype=float).reshape(-1, 10)
-        if len(boxes) == 0 or len(thetas_world) == 0:
-            return np.zeros(len(thetas_world))
-        fn = TrajectoryCollisionCost(model, BoxSDF.from_obstacles(torch.as_tensor(boxes)),
-                                     epsilon=cc.margin, body=body,
-                                     unreachable_cost=UNREACHABLE_COST,
-                                     reduction=cc.reduction)
+    def cost(thetas_world: np.ndarray, grasp_types: np.ndarray,
+             obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        types = np.asarray(grasp_types, dtype=int).reshape(-1)
+        q_hand = None
+        if shapes:
+            q_hand = torch.stack([shapes.get(int(g), model.hand_rest) for g in types])
+        normals = obs.normals
+        cloud = obs.points if normals is not None else None
         with torch.no_grad():
-            return fn(torch.as_tensor(thetas_world, dtype=torch.float64)).numpy()
+            out = fn(torch.as_tensor(thetas_world, dtype=torch.float64), q_hand=q_hand,
+                     cloud=None if cloud is None else torch.as_tensor(cloud),
+                     normals=None if normals is None else torch.as_tensor(normals),
+                     boxes=torch.as_tensor(np.asarray(obs.obstacles, dtype=float)))
+        return out.cost.numpy(), out.clearance.numpy()
 
     return cost
 

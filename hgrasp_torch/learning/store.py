@@ -88,6 +88,9 @@ class CandidateRecord:
         var_policy: ``Var_z[m(z)]``, the spread of the GP mean over the policy's theta.
         var_expectation: ``Var_f[E_z f(z)]``, the uncertainty of the expected return.
         acq_value: its acquisition value.
+        cost: the collision cost c_obs of its mean approach (eq. 24; NaN: not computed).
+        clearance: that approach's smallest distance from the table and boxes (m;
+            negative: it would enter them; NaN: not computed).
     """
 
     grasp_type: int
@@ -100,6 +103,8 @@ class CandidateRecord:
     var_policy: float = float("nan")
     var_expectation: float = float("nan")
     acq_value: float = float("nan")
+    cost: float = float("nan")
+    clearance: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -138,6 +143,10 @@ class TrialRecord:
         policy_covariances: grasp type value -> its policy's ``10 x 10`` covariance at the
             selection (row-major, 100 values), which the candidates' predictions used
             (empty before schema 2).
+        collision_cost: the chosen candidate's collision cost c_obs (eq. 24), which the
+            selection subtracted when the cost is enabled (NaN: not computed).
+        clearance: the executed theta's planned approach: its smallest distance from the
+            table and boxes (m; negative: the plan enters them; NaN: not computed).
     """
 
     trial: int
@@ -167,6 +176,8 @@ class TrialRecord:
     candidates: tuple[CandidateRecord, ...] = ()
     own_grasp_type: int = -1
     policy_covariances: Mapping[int, tuple[float, ...]] = field(default_factory=dict)
+    collision_cost: float = float("nan")
+    clearance: float = float("nan")
 
 
 _COLUMNS: tuple[tuple[str, str], ...] = (
@@ -199,7 +210,14 @@ _COLUMNS: tuple[tuple[str, str], ...] = (
     ("committed_at", "TEXT"),
     ("own_g", "INTEGER"),
     ("policy_cov", "TEXT"),
+    ("coll_cost", "REAL"),
+    ("clearance", "REAL"),
 )
+
+#: Columns added to stores after their first schema: a store opened for writing gains them.
+_ADDED_COLUMNS = {"trials": (("own_g", "INTEGER"), ("policy_cov", "TEXT"),
+                             ("coll_cost", "REAL"), ("clearance", "REAL")),
+                  "candidates": (("cost", "REAL"), ("clearance", "REAL"))}
 
 
 _CANDIDATE_COLUMNS: tuple[tuple[str, str], ...] = (
@@ -215,6 +233,8 @@ _CANDIDATE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("var_policy", "REAL"),
     ("var_expectation", "REAL"),
     ("acq_value", "REAL"),
+    ("cost", "REAL"),
+    ("clearance", "REAL"),
 )
 
 _CANDIDATES_DDL = (
@@ -224,19 +244,26 @@ _CANDIDATES_DDL = (
 )
 
 
+_INSERT_TRIAL = (f"INSERT INTO trials ({', '.join(n for n, _ in _COLUMNS)}) "
+                 f"VALUES ({', '.join('?' for _ in _COLUMNS)})")
+_INSERT_CANDIDATE = (f"INSERT INTO candidates ({', '.join(n for n, _ in _CANDIDATE_COLUMNS)}) "
+                     f"VALUES ({', '.join('?' for _ in _CANDIDATE_COLUMNS)})")
+
+
 def _candidate_rows(r: TrialRecord) -> list[tuple[Any, ...]]:
     return [
         (int(r.trial), i, int(c.grasp_type), _json_list(c.context), _json_list(c.context_world),
          _json_list(c.mu_theta), _nan_to_none(c.mean), _nan_to_none(c.std),
          _nan_to_none(c.var_model), _nan_to_none(c.var_policy),
-         _nan_to_none(c.var_expectation), _nan_to_none(c.acq_value))
+         _nan_to_none(c.var_expectation), _nan_to_none(c.acq_value), _nan_to_none(c.cost),
+         _nan_to_none(c.clearance))
         for i, c in enumerate(r.candidates)
     ]
 
 
 def _row_to_candidate(row: sqlite3.Row) -> CandidateRecord:
     def num(key: str) -> float:
-        v = row[key]
+        v = row[key] if key in row.keys() else None
         return float("nan") if v is None else float(v)
 
     return CandidateRecord(
@@ -244,7 +271,7 @@ def _row_to_candidate(row: sqlite3.Row) -> CandidateRecord:
         context_world=_tuple(row["s_world"]) or (), mu_theta=_tuple(row["mu_theta"]) or (),
         mean=num("mean"), std=num("std"), var_model=num("var_model"),
         var_policy=num("var_policy"), var_expectation=num("var_expectation"),
-        acq_value=num("acq_value"))
+        acq_value=num("acq_value"), cost=num("cost"), clearance=num("clearance"))
 
 
 def _g_label(g: int) -> str:
@@ -293,6 +320,8 @@ def _record_to_row(r: TrialRecord) -> tuple[Any, ...]:
         int(r.own_grasp_type),
         json.dumps({str(int(g)): [float(v) for v in c] for g, c in r.policy_covariances.items()})
         if r.policy_covariances else None,
+        _nan_to_none(r.collision_cost),
+        _nan_to_none(r.clearance),
     )
 
 
@@ -336,7 +365,15 @@ def _row_to_record(row: sqlite3.Row) -> TrialRecord:
         policy_covariances=({int(g): tuple(float(x) for x in v)
                              for g, v in json.loads(row["policy_cov"]).items()}
                             if "policy_cov" in row.keys() and row["policy_cov"] else {}),
+        collision_cost=_optional_float(row, "coll_cost"),
+        clearance=_optional_float(row, "clearance"),
     )
+
+
+def _optional_float(row: sqlite3.Row, key: str) -> float:
+    """A REAL column that older stores lack or that holds NULL, as a float (NaN)."""
+    v = row[key] if key in row.keys() else None
+    return float("nan") if v is None else float(v)
 
 
 class RunStore:
@@ -448,14 +485,16 @@ class RunStore:
                     f"{str(db)!r} has schema version {version and version[0]}; this hgrasp "
                     f"reads version {SCHEMA_VERSION} or older"
                 )
-            if write:  # a version-1 store continues with the candidates table and own_g
+            if write:  # an older store continues with the tables and columns added since
                 try:
                     with conn:
                         conn.execute(_CANDIDATES_DDL)
-                        have = {r[1] for r in conn.execute("PRAGMA table_info(trials)")}
-                        for name, kind in (("own_g", "INTEGER"), ("policy_cov", "TEXT")):
-                            if name not in have:
-                                conn.execute(f"ALTER TABLE trials ADD COLUMN {name} {kind}")
+                        for table, added in _ADDED_COLUMNS.items():
+                            have = {r[1] for r in conn.execute(f"PRAGMA table_info({table})")}
+                            for name, kind in added:
+                                if name not in have:
+                                    conn.execute(
+                                        f"ALTER TABLE {table} ADD COLUMN {name} {kind}")
                 except sqlite3.DatabaseError as exc:
                     raise RunStoreError(f"{str(db)!r} cannot be written: {exc}") from None
         except BaseException:
@@ -573,15 +612,12 @@ class RunStore:
             )
         if checkpoint is not None:
             self.save_checkpoint(record.trial, checkpoint)
-        placeholders = ", ".join("?" for _ in _COLUMNS)
-        cand = ", ".join("?" for _ in _CANDIDATE_COLUMNS)
-        # a failed transaction is rolled back: trials 0 .. i-1 stay as they were
+        # columns by name: a store that gained columns since its schema has them in
+        # another order; a failed transaction is rolled back, trials 0 .. i-1 stay
         with self._writing(f"trial {record.trial}"), self._conn:
-            self._conn.execute(f"INSERT INTO trials VALUES ({placeholders})",
-                               _record_to_row(record))
+            self._conn.execute(_INSERT_TRIAL, _record_to_row(record))
             if record.candidates:
-                self._conn.executemany(f"INSERT INTO candidates VALUES ({cand})",
-                                       _candidate_rows(record))
+                self._conn.executemany(_INSERT_CANDIDATE, _candidate_rows(record))
         if checkpoint is not None:
             self.prune_checkpoints(keep_from=record.trial - 1)
 
@@ -726,7 +762,8 @@ class RunStore:
         row = _record_to_row(record)
         return tuple(v for n, v in zip(names, row, strict=True)
                      if not n.startswith("t_")
-                     and n not in ("env_timings", "committed_at", "own_g", "policy_cov"))
+                     and n not in ("env_timings", "committed_at", "own_g", "policy_cov",
+                                   "coll_cost", "clearance"))
 
     def stored_row(self, trial: int) -> tuple[Any, ...]:
         """:meth:`row_of` the committed trial ``trial``."""
@@ -949,9 +986,11 @@ def salvage_run(source: str | os.PathLike[str], target: str | os.PathLike[str]
                 have = [n for n in names if n in row.keys()]
                 c.execute(f"INSERT INTO trials ({', '.join(have)}) VALUES "
                           f"({', '.join('?' for _ in have)})", [row[n] for n in have])
-                c.executemany(f"INSERT INTO candidates VALUES "
-                              f"({', '.join('?' for _ in cand_names)})",
-                              [[r[n] for n in cand_names] for r in cs])
+                if cs:
+                    got = [n for n in cand_names if n in cs[0].keys()]
+                    c.executemany(f"INSERT INTO candidates ({', '.join(got)}) VALUES "
+                                  f"({', '.join('?' for _ in got)})",
+                                  [[r[n] for n in got] for r in cs])
             if demos:
                 cols = demos[0].keys()
                 c.executemany(f"INSERT INTO demonstrations ({', '.join(cols)}) VALUES "

@@ -225,3 +225,98 @@ def test_one_posture_per_candidate_equals_separate_costs(arm_model, body):
     assert not torch.allclose(cost(th, q_hand=qb), cost(th, q_hand=qa))
     with pytest.raises(ShapeError, match="one posture per theta"):
         cost(th, q_hand=mixed[:3])
+
+
+def _sphere_cloud(center, radius: float, n: int = 800) -> tuple[torch.Tensor, torch.Tensor]:
+    """Points and outward normals of a sphere (a Fibonacci lattice)."""
+    k = torch.arange(n, dtype=DT) + 0.5
+    phi = torch.acos(1 - 2 * k / n)
+    th = math.pi * (1 + 5**0.5) * k
+    nrm = torch.stack([torch.cos(th) * torch.sin(phi), torch.sin(th) * torch.sin(phi),
+                       torch.cos(phi)], -1)
+    return torch.tensor(center, dtype=DT) + radius * nrm, nrm
+
+
+def _scene_cost(model, **kw):
+    from hgrasp_torch.kinematics.collision import SceneCollisionCost
+
+    return SceneCollisionCost(model, 0.005, start_height=0.1, **kw)
+
+
+def test_scene_cost_is_zero_far_from_the_table_and_the_object(arm_model):
+    th = _thetas(3, 6)
+    th[:, 2] += 0.15  # grasp 25 cm above the table, via 31 cm
+    th[:, 5] += 0.15
+    cloud, normals = _sphere_cloud([0.6, 0.45, 0.05], 0.04)  # 45 cm to the side
+    out = _scene_cost(arm_model)(th, cloud=cloud, normals=normals)
+    assert torch.equal(out.cost, torch.zeros(3, dtype=DT))
+    assert bool((out.clearance > 0.1).all())
+
+
+def test_scene_cost_sees_an_approach_through_the_table(arm_model):
+    fn = _scene_cost(arm_model, against=("table",))
+    th = _thetas(1, 7).repeat(4, 1)
+    drops = torch.tensor([0.0, 0.05, 0.09, 0.11], dtype=DT)
+    th[:, 2] -= drops  # the grasp pose lowered towards and then into the table
+    th[:, 5] -= drops
+    out = fn(th)
+    # the table is a half-space in z: lowering a whole approach by delta lowers its
+    # clearance by exactly delta
+    assert torch.allclose(out.clearance[0] - out.clearance, drops, atol=1e-12)
+    assert float(out.clearance[0]) > 0.005 and float(out.cost[0]) == 0.0
+    assert float(out.clearance[-1]) < 0 < float(out.cost[-1])
+    assert bool((out.cost[1:] >= out.cost[:-1]).all())  # deeper costs more
+
+
+def test_scene_table_cost_ignores_fingers_but_not_the_palm(arm_model):
+    """The rollout lets fingertips brush the table; the palm and the arm must not touch it."""
+    fn = _scene_cost(arm_model, against=("table",))
+    paths = fn._paths.body_point_paths(_thetas(1, 8))
+    final = paths.points[0, -1]  # B x 3 at the grasp pose
+    finger = fn._finger
+    assert bool(finger.any()) and not bool(finger.all())
+    lowest_finger = float((final[finger, 2] - paths.radii[finger]).min())
+    lowest_other = float((final[~finger, 2] - paths.radii[~finger]).min())
+    assert lowest_finger < lowest_other  # the palm points down: fingertips lead
+    th = _thetas(1, 8)
+    # lower the approach until the fingertips (not the palm) are 1 mm in the table
+    drop = lowest_finger + 0.001
+    assert lowest_other - drop > 0.005  # the palm then still clears the table (7 mm)
+    th[:, 2] -= drop
+    th[:, 5] -= drop
+    out = fn(th)
+    assert float(out.clearance[0]) == pytest.approx(lowest_other - drop, abs=1e-9)
+    assert float(out.cost[0]) == 0.0  # beyond the margin: the fingers' 1 mm costs nothing
+
+
+def test_scene_cost_sees_the_object_on_the_way_but_not_at_the_grasp(arm_model):
+    fn = _scene_cost(arm_model, against=("object",))
+    th = _thetas(1, 9)
+    via = th[0, 3:6]
+    grasp = th[0, :3]
+    # a ball on the way down to the via point (3 cm above it) and one at the grasp point
+    on_the_way, n1 = _sphere_cloud((via + th.new_tensor([0.0, 0.0, 0.04])).tolist(), 0.02)
+    at_grasp, n2 = _sphere_cloud((grasp - th.new_tensor([0.0, 0.0, 0.03])).tolist(), 0.03)
+    c_way = fn(th, cloud=on_the_way, normals=n1)
+    c_grasp = fn(th, cloud=at_grasp, normals=n2)
+    assert float(c_way.cost[0]) > 1e-4
+    # the palm and the fingers reach the object after the via point: no cost there
+    assert float(c_grasp.cost[0]) == 0.0
+    # only the table and boxes count for the clearance: no table here, no boxes
+    assert math.isinf(float(c_way.clearance[0]))
+    with pytest.raises(Exception, match="normals"):
+        fn(th, cloud=on_the_way)
+
+
+def test_scene_cost_counts_boxes_in_cost_and_clearance(arm_model):
+    fn = _scene_cost(arm_model)
+    th = _thetas(2, 10)
+    th[:, 2] += 0.1
+    th[:, 5] += 0.1
+    box = torch.tensor([[*th[0, :3].tolist(), 0.02, 0.02, 0.02, 1.0, 0.0, 0.0, 0.0]], dtype=DT)
+    with_box = fn(th, boxes=box)
+    without = fn(th)
+    assert float(with_box.cost[0]) > 0 and float(with_box.clearance[0]) < 0
+    assert float(without.cost[0]) == 0 and float(without.clearance[0]) > 0
+    # the second candidate is 2-6 cm away in x, y: far from the box's own body points
+    assert float(with_box.clearance[1]) <= float(without.clearance[1])

@@ -9,6 +9,7 @@ import pytest
 from hgrasp_torch.exceptions import ConfigError
 from hgrasp_torch.learning.config import (
     LearnConfig,
+    config_differences,
     config_from_dict,
     config_to_dict,
     dump_config,
@@ -117,8 +118,11 @@ def test_experiment_configs_load():
         load_config(p)
     assert load_config(root / "fig4_rwr_eps.yaml").policy.method == "rwr"
     assert load_config(root / "fig4_rwr_eps.yaml").acquisition.name == "epsilon_greedy"
+    # Fig. 5 is Fig. 4's configuration with the collision cost, on Fig. 4's scenes
     coll = load_config(root / "fig5_reps_ucb_coll.yaml")
-    assert coll.collision.enabled and coll.env.obstacles
+    assert config_differences(coll, LearnConfig()) == {"collision.enabled": (True, False)}
+    clutter = load_config(root / "clutter_reps_ucb_coll.yaml")
+    assert clutter.collision.enabled and clutter.env.obstacles
     # the main job's file says what the built-in defaults are
     assert dataclasses.replace(load_config(root / "default.yaml"), name="run") == LearnConfig()
     # the Fig. 4 configurations differ from the defaults only where their names say

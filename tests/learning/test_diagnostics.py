@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -96,9 +97,16 @@ def test_seed_table_and_text(tmp_path):
         return [_rec(i, "P1", P if i >= 300 or i % 2 else W, i % k == 0, own=P)
                 for i in range(400)]
 
-    rows = seed_table({"a": run(2), "b": run(4)})
+    def with_collisions(recs, every):  # every failure at a multiple of ``every`` collided
+        return [dataclasses.replace(r, outcome="collision")
+                if not r.success and r.trial % every == 0 else r for r in recs]
+
+    rows = seed_table({"a": run(2), "b": with_collisions(run(4), 10)})
     assert rows[0].first_50 == pytest.approx(25 / 50) and rows[1].last_100 == pytest.approx(0.25)
     assert rows[0].overall == pytest.approx(0.5) and rows[0].own_type_last_100 == 1.0
+    # run b: trials 300-399 at multiples of 10 but not of 4 (310, 330, ...) collided
+    expect = sum(1 for i in range(300, 400) if i % 10 == 0 and i % 4) / 100
+    assert rows[0].collisions_last_100 == 0 and rows[1].collisions_last_100 == expect
     text = format_seed_table(rows)
     assert "mean of 2" in text and "37.5%" in text  # mean of 50 % and 25 % in the last 100
     assert "own type" in format_diagnostics(_run(), block=5)
@@ -134,3 +142,41 @@ def test_success_by_object_and_type_counts_the_store(tmp_path):
     by = write_diagnostics_csv({"run": recs}, tmp_path / "rep")[2]
     lines = by.read_text().splitlines()
     assert len(lines) == 1 + len(success_by(recs, "object")) + len(success_by(recs, "grasp_type"))
+
+
+def test_collision_readback_counts_the_store(tmp_path):
+    """The report's collision table, against counts taken from a store written here; trials
+    without the readings (an older store's, a failed trial's) are left out."""
+    from hgrasp_torch.learning.diagnostics import collision_readback, format_diagnostics
+    from hgrasp_torch.learning.store import RunStore
+
+    rng = np.random.default_rng(5)
+    with RunStore.create(tmp_path / "run", "seed: 0\n") as store:
+        for i in range(80):
+            collided = bool(rng.random() < 0.3)
+            cost = [0.0, 0.0, 3e-5, float("nan")][int(rng.integers(4))]
+            clear = [-0.002, 0.003, 0.02, float("nan")][int(rng.integers(4))]
+            out = "collision" if collided else ("success" if rng.random() < 0.7 else "slipped")
+            store.commit_trial(TrialRecord(trial=i, object="M1", grasp_type=2, outcome=out,
+                                           success=out == "success", collision_cost=cost,
+                                           clearance=clear), None)
+        recs = store.trials()
+    rows = {c.reading: c for c in collision_readback(recs)}
+    tests = {"chosen cost = 0": lambda r: r.collision_cost == 0,
+             "chosen cost > 0": lambda r: r.collision_cost > 0,
+             "clearance < 0": lambda r: r.clearance < 0,
+             "clearance 0-5 mm": lambda r: 0 <= r.clearance < 0.005,
+             "clearance >= 5 mm": lambda r: r.clearance >= 0.005}
+    assert set(rows) == set(tests)
+    for name, keep in tests.items():
+        mine = [r for r in recs if keep(r)]  # NaN compares False: left out
+        assert rows[name].trials == len(mine) > 0
+        assert rows[name].collisions == sum(r.outcome == "collision" for r in mine)
+        assert rows[name].successes == sum(r.success for r in mine)
+    assert "collided" in format_diagnostics(recs)
+    later = collision_readback(recs, start=40)
+    assert sum(c.trials for c in later[:2]) == sum(
+        1 for r in recs if r.trial >= 40 and not math.isnan(r.collision_cost))
+    old = [dataclasses.replace(r, collision_cost=float("nan"), clearance=float("nan"))
+           for r in recs]
+    assert collision_readback(old) == () and "collided" not in format_diagnostics(old)

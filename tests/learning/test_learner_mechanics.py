@@ -380,3 +380,77 @@ def test_checkpoint_frees_the_models_it_replaces(demos, monkeypatch):
             assert (old() is None) == freed
     finally:
         gc.enable()
+
+
+def _with_collision(**kw):
+    return dataclasses.replace(CFG, collision=dataclasses.replace(CFG.collision, **kw))
+
+
+def _fake_cost(thetas_world, grasp_types, obs):
+    """A cost and a clearance that are closed forms of the theta (the oracle)."""
+    th = np.asarray(thetas_world, dtype=float)
+    return 0.1 * np.abs(th[:, 0]) + 0.01 * np.asarray(grasp_types), th[:, 2] - 0.05
+
+
+def test_the_collision_cost_is_subtracted_in_selection_and_stored(demos):
+    off, _ = HierarchicalLearner.from_demonstrations(
+        ToyEnvironment(), _with_collision(enabled=False), demos, collision_cost=_fake_cost)
+    on, _ = HierarchicalLearner.from_demonstrations(
+        ToyEnvironment(), _with_collision(enabled=True, weight=3.0), demos,
+        collision_cost=_fake_cost)
+    a, b = off.run_trial(0).record, on.run_trial(0).record
+    assert len(a.candidates) == len(b.candidates) > 1
+    for ca, cb in zip(a.candidates, b.candidates, strict=True):
+        assert ca.cost == cb.cost and math.isfinite(ca.cost)  # recorded either way
+        assert ca.clearance == cb.clearance
+        assert cb.acq_value == pytest.approx(ca.acq_value - 3.0 * ca.cost, abs=1e-12)
+    chosen = max(range(len(b.candidates)), key=lambda k: b.candidates[k].acq_value)
+    assert b.collision_cost == b.candidates[chosen].cost
+    # the executed theta's clearance is the factory's, from the theta that was run
+    assert a.clearance == pytest.approx(a.theta[2] - 0.05, abs=1e-12)
+    nothing, _ = HierarchicalLearner.from_demonstrations(
+        ToyEnvironment(), _with_collision(record=False), demos, collision_cost=_fake_cost)
+    c = nothing.run_trial(0).record
+    assert math.isnan(c.collision_cost) and math.isnan(c.clearance)
+    assert all(math.isnan(x.cost) for x in c.candidates)
+    assert _same(dataclasses.replace(c, candidates=()),
+                 dataclasses.replace(a, candidates=(), collision_cost=float("nan"),
+                                     clearance=float("nan")))
+
+
+def test_rejected_samples_are_drawn_again_until_one_clears(demos):
+    def counting(blocked: int):
+        calls = {"single": 0}
+
+        def cost(thetas_world, grasp_types, obs):
+            c, _ = _fake_cost(thetas_world, grasp_types, obs)
+            clear = np.ones(len(c))
+            if len(c) == 1:  # the executed draw's check
+                calls["single"] += 1
+                clear[:] = -1.0 if calls["single"] <= blocked else 1.0
+            return c, clear
+        return cost, calls
+
+    plain, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos,
+                                                       collision_cost=counting(0)[0])
+    first = plain.run_trial(0).record
+    cost, calls = counting(2)
+    lrn, _ = HierarchicalLearner.from_demonstrations(
+        ToyEnvironment(), _with_collision(reject_samples=True, max_draws=8), demos,
+        collision_cost=cost)
+    third = lrn.run_trial(0).record
+    assert calls["single"] == 3 and third.clearance == 1.0
+    assert third.grasp_type == first.grasp_type and third.theta != first.theta
+    # nothing clears: the last of max_draws is executed, and says so
+    cost, calls = counting(100)
+    lrn, _ = HierarchicalLearner.from_demonstrations(
+        ToyEnvironment(), _with_collision(reject_samples=True, max_draws=3), demos,
+        collision_cost=cost)
+    last = lrn.run_trial(0).record
+    assert calls["single"] == 3 and last.clearance == -1.0 and last.theta != first.theta
+    # one draw is the plain learner's
+    cost, calls = counting(100)
+    lrn, _ = HierarchicalLearner.from_demonstrations(
+        ToyEnvironment(), _with_collision(reject_samples=True, max_draws=1), demos,
+        collision_cost=cost)
+    assert lrn.run_trial(0).record.theta == first.theta

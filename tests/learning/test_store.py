@@ -158,11 +158,13 @@ def _with_candidates(rec: TrialRecord) -> TrialRecord:
                         mu_theta=tuple(1 / 3 + k + 1e-16 * j for j in range(10)),
                         mean=0.5 + k, std=0.1 * k, var_model=0.2, var_policy=1 / 7,
                         var_expectation=float("nan") if k == 2 else 0.05,
-                        acq_value=0.7 + k)
+                        acq_value=0.7 + k, cost=float("nan") if k == 1 else 1e-5 * k / 3,
+                        clearance=-0.002 + 0.01 * k / 7)
         for k in range(4))
     cov = {g: tuple(0.1 * g + 1e-3 * k + 1 / 3 for k in range(100)) for g in range(3)}
     return dataclasses.replace(rec, candidates=cands, own_grasp_type=rec.trial % 3,
-                               policy_covariances=cov)
+                               policy_covariances=cov, collision_cost=2e-5 / 3,
+                               clearance=-1 / 700)
 
 
 def test_candidates_and_own_type_round_trip_exactly(tmp_path):
@@ -195,6 +197,35 @@ def test_candidates_and_own_type_round_trip_exactly(tmp_path):
         assert again.num_committed() == 4
 
 
+def test_a_store_without_the_collision_columns_is_read_and_resumed(tmp_path):
+    """Stores written before the collision cost was recorded: their trials read with NaN
+    costs; resuming adds the columns, and the new trials keep theirs."""
+    from hgrasp_torch.learning.store import _CANDIDATE_COLUMNS, _COLUMNS
+
+    root = tmp_path / "old"
+    store = RunStore.create(root, "seed: 0\n")
+    store.commit_trial(_with_candidates(_record(0)), None)
+    store.close()
+    con = sqlite3.connect(root / "trials.db")
+    for table, cols, gone in (("trials", _COLUMNS, ("coll_cost", "clearance")),
+                              ("candidates", _CANDIDATE_COLUMNS, ("cost", "clearance"))):
+        keep = [n for n, _ in cols if n not in gone]
+        con.execute(f"CREATE TABLE t1 AS SELECT {', '.join(keep)} FROM {table}")
+        con.execute(f"DROP TABLE {table}")
+        con.execute(f"ALTER TABLE t1 RENAME TO {table}")
+    con.commit()
+    con.close()
+    old = read_trials(root)[0]
+    assert math.isnan(old.collision_cost) and math.isnan(old.clearance)
+    assert all(math.isnan(c.cost) and math.isnan(c.clearance) for c in old.candidates)
+    new = _with_candidates(_record(1))
+    with RunStore.open(root, write=True) as again:
+        again.commit_trial(new, None)
+    got = read_trials(root)[1]
+    assert got.collision_cost == new.collision_cost and got.clearance == new.clearance
+    assert [c.clearance for c in got.candidates] == [c.clearance for c in new.candidates]
+
+
 def test_a_version_1_store_is_read_and_resumed(tmp_path):
     from hgrasp_torch.learning.store import _COLUMNS
 
@@ -202,9 +233,10 @@ def test_a_version_1_store_is_read_and_resumed(tmp_path):
     store = RunStore.create(root, "seed: 0\n")
     store.commit_trial(_record(0), None)
     store.close()
-    # rebuild it as schema 1 wrote it: no candidates table, no own_g and policy_cov columns
+    # rebuild it as schema 1 wrote it: no candidates table, none of the columns added since
     con = sqlite3.connect(root / "trials.db")
-    old_cols = [n for n, _ in _COLUMNS if n not in ("own_g", "policy_cov")]
+    old_cols = [n for n, _ in _COLUMNS
+                if n not in ("own_g", "policy_cov", "coll_cost", "clearance")]
     con.execute("DROP TABLE candidates")
     con.execute(f"CREATE TABLE t1 AS SELECT {', '.join(old_cols)} FROM trials")
     con.execute("DROP TABLE trials")
