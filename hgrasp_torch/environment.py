@@ -21,7 +21,7 @@ from __future__ import annotations
 import enum
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -31,6 +31,7 @@ __all__ = [
     "GraspType",
     "Outcome",
     "Observation",
+    "CameraImage",
     "ContactSet",
     "RolloutTrace",
     "RolloutResult",
@@ -84,6 +85,23 @@ class Outcome(str, enum.Enum):
     ERROR = "error"  # any other failure; ``RolloutResult.reason`` says what
 
 
+class CameraImage(NamedTuple):
+    """The camera's images of one observation (what the point cloud was computed from).
+
+    Attributes:
+        rgb: ``H x W x 3`` uint8 colour image.
+        depth: ``H x W`` linear depth (m; the far plane where nothing was hit).
+        mask: ``H x W`` bool, the object's pixels.
+        window: ``(row0, row1, col0, col1)`` the pixels that were rendered (the object's
+            bounding box when the camera renders only that; else the whole image).
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    window: tuple[int, int, int, int]
+
+
 @dataclass(frozen=True)
 class Observation:
     """What the robot sees before a trial.
@@ -102,6 +120,8 @@ class Observation:
         own_grasp_type: the grasp type the object was designed for, when the environment
             knows one (the training objects), else ``None``. For reports and the
             ``diagnostic.own_type_given`` mode only: a learner must not use it to choose.
+        image: the camera's images, when the environment renders them (for review: the
+            learner uses the point cloud), else ``None``.
     """
 
     points: np.ndarray
@@ -111,6 +131,7 @@ class Observation:
     object_pose: np.ndarray | None = None
     obstacles: np.ndarray = field(default_factory=lambda: np.zeros((0, 10)))
     own_grasp_type: GraspType | None = None
+    image: CameraImage | None = None
 
 
 @dataclass(frozen=True)

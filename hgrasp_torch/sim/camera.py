@@ -31,6 +31,9 @@ class CameraCapture(NamedTuple):
         depth: ``H x W`` linear depth image (m; ``far`` where nothing was hit, and outside
             the object's window when the camera renders only that).
         mask: ``H x W`` bool, pixels of the object.
+        rgb: ``H x W x 3`` uint8 colour image of the same render (black outside the
+            window).
+        window: ``(row0, row1, col0, col1)`` the rendered pixels.
     """
 
     points: np.ndarray
@@ -38,6 +41,8 @@ class CameraCapture(NamedTuple):
     camera_position: np.ndarray
     depth: np.ndarray
     mask: np.ndarray
+    rgb: np.ndarray | None = None
+    window: tuple[int, int, int, int] | None = None
 
 
 class DepthCamera:
@@ -72,10 +77,10 @@ class DepthCamera:
 
     def _render(self, client_id: int, hidden: Sequence[int] = (),
                 window: tuple[int, int, int, int] | None = None
-                ) -> tuple[np.ndarray, np.ndarray]:
-        """Depth buffer and segmentation of the whole image, or of the pixel ``window``
-        ``(row0, row1, col0, col1)`` alone (an off-axis projection onto the same pixel
-        grid; outside it the buffers read far and -1)."""
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Depth buffer, segmentation and colour of the whole image, or of the pixel
+        ``window`` ``(row0, row1, col0, col1)`` alone (an off-axis projection onto the same
+        pixel grid; outside it the buffers read far, -1 and black)."""
         c = self.config
         w, h, proj = c.width, c.height, self._proj
         if window is not None:
@@ -88,7 +93,7 @@ class DepthCamera:
             proj = (m @ self._proj_m).T.reshape(-1).tolist()
         restore = _hide(client_id, hidden)
         try:
-            _, _, _, depth_buf, seg = p.getCameraImage(
+            _, _, rgba, depth_buf, seg = p.getCameraImage(
                 w, h, self._view, proj,
                 renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK * 0,
                 physicsClientId=client_id,
@@ -99,12 +104,14 @@ class DepthCamera:
             _show(client_id, restore)
         depth_buf = np.asarray(depth_buf, dtype=np.float64).reshape(h, w)
         seg = np.asarray(seg, dtype=np.int64).reshape(h, w)
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[..., :3]
         if window is None:
-            return depth_buf, seg
+            return depth_buf, seg, rgb
         full_d = np.ones((c.height, c.width))
         full_s = np.full((c.height, c.width), -1, dtype=np.int64)
-        full_d[y0:y1, x0:x1], full_s[y0:y1, x0:x1] = depth_buf, seg
-        return full_d, full_s
+        full_c = np.zeros((c.height, c.width, 3), dtype=np.uint8)
+        full_d[y0:y1, x0:x1], full_s[y0:y1, x0:x1], full_c[y0:y1, x0:x1] = depth_buf, seg, rgb
+        return full_d, full_s, full_c
 
     def object_window(self, client_id: int, body_id: int, margin: int = 2
                       ) -> tuple[int, int, int, int] | None:
@@ -151,7 +158,7 @@ class DepthCamera:
         """
         c = self.config
         window = self.object_window(client_id, body_id) if c.crop_to_object else None
-        depth_buf, seg = self._render(client_id, hidden, window)
+        depth_buf, seg, rgb = self._render(client_id, hidden, window)
         mask = seg == body_id
         if c.depth_noise > 0:
             if rng is None:
@@ -180,6 +187,8 @@ class DepthCamera:
             camera_position=self.position.copy(),
             depth=linear,
             mask=mask,
+            rgb=rgb,
+            window=window if window is not None else (0, c.height, 0, c.width),
         )
 
     def _unproject(self, depth_buf: np.ndarray,

@@ -29,7 +29,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from hgrasp_torch.environment import GraspType, Observation, RolloutResult
+from hgrasp_torch.environment import CameraImage, GraspType, Observation, RolloutResult
 from hgrasp_torch.exceptions import ConfigError, PointCloudError
 from hgrasp_torch.kinematics import RobotDescription, RobotModel
 from hgrasp_torch.sim.camera import DepthCamera
@@ -170,6 +170,7 @@ class GraspSimulator:
             object_name=self.scene.obj.spec.name, object_pose=self.scene.object_pose(),
             obstacles=self.scene.obstacle_boxes.copy(),
             own_grasp_type=self.scene.obj.spec.grasp_type,
+            image=CameraImage(cap.rgb, cap.depth, cap.mask, cap.window),
         )
 
     def execute(

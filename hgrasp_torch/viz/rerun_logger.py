@@ -34,10 +34,14 @@ entity                          what
                                 trial without a trace)
 ``world/outcome``               a label above the object: object, grasp type, outcome
                                 (green on success, red otherwise)
+``camera/rgb``, ``camera/depth``  what the camera saw: its colour and linear depth (m)
+                                images around the object (the pixels the point cloud
+                                came from), when the environment renders them
 ``trial/outcome``               a text line: object, grasp type, outcome, R, Q, reason
 ``trial/summary``               the trial as a Markdown document: object, grasp types
                                 offered and chosen, the chosen candidate's predicted
-                                return and acquisition value, outcome and reason, R, Q
+                                return and acquisition value, outcome and reason, R, Q,
+                                the collision cost and clearance when recorded
 ``metrics/R``, ``metrics/Q``    scalars per trial
 ``metrics/success_rate``        running success rate
 ``metrics/gp_error``            running mean absolute GP error
@@ -96,21 +100,29 @@ FAILURE_COLOR = (220, 50, 50)
 def review_blueprint(eye_position: Sequence[float] = EYE_POSITION,
                      look_target: Sequence[float] = EYE_TARGET) -> rrb.Blueprint:
     """The layout a run's recording opens with: one trial's scene large, what was chosen
-    and how it ended beside it, the learning curves and the text log below that."""
+    and how it ended beside it, the camera's images, the learning curves and the text log
+    below that."""
     scene = rrb.Spatial3DView(
         name="scene", origin="world",
         overrides={"world/plan": rrb.EntityBehavior(visible=False)},
         eye_controls=rrb.EyeControls3D(position=list(eye_position),
                                        look_target=list(look_target), eye_up=[0, 0, 1]))
+    camera = rrb.Horizontal(rrb.Spatial2DView(origin="camera/rgb", name="camera"),
+                            rrb.Spatial2DView(origin="camera/depth", name="depth"))
     side = rrb.Vertical(
         rrb.TextDocumentView(origin="trial/summary", name="trial"),
+        camera,
         rrb.TimeSeriesView(origin="metrics", name="learning curves"),
         rrb.TextLogView(origin="trial/outcome", name="trials"),
-        row_shares=[1.1, 1.0, 0.8])
+        row_shares=[1.1, 0.7, 1.0, 0.7])
     return rrb.Blueprint(rrb.Horizontal(scene, side, column_shares=[2.6, 1.0]),
                          rrb.TimePanel(timeline="trial", play_state="paused",
                                        state="collapsed"),
                          collapse_panels=True)
+
+
+#: Pixels of margin around the object in the logged camera images.
+IMAGE_MARGIN = 12
 
 
 class RobotMeshWarning(RuntimeWarning):
@@ -264,11 +276,30 @@ class RerunTrialLogger:
                 rec.log("world/obstacles", rr.Clear(recursive=False))
         else:
             rec.log("world/object/cloud", rr.Clear(recursive=False))
+        self._log_images(obs)
         self._log_candidates(art)
         self._log_plan(art)
         self._log_result(art)
         self._log_summary(art)
         self._log_metrics(art)
+
+    def _log_images(self, obs: Any) -> None:
+        """The camera's colour and depth images around the object: its pixels with a
+        margin, within what the camera rendered."""
+        rec = self.rec
+        image = getattr(obs, "image", None) if obs is not None else None
+        if image is None:
+            rec.log("camera", rr.Clear(recursive=True))
+            return
+        rows, cols = np.flatnonzero(image.mask.any(1)), np.flatnonzero(image.mask.any(0))
+        y0, y1, x0, x1 = image.window  # what was rendered; nothing is seen outside it
+        if len(rows):
+            m = IMAGE_MARGIN
+            y0, y1 = max(y0, rows[0] - m), min(y1, rows[-1] + 1 + m)
+            x0, x1 = max(x0, cols[0] - m), min(x1, cols[-1] + 1 + m)
+        rec.log("camera/rgb", rr.Image(np.ascontiguousarray(image.rgb[y0:y1, x0:x1])))
+        rec.log("camera/depth", rr.DepthImage(
+            np.ascontiguousarray(image.depth[y0:y1, x0:x1], dtype=np.float32), meter=1.0))
 
     def _log_candidates(self, art: TrialArtifacts) -> None:
         rec = self.rec
@@ -397,6 +428,14 @@ class RerunTrialLogger:
             f"{'yes' if r.force_closure else 'no'}, lifted {100 * float(r.lift_height):.1f} cm",
             f"- running success rate {_num(100 * art.success_rate, '.1f')} %",
         ]
+        cost, clear = float(r.collision_cost), float(r.clearance)
+        if math.isfinite(cost) or math.isfinite(clear):
+            parts = []
+            if math.isfinite(cost):
+                parts.append(f"collision cost of the chosen approach {cost:.2g}")
+            if math.isfinite(clear):
+                parts.append(f"planned clearance from the table and boxes {1000 * clear:.1f} mm")
+            lines.insert(-1, "- " + "; ".join(parts))
         self.rec.log("trial/summary", rr.TextDocument("\n".join(lines),
                                                       media_type=rr.MediaType.MARKDOWN))
 

@@ -68,7 +68,7 @@ def test_object_box_gives_the_points_of_the_whole_image(sim) -> None:
         sim.reset(name, seed=seed)
         cl, body = sim.scene.client, sim.scene.obj.body
         cap = cam.capture(cl, body, hidden=(sim.scene.robot,))
-        depth, seg = cam._render(cl, (sim.scene.robot,))
+        depth, seg, _ = cam._render(cl, (sim.scene.robot,))
         pts = cam._unproject(depth)
         nrm = cam._normals(pts, seg == body)
         valid = (seg == body) & np.all(np.isfinite(nrm), axis=-1)
@@ -89,8 +89,8 @@ def test_the_robot_at_home_does_not_occlude_the_object(sim) -> None:
         for seed in range(3):
             sim.reset(name, seed=seed)
             body = sim.scene.obj.body
-            _, seg_with = sim.camera._render(cl)
-            _, seg_without = sim.camera._render(cl, (robot,))
+            _, seg_with, _ = sim.camera._render(cl)
+            _, seg_without, _ = sim.camera._render(cl, (robot,))
             assert (seg_with == robot).sum() > 100  # the robot is in the image
             assert not (seg_without == robot).any()
             np.testing.assert_array_equal(seg_with == body, seg_without == body)
@@ -120,6 +120,18 @@ def test_rendering_the_object_window_gives_the_whole_image_points(sim) -> None:
             np.testing.assert_array_equal(a.mask, b.mask)
             np.testing.assert_allclose(a.points, b.points, rtol=0, atol=2e-6)
             np.testing.assert_allclose(a.normals, b.normals, rtol=0, atol=5e-3)
+            # the colour image of the window is the whole image's there, black elsewhere
+            y0, y1, x0, x1 = a.window
+            assert a.rgb.shape == (240, 320, 3) and a.rgb.dtype == np.uint8
+            inside = np.zeros(a.mask.shape, bool)
+            inside[y0:y1, x0:x1] = True
+            assert not a.rgb[~inside].any()
+            diff = np.abs(a.rgb[a.mask].astype(int) - b.rgb[b.mask].astype(int))
+            assert diff.mean() < 2.0 and b.window == (0, 240, 0, 320)
+            # the object's pixels have its colour (shaded): the mean's direction is the spec's
+            colour = np.asarray(sim.scene.obj.spec.color[:3], float)
+            mean = a.rgb[a.mask].mean(0)
+            assert mean @ colour / (np.linalg.norm(mean) * np.linalg.norm(colour)) > 0.95
     cam_pos = np.asarray(sim.camera.config.position)
     behind = cam_pos + (cam_pos - np.asarray(sim.camera.config.target))
     p.resetBasePositionAndOrientation(body, behind.tolist(), [0, 0, 0, 1],

@@ -136,7 +136,8 @@ def test_recording_opens_with_the_review_layout(tmp_path):
     assert out.returncode == 0, out.stderr
     text = out.stdout
     assert "BlueprintActivationCommand(StoreId(Blueprint" in text and "make_active: true" in text
-    assert text.count("ViewBlueprint:class_identifier") == 4  # 3D, summary, curves, log
+    # 3D, summary, camera and depth, curves, log
+    assert text.count("ViewBlueprint:class_identifier") == 6
     assert "/time_panel" in text and "EyeControls3D:position" in text
     # the plan is hidden in the 3D view, not left out of the recording
     assert "overrides/world/plan/visualizers - data columns: [EntityBehavior:visible]" in text
@@ -389,3 +390,44 @@ def test_pose_columns_are_what_transform3d_columns_builds() -> None:
         str(c.component_descriptor()) for c in ref]
     for a, b in zip(ours, ref, strict=True):
         assert a.as_arrow_array().equals(b.as_arrow_array())
+
+
+def test_camera_images_are_logged_around_the_object(tmp_path):
+    """What the camera saw goes to camera/rgb and camera/depth: the object's pixels with a
+    margin, cut to what was rendered, with the image's own values."""
+    from hgrasp_torch.environment import CameraImage
+    from hgrasp_torch.viz.rerun_logger import IMAGE_MARGIN
+
+    rng = np.random.default_rng(7)
+    mask = np.zeros((240, 320), bool)
+    mask[100:120, 150:165] = True
+    rgb = rng.integers(0, 256, size=(240, 320, 3), dtype=np.uint8)
+    depth = rng.uniform(0.5, 2.0, size=(240, 320))
+    window = (90, 130, 140, 180)
+    art = _artifacts(1, rng)
+    art = dataclasses.replace(art, observation=dataclasses.replace(
+        art.observation, image=CameraImage(rgb, depth, mask, window)),
+        record=dataclasses.replace(art.record, collision_cost=2e-5, clearance=-0.0012))
+    path = tmp_path / "run.rrd"
+    rec = open_run_recording(str(path), "rec-img")
+    logger = RerunTrialLogger(rec)
+    logger(art)
+    logger(_artifacts(2, rng))  # no image: the views are cleared
+    rec.flush()
+    rec.disconnect()
+    c = read_recording(path)
+    (fmt,) = [v[0] for _, v in c.values("/camera/rgb", "Image:format")]
+    y0, y1 = 90, min(130, 120 + IMAGE_MARGIN)  # the margin is cut by the window above
+    x0, x1 = max(140, 150 - IMAGE_MARGIN), min(180, 165 + IMAGE_MARGIN)
+    assert (fmt["height"], fmt["width"]) == (y1 - y0, x1 - x0)
+    (buf,) = [v[0] for _, v in c.values("/camera/rgb", "Image:buffer")]
+    np.testing.assert_array_equal(np.asarray(buf, np.uint8).reshape(y1 - y0, x1 - x0, 3),
+                                  rgb[y0:y1, x0:x1])
+    (dbuf,) = [v[0] for _, v in c.values("/camera/depth", "DepthImage:buffer")]
+    got = np.frombuffer(np.asarray(dbuf, np.uint8).tobytes(), np.float32)
+    np.testing.assert_allclose(got.reshape(y1 - y0, x1 - x0), depth[y0:y1, x0:x1], rtol=1e-6)
+    assert "/camera" in c.entity_paths  # the clear of trial 2
+    docs = [v[0] for _, v in c.values("/trial/summary", "TextDocument:text")]
+    assert "collision cost of the chosen approach 2e-05" in docs[0]
+    assert "clearance from the table and boxes -1.2 mm" in docs[0]
+    assert "collision cost" not in docs[1]  # not recorded for that trial
