@@ -10,7 +10,8 @@ import sys
 import pytest
 
 from hgrasp_torch.cli import main
-from hgrasp_torch.learning.store import PHASES, RunStore, TrialRecord
+from hgrasp_torch.learning.records import PHASES, TrialRecord
+from hgrasp_torch.learning.store import RunStore
 
 
 def _one_error_line(capsys, argv) -> str:

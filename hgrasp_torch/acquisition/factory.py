@@ -111,12 +111,15 @@ def default_best_f(model: Model, rule: str = "observed") -> Tensor:
     )
 
 
-def make_acquisition(name: str, model: Model, **kwargs: Any) -> AcquisitionFunction:
-    """Builds an acquisition function by name.
+def make_acquisition(name: str | type[AcquisitionFunction], model: Model,
+                     **kwargs: Any) -> AcquisitionFunction:
+    """Builds an acquisition function by name, or from a class of one's own.
 
     Args:
         name: a short name (``ucb``, ``epsilon_greedy``, ``ei``, ``logei``, ``pi``,
-            ``logpi``, ``mean``, ``botorch_ucb``) or a ``botorch.acquisition`` class name.
+            ``logpi``, ``mean``, ``botorch_ucb``), a ``botorch.acquisition`` class name, or
+            an :class:`~botorch.acquisition.AcquisitionFunction` subclass (a user's own),
+            built as ``cls(model=model, **kwargs)`` with the same checks.
         model: the model (typically an UncertainInputModel or GraspTypeReturnModel).
         **kwargs: constructor arguments of the class (``beta``, ``epsilon``, ``generator``,
             ``best_f`` (a number, ``"observed"`` or ``"posterior_mean"``), ...), plus
@@ -128,20 +131,24 @@ def make_acquisition(name: str, model: Model, **kwargs: Any) -> AcquisitionFunct
     Raises:
         ConfigError: unknown name (the message lists the choices) or unsupported keyword.
     """
-    if not isinstance(name, str):
-        raise ConfigError(f"name must be a string; got {type(name).__name__}.")
+    if inspect.isclass(name) and issubclass(name, AcquisitionFunction):
+        cls = name
+    elif not isinstance(name, str):
+        raise ConfigError(f"name must be a string or an AcquisitionFunction subclass; got "
+                          f"{type(name).__name__}.")
+    else:
+        key = name.strip()
+        classes = _botorch_classes()
+        cls = _SHORT.get(key.lower()) or classes.get(key)
+        if cls is None:
+            lower = {k.lower(): v for k, v in classes.items()}
+            cls = lower.get(key.lower())
+        if cls is None:
+            raise ConfigError(
+                f"unknown acquisition {name!r}; choose one of {list(available_acquisitions())}."
+            )
     cost = kwargs.pop("cost", None)
     cost_weight = kwargs.pop("cost_weight", 1.0)
-    key = name.strip()
-    classes = _botorch_classes()
-    cls = _SHORT.get(key.lower()) or classes.get(key)
-    if cls is None:
-        lower = {k.lower(): v for k, v in classes.items()}
-        cls = lower.get(key.lower())
-    if cls is None:
-        raise ConfigError(
-            f"unknown acquisition {name!r}; choose one of {list(available_acquisitions())}."
-        )
     params = inspect.signature(cls.__init__).parameters
     accepts_var_kw = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
     allowed = [p for p in params if p not in ("self", "model")]

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hgrasp_torch.environment import Observation, RolloutResult
-from hgrasp_torch.learning.store import TrialRecord
+from hgrasp_torch.learning.records import TrialRecord
 
 __all__ = ["TrialArtifacts"]
 

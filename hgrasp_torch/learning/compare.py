@@ -28,7 +28,8 @@ import yaml
 from hgrasp_torch.exceptions import RunStoreError
 from hgrasp_torch.learning.config import LearnConfig, config_differences, config_from_dict
 from hgrasp_torch.learning.diagnostics import SeedRow, seed_table
-from hgrasp_torch.learning.store import RunStore, TrialRecord
+from hgrasp_torch.learning.records import TrialRecord
+from hgrasp_torch.learning.store import RunStore
 
 __all__ = [
     "RunGroup",

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hgrasp_torch.environment import GraspType
-from hgrasp_torch.learning.store import TrialRecord
+from hgrasp_torch.learning.records import TrialRecord
 
 __all__ = [
     "own_type_of",

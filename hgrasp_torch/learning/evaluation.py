@@ -65,7 +65,8 @@ from hgrasp_torch.exceptions import InputError, RunStoreError
 from hgrasp_torch.learning.artifacts import TrialArtifacts
 from hgrasp_torch.learning.config import config_from_dict
 from hgrasp_torch.learning.learner import HierarchicalLearner
-from hgrasp_torch.learning.store import RunStore, TrialRecord
+from hgrasp_torch.learning.records import TrialRecord
+from hgrasp_torch.learning.store import RunStore
 
 __all__ = ["EvalRow", "EvalResult", "evaluate_run", "evaluate_learner", "object_set_label",
            "finger_cloud_distances", "policy_context_fit", "output_path", "writable_folder",
@@ -797,11 +798,11 @@ def _open_eval_logger(path: pathlib.Path, recording_id: str, config: Any, env: A
     """A :class:`~hgrasp_torch.viz.rerun_logger.RerunTrialLogger` writing ``path``, set up
     as the learning run's recording is (table, grasp-type legend, robot meshes)."""
     from hgrasp_torch.viz.rerun_logger import RerunTrialLogger, open_run_recording
-    from hgrasp_torch.viz.session import _robot_of
+    from hgrasp_torch.viz.session import robot_of
 
     rec = open_run_recording(str(path), recording_id)
     logger = RerunTrialLogger(rec, trace_stride=config.record.trace_stride,
-                              robot=_robot_of(env, config))
+                              robot=robot_of(env, config))
     logger.log_setup(list(env.grasp_types))
     if config.record.trace:
         logger.log_robot()

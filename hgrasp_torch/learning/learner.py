@@ -54,12 +54,11 @@ Randomness
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import functools
 import gc
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -77,8 +76,8 @@ from hgrasp_torch.environment import (
 from hgrasp_torch.exceptions import ConfigError, HGraspError, InputError
 from hgrasp_torch.learning.artifacts import TrialArtifacts
 from hgrasp_torch.learning.config import LearnConfig
+from hgrasp_torch.learning.records import PHASES, CandidateRecord, TrialRecord
 from hgrasp_torch.learning.seeding import INIT_TRIAL, torch_generator, trial_seeds
-from hgrasp_torch.learning.store import PHASES, CandidateRecord, TrialRecord
 
 __all__ = [
     "HierarchicalLearner",
@@ -87,6 +86,8 @@ __all__ = [
     "CandidateSet",
     "normalise_theta_quaternion",
     "CollisionCostFactory",
+    "AcquisitionFactory",
+    "CandidateScores",
     "make_frames",
     "gp_input_bounds",
 ]
@@ -94,6 +95,15 @@ __all__ = [
 #: ``(thetas_world N x 10, grasp_types N, observation) -> N`` collision costs (eq. 24), or a
 #: :class:`~hgrasp_torch.kinematics.collision.SceneCost` of costs and clearances.
 CollisionCostFactory = Callable[[np.ndarray, np.ndarray, Observation], Any]
+
+#: ``(model, config, generator) -> AcquisitionFunction``: the upper level's objective for
+#: one selection, built on that trial's return model (a BoTorch ``Model`` over
+#: ``X = [grasp type, mu_theta, s]``, ``batch x 1 x d``, whose posterior is the
+#: moment-matched return of eq. 14-19); ``generator`` is the trial's own, for randomised
+#: rules. An ``AcquisitionFunction`` subclass, or a name as in ``acquisition.name``, also
+#: serves: the learner builds it with the configured ``beta`` or ``best_f`` when it takes them.
+AcquisitionFactory = Callable[[Any, LearnConfig, torch.Generator], Any]
+AcquisitionSpec = str | type | AcquisitionFactory
 
 _Q = slice(6, 10)  # quaternion part of theta (eq. 26)
 
@@ -139,6 +149,34 @@ class CandidateSet(NamedTuple):
     contexts_local: np.ndarray
     frames: Any
     residuals: np.ndarray
+
+
+class CandidateScores(NamedTuple):
+    """Every candidate of one observation as the upper level scores it (no execution).
+
+    Attributes:
+        grasp_types: ``N`` grasp type values.
+        contexts: ``N x ds`` contexts in each candidate's frame (what policies and GPs see).
+        contexts_world: ``N x ds`` the same in the world frame.
+        mu_theta: ``N x 10`` each candidate's policy mean, candidate frame.
+        means: ``N`` expected returns under the policies (eq. 16).
+        stds: ``N`` the standard deviations the acquisition saw.
+        values: ``N`` acquisition values (minus ``weight * cost`` when the cost is enabled).
+        costs: ``N`` collision costs of the mean approaches (NaN: not computed).
+        clearances: ``N`` their clearances from the table and boxes (m; NaN: not computed).
+        chosen: index of the candidate the selection picks.
+    """
+
+    grasp_types: np.ndarray
+    contexts: np.ndarray
+    contexts_world: np.ndarray
+    mu_theta: np.ndarray
+    means: np.ndarray
+    stds: np.ndarray
+    values: np.ndarray
+    costs: np.ndarray
+    clearances: np.ndarray
+    chosen: int
 
 
 class TrialOutcome(NamedTuple):
@@ -207,6 +245,9 @@ class HierarchicalLearner:
         collision_cost: optional ``(thetas_world N x 10, types N, observation) -> N`` cost,
             used when ``config.collision.enabled`` (eq. 23); the default is built from the
             robot's kinematics (:func:`hgrasp_torch.kinematics` collision-cost factory).
+        acquisition: the upper level's objective instead of ``config.acquisition.name``: an
+            :data:`AcquisitionFactory`, a BoTorch ``AcquisitionFunction`` subclass (a user's
+            own) or a name. Greedy trials (evaluation) still use the expected return.
 
     Example::
 
@@ -216,8 +257,10 @@ class HierarchicalLearner:
     """
 
     def __init__(self, env: Environment, config: LearnConfig, models: Mapping[int, _TypeModel],
-                 database: Any, *, collision_cost: CollisionCostFactory | None = None) -> None:
+                 database: Any, *, collision_cost: CollisionCostFactory | None = None,
+                 acquisition: AcquisitionSpec | None = None) -> None:
         self.env = env
+        self.acquisition = acquisition
         self.config = config
         self.models: dict[int, _TypeModel] = dict(models)
         self.database = database
@@ -244,6 +287,7 @@ class HierarchicalLearner:
         demonstrations: Sequence[Any],
         *,
         collision_cost: CollisionCostFactory | None = None,
+        acquisition: AcquisitionSpec | None = None,
     ) -> tuple[HierarchicalLearner, InitReport]:
         """Initialises policies (weighted ML), GPs and the contact database from demos.
 
@@ -359,7 +403,8 @@ class HierarchicalLearner:
             window.extend(s_all, th_all, r_all)
             models[g] = _TypeModel(policy, gp, window)
             used[g] = len(ok)
-        learner = cls(env, config, models, database, collision_cost=collision_cost)
+        learner = cls(env, config, models, database, collision_cost=collision_cost,
+                      acquisition=acquisition)
         return learner, InitReport(counts, used, successes, added)
 
     # ------------------------------------------------------------------ checkpoints
@@ -409,12 +454,37 @@ class HierarchicalLearner:
 
     @classmethod
     def from_state_dict(cls, env: Environment, config: LearnConfig, state: Mapping[str, Any],
-                        *, collision_cost: CollisionCostFactory | None = None
-                        ) -> HierarchicalLearner:
+                        *, collision_cost: CollisionCostFactory | None = None,
+                        acquisition: AcquisitionSpec | None = None) -> HierarchicalLearner:
         """Rebuilds a learner exactly from :meth:`state_dict` (no refit)."""
         models = {int(g): _type_from_state(entry) for g, entry in state["types"].items()}
         return cls(env, config, models, _database_from_state(state["database"]),
-                   collision_cost=collision_cost)
+                   collision_cost=collision_cost, acquisition=acquisition)
+
+    # ------------------------------------------------------------------ scoring
+    def score_candidates(self, observation: Observation, *, seed: int = 0,
+                         greedy: bool = False) -> CandidateScores:
+        """Finds one observation's candidates (Algorithm 1) and scores them as a trial's
+        selection would, without executing anything or changing the learner.
+
+        Args:
+            observation: what the robot sees (e.g. ``env.reset(...)``).
+            seed: seeds the candidate search and randomised acquisitions (a trial uses
+                ``trial_seeds(config.seed, trial)``).
+            greedy: score by the expected return alone (as evaluation does).
+
+        Raises:
+            HGraspError: no candidate was found, or the cloud is unusable.
+        """
+        seeds = trial_seeds(int(seed), 0)
+        cands = self._candidates(observation, seeds.perception)
+        if len(cands.grasp_types) == 0:
+            raise _NoCandidates("Algorithm 1 found no grasp candidate for any grasp type")
+        sel = self._select(cands, observation, seeds.selection, greedy=greedy)
+        return CandidateScores(
+            cands.grasp_types.copy(), np.asarray(cands.contexts_local, float).copy(),
+            np.asarray(cands.contexts_world, float).copy(), sel.mu_theta_all, sel.means,
+            sel.stds, sel.values, sel.costs, sel.clearances, int(sel.index))
 
     # ------------------------------------------------------------------ one trial
     def run_trial(self, trial: int, *, learn: bool = True, greedy: bool = False,
@@ -527,8 +597,7 @@ class HierarchicalLearner:
             fields["theta"] = tuple(float(v) for v in theta_world)
             fields["clearance"] = clearance
             if self.record_trace and _accepts_record_trace(self.env):
-                with _base_safe_link_states():
-                    result = self.env.execute(theta_world, GraspType(g), record_trace=True)
+                result = self.env.execute(theta_world, GraspType(g), record_trace=True)
             else:
                 result = self.env.execute(theta_world, GraspType(g))
         except Exception as exc:  # noqa: BLE001
@@ -638,8 +707,9 @@ class HierarchicalLearner:
             for g, m in self.models.items()})
         X = torch.cat([torch.as_tensor(cands.grasp_types, dtype=torch.float64).reshape(-1, 1),
                        mu_z], dim=1)
-        acqf = _build_acquisition("mean" if greedy else self.config.acquisition.name, model,
-                                  self.config, torch_generator(seed))
+        spec = "mean" if greedy else (self.acquisition if self.acquisition is not None
+                                      else self.config.acquisition.name)
+        acqf = _build_acquisition(spec, model, self.config, torch_generator(seed))
         cc = self.config.collision
         costs = clearances = np.full(n, np.nan)
         if cc.enabled:
@@ -773,17 +843,38 @@ class _NoCandidates(HGraspError):
     """No grasp candidate was found (a failed trial, never raised out of run_trial)."""
 
 
-def _build_acquisition(name: str, model: Any, config: LearnConfig,
+def _build_acquisition(name: AcquisitionSpec, model: Any, config: LearnConfig,
                        generator: torch.Generator) -> Any:
     """The configured acquisition with the arguments its class takes.
 
     ``ucb``: ``beta`` (on the standard deviation, eq. 10); ``epsilon_greedy``: ``epsilon`` and
-    the trial's generator; any other name (EI, LogEI, PI, a BoTorch class): ``best_f`` = the
-    largest observed return when the class takes it, else its defaults.
+    the trial's generator; any other name or class (EI, LogEI, PI, a BoTorch class, a user's
+    ``AcquisitionFunction`` subclass): ``best_f`` = the largest observed return when the
+    class takes it, else ``beta``, else its defaults. A factory is called as
+    ``factory(model, config, generator)``.
     """
+    from botorch.acquisition import AcquisitionFunction
+
     from hgrasp_torch.acquisition import make_acquisition
 
     ac = config.acquisition
+    if isinstance(name, type) and issubclass(name, AcquisitionFunction):
+        last: Exception | None = None
+        for kwargs in ({"best_f": "observed"}, {"beta": ac.beta}, {}):
+            try:
+                return make_acquisition(name, model, **kwargs)
+            except ConfigError as exc:
+                last = exc
+        raise last  # type: ignore[misc]
+    if not isinstance(name, str):
+        if not callable(name):
+            raise ConfigError(f"acquisition: expected a name, an AcquisitionFunction subclass "
+                              f"or a factory (model, config, generator), got {name!r}")
+        acqf = name(model, config, generator)
+        if not isinstance(acqf, AcquisitionFunction):
+            raise ConfigError(f"the acquisition factory returned {type(acqf).__name__}, not a "
+                              f"BoTorch AcquisitionFunction")
+        return acqf
     key = name.strip().lower()
     if key == "ucb":
         return make_acquisition("ucb", model, beta=ac.beta)
@@ -870,39 +961,6 @@ def _robot_model(env: Environment) -> Any:
         if isinstance(m, RobotModel):
             return m
     return None
-
-
-@contextlib.contextmanager
-def _base_safe_link_states() -> Iterator[None]:
-    """Works around a crash: PyBullet 3.2.7's ``getLinkStates`` segfaults when the index
-    list holds -1 (the base), which ``hgrasp_torch.sim``'s trace recorder passes. Within the
-    block, ``pybullet.getLinkStates`` answers the base from ``getBasePositionAndOrientation``
-    (centre-of-mass frame) and the links from the original call. Restored on exit.
-    """
-    try:
-        import pybullet
-    except ImportError:  # not the simulator: nothing to guard
-        yield
-        return
-    original = pybullet.getLinkStates
-
-    def safe(body_id, link_indices, *args, **kwargs):  # noqa: ANN001 - pybullet's signature
-        idx = [int(i) for i in link_indices]
-        if all(i >= 0 for i in idx):
-            return original(body_id, idx, *args, **kwargs)
-        client = kwargs.get("physicsClientId", 0)
-        links = [i for i in idx if i >= 0]
-        states = dict(zip(links, original(body_id, links, *args, **kwargs) if links else (),
-                          strict=True))
-        pos, orn = pybullet.getBasePositionAndOrientation(body_id, physicsClientId=client)
-        base = (pos, orn, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), pos, orn)
-        return tuple(states[i] if i >= 0 else base for i in idx)
-
-    pybullet.getLinkStates = safe
-    try:
-        yield
-    finally:
-        pybullet.getLinkStates = original
 
 
 def _accepts_record_trace(env: Environment) -> bool:
@@ -1179,18 +1237,9 @@ def _database_state(db: Any) -> dict[str, Any]:
 
 
 def _database_from_state(state: Mapping[str, Any]) -> Any:
-    """The database of :func:`_database_state` (or of the ``.npz`` bytes that checkpoints
-    held before, ``format: npz``)."""
+    """The database of :func:`_database_state`."""
     from hgrasp_torch.perception import ContactDatabase
 
-    if state.get("format") == "npz":
-        import pathlib
-        import tempfile
-
-        with tempfile.TemporaryDirectory() as tmp:
-            path = pathlib.Path(tmp) / "contact_db.npz"
-            path.write_bytes(state["data"])
-            return ContactDatabase.load(path)
     return ContactDatabase.from_arrays(state["arrays"], "the checkpoint's database")
 
 

@@ -43,7 +43,8 @@ import torch
 
 from hgrasp_torch.exceptions import ConfigError, RunStoreError
 from hgrasp_torch.learning.diagnostics import own_type_of
-from hgrasp_torch.learning.store import RunStore, TrialRecord
+from hgrasp_torch.learning.records import TrialRecord
+from hgrasp_torch.learning.store import RunStore
 
 __all__ = ["UpperLevelScore", "check_upper_level", "CHECKED_KEYS"]
 

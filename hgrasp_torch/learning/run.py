@@ -33,12 +33,13 @@ import numpy as np
 import torch
 
 from hgrasp_torch.environment import Environment, GraspType
-from hgrasp_torch.exceptions import RunStoreError
+from hgrasp_torch.exceptions import ConfigError, RunStoreError
 from hgrasp_torch.learning.artifacts import TrialArtifacts
 from hgrasp_torch.learning.config import LearnConfig, config_from_dict, dump_config
 from hgrasp_torch.learning.learner import HierarchicalLearner
+from hgrasp_torch.learning.records import PHASES, TrialRecord
 from hgrasp_torch.learning.seeding import INIT_TRIAL, trial_seeds
-from hgrasp_torch.learning.store import PHASES, RunStore, TrialRecord
+from hgrasp_torch.learning.store import RunStore
 
 __all__ = [
     "save_demonstrations",
@@ -72,7 +73,7 @@ def resolve_objects(objects: str | Sequence[str]) -> list[Any] | None:
         ConfigError: an unknown set name or built-in object name.
         AssetError: a path that does not exist.
     """
-    from hgrasp_torch.exceptions import AssetError, ConfigError
+    from hgrasp_torch.exceptions import AssetError
     from hgrasp_torch.sim import TRANSFER_OBJECTS, ObjectSpec, get_object
     from hgrasp_torch.sim.objects import UNSEEN_WIDE_OBJECTS
 
@@ -148,9 +149,9 @@ def make_environment(config: LearnConfig, *, seed: int | None = None,
 
 def save_demonstrations(path: pathlib.Path, demos: Sequence[Any]) -> None:
     """Writes demonstrations (``torch.save``, atomically) for reuse by other runs."""
-    from hgrasp_torch.learning.store import _atomic_write_bytes
+    from hgrasp_torch.learning.store import atomic_write_bytes
 
-    _atomic_write_bytes(pathlib.Path(path), _demonstration_bytes(demos))
+    atomic_write_bytes(pathlib.Path(path), _demonstration_bytes(demos))
 
 
 def _demonstration_bytes(demos: Sequence[Any]) -> bytes:
@@ -319,6 +320,13 @@ class RunSummary:
         return "\n".join(lines)
 
 
+def _describe(obj: Any) -> str:
+    """``module.qualname`` of a class or function (a repr for anything else)."""
+    name = getattr(obj, "__qualname__", None)
+    module = getattr(obj, "__module__", None)
+    return f"{module}.{name}" if name and module else repr(obj)
+
+
 @dataclass(frozen=True)
 class RunOptions:
     """How :func:`run_learning` runs (not part of the run's configuration).
@@ -335,6 +343,11 @@ class RunOptions:
         demos_from: reuse the demonstrations saved by another run (its
             ``RUN/demonstrations.pt``) instead of generating them: runs that should start
             from the same demonstrations (a sweep, a comparison) share them this way.
+        acquisition: the upper level's objective instead of the configuration's
+            ``acquisition.name`` (see
+            :data:`~hgrasp_torch.learning.learner.AcquisitionFactory`): a user's BoTorch
+            ``AcquisitionFunction`` subclass or a factory. The run store notes its name
+            (meta ``acquisition``), and resuming such a run asks for it again.
     """
 
     progress: bool = True
@@ -346,6 +359,7 @@ class RunOptions:
     stop_after: int | None = None
     demos_from: str | os.PathLike[str] | None = None
     extra_meta: Mapping[str, str] = field(default_factory=dict)
+    acquisition: Any = None
 
 
 def run_learning(
@@ -380,9 +394,12 @@ def run_learning(
 
         stored = yaml.safe_load(store.config_yaml) or {}
         config = config_from_dict(stored)
-        if "checkpoint_every" not in (stored.get("record") or {}):
-            # a run written before checkpoints had an interval checkpointed every trial
-            config = replace(config, record=replace(config.record, checkpoint_every=1))
+        custom = store.get_meta("acquisition")
+        if custom and options.acquisition is None:
+            store.close()
+            raise ConfigError(f"run {str(run_dir)!r} was made with the acquisition {custom}, "
+                              "not a configured name: resume it with that object again "
+                              "(RunOptions(acquisition=...))")
         target = options.trials if options.trials is not None else int(
             store.get_meta("target_trials") or config.trials)
         if options.trials is not None:
@@ -396,6 +413,8 @@ def run_learning(
                 "recording_id": f"hgrasp-{run_dir.resolve().name}-{config.seed}-"
                                 f"{time.time_ns()}",
                 **options.extra_meta}
+        if options.acquisition is not None:
+            meta["acquisition"] = _describe(options.acquisition)
         if options.demos_from is not None:
             source = demonstrations_file(options.demos_from).resolve()
             given_demos = load_demonstrations(source)
@@ -417,7 +436,8 @@ def run_learning(
         every = config.record.checkpoint_every
         if resume and (store.num_committed() > 0 or store.checkpoint_path(None).is_file()):
             n_done, last_ckpt, state = store.resume_state(every)
-            learner = HierarchicalLearner.from_state_dict(env, config, state)
+            learner = HierarchicalLearner.from_state_dict(env, config, state,
+                                                          acquisition=options.acquisition)
             _replay(store, learner, last_ckpt + 1, n_done, every, options.progress)
         else:  # a new run, or one stopped before its initial checkpoint: initialise
             demos = given_demos if given_demos is not None else _setup_demonstrations(
@@ -429,7 +449,8 @@ def run_learning(
                  "quality": d.result.quality, "success": d.result.success,
                  "outcome": d.result.outcome.value, "reason": d.result.reason}
                 for d in demos])
-            learner, report = HierarchicalLearner.from_demonstrations(env, config, demos)
+            learner, report = HierarchicalLearner.from_demonstrations(
+                env, config, demos, acquisition=options.acquisition)
             store.set_meta("init_report", repr(report))
             store.save_checkpoint(None, learner.checkpoint())
             n_done = 0

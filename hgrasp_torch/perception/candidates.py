@@ -58,16 +58,18 @@ from hgrasp_torch.exceptions import InputError
 from hgrasp_torch.perception.cloud import as_cloud, estimate_normals, knn
 from hgrasp_torch.perception.database import ContactDatabase, ContactPatch
 from hgrasp_torch.perception.icp import (
-    _f64,
-    _i64,
-    _index_arrays,
-    _numba_kernels,
-    _subsample,
-    _use_numba,
     build_target_index,
     icp,
     nearest_neighbors,
+    subsample,
     transform_points,
+)
+from hgrasp_torch.perception.icp_backend import (
+    as_f64,
+    as_i64,
+    index_arrays,
+    numba_kernels,
+    use_numba,
 )
 
 __all__ = ["GraspCandidates", "find_grasp_candidates", "find_candidates_by_type", "context_dim",
@@ -177,14 +179,14 @@ def _plane_score_compiled(src: Tensor, lengths: Tensor, rot: Tensor, trans: Tens
                           index: Any, target: Tensor, target_normals: Tensor,
                           gate: float) -> Tensor:
     """:func:`_plane_score` by the compiled kernel."""
-    a = _index_arrays(index)
+    a = index_arrays(index)
     b = src.shape[0]
     out = np.empty(b)
     zeros = np.zeros(b, dtype=np.int64)
-    _numba_kernels().plane_score_kernel(
-        _f64(src), _i64(lengths), _f64(rot), _f64(trans), a["centroid"], zeros, a["flat"],
-        a["nbr"], a["coarse_lo"], a["coarse_inv"], a["coarse_table"], _f64(target),
-        _f64(target_normals), zeros, float(gate) ** 2, out,
+    numba_kernels().plane_score_kernel(
+        as_f64(src), as_i64(lengths), as_f64(rot), as_f64(trans), a["centroid"], zeros, a["flat"],
+        a["nbr"], a["coarse_lo"], a["coarse_inv"], a["coarse_table"], as_f64(target),
+        as_f64(target_normals), zeros, float(gate) ** 2, out,
     )
     return torch.from_numpy(out).to(src.dtype)
 
@@ -376,7 +378,7 @@ def find_candidates_by_type(
         )
     pts_in = as_cloud(cloud, "cloud", min_points=10)
     dev, dt = pts_in.device, pts_in.dtype
-    compiled = _use_numba(backend, dev)
+    compiled = use_numba(backend, dev)
     if normals is not None:
         nrm_in = as_cloud(normals, "normals", dtype=dt, device=dev)
         if nrm_in.shape != pts_in.shape:
@@ -462,7 +464,7 @@ def find_candidates_by_type(
 
     zeros = torch.zeros(qq.numel(), dtype=torch.long, device=dev)
     if screen and max(group) > screen:
-        sub_src, sub_len = _subsample(src, p_len, min(int(screen_points), p_max))
+        sub_src, sub_len = subsample(src, p_len, min(int(screen_points), p_max))
         res0 = icp(
             sub_src[kk_idx], full, max_iterations=int(screen_iterations), tolerance=tolerance,
             max_correspondence_distance=gate, source_lengths=sub_len[kk_idx], target_ids=zeros,
@@ -497,8 +499,8 @@ def find_candidates_by_type(
     mid = pts.mean(0)
     pc, mc = pts - mid, moved - mid  # coordinates centred on the cloud (less cancellation)
     if compiled:
-        _numba_kernels().region_masks_kernel(
-            _f64(pc), _f64(mc), usable.contiguous().numpy(), _i64(mlab),
+        numba_kernels().region_masks_kernel(
+            as_f64(pc), as_f64(mc), usable.contiguous().numpy(), as_i64(mlab),
             float(r_region) ** 2, masks.numpy(),
         )
     else:
@@ -551,7 +553,7 @@ def warm_up(backend: str = "auto") -> bool:
     Returns:
         whether the compiled kernels are in use (``False``: the torch core, nothing to do).
     """
-    if not _use_numba(backend, torch.device("cpu")):
+    if not use_numba(backend, torch.device("cpu")):
         return False
     n = 400
     i = torch.arange(n, dtype=torch.float64) + 0.5

@@ -69,18 +69,19 @@ and compare them pair by pair.
 
 from __future__ import annotations
 
-import warnings
-import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from hgrasp_torch.exceptions import InputError, PointCloudError, ShapeError
 from hgrasp_torch.perception.cloud import pad_clouds
+from hgrasp_torch.perception.icp_backend import (
+    numba_loop,
+    use_numba,
+)
 
 __all__ = [
     "ICPResult",
@@ -488,128 +489,6 @@ def _brute(index: TargetIndex, q: Tensor, tid: Tensor) -> Tensor:
 
 _ONES3: dict[tuple[torch.dtype, torch.device], Tensor] = {}
 
-_BACKENDS = ("auto", "torch", "numba")
-_NUMBA: list[Any] = []  # the kernels module once imported (or an ImportError)
-_WARNED: list[bool] = []  # the fallback's warning was given
-_INDEX_ARRAYS: weakref.WeakKeyDictionary[TargetIndex, dict[str, Any]] = (
-    weakref.WeakKeyDictionary()
-)
-
-
-def _numba_kernels() -> Any:
-    """The compiled kernels (imported once; Numba compiles them on first use).
-
-    Raises ImportError when Numba is missing or cannot load them (e.g. no writable cache
-    directory: set ``NUMBA_CACHE_DIR``); ``backend="auto"`` then falls back to the torch
-    core, with one warning."""
-    if not _NUMBA:
-        try:
-            from hgrasp_torch.perception import _icp_numba
-        except Exception as exc:  # numba missing, or broken / its cache not writable
-            err = exc if isinstance(exc, ImportError) else ImportError(
-                f"{type(exc).__name__}: {exc}")
-            _NUMBA.append(err)
-        else:
-            _NUMBA.append(_icp_numba)
-    if isinstance(_NUMBA[0], ImportError):
-        raise _NUMBA[0]
-    return _NUMBA[0]
-
-
-def _use_numba(backend: str, device: torch.device) -> bool:
-    """Whether an ICP on ``device`` runs the compiled kernels (``backend``, validated)."""
-    if backend not in _BACKENDS:
-        raise InputError(f"icp: expected backend in {_BACKENDS}, got {backend!r}")
-    if backend == "torch":
-        return False
-    if device.type != "cpu":
-        if backend == "numba":
-            raise InputError(
-                f"icp: the numba backend runs on the CPU only, got data on {device}; use "
-                f"backend='torch' (or 'auto')"
-            )
-        return False
-    if backend == "numba":
-        try:
-            _numba_kernels()
-        except ImportError as exc:
-            raise InputError(
-                f"icp: backend='numba' needs numba ({exc}); pip install numba, or use "
-                f"backend='torch'"
-            ) from exc
-        return True
-    try:  # auto
-        _numba_kernels()
-    except ImportError as exc:
-        if not _WARNED:
-            _WARNED.append(True)
-            warnings.warn(f"icp: the compiled kernels are unavailable ({exc}); using the "
-                          f"torch core (slower on a CPU)", RuntimeWarning, stacklevel=3)
-        return False
-    return True
-
-
-def _f64(t: Tensor) -> np.ndarray:
-    """A contiguous float64 NumPy array of a CPU tensor, as the kernels take them."""
-    return t.detach().to(torch.float64).contiguous().numpy()
-
-
-def _i64(t: Tensor) -> np.ndarray:
-    """A contiguous int64 NumPy array of a CPU tensor."""
-    return t.detach().to(torch.long).contiguous().numpy()
-
-
-def _index_arrays(index: TargetIndex) -> dict[str, Any]:
-    """The index as float64 / int64 NumPy arrays for the kernels (cached per index)."""
-    got = _INDEX_ARRAYS.get(index)
-    if got is None:
-        f64, i64 = _f64, _i64
-        got = {
-            "flat": f64(index.flat),
-            "normals": (f64(index.normals) if index.normals is not None
-                        else np.zeros((1, 3))),
-            "nbr": i64(index.neighbors),
-            "k_near": int(index.neighbors_near.shape[1]),
-            "inv_sep": (f64(index.inv_sep) if index.inv_sep is not None
-                        else np.zeros(tuple(index.neighbors.shape))),
-            "local_table": i64(index.local_table),
-            "local_inv_cell": f64(index.local_inv_cell),
-            "coarse_lo": f64(index.coarse_lo),
-            "coarse_inv": f64(index.coarse_inv_cell),
-            "coarse_table": i64(index.coarse_table),
-            "spacing": f64(index.spacing),
-            "centroid": f64(index.centroid),
-        }
-        _INDEX_ARRAYS[index] = got
-    return got
-
-
-def _numba_loop(
-    index: TargetIndex, xc: Tensor, xl: Tensor, tid: Tensor, r0: Tensor, ti0: Tensor,
-    caps: Tensor, max_iterations: int, tolerance: float, gate2: float, accel: float,
-    plane: bool, near: bool,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """The iterations by the compiled kernel (float64, CPU)."""
-    kern = _numba_kernels()
-    a = _index_arrays(index)
-    b = xc.shape[0]
-    out_r = np.empty((b, 3, 3))
-    out_t = np.empty((b, 3))
-    out_rmse = np.empty(b)
-    out_fit = np.empty(b)
-    out_conv = np.zeros(b, dtype=np.bool_)
-    out_it = np.zeros(b, dtype=np.int64)
-    kern.icp_kernel(
-        _f64(xc), _i64(xl), _i64(tid), _f64(r0), _f64(ti0), _i64(caps),
-        a["flat"], a["normals"], a["nbr"], a["k_near"], a["inv_sep"], a["local_table"],
-        a["local_inv_cell"], a["coarse_lo"], a["coarse_inv"], a["coarse_table"],
-        a["spacing"], max_iterations, tolerance, gate2, accel, plane, near,
-        out_r, out_t, out_rmse, out_fit, out_conv, out_it,
-    )
-    t = torch.from_numpy
-    return t(out_r), t(out_t), t(out_rmse), t(out_fit), t(out_conv), t(out_it)
-
-
 def _sqdist(a: Tensor, b: Tensor) -> Tensor:
     """Squared distances of matching rows, ``... x 3 -> ...`` (a GEMV is faster than sum)."""
     key = (a.dtype, a.device)
@@ -898,7 +777,7 @@ def icp(
         if not coarse:
             return _icp_core(x, target, max_iterations, tolerance, max_correspondence_distance,
                              init_rotation=ri, init_translation=ti, **kp)
-        sub, sub_len = _subsample(x, ln, k)
+        sub, sub_len = subsample(x, ln, k)
         first = _icp_core(
             sub, target, int(max_iterations) - 2, _COARSE_TOL * tolerance,
             max_correspondence_distance, init_rotation=ri, init_translation=ti,
@@ -923,7 +802,7 @@ def icp(
     return ICPResult(*merged)
 
 
-def _subsample(x: Tensor, lens: Tensor, k: int) -> tuple[Tensor, Tensor]:
+def subsample(x: Tensor, lens: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """At most ``k`` valid points of each padded cloud ``b x n x 3``, chosen by an integer
     hash of their coordinates (quantised to 1e-5), so independent of point order and the
     same on any device. Returns ``b x k x 3`` and ``b`` lengths."""
@@ -981,7 +860,7 @@ def _icp_core(
             f"icp: expected method 'point_to_point' or 'point_to_plane', got {method!r}"
         )
     x_pad, xl = pad_clouds(source, source_lengths, name="source", min_points=3)
-    compiled = _use_numba(backend, x_pad.device)
+    compiled = use_numba(backend, x_pad.device)
     index = (
         target if isinstance(target, TargetIndex) else build_target_index(target, target_lengths)
     )
@@ -1065,7 +944,7 @@ def _icp_core(
         if _caps is None else _caps.to(dev).clamp(1, int(max_iterations))
     )
     if compiled:
-        out_r, out_t, out_rmse, out_fit, out_conv, out_it = _numba_loop(
+        out_r, out_t, out_rmse, out_fit, out_conv, out_it = numba_loop(
             index, xc, xl, tid, r0, ti0, caps, int(max_iterations), float(tolerance), gate2,
             accel, plane, near,
         )

@@ -101,7 +101,7 @@ class SegmentedRunLogger:
         path = self.store.next_recording_path()
         rec = open_run_recording(str(path), self.recording_id)
         logger = RerunTrialLogger(rec, trace_stride=self.config.record.trace_stride,
-                                  robot=_robot_of(self.env, self.config))
+                                  robot=robot_of(self.env, self.config))
         if self.logger is not None:  # the robot's meshes, read once per process
             logger._visuals = self.logger._visuals
         if self.env is not None:
@@ -150,7 +150,7 @@ def open_run_logger(store: RunStore, config: LearnConfig, env: Environment | Non
     return logger, logger.close
 
 
-def _robot_of(env: Environment | None, config: LearnConfig) -> object | None:
+def robot_of(env: Environment | None, config: LearnConfig) -> object | None:
     """What the logger draws the robot from: the simulator's robot model, else the
     configured robot description (the default one when the environment is not given)."""
     model = getattr(env, "model", None)

@@ -22,7 +22,8 @@ from hgrasp_torch.learning.compare import (
     welch_t_test,
 )
 from hgrasp_torch.learning.config import config_differences, dump_config, load_config
-from hgrasp_torch.learning.store import RunStore, TrialRecord
+from hgrasp_torch.learning.records import TrialRecord
+from hgrasp_torch.learning.store import RunStore
 
 # the paper's four configurations (Fig. 4)
 CONFIGS = {

@@ -20,7 +20,7 @@ from hgrasp_torch.learning.diagnostics import (
     type_by_object,
     write_diagnostics_csv,
 )
-from hgrasp_torch.learning.store import TrialRecord
+from hgrasp_torch.learning.records import TrialRecord
 
 P, W, M = int(GraspType.PRECISION), int(GraspType.POWER), int(GraspType.MEDIUM_WRAP)
 

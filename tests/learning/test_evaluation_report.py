@@ -20,7 +20,7 @@ from hgrasp_torch.learning.evaluation import (
     finger_cloud_distances,
     object_set_label,
 )
-from hgrasp_torch.learning.store import TrialRecord
+from hgrasp_torch.learning.records import TrialRecord
 
 P, W, M = int(GraspType.PRECISION), int(GraspType.POWER), int(GraspType.MEDIUM_WRAP)
 

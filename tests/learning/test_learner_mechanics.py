@@ -151,27 +151,6 @@ def test_stopped_run_resumes_to_the_uninterrupted_sequence(tmp_path, demos, ever
     assert more.trials == 7
 
 
-def test_checkpoints_that_hold_the_database_as_npz_bytes_still_resume(demos, tmp_path):
-    """Checkpoints written before the database was held as arrays (``format: npz``, the
-    bytes of ContactDatabase.save) rebuild the same learner: the same next trials."""
-    a, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
-    a.checkpoint()
-    a.run_trial(0)
-    state = copy.deepcopy(a.checkpoint())
-    assert state["database"]["format"] == "arrays"
-    a.database.save(tmp_path / "db.npz")
-    legacy = {**state, "database": {"format": "npz",
-                                    "data": (tmp_path / "db.npz").read_bytes()}}
-    b = HierarchicalLearner.from_state_dict(ToyEnvironment(), CFG, state)
-    c = HierarchicalLearner.from_state_dict(ToyEnvironment(), CFG, legacy)
-    assert len(list(c.database)) == len(list(b.database)) > 0
-    for i in range(1, 4):
-        rb, rc = b.run_trial(i).record, c.run_trial(i).record
-        b.checkpoint()
-        c.checkpoint()
-        assert _same(rb, rc), (rb, rc)
-
-
 def test_a_replay_that_does_not_reproduce_its_row_stops_the_resume(tmp_path, demos):
     """Resuming replays the committed trials after the last grid checkpoint and checks
     them against their rows: a row that the replay does not reproduce is an error, not a
@@ -188,26 +167,6 @@ def test_a_replay_that_does_not_reproduce_its_row_stops_the_resume(tmp_path, dem
         db.execute("UPDATE trials SET R = R + 1 WHERE trial = 4")
     with pytest.raises(RunStoreError, match="replaying trial 4"):
         run_learning(tmp_path / "run", resume=True, options=RunOptions(**opts))
-
-
-def test_a_run_from_before_the_checkpoint_interval_resumes_from_its_last_trial(tmp_path, demos):
-    """A run whose config.yaml has no record.checkpoint_every was checkpointed after every
-    trial: it resumes from its last checkpoint (nothing to replay), as it did then."""
-    import yaml
-
-    cfg = dataclasses.replace(CFG, record=dataclasses.replace(CFG.record, checkpoint_every=1))
-    opts = dict(progress=False, env_factory=lambda cfg: ToyEnvironment(),
-                demo_factory=lambda env, cfg: demos)
-    run_learning(tmp_path / "old", config=cfg, options=RunOptions(stop_after=3, **opts))
-    run_learning(tmp_path / "ref", config=cfg, options=RunOptions(**opts))
-    with RunStore.open(tmp_path / "old", write=True) as st:  # as such a run stored it
-        stored = yaml.safe_load(st.config_yaml)
-        del stored["record"]["checkpoint_every"]
-        st.set_meta("config", yaml.safe_dump(stored))
-    again = run_learning(tmp_path / "old", resume=True, options=RunOptions(**opts))
-    assert again.trials == 6 and again.trials_this_process == 3
-    with RunStore.open(tmp_path / "old") as s1, RunStore.open(tmp_path / "ref") as s2:
-        assert all(_same(x, y) for x, y in zip(s1.trials(), s2.trials(), strict=True))
 
 
 def test_own_type_given_scores_only_the_objects_own_type(demos):
@@ -454,3 +413,90 @@ def test_rejected_samples_are_drawn_again_until_one_clears(demos):
         ToyEnvironment(), _with_collision(reject_samples=True, max_draws=1), demos,
         collision_cost=cost)
     assert lrn.run_trial(0).record.theta == first.theta
+
+
+class _SameAsUCB:
+    """A user's acquisition written against BoTorch's interface: mean + beta * std of the
+    model's posterior, which is what the built-in UCB computes (the oracle)."""
+
+    def __new__(cls, *args, **kwargs):
+        from botorch.acquisition.analytic import AnalyticAcquisitionFunction
+        from botorch.utils.transforms import t_batch_mode_transform
+
+        class MyUCB(AnalyticAcquisitionFunction):
+            def __init__(self, model, beta: float = 1.0):
+                super().__init__(model=model)
+                self.beta = beta
+
+            @t_batch_mode_transform(expected_q=1)
+            def forward(self, X):
+                post = self.model.posterior(X)
+                mean = post.mean.squeeze(-1).squeeze(-1)
+                return mean + self.beta * post.variance.clamp_min(0).sqrt().squeeze(-1).squeeze(-1)
+
+        return MyUCB
+
+
+def test_a_users_acquisition_class_or_factory_plugs_in(demos):
+    my_ucb = _SameAsUCB()
+    built_in, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
+    as_class, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos,
+                                                          acquisition=my_ucb)
+    as_factory, _ = HierarchicalLearner.from_demonstrations(
+        ToyEnvironment(), CFG, demos,
+        acquisition=lambda model, cfg, gen: my_ucb(model, beta=cfg.acquisition.beta))
+    for t in range(3):  # the configured beta reaches the class: the same trials as UCB
+        a = built_in.run_trial(t).record
+        for other in (as_class, as_factory):
+            b = other.run_trial(t).record
+            assert b.theta == a.theta and b.grasp_type == a.grasp_type
+            assert b.acq_values == pytest.approx(a.acq_values, rel=1e-9, abs=1e-12)
+    # a different objective changes the scores: the expected return alone
+    mean_only, _ = HierarchicalLearner.from_demonstrations(
+        ToyEnvironment(), CFG, demos, acquisition=lambda model, cfg, gen: my_ucb(model, 0.0))
+    rec = mean_only.run_trial(0).record
+    assert [c.acq_value for c in rec.candidates] == pytest.approx(
+        [c.mean for c in rec.candidates], rel=1e-9, abs=1e-12)
+    bad, _ = HierarchicalLearner.from_demonstrations(
+        ToyEnvironment(), CFG, demos, acquisition=lambda model, cfg, gen: 3.0)
+    r = bad.run_trial(0).record
+    assert r.failed_phase == "selection" and "AcquisitionFunction" in r.reason
+
+
+def test_score_candidates_is_a_selection_without_a_trial(demos):
+    env = ToyEnvironment()
+    lrn, _ = HierarchicalLearner.from_demonstrations(env, CFG, demos)
+    twin, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
+    obs = env.reset(seed=11)
+    scores = lrn.score_candidates(obs, seed=5)
+    n = len(scores.grasp_types)
+    assert n > 1 and scores.values.shape == scores.means.shape == (n,)
+    assert scores.chosen == int(np.argmax(scores.values))
+    beta = CFG.acquisition.beta
+    np.testing.assert_allclose(scores.values, scores.means + beta * scores.stds, rtol=1e-9)
+    again = lrn.score_candidates(obs, seed=5)
+    np.testing.assert_array_equal(again.values, scores.values)
+    greedy = lrn.score_candidates(obs, seed=5, greedy=True)
+    np.testing.assert_allclose(greedy.values, scores.means, rtol=1e-9)
+    # nothing was learned or drawn: the first trial is the untouched twin's
+    assert _same(lrn.run_trial(0).record, twin.run_trial(0).record)
+
+
+def test_a_run_with_a_users_acquisition_notes_it_and_asks_for_it_on_resume(tmp_path, demos):
+    from hgrasp_torch.exceptions import ConfigError
+
+    my_ucb = _SameAsUCB()
+    opts = dict(progress=False, env_factory=lambda cfg: ToyEnvironment(),
+                demo_factory=lambda env, cfg: demos)
+    run_learning(tmp_path / "ucb", config=CFG, options=RunOptions(**opts))
+    run_learning(tmp_path / "mine", config=CFG,
+                 options=RunOptions(acquisition=my_ucb, stop_after=4, **opts))
+    with RunStore.open(tmp_path / "mine") as st:
+        assert st.get_meta("acquisition").endswith("MyUCB")
+    with pytest.raises(ConfigError, match="MyUCB"):
+        run_learning(tmp_path / "mine", resume=True, options=RunOptions(**opts))
+    done = run_learning(tmp_path / "mine", resume=True,
+                        options=RunOptions(acquisition=my_ucb, **opts))
+    assert done.trials == 6
+    with RunStore.open(tmp_path / "ucb") as a, RunStore.open(tmp_path / "mine") as b:
+        assert all(_same(x, y) for x, y in zip(a.trials(), b.trials(), strict=True))

@@ -15,7 +15,8 @@ import torch
 
 from hgrasp_torch.exceptions import ConfigError
 from hgrasp_torch.learning.offline import check_upper_level
-from hgrasp_torch.learning.store import CandidateRecord, RunStore, TrialRecord
+from hgrasp_torch.learning.records import CandidateRecord, TrialRecord
+from hgrasp_torch.learning.store import RunStore
 from hgrasp_torch.models import ReturnGP
 from hgrasp_torch.policies import (
     ContextualGaussianPolicy,

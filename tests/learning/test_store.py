@@ -9,7 +9,8 @@ import sqlite3
 import pytest
 
 from hgrasp_torch.exceptions import RunStoreError
-from hgrasp_torch.learning.store import PHASES, RunStore, TrialRecord, read_trials
+from hgrasp_torch.learning.records import PHASES, TrialRecord
+from hgrasp_torch.learning.store import RunStore, read_trials
 
 
 def _record(i: int, success: bool = True) -> TrialRecord:
@@ -150,7 +151,7 @@ def test_resume_state_on_a_checkpoint_grid(tmp_path):
 
 
 def _with_candidates(rec: TrialRecord) -> TrialRecord:
-    from hgrasp_torch.learning.store import CandidateRecord
+    from hgrasp_torch.learning.records import CandidateRecord
 
     cands = tuple(
         CandidateRecord(grasp_type=k % 3, context=tuple(0.01 * k + j for j in range(12)),

@@ -163,8 +163,9 @@ def test_backend_is_validated(shapes):
 
 def test_auto_falls_back_to_the_torch_core_when_the_kernels_cannot_load(monkeypatch):
     src = torch.randn(2, 30, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-    monkeypatch.setattr(icp_mod, "_NUMBA", [ImportError("no module named numba")])
-    monkeypatch.setattr(icp_mod, "_WARNED", [])
+    backend_mod = importlib.import_module("hgrasp_torch.perception.icp_backend")
+    monkeypatch.setattr(backend_mod, "_NUMBA", [ImportError("no module named numba")])
+    monkeypatch.setattr(backend_mod, "_WARNED", [])
     with pytest.warns(RuntimeWarning, match="torch core"):
         auto = icp(src, src, max_correspondence_distance=0.5)
     want = icp(src, src, max_correspondence_distance=0.5, backend="torch")

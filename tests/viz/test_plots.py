@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from hgrasp_torch.learning.store import TrialRecord
+from hgrasp_torch.learning.records import TrialRecord
 from hgrasp_torch.viz.plots import learning_curves, moving_average, write_report
 
 

@@ -20,7 +20,7 @@ from hgrasp_torch.environment import (
     RolloutTrace,
 )
 from hgrasp_torch.learning.artifacts import TrialArtifacts
-from hgrasp_torch.learning.store import TrialRecord
+from hgrasp_torch.learning.records import TrialRecord
 from hgrasp_torch.viz.readback import read_recording
 from hgrasp_torch.viz.rerun_logger import RerunTrialLogger, _viridis, _xyzw, open_run_recording
 
