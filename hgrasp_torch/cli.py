@@ -318,6 +318,7 @@ def _write_report(run_dirs: Sequence[pathlib.Path], out: pathlib.Path, *, window
         write_tests_csv,
     )
     from hgrasp_torch.learning.diagnostics import (
+        collision_readback,
         format_diagnostics,
         format_seed_table,
         write_diagnostics_csv,
@@ -345,6 +346,14 @@ def _write_report(run_dirs: Sequence[pathlib.Path], out: pathlib.Path, *, window
             if len(groups) > 1:
                 print(f"{g.label}:")
             print(format_seed_table(g.rows()))
+            pooled = [r for recs in g.runs.values() for r in recs]
+            coll = collision_readback(pooled)
+            if coll:
+                print(f"  the collision readings against the outcome, {len(g.runs)} runs pooled:")
+                for c in coll:
+                    rate = f"{100 * c.collision_rate:5.1f} %" if c.trials else "    - "
+                    print(f"    {c.reading:18s} {c.trials:5d} trials, {c.collisions:4d} collided "
+                          f"({rate}), {c.successes:5d} succeeded")
         curves = [block_curves(g, block=min(block, 20)) for g in groups]
         written += [write_seed_band(curves, out / "success_over_seeds.png", "success"),
                     write_seed_band(curves, out / "gp_error_over_seeds.png", "gp_error"),

@@ -199,3 +199,23 @@ def test_salvage_of_a_healthy_run_and_of_a_missing_one(capsys, tmp_path):
         assert store.num_committed() == 5
     assert "not a run directory" in _one_error_line(
         capsys, ["salvage", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")])
+
+
+def test_report_pools_the_collision_readings_of_a_configurations_seeds(capsys, tmp_path):
+    """Runs whose store holds the executed approach's clearance: the report counts, over
+    the seeds of a configuration, the trials planned into the table and how many collided."""
+    for k in (0, 1):
+        store = RunStore.create(tmp_path / f"coll_s{k}", "seed: 0\n")
+        for i in range(10):  # trials 0-2 planned 1 mm into the table; trials 0 and 1 collided
+            out = "collision" if i < 2 else ("success" if i % 2 else "slipped")
+            store.commit_trial(TrialRecord(
+                trial=i, object="M1", grasp_type=2, outcome=out, success=out == "success",
+                clearance=-0.001 if i < 3 else 0.01, collision_cost=0.0,
+                timings=dict.fromkeys(PHASES, 0.1) | {"total": 1.0}), None)
+        store.close()
+    assert main(["report", str(tmp_path / "coll_s0"), str(tmp_path / "coll_s1"),
+                 "--out", str(tmp_path / "rep")]) == 0
+    text = capsys.readouterr().out
+    assert "2 runs pooled" in text
+    line = next(t for t in text.splitlines() if "clearance < 0" in t)
+    assert "6 trials" in line and "4 collided" in line and "( 66.7 %)" in line

@@ -217,12 +217,14 @@ def paired_t_test(x: Sequence[float], y: Sequence[float]) -> tuple[float, float]
 def compare_groups(groups: Sequence[RunGroup], metrics: Sequence[str] = tuple(METRICS)
                    ) -> list[WelchTest]:
     """Welch t-tests between every two groups whose configurations differ in exactly one
-    setting (seed, name, trial count and recording settings aside), for each metric."""
+    setting that changes trials (seed, name, trial count, recording settings and
+    :func:`~hgrasp_torch.learning.config.inert_settings` aside), for each metric."""
     tests = []
     for i, ga in enumerate(groups):
         for gb in groups[i + 1:]:
             diff = config_differences(ga.config, gb.config,
-                                      ignore=("name", "seed", "trials", "record", "threads"))
+                                      ignore=("name", "seed", "trials", "record", "threads"),
+                                      effective=True)
             if len(diff) != 1:
                 continue
             ((key, (va, vb)),) = diff.items()

@@ -67,6 +67,7 @@ __all__ = [
     "dump_config",
     "apply_overrides",
     "config_differences",
+    "inert_settings",
     "ACQUISITION_ALIASES",
 ]
 
@@ -585,13 +586,35 @@ def dump_config(cfg: LearnConfig) -> str:
     return yaml.safe_dump(config_to_dict(cfg), sort_keys=False)
 
 
+def inert_settings(cfg: LearnConfig) -> frozenset[str]:
+    """The keys that change no trial of a run with this configuration.
+
+    ``collision.record`` only adds readings to the store; with the cost off
+    (``collision.enabled: false``), its weight, margin and integral's reduction do nothing,
+    and unless samples are also checked against the table (``collision.reject_samples``:
+    the clearance) neither do its obstacles, table and body; ``collision.max_draws`` counts
+    only with ``reject_samples``.
+    """
+    c = cfg.collision
+    out = {"collision.record"}
+    if not c.enabled:
+        out |= {"collision.weight", "collision.reduction", "collision.margin"}
+        if not c.reject_samples:
+            out |= {"collision.against", "collision.table_height", "collision.body"}
+    if not c.reject_samples:
+        out.add("collision.max_draws")
+    return frozenset(out)
+
+
 def config_differences(a: LearnConfig, b: LearnConfig,
-                       ignore: Sequence[str] = ("name", "seed", "trials")
-                       ) -> dict[str, tuple[Any, Any]]:
+                       ignore: Sequence[str] = ("name", "seed", "trials"), *,
+                       effective: bool = False) -> dict[str, tuple[Any, Any]]:
     """The keys in which two configurations differ: ``{"policy.method": ("reps", "rwr")}``.
 
     Keys are dotted paths of the YAML form; those in ``ignore`` (a key or a section's
-    prefix, e.g. ``"record"``) are left out.
+    prefix, e.g. ``"record"``) are left out, and with ``effective`` also those inert in
+    either configuration (:func:`inert_settings`: a run without the collision cost does
+    not care for its weight), so that runs made before a default changed still compare.
     """
 
     def flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -606,8 +629,9 @@ def config_differences(a: LearnConfig, b: LearnConfig,
 
     fa, fb = flat(config_to_dict(a)), flat(config_to_dict(b))
     skip = tuple(ignore)
+    inert = (inert_settings(a) | inert_settings(b)) if effective else frozenset()
     return {k: (fa.get(k), fb.get(k)) for k in sorted(set(fa) | set(fb))
-            if fa.get(k) != fb.get(k)
+            if fa.get(k) != fb.get(k) and k not in inert
             and not any(k == i or k.startswith(i + ".") for i in skip)}
 
 

@@ -357,8 +357,9 @@ def format_diagnostics(records: Sequence[TrialRecord], block: int = 50) -> str:
         lines.append("the collision cost against the outcome (the chosen candidate's cost; the "
                      "executed approach's planned clearance from the table and boxes):")
         for c in coll:
+            rate = f"{100 * c.collision_rate:5.1f} %" if c.trials else "    - "
             lines.append(f"  {c.reading:18s} {c.trials:4d} trials, {c.collisions:3d} collided "
-                         f"({100 * c.collision_rate:5.1f} %), {c.successes:4d} succeeded")
+                         f"({rate}), {c.successes:4d} succeeded")
     for lo, hi in ((0, min(50, n)), (max(0, n - 100), n)):
         cal = calibration(records, lo, hi)
         lines.append(

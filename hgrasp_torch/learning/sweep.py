@@ -186,7 +186,7 @@ def _plan_run(config_file: pathlib.Path, seed: int, run_dir: pathlib.Path, cfg: 
         stored = config_from_dict(yaml.safe_load(store.config_yaml) or {})
         done = store.num_committed()
         stored_target = int(store.get_meta("target_trials") or stored.trials)
-    diff = config_differences(cfg, stored, ignore=("name", "trials"))
+    diff = config_differences(cfg, stored, ignore=("name", "trials"), effective=True)
     if diff:
         what = ", ".join(f"{k}: {a!r} here, {b!r} there" for k, (a, b) in diff.items())
         raise ConfigError(f"{run_dir} holds a run of another configuration ({what}); give "

@@ -74,6 +74,27 @@ def test_config_differences_names_the_changed_keys():
     assert config_differences(c, b, ignore=("record", "seed")) == {"gp.ard": (True, False)}
 
 
+def test_effective_differences_leave_out_settings_that_change_no_trial():
+    """A run without the collision cost, made when its weight and margin had other
+    defaults, compares with a run with the cost on that one setting; settings that act
+    (both runs use the cost, or the samples are checked) still count."""
+    old = load_config(None, ["collision.weight=1.0", "collision.margin=0.02",
+                             "collision.reduction=mean", "collision.record=false"])
+    coll = load_config(None, ["collision.enabled=true"])
+    assert len(config_differences(coll, old)) == 5
+    assert config_differences(coll, old, effective=True) == {"collision.enabled": (True, False)}
+    heavier = load_config(None, ["collision.enabled=true", "collision.weight=1.0"])
+    assert config_differences(coll, heavier, effective=True) == {
+        "collision.weight": (10000.0, 1.0)}
+    # checking samples uses the clearance (the table and the body), not the cost's margin
+    checked = load_config(None, ["collision.reject_samples=true", "collision.margin=0.01"])
+    assert config_differences(checked, old, effective=True) == {
+        "collision.reject_samples": (True, False)}
+    full = load_config(None, ["collision.reject_samples=true", "collision.body=full"])
+    assert config_differences(checked, full, effective=True) == {
+        "collision.body": ("auto", "full")}
+
+
 def test_a_folder_expands_to_its_runs_in_seed_order(sweep_dir, tmp_path):
     root, _ = sweep_dir
     runs = expand_runs([root])
