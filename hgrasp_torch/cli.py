@@ -319,6 +319,7 @@ def _write_report(run_dirs: Sequence[pathlib.Path], out: pathlib.Path, *, window
     )
     from hgrasp_torch.learning.diagnostics import (
         collision_readback,
+        format_collision_rows,
         format_diagnostics,
         format_seed_table,
         write_diagnostics_csv,
@@ -350,10 +351,7 @@ def _write_report(run_dirs: Sequence[pathlib.Path], out: pathlib.Path, *, window
             coll = collision_readback(pooled)
             if coll:
                 print(f"  the collision readings against the outcome, {len(g.runs)} runs pooled:")
-                for c in coll:
-                    rate = f"{100 * c.collision_rate:5.1f} %" if c.trials else "    - "
-                    print(f"    {c.reading:18s} {c.trials:5d} trials, {c.collisions:4d} collided "
-                          f"({rate}), {c.successes:5d} succeeded")
+                print("\n".join(format_collision_rows(coll, indent="    ")))
         curves = [block_curves(g, block=min(block, 20)) for g in groups]
         written += [write_seed_band(curves, out / "success_over_seeds.png", "success"),
                     write_seed_band(curves, out / "gp_error_over_seeds.png", "gp_error"),

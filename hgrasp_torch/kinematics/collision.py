@@ -147,6 +147,7 @@ class BodyPointPaths(NamedTuple):
         reachable: ``batch`` whether the joint path was solved (always True for
             ``body="hand"``, which needs no IK).
         joint_path: the solved :class:`JointPath` (``body="full"``), else ``None``.
+        via_times: ``batch`` normalised time at which each path passes its via point.
     """
 
     points: Tensor
@@ -154,6 +155,7 @@ class BodyPointPaths(NamedTuple):
     links: tuple[str, ...]
     reachable: Tensor
     joint_path: JointPath | None
+    via_times: Tensor | None = None
 
 
 class TrajectoryCollisionCost:
@@ -292,7 +294,7 @@ class TrajectoryCollisionCost:
                 local[idx] = self._tool_points(u)
             pts = torch.einsum("btij,buj->btui", r, local) + path.positions[:, :, None]
             ok = torch.ones(n, dtype=torch.bool, device=theta.device)
-            return BodyPointPaths(pts, self._radii, self._links, ok, None)
+            return BodyPointPaths(pts, self._radii, self._links, ok, None, path.via_times)
         kwargs = {"q_seed": self.q_seed, "q_hand": qh, **self.solve_kwargs}
         jp = solve_joint_path(self.model, path, **kwargs)
         if len(groups) == 1:
@@ -303,7 +305,7 @@ class TrajectoryCollisionCost:
             )
             for u, idx in groups:
                 pts[idx] = self.model.arm_body_points(jp.q[idx], u)
-        return BodyPointPaths(pts, self._radii, self._links, jp.success, jp)
+        return BodyPointPaths(pts, self._radii, self._links, jp.success, jp, path.via_times)
 
     def __call__(
         self,
@@ -493,7 +495,7 @@ class SceneCollisionCost:
                                 k=min(self.cloud_neighbours, len(cloud)), far=2 * self.epsilon)
             d = sdf(pts) - radii
             times = torch.linspace(0, 1, pts.shape[1], dtype=dtype)
-            via = self._via_times(theta)
+            via = bp.via_times.to(dtype)
             after_via = times[None, :, None] > via[:, None, None]  # batch x T x 1
             parts.append(torch.where(after_via & self._hand.to(pts.device), inf, d))
         if parts:
@@ -512,12 +514,6 @@ class SceneCollisionCost:
         else:
             clearance = torch.full((n,), float("inf"), dtype=dtype)
         return SceneCost(cost, clearance)
-
-    def _via_times(self, theta: Tensor) -> Tensor:
-        """``batch`` normalised times at which the planned paths pass their via points."""
-        path = plan_grasp_motion(theta, self._paths.num_points, self._paths.duration,
-                                 **self._paths.plan_kwargs)
-        return path.via_times.to(theta.dtype)
 
 
 def make_cost_hook(

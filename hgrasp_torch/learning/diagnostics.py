@@ -43,6 +43,7 @@ __all__ = [
     "own_type_success",
     "CollisionRow",
     "collision_readback",
+    "format_collision_rows",
     "CalibrationBin",
     "Calibration",
     "calibration",
@@ -237,6 +238,16 @@ def collision_readback(records: Sequence[TrialRecord], start: int = 0,
     return tuple(out)
 
 
+def format_collision_rows(rows: Sequence[CollisionRow], indent: str = "") -> list[str]:
+    """One text line per :func:`collision_readback` row (``-`` for a rate of no trials)."""
+    out = []
+    for c in rows:
+        rate = f"{100 * c.collision_rate:5.1f} %" if c.trials else "    - "
+        out.append(f"{indent}{c.reading:18s} {c.trials:5d} trials, {c.collisions:4d} collided "
+                   f"({rate}), {c.successes:5d} succeeded")
+    return out
+
+
 @dataclass(frozen=True)
 class OwnTypeBlock:
     """One grasp type on its own objects in trials ``start .. stop - 1``."""
@@ -356,10 +367,7 @@ def format_diagnostics(records: Sequence[TrialRecord], block: int = 50) -> str:
     if coll:
         lines.append("the collision cost against the outcome (the chosen candidate's cost; the "
                      "executed approach's planned clearance from the table and boxes):")
-        for c in coll:
-            rate = f"{100 * c.collision_rate:5.1f} %" if c.trials else "    - "
-            lines.append(f"  {c.reading:18s} {c.trials:4d} trials, {c.collisions:3d} collided "
-                         f"({rate}), {c.successes:4d} succeeded")
+        lines += format_collision_rows(coll, indent="  ")
     for lo, hi in ((0, min(50, n)), (max(0, n - 100), n)):
         cal = calibration(records, lo, hi)
         lines.append(

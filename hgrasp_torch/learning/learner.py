@@ -788,12 +788,11 @@ class HierarchicalLearner:
                 try:
                     clearance = float(self._scene_cost(
                         theta_world.reshape(1, -1), np.array([g]), obs)[1][0])
-                except Exception:  # noqa: BLE001 - then the draw is executed as it is
-                    if cc.reject_samples and not cc.record:
-                        raise
-            if not (cc.reject_samples and clearance < 0 and k + 1 < draws):
-                return theta_local, theta_world, clearance
-        raise AssertionError("unreachable")  # pragma: no cover
+                except Exception:  # noqa: BLE001 - unchecked: the draw is executed as it is
+                    pass
+            if not (clearance < 0 and k + 1 < draws):
+                break
+        return theta_local, theta_world, clearance
 
     def _update(self, g: int, s_local: torch.Tensor, theta_local: torch.Tensor,
                 result: RolloutResult, obs: Observation) -> None:

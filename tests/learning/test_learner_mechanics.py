@@ -415,30 +415,28 @@ def test_rejected_samples_are_drawn_again_until_one_clears(demos):
     assert lrn.run_trial(0).record.theta == first.theta
 
 
-class _SameAsUCB:
+def _same_as_ucb() -> type:
     """A user's acquisition written against BoTorch's interface: mean + beta * std of the
     model's posterior, which is what the built-in UCB computes (the oracle)."""
+    from botorch.acquisition.analytic import AnalyticAcquisitionFunction
+    from botorch.utils.transforms import t_batch_mode_transform
 
-    def __new__(cls, *args, **kwargs):
-        from botorch.acquisition.analytic import AnalyticAcquisitionFunction
-        from botorch.utils.transforms import t_batch_mode_transform
+    class MyUCB(AnalyticAcquisitionFunction):
+        def __init__(self, model, beta: float = 1.0):
+            super().__init__(model=model)
+            self.beta = beta
 
-        class MyUCB(AnalyticAcquisitionFunction):
-            def __init__(self, model, beta: float = 1.0):
-                super().__init__(model=model)
-                self.beta = beta
+        @t_batch_mode_transform(expected_q=1)
+        def forward(self, X):
+            post = self.model.posterior(X)
+            mean = post.mean.squeeze(-1).squeeze(-1)
+            return mean + self.beta * post.variance.clamp_min(0).sqrt().squeeze(-1).squeeze(-1)
 
-            @t_batch_mode_transform(expected_q=1)
-            def forward(self, X):
-                post = self.model.posterior(X)
-                mean = post.mean.squeeze(-1).squeeze(-1)
-                return mean + self.beta * post.variance.clamp_min(0).sqrt().squeeze(-1).squeeze(-1)
-
-        return MyUCB
+    return MyUCB
 
 
 def test_a_users_acquisition_class_or_factory_plugs_in(demos):
-    my_ucb = _SameAsUCB()
+    my_ucb = _same_as_ucb()
     built_in, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
     as_class, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos,
                                                           acquisition=my_ucb)
@@ -485,7 +483,7 @@ def test_score_candidates_is_a_selection_without_a_trial(demos):
 def test_a_run_with_a_users_acquisition_notes_it_and_asks_for_it_on_resume(tmp_path, demos):
     from hgrasp_torch.exceptions import ConfigError
 
-    my_ucb = _SameAsUCB()
+    my_ucb = _same_as_ucb()
     opts = dict(progress=False, env_factory=lambda cfg: ToyEnvironment(),
                 demo_factory=lambda env, cfg: demos)
     run_learning(tmp_path / "ucb", config=CFG, options=RunOptions(**opts))
