@@ -36,6 +36,7 @@ __all__ = [
     "RolloutTrace",
     "RolloutResult",
     "Environment",
+    "DemonstrationLike",
 ]
 
 #: Length of theta = [x_grasp, x_via, q_grasp] (eq. 26).
@@ -235,3 +236,21 @@ class Environment(Protocol):
         """Execute ``theta`` (world frame, ``10``) with ``grasp_type``; never raises for a
         failed grasp: the outcome says what happened."""
         ...
+
+
+class DemonstrationLike(Protocol):
+    """What the learner reads of one demonstration (``hgrasp_torch.sim.Demonstration`` is
+    one): what the camera saw, the demonstrated theta (world frame), its grasp type and the
+    executed rollout with its finger-labelled contacts."""
+
+    @property
+    def observation(self) -> Observation: ...
+
+    @property
+    def theta(self) -> np.ndarray: ...
+
+    @property
+    def grasp_type(self) -> GraspType | int | str: ...
+
+    @property
+    def result(self) -> RolloutResult: ...

@@ -52,6 +52,8 @@ __all__ = [
     "plan_joint_move",
     "joint_velocities",
     "interpolate_joint_path",
+    "planned_tool_path",
+    "body_points_along",
 ]
 
 
@@ -640,3 +642,28 @@ def interpolate_joint_path(path: JointPath, times_s: Tensor) -> tuple[Tensor, Te
     ) / hh
     vi = torch.where(inside[None, :, None], vi, torch.zeros_like(vi))
     return qi, vi
+
+
+def planned_tool_path(theta_world: np.ndarray, num_points: int = 24) -> np.ndarray:
+    """The planned tool path of one world-frame theta (start -> via -> grasp,
+    :func:`plan_grasp_motion`'s defaults) for review: ``T x 3``, world frame."""
+    path = plan_grasp_motion(torch.as_tensor(theta_world, dtype=torch.float64),
+                             num_points=num_points)
+    return path.positions[0].detach().numpy()
+
+
+def body_points_along(model: RobotModel, joint_path: np.ndarray | None, samples: int = 6
+                      ) -> np.ndarray | None:
+    """Body points (``S x B x 3``) at ``samples`` evenly spaced steps of a joint path
+    (``T x J``: arm and hand, or the arm alone with the hand at rest), for review; None for
+    no path."""
+    if joint_path is None or len(joint_path) == 0:
+        return None
+    q = torch.as_tensor(np.asarray(joint_path, dtype=float), dtype=torch.float64)
+    idx = torch.linspace(0, len(q) - 1, min(samples, len(q))).round().long()
+    with torch.no_grad():
+        if q.shape[-1] == getattr(model, "n_arm", -1):  # arm joints only, hand at rest
+            pts = model.arm_body_points(q[idx])
+        else:
+            pts = model.body_points(q[idx])
+    return pts.detach().numpy()

@@ -208,7 +208,7 @@ class PerceptionConfig:
         frame: ``"object"`` (default: world axes, origin under the observed cloud's
             centroid), ``"translation"`` (world axes, origin under the candidate's contact
             centroid) or ``"yaw"`` (also rotated to thumb -> index); see
-            :func:`hgrasp_torch.learning.learner.make_frames`.
+            :func:`hgrasp_torch.perception.frames.make_frames`.
         patch_radius: object points within this distance of a finger's contacts form its
             contact patch in the database (m).
         contact_snap: a contact the camera did not see (no observed point within

@@ -8,8 +8,9 @@ window of its last ``K`` rollouts; and one contact database over all types
 :class:`~hgrasp_torch.environment.Environment` protocol.
 
 Frames
-    Policies and GPs live in a frame built by :func:`make_frames`
-    (:class:`hgrasp_torch.perception.frames.CandidateFrame`), z up at table height: by
+    Policies and GPs live in a frame built by
+    :func:`~hgrasp_torch.perception.frames.make_frames` (a
+    :class:`~hgrasp_torch.perception.frames.CandidateFrame`), z up at table height: by
     default (``perception.frame = "object"``) with the world's axes and its origin under the
     centroid of the observed cloud, the same for every candidate of an observation; or under
     the candidate's contact centroid, with the world's axes (``"translation"``) or turned to
@@ -54,19 +55,17 @@ Randomness
 
 from __future__ import annotations
 
-import copy
-import functools
-import gc
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch
 
 from hgrasp_torch.environment import (
     THETA_DIM,
+    DemonstrationLike,
     Environment,
     GraspType,
     Observation,
@@ -75,9 +74,28 @@ from hgrasp_torch.environment import (
 )
 from hgrasp_torch.exceptions import ConfigError, HGraspError, InputError
 from hgrasp_torch.learning.artifacts import TrialArtifacts
+from hgrasp_torch.learning.checkpoints import CheckpointCache, TypeModel, restore
 from hgrasp_torch.learning.config import LearnConfig
 from hgrasp_torch.learning.records import PHASES, CandidateRecord, TrialRecord
 from hgrasp_torch.learning.seeding import INIT_TRIAL, torch_generator, trial_seeds
+from hgrasp_torch.perception.contexts import (
+    Example,
+    context_from_patch,
+    finger_contacts,
+    local_contexts,
+    perceive_demonstrations,
+    visible_contacts,
+)
+from hgrasp_torch.perception.frames import CandidateFrame, make_frames
+
+if TYPE_CHECKING:
+    from botorch.acquisition import AcquisitionFunction
+    from botorch.models.model import Model
+
+    from hgrasp_torch.kinematics import RobotModel
+    from hgrasp_torch.kinematics.collision import SceneCost
+    from hgrasp_torch.perception import ContactDatabase
+    from hgrasp_torch.policies import REPS, RWR
 
 __all__ = [
     "HierarchicalLearner",
@@ -88,13 +106,14 @@ __all__ = [
     "CollisionCostFactory",
     "AcquisitionFactory",
     "CandidateScores",
-    "make_frames",
     "gp_input_bounds",
 ]
 
 #: ``(thetas_world N x 10, grasp_types N, observation) -> N`` collision costs (eq. 24), or a
 #: :class:`~hgrasp_torch.kinematics.collision.SceneCost` of costs and clearances.
-CollisionCostFactory = Callable[[np.ndarray, np.ndarray, Observation], Any]
+CollisionCostFactory = Callable[
+    [np.ndarray, np.ndarray, Observation],
+    "np.ndarray | tuple[np.ndarray, np.ndarray] | SceneCost"]
 
 #: ``(model, config, generator) -> AcquisitionFunction``: the upper level's objective for
 #: one selection, built on that trial's return model (a BoTorch ``Model`` over
@@ -102,7 +121,7 @@ CollisionCostFactory = Callable[[np.ndarray, np.ndarray, Observation], Any]
 #: moment-matched return of eq. 14-19); ``generator`` is the trial's own, for randomised
 #: rules. An ``AcquisitionFunction`` subclass, or a name as in ``acquisition.name``, also
 #: serves: the learner builds it with the configured ``beta`` or ``best_f`` when it takes them.
-AcquisitionFactory = Callable[[Any, LearnConfig, torch.Generator], Any]
+AcquisitionFactory = Callable[["Model", LearnConfig, torch.Generator], "AcquisitionFunction"]
 AcquisitionSpec = str | type | AcquisitionFactory
 
 _Q = slice(6, 10)  # quaternion part of theta (eq. 26)
@@ -147,7 +166,7 @@ class CandidateSet(NamedTuple):
     grasp_types: np.ndarray
     contexts_world: np.ndarray
     contexts_local: np.ndarray
-    frames: Any
+    frames: CandidateFrame | None
     residuals: np.ndarray
 
 
@@ -202,16 +221,6 @@ class InitReport(NamedTuple):
     patches_added: int
 
 
-class _TypeModel:
-    """Mutable learner state of one grasp type."""
-
-    def __init__(self, policy: Any, gp: Any, window: Any) -> None:
-        self.policy = policy
-        self.gp = gp
-        self.window = window
-        self.last_update: Any = None
-
-
 @dataclass(frozen=True)
 class _Selection:
     index: int
@@ -256,13 +265,13 @@ class HierarchicalLearner:
         outcome.record.success, outcome.record.timings["physics"]
     """
 
-    def __init__(self, env: Environment, config: LearnConfig, models: Mapping[int, _TypeModel],
-                 database: Any, *, collision_cost: CollisionCostFactory | None = None,
+    def __init__(self, env: Environment, config: LearnConfig, models: Mapping[int, TypeModel],
+                 database: ContactDatabase, *, collision_cost: CollisionCostFactory | None = None,
                  acquisition: AcquisitionSpec | None = None) -> None:
         self.env = env
         self.acquisition = acquisition
         self.config = config
-        self.models: dict[int, _TypeModel] = dict(models)
+        self.models: dict[int, TypeModel] = dict(models)
         self.database = database
         self.fingers = tuple(config.perception.fingers)
         self._collision_cost = collision_cost
@@ -271,12 +280,8 @@ class HierarchicalLearner:
         self.review_geometry = bool(config.record.rerun)
         #: ask the environment for link traces (robot animation in review), when it can
         self.record_trace = bool(config.record.rerun and config.record.trace)
-        # the database's state while no trial has changed it since the last checkpoint:
-        # checkpoint() serialises and rebuilds the database only after it changed
-        self._clean_db: dict[str, Any] | None = None
-        # likewise each grasp type's state (policy, GP, window) while no update changed it
-        self._clean_types: dict[int, dict[str, Any]] = {}
-        self._garbage = 0  # bytes of replaced GP factors not yet collected (estimate)
+        # the last checkpoint's state of what no trial has changed since
+        self._checkpoints = CheckpointCache()
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -284,7 +289,7 @@ class HierarchicalLearner:
         cls,
         env: Environment,
         config: LearnConfig,
-        demonstrations: Sequence[Any],
+        demonstrations: Sequence[DemonstrationLike],
         *,
         collision_cost: CollisionCostFactory | None = None,
         acquisition: AcquisitionSpec | None = None,
@@ -312,11 +317,11 @@ class HierarchicalLearner:
         seeds = trial_seeds(config.seed, INIT_TRIAL)
         database = ContactDatabase(radius=config.perception.patch_radius,
                                    max_patches_per_type=config.perception.max_patches_per_type)
-        per: dict[int, list[tuple[torch.Tensor, torch.Tensor, float, bool]]] = {}
+        per: dict[int, list[Example]] = {}
         counts: dict[int, int] = {}
         successes: dict[int, int] = {}
         added = 0
-        per_index: dict[int, dict[int, tuple[torch.Tensor, torch.Tensor, float, bool]]] = {}
+        per_index: dict[int, dict[int, Example]] = {}
         for k, demo in enumerate(demonstrations):
             g = int(GraspType.parse(demo.grasp_type))
             counts[g] = counts.get(g, 0) + 1
@@ -324,8 +329,8 @@ class HierarchicalLearner:
             obs: Observation = demo.observation
             if res.success:
                 successes[g] = successes.get(g, 0) + 1
-            contacts = _visible_contacts(obs, _finger_contacts(res), database.radius,
-                                         config.perception.contact_snap)
+            contacts = visible_contacts(obs, finger_contacts(res), database.radius,
+                                        config.perception.contact_snap)
             if any(f not in contacts for f in fingers):
                 continue
             try:  # the demo's context, computed as perception computes a candidate's
@@ -334,13 +339,13 @@ class HierarchicalLearner:
                                             camera_position=obs.camera_position)
             except HGraspError:
                 continue
-            s_world = _context_from_patch(patch, fingers)
+            s_world = context_from_patch(patch, fingers)
             if not np.all(np.isfinite(s_world)):
                 continue
             frame = make_frames(torch.as_tensor(s_world).reshape(1, -1), fingers,
                                 config.perception.frame, obs.points)
             s_local = _t(local_contexts(frame, torch.as_tensor(s_world).reshape(1, -1),
-                                        config, obs.points))
+                                        obs.points, config.perception.descriptors))
             th_local = _t(frame.theta_to_local(
                 torch.as_tensor(np.asarray(demo.theta, dtype=float)).reshape(1, -1)))
             per.setdefault(g, []).append((s_local, th_local, float(res.ret), res.success))
@@ -353,11 +358,14 @@ class HierarchicalLearner:
                     added += 1
                 except HGraspError:
                     pass
-        models: dict[int, _TypeModel] = {}
+        models: dict[int, TypeModel] = {}
         used: dict[int, int] = {}
         pc = config.policy
-        perceived = (_perceived_demonstrations(demonstrations, database, config, seeds.perception)
-                     if config.demos.candidates > 0 else {})
+        perceived = (perceive_demonstrations(
+            demonstrations, database, config.demos.candidates, fingers=fingers,
+            frame=config.perception.frame, descriptors=config.perception.descriptors,
+            screen_keep=config.perception.screen_keep, seed=seeds.perception)
+            if config.demos.candidates > 0 else {})
         for g in (int(t) for t in env.grasp_types):
             rows = per.get(g, [])
             ok = [r for r in rows if r[3]] if config.demos.successful_only else rows
@@ -401,7 +409,7 @@ class HierarchicalLearner:
             gp.fit()
             window = RolloutWindow(s_ok.shape[1], THETA_DIM, maxlen=pc.window)
             window.extend(s_all, th_all, r_all)
-            models[g] = _TypeModel(policy, gp, window)
+            models[g] = TypeModel(policy, gp, window)
             used[g] = len(ok)
         learner = cls(env, config, models, database, collision_cost=collision_cost,
                       acquisition=acquisition)
@@ -414,10 +422,7 @@ class HierarchicalLearner:
         The database entry, and each grasp type's entry, is the last :meth:`checkpoint`'s
         own object while no trial has changed it: treat the result as read-only.
         """
-        types = {int(g): self._clean_types.get(int(g)) or _type_state(m)
-                 for g, m in self.models.items()}
-        db = self._clean_db if self._clean_db is not None else _database_state(self.database)
-        return {"version": 1, "types": types, "database": db}
+        return self._checkpoints.state_dict(self.models, self.database)
 
     def checkpoint(self) -> dict[str, Any]:
         """:meth:`state_dict`, after which the learner continues *from that state*.
@@ -432,24 +437,7 @@ class HierarchicalLearner:
         leaves nothing behind but caches that are recomputed bit for bit the same. The run
         driver calls this after every ``record.checkpoint_every``-th trial.
         """
-        state = self.state_dict()
-        for g, entry in state["types"].items():
-            if g not in self._clean_types:
-                n = int(self.models[g].gp.n_train)
-                self.models[g] = _type_from_state(copy.deepcopy(entry))
-                self._clean_types[g] = entry
-                self._garbage += _GP_FACTOR_BYTES * n * n
-        if self._clean_db is None:
-            self.database = _database_from_state(state["database"])
-            self._clean_db = state["database"]
-        if self._garbage > GARBAGE_BUDGET:
-            # a replaced GPyTorch model is a cycle of modules that reference counting does
-            # not free, holding its n x n factors; left to the cyclic collector's rare full
-            # passes they piled up by about 1 MB a trial at 700 points a type. A full pass
-            # costs about 0.2 s, so it runs once that much could be waiting
-            gc.collect()
-            self._garbage = 0
-        _release_free_memory()
+        state, self.database = self._checkpoints.checkpoint(self.models, self.database)
         return state
 
     @classmethod
@@ -457,9 +445,9 @@ class HierarchicalLearner:
                         *, collision_cost: CollisionCostFactory | None = None,
                         acquisition: AcquisitionSpec | None = None) -> HierarchicalLearner:
         """Rebuilds a learner exactly from :meth:`state_dict` (no refit)."""
-        models = {int(g): _type_from_state(entry) for g, entry in state["types"].items()}
-        return cls(env, config, models, _database_from_state(state["database"]),
-                   collision_cost=collision_cost, acquisition=acquisition)
+        models, database = restore(state)
+        return cls(env, config, models, database, collision_cost=collision_cost,
+                   acquisition=acquisition)
 
     # ------------------------------------------------------------------ scoring
     def score_candidates(self, observation: Observation, *, seed: int = 0,
@@ -606,9 +594,13 @@ class HierarchicalLearner:
         times["execution"] = time.perf_counter() - t0
         times["physics"] = float(result.timings.get("physics", 0.0)) if result.timings else 0.0
         if self.review_geometry:  # for observers only; outside the timed phases
+            from hgrasp_torch.kinematics.trajectory import body_points_along, planned_tool_path
+
             try:
-                plan_path = _via_path(theta_world)
-                body_points = _body_points(self.env, result.joint_path)
+                plan_path = planned_tool_path(theta_world)
+                model = _robot_model(self.env)
+                body_points = (None if model is None
+                               else body_points_along(model, result.joint_path))
             except Exception:  # noqa: BLE001 - review geometry is optional
                 plan_path, body_points = None, None
         fields.update(
@@ -673,8 +665,8 @@ class HierarchicalLearner:
         if len(ctx_w_arr):
             frames = make_frames(torch.as_tensor(ctx_w_arr), self.fingers,
                                  self.config.perception.frame, obs.points)
-            ctx_l = _np(local_contexts(frames, torch.as_tensor(ctx_w_arr), self.config,
-                                       obs.points))
+            ctx_l = _np(local_contexts(frames, torch.as_tensor(ctx_w_arr), obs.points,
+                                       self.config.perception.descriptors))
         else:
             frames = None
             ctx_l = np.zeros((0, ds + len(self.config.perception.descriptors)))
@@ -763,8 +755,8 @@ class HierarchicalLearner:
                              f"{bool(np.all(np.isfinite(costs)))}); expected {n} finite costs")
         return costs, clear
 
-    def _draw_theta(self, model: _TypeModel, g: int, s_local: torch.Tensor,
-                    frame: Any, obs: Observation, seed: int,
+    def _draw_theta(self, model: TypeModel, g: int, s_local: torch.Tensor,
+                    frame: CandidateFrame, obs: Observation, seed: int,
                     greedy: bool, sel: _Selection) -> tuple[torch.Tensor, np.ndarray, float]:
         """The trial's theta (candidate frame and world) and its approach's clearance.
 
@@ -797,7 +789,7 @@ class HierarchicalLearner:
     def _update(self, g: int, s_local: torch.Tensor, theta_local: torch.Tensor,
                 result: RolloutResult, obs: Observation) -> None:
         m = self.models[g]
-        self._clean_types.pop(int(g), None)
+        self._checkpoints.type_changed(g)
         r = float(result.ret)
         z = torch.cat([theta_local, s_local]).reshape(1, -1)
         m.gp.condition_on(z, torch.tensor([r], dtype=torch.float64))
@@ -809,10 +801,10 @@ class HierarchicalLearner:
             if upd.converged:
                 m.policy = upd.policy
         if result.success:
-            contacts = _visible_contacts(obs, _finger_contacts(result), self.database.radius,
-                                         self.config.perception.contact_snap)
+            contacts = visible_contacts(obs, finger_contacts(result), self.database.radius,
+                                        self.config.perception.contact_snap)
             if all(f in contacts for f in self.fingers):
-                self._clean_db = None
+                self._checkpoints.database_changed()
                 try:
                     self.database.add(GraspType(g), obs.points, contacts,
                                       object_pose=obs.object_pose, object_normals=obs.normals,
@@ -842,8 +834,8 @@ class _NoCandidates(HGraspError):
     """No grasp candidate was found (a failed trial, never raised out of run_trial)."""
 
 
-def _build_acquisition(name: AcquisitionSpec, model: Any, config: LearnConfig,
-                       generator: torch.Generator) -> Any:
+def _build_acquisition(name: AcquisitionSpec, model: Model, config: LearnConfig,
+                       generator: torch.Generator) -> AcquisitionFunction:
     """The configured acquisition with the arguments its class takes.
 
     ``ucb``: ``beta`` (on the standard deviation, eq. 10); ``epsilon_greedy``: ``epsilon`` and
@@ -887,7 +879,7 @@ def _build_acquisition(name: AcquisitionSpec, model: Any, config: LearnConfig,
     raise last
 
 
-def _make_policy_search(config: LearnConfig) -> Any:
+def _make_policy_search(config: LearnConfig) -> REPS | RWR:
     from hgrasp_torch.policies import REPS, RWR
 
     pc = config.policy
@@ -951,7 +943,7 @@ def _default_collision_cost(env: Environment, config: LearnConfig) -> CollisionC
 UNREACHABLE_COST = 10.0
 
 
-def _robot_model(env: Environment) -> Any:
+def _robot_model(env: Environment) -> RobotModel | None:
     """The environment's kinematic model (``robot_model`` or ``model``), if it has one."""
     from hgrasp_torch.kinematics import RobotModel
 
@@ -969,67 +961,6 @@ def _accepts_record_trace(env: Environment) -> bool:
         return "record_trace" in inspect.signature(env.execute).parameters
     except (TypeError, ValueError):
         return False
-
-
-def make_frames(contexts_world: torch.Tensor, fingers: Sequence[str], mode: str,
-                points: Any = None) -> Any:
-    """Candidate frames of ``N x 6F`` world contexts (perception.frames.CandidateFrame).
-
-    ``mode="yaw"``: the perception module's frame (translation + yaw from thumb -> index).
-    ``mode="translation"``: the same origin with the world's axes (yaw 0): policies and GPs
-    generalise over object position but keep world orientations. World axes, because the
-    arm reaches only a narrow range of approach azimuths, and on rotationally symmetric
-    objects (spheres, cylinders) the thumb -> index direction of a candidate is arbitrary
-    (measured: candidate yaws spread over +-2 rad on the W and M objects while the
-    demonstrations' were consistent), so rotating theta by it turns most approaches
-    unreachable.
-    ``mode="object"``: world axes, origin under the horizontal centroid of the observed
-    cloud ``points`` (``n x 3``) at table height, the same for every candidate of an
-    observation. Then theta is the grasp relative to the object, whichever candidate it
-    was chosen for, and s says where on the object the candidate lies. Algorithm 1 places a
-    patch wherever it fits (on a sphere, anywhere), so in the translation frame the same
-    physical grasp has a different theta for every candidate: measured on the training
-    objects, a policy fitted to the demonstrations misses the scripted grasp at the
-    candidates the learner chose by 2.2-3.0 cm for power in the translation frame, by
-    0.3-0.4 cm in this one.
-    """
-    from hgrasp_torch.perception.frames import CandidateFrame
-
-    frames = CandidateFrame.from_context(contexts_world, fingers)
-    if mode == "translation":
-        frames = CandidateFrame(origin=frames.origin, yaw=torch.zeros_like(frames.yaw),
-                                fingers=frames.fingers)
-    elif mode == "object":
-        if points is None:
-            raise InputError("the object frame needs the observed cloud (points)")
-        pts = torch.as_tensor(np.asarray(points, dtype=float), dtype=frames.origin.dtype)
-        if pts.ndim != 2 or pts.shape[-1] != 3 or len(pts) == 0:
-            raise InputError(f"points: expected an n x 3 cloud with n >= 1, got "
-                             f"{tuple(pts.shape)}")
-        xy = pts[:, :2].mean(0)
-        origin = torch.cat([xy, torch.zeros(1, dtype=pts.dtype)]).expand_as(frames.origin)
-        frames = CandidateFrame(origin=origin.clone(), yaw=torch.zeros_like(frames.yaw),
-                                fingers=frames.fingers)
-    return frames
-
-
-def local_contexts(frames: Any, contexts_world: torch.Tensor, config: LearnConfig,
-                   points: Any) -> torch.Tensor:
-    """The contexts s the policies and GPs see: ``N x (6F + k)``.
-
-    Each world-frame context (``N x 6F``, eq. 9) in its candidate frame, followed by the
-    ``k`` descriptors of the observed cloud ``points`` named in
-    ``config.perception.descriptors`` (the same for every row: they describe the object,
-    not the candidate).
-    """
-    s = frames.context_to_local(contexts_world).reshape(len(contexts_world), -1)
-    names = config.perception.descriptors
-    if not names:
-        return s
-    from hgrasp_torch.perception.descriptors import cloud_descriptors
-
-    d = torch.as_tensor(cloud_descriptors(points, names), dtype=s.dtype)
-    return torch.cat([s, d.expand(len(s), -1)], dim=1)
 
 
 def gp_input_bounds(config: LearnConfig, d: int) -> torch.Tensor | None:
@@ -1054,218 +985,11 @@ def gp_input_bounds(config: LearnConfig, d: int) -> torch.Tensor | None:
     return torch.stack([torch.zeros(d, dtype=torch.float64), w])
 
 
-def _perceived_demonstrations(
-    demonstrations: Sequence[Any], database: Any, config: LearnConfig, seed: int,
-) -> dict[int, list[tuple[torch.Tensor, torch.Tensor, float, bool]]]:
-    """Each demonstration seen as a trial sees it: its candidates from Algorithm 1.
-
-    Algorithm 1 runs on every demonstration's own cloud with ``database`` (the
-    demonstrations' contact patches) and ``config.demos.candidates`` seed points, for the
-    demonstrated grasp type only. Every candidate found becomes one example
-    ``(s_local, theta_local, R, success)`` of that demonstration: the demonstrated world-frame
-    theta expressed in the candidate's frame, with the candidate's context. The rollout is
-    the same physical grasp, so its return is the demonstration's.
-
-    Returns:
-        Per grasp type value, per demonstration index (in ``demonstrations``), its examples.
-    """
-    from hgrasp_torch.perception import find_candidates_by_type
-
-    fingers = tuple(config.perception.fingers)
-    ds = 6 * len(fingers)
-    out: dict[int, dict[int, list[tuple[torch.Tensor, torch.Tensor, float, bool]]]] = {}
-    for k, demo in enumerate(demonstrations):
-        g = GraspType.parse(demo.grasp_type)
-        obs: Observation = demo.observation
-        normals = None if obs.normals is None else torch.as_tensor(
-            np.asarray(obs.normals, dtype=float))
-        try:
-            found = find_candidates_by_type(
-                torch.as_tensor(np.asarray(obs.points, dtype=float)), database,
-                config.demos.candidates, [g], fingers=fingers,
-                generator=torch_generator(seed + k), normals=normals,
-                camera_position=obs.camera_position,
-                screen_keep=config.perception.screen_keep)
-        except HGraspError:  # a cloud Algorithm 1 cannot search: no extra examples
-            continue
-        if g not in found:
-            continue
-        ctx = np.asarray(_np(found[g].contexts), dtype=float).reshape(-1, ds)
-        ctx = ctx[np.all(np.isfinite(ctx), axis=1)]
-        if len(ctx) == 0:
-            continue
-        frames = make_frames(torch.as_tensor(ctx), fingers, config.perception.frame, obs.points)
-        s_local = local_contexts(frames, torch.as_tensor(ctx), config, obs.points)
-        theta = torch.as_tensor(np.asarray(demo.theta, dtype=float)).reshape(1, -1)
-        th_local = frames.theta_to_local(theta.expand(len(ctx), -1)).reshape(len(ctx), -1)
-        res: RolloutResult = demo.result
-        out.setdefault(int(g), {})[k] = [
-            (s_local[i].to(torch.float64).clone(), th_local[i].to(torch.float64).clone(),
-             float(res.ret), bool(res.success)) for i in range(len(ctx))]
-    return out
-
-
-def _interleave(lists: Sequence[Sequence[Any]]) -> list[Any]:
+def _interleave(lists: Sequence[Sequence[Example]]) -> list[Example]:
     """The first item of every list, then the second, ...: any suffix of the result (what
     a bounded window keeps) draws from all the lists."""
     rounds = max((len(x) for x in lists), default=0)
     return [x[i] for i in range(rounds) for x in lists if i < len(x)]
-
-
-def _finger_contacts(result: RolloutResult) -> dict[str, np.ndarray]:
-    """Contacts per finger name (palm and unknown links dropped), world frame."""
-    from hgrasp_torch.environment import FINGERS
-
-    if result.contacts is None:
-        return {}
-    return {f: np.asarray(p, dtype=float) for f, p in result.contacts.by_finger().items()
-            if f in FINGERS and len(p)}
-
-
-def _visible_contacts(obs: Observation, contacts: Mapping[str, np.ndarray], radius: float,
-                      snap: float) -> dict[str, np.ndarray]:
-    """Contacts moved onto the observed cloud where the camera did not see them.
-
-    A finger that touched the object on its unseen side (a power grasp wraps below a
-    sphere's equator, out of the camera's view) has no observed points near its contacts, so
-    no contact patch or context can be computed there. Each such contact (no cloud point
-    within ``radius``) is replaced by its nearest cloud point if that is within ``snap``
-    (the patch then describes the visible surface next to where the finger touched);
-    contacts farther than ``snap`` from the cloud are dropped, and a finger left with none,
-    or with fewer than 3 observed points within ``radius`` of its contacts, is dropped.
-    """
-    pts = np.asarray(obs.points, dtype=float)
-    out = {}
-    for f, c in contacts.items():
-        c = np.asarray(c, dtype=float).reshape(-1, 3)
-        d2 = ((c[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
-        j = d2.argmin(axis=1)
-        d = np.sqrt(d2[np.arange(len(c)), j])
-        moved = np.where((d > radius)[:, None], pts[j], c)
-        keep = d <= snap
-        if not keep.any():
-            continue
-        out[f] = moved[keep]
-    # The database gives each observed point to its nearest finger (within radius) and needs
-    # 3 points per finger region: drop fingers that end up with fewer, until none do.
-    while out:
-        names = list(out)
-        dmin = np.stack([np.sqrt(((pts[:, None, :] - out[f][None]) ** 2).sum(-1)).min(1)
-                         for f in names], 1)
-        label = dmin.argmin(1)
-        inside = dmin.min(1) <= radius
-        counts = np.bincount(label[inside], minlength=len(names))
-        bad = [names[i] for i in range(len(names)) if counts[i] < 3]
-        if not bad:
-            break
-        for f in bad:
-            del out[f]
-    return out
-
-
-def _context_from_patch(patch: Any, fingers: Sequence[str]) -> np.ndarray:
-    """``6F`` context (eq. 9) ``[x_center^f, n_center^f, ...]`` of a world-frame patch."""
-    parts = []
-    for f in fingers:  # region centre (mean of its cloud points), as find_grasp_candidates
-        parts.append(_np(patch.finger_points(f)).reshape(-1, 3).mean(axis=0))
-        parts.append(_np(patch.normal(f)).reshape(3))
-    return np.concatenate(parts).astype(float)
-
-
-def _type_state(m: _TypeModel) -> dict[str, Any]:
-    entry = {
-        "policy": m.policy.to_dict(),
-        "gp": m.gp.checkpoint().as_dict(),
-        "window": m.window.to_dict(),
-    }
-    gen = getattr(m.gp, "_restart_gen", None)  # restarts of cold refits (see report)
-    if isinstance(gen, torch.Generator):
-        entry["gp_restart_gen"] = gen.get_state()
-    return entry
-
-
-def _release_free_memory() -> None:
-    """Hands the allocator's free memory back to the system (glibc's ``malloc_trim``).
-
-    The n x n matrices of moment matching grow by a row every trial, so the freed ones
-    rarely fit the next: without a trim the heap keeps them and the process's resident
-    size grew with every hundred trials of a long run (measured at 700 points a type:
-    about 930 MiB without, 750-800 MiB with a trim after each checkpoint). A no-op where
-    the C library has no ``malloc_trim``.
-    """
-    trim = _malloc_trim()
-    if trim is not None:
-        trim(0)
-
-
-@functools.cache
-def _malloc_trim() -> Any:
-    try:
-        import ctypes
-
-        return ctypes.CDLL("libc.so.6").malloc_trim
-    except (OSError, AttributeError):
-        return None
-
-
-#: Bytes of n x n float64 matrices a replaced grasp type's GP holds (kernel factor, its
-#: inverse, the moment-matching factors of its policy covariance): an estimate per n^2.
-_GP_FACTOR_BYTES = 5 * 8
-
-#: Estimated bytes of replaced models after which :meth:`HierarchicalLearner.checkpoint`
-#: runs a full garbage collection.
-GARBAGE_BUDGET = 64 * 2**20
-
-
-def _type_from_state(entry: Mapping[str, Any]) -> _TypeModel:
-    from hgrasp_torch.models import ReturnGP
-    from hgrasp_torch.policies import ContextualGaussianPolicy, RolloutWindow
-
-    gp = ReturnGP.from_checkpoint(entry["gp"])
-    if "gp_restart_gen" in entry and isinstance(getattr(gp, "_restart_gen", None),
-                                                torch.Generator):
-        gp._restart_gen.set_state(entry["gp_restart_gen"])
-    return _TypeModel(ContextualGaussianPolicy.from_dict(entry["policy"]), gp,
-                      RolloutWindow.from_dict(entry["window"]))
-
-
-def _database_state(db: Any) -> dict[str, Any]:
-    """The contact database as its named arrays (:meth:`ContactDatabase.to_arrays`), an
-    exact round trip without the cost of writing and parsing a zip file."""
-    return {"format": "arrays", "arrays": db.to_arrays()}
-
-
-def _database_from_state(state: Mapping[str, Any]) -> Any:
-    """The database of :func:`_database_state`."""
-    from hgrasp_torch.perception import ContactDatabase
-
-    return ContactDatabase.from_arrays(state["arrays"], "the checkpoint's database")
-
-
-def _via_path(theta_world: np.ndarray, num_points: int = 24) -> np.ndarray:
-    """The planned tool path for review (start -> via -> grasp): ``T x 3``, world frame."""
-    from hgrasp_torch.kinematics import plan_grasp_motion
-
-    path = plan_grasp_motion(torch.as_tensor(theta_world, dtype=torch.float64),
-                             num_points=num_points)
-    return path.positions[0].detach().numpy()
-
-
-def _body_points(env: Environment, joint_path: np.ndarray | None, samples: int = 6
-                 ) -> np.ndarray | None:
-    """Body points (``S x B x 3``) along the executed joint path, when the robot exposes its
-    kinematic model (``env.robot_model``, a :class:`hgrasp_torch.kinematics.RobotModel`)."""
-    model = _robot_model(env)
-    if model is None or joint_path is None or len(joint_path) == 0:
-        return None
-    q = torch.as_tensor(np.asarray(joint_path, dtype=float), dtype=torch.float64)
-    idx = torch.linspace(0, len(q) - 1, min(samples, len(q))).round().long()
-    with torch.no_grad():
-        if q.shape[-1] == getattr(model, "n_arm", -1):  # arm joints only, hand at rest
-            pts = model.arm_body_points(q[idx])
-        else:
-            pts = model.body_points(q[idx])
-    return pts.detach().numpy()
 
 
 def _t(x: Any) -> torch.Tensor:

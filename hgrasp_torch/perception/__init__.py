@@ -8,6 +8,8 @@ tensors (``n x 3``, world frame unless stated) and follows their device.
 - :mod:`~hgrasp_torch.perception.database`    the contact database D_contact per grasp type
 - :mod:`~hgrasp_torch.perception.candidates`  Algorithm 1 and the contexts s of eq. 9
 - :mod:`~hgrasp_torch.perception.frames`      the candidate-local frame of s and theta
+- :mod:`~hgrasp_torch.perception.contexts`    contexts as policies see them; contexts of
+  demonstrations (from their contacts, and from Algorithm 1 on their clouds)
 
 Typical use in a trial::
 
@@ -40,13 +42,20 @@ from hgrasp_torch.perception.cloud import (
     remove_statistical_outliers,
     voxel_downsample,
 )
+from hgrasp_torch.perception.contexts import (
+    context_from_patch,
+    finger_contacts,
+    local_contexts,
+    perceive_demonstrations,
+    visible_contacts,
+)
 from hgrasp_torch.perception.database import (
     AddResult,
     ContactDatabase,
     ContactPatch,
     pose_to_matrix,
 )
-from hgrasp_torch.perception.frames import CandidateFrame, quaternion_multiply
+from hgrasp_torch.perception.frames import CandidateFrame, make_frames, quaternion_multiply
 from hgrasp_torch.perception.icp import (
     ICPResult,
     TargetIndex,
@@ -82,5 +91,11 @@ __all__ = [
     "find_grasp_candidates",
     "warm_up",
     "CandidateFrame",
+    "make_frames",
     "quaternion_multiply",
+    "context_from_patch",
+    "finger_contacts",
+    "local_contexts",
+    "perceive_demonstrations",
+    "visible_contacts",
 ]

@@ -32,6 +32,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -39,7 +40,7 @@ from hgrasp_torch.environment import FINGERS, THETA_DIM
 from hgrasp_torch.exceptions import InputError, NonFiniteError, ShapeError
 from hgrasp_torch.geometry import quat_multiply as quaternion_multiply
 
-__all__ = ["CandidateFrame", "quaternion_multiply"]
+__all__ = ["CandidateFrame", "make_frames", "quaternion_multiply"]
 
 _EPS = 1e-6
 
@@ -173,6 +174,50 @@ class CandidateFrame:
     def _dirs(self, v: Tensor, to_local: bool) -> Tensor:
         r = self.rotation.to(v.dtype).expand(v.shape[0], 3, 3)
         return v @ r if to_local else v @ r.transpose(1, 2)
+
+
+def make_frames(contexts_world: Tensor, fingers: Sequence[str], mode: str,
+                points: Any = None) -> CandidateFrame:
+    """Candidate frames of ``N x 6F`` world contexts, as the learner's policies and GPs use.
+
+    ``mode="yaw"``: :meth:`CandidateFrame.from_context` (translation + yaw from thumb ->
+    index).
+    ``mode="translation"``: the same origin with the world's axes (yaw 0): policies and GPs
+    generalise over object position but keep world orientations. World axes, because the
+    arm reaches only a narrow range of approach azimuths, and on rotationally symmetric
+    objects (spheres, cylinders) the thumb -> index direction of a candidate is arbitrary
+    (measured: candidate yaws spread over +-2 rad on the W and M objects while the
+    demonstrations' were consistent), so rotating theta by it turns most approaches
+    unreachable.
+    ``mode="object"``: world axes, origin under the horizontal centroid of the observed
+    cloud ``points`` (``n x 3``) at table height, the same for every candidate of an
+    observation. Then theta is the grasp relative to the object, whichever candidate it
+    was chosen for, and s says where on the object the candidate lies. Algorithm 1 places a
+    patch wherever it fits (on a sphere, anywhere), so in the translation frame the same
+    physical grasp has a different theta for every candidate: measured on the training
+    objects, a policy fitted to the demonstrations misses the scripted grasp at the
+    candidates the learner chose by 2.2-3.0 cm for power in the translation frame, by
+    0.3-0.4 cm in this one.
+
+    Raises:
+        InputError: ``mode="object"`` without a usable cloud ``points``.
+    """
+    frames = CandidateFrame.from_context(contexts_world, fingers)
+    if mode == "translation":
+        frames = CandidateFrame(origin=frames.origin, yaw=torch.zeros_like(frames.yaw),
+                                fingers=frames.fingers)
+    elif mode == "object":
+        if points is None:
+            raise InputError("the object frame needs the observed cloud (points)")
+        pts = torch.as_tensor(np.asarray(points, dtype=float), dtype=frames.origin.dtype)
+        if pts.ndim != 2 or pts.shape[-1] != 3 or len(pts) == 0:
+            raise InputError(f"points: expected an n x 3 cloud with n >= 1, got "
+                             f"{tuple(pts.shape)}")
+        xy = pts[:, :2].mean(0)
+        origin = torch.cat([xy, torch.zeros(1, dtype=pts.dtype)]).expand_as(frames.origin)
+        frames = CandidateFrame(origin=origin.clone(), yaw=torch.zeros_like(frames.yaw),
+                                fingers=frames.fingers)
+    return frames
 
 
 def _batch(x: Any, width: int, name: str, like: Tensor | None = None) -> Tensor:

@@ -14,7 +14,9 @@ from hgrasp_torch.kinematics import (
     solve_joint_path,
 )
 from hgrasp_torch.kinematics.rotations import quat_angle, quat_multiply
-from hgrasp_torch.kinematics.trajectory import min_jerk
+from hgrasp_torch.kinematics.trajectory import body_points_along, min_jerk, planned_tool_path
+
+from .conftest import random_q
 
 DT = torch.float64
 
@@ -216,3 +218,19 @@ def test_joint_velocities_and_interpolation_closed_forms():
     assert float((qm[0, 1:-1, 0] - torch.sin(mid[1:-1])).abs().max()) < 1e-5
     assert float((qm[0, :, 0] - torch.sin(mid)).abs().max()) < 5e-4
     assert float((vm[0, 1:-1, 0] - torch.cos(mid[1:-1])).abs().max()) < 2e-3
+
+
+def test_review_geometry_is_the_planned_path_and_the_sampled_body_points(arm_model):
+    theta = _thetas(1, seed=4)[0]
+    path = planned_tool_path(theta.numpy())
+    ref = plan_grasp_motion(theta, num_points=24).positions[0]
+    assert path.shape == (24, 3) and torch.equal(torch.as_tensor(path), ref)
+    assert torch.allclose(torch.as_tensor(path[-1]), theta[:3], atol=1e-12)
+    q = random_q(arm_model, 11, seed=2, margin=0.1)
+    pts = body_points_along(arm_model, q.numpy(), samples=6)
+    idx = torch.linspace(0, 10, 6).round().long()
+    assert torch.equal(torch.as_tensor(pts), arm_model.body_points(q[idx]))
+    arm = body_points_along(arm_model, q[:, :arm_model.n_arm].numpy(), samples=3)
+    assert arm.shape == (3, *arm_model.body_points(q[:1]).shape[1:])
+    assert body_points_along(arm_model, None) is None
+    assert body_points_along(arm_model, q[:0].numpy()) is None

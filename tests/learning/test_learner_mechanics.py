@@ -201,46 +201,7 @@ def test_every_candidate_is_stored_with_its_prediction(demos):
         assert 0 <= c.var_expectation <= c.var_model + c.var_policy + 1e-12
 
 
-@pytest.mark.parametrize("frame", ["translation", "object"])
-def test_perceived_demonstrations_are_the_same_grasp_in_each_candidates_frame(demos, frame):
-    from hgrasp_torch.learning.learner import _perceived_demonstrations, make_frames
-    from hgrasp_torch.perception import ContactDatabase
-
-    cfg = load_config(None, ["perception.num_candidates=3", "demos.per_type=4",
-                             "demos.candidates=4", f"perception.frame={frame}"])
-    learner, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
-    db: ContactDatabase = learner.database
-    seen = _perceived_demonstrations(demos, db, cfg, seed=7)
-    assert set(seen) == {int(d.grasp_type) for d in demos}
-    n = 0
-    for g, per_demo in seen.items():
-        for k, examples in per_demo.items():
-            demo = demos[k]
-            assert int(demo.grasp_type) == g and 1 <= len(examples) <= 4
-            for s_local, th_local, ret, ok in examples:
-                cloud = torch.as_tensor(demo.observation.points, dtype=torch.float64)
-                if frame == "translation":  # origin under the thumb-index centre
-                    nf = 6 * len(cfg.perception.fingers)  # the contact features of s
-                    f = make_frames(s_local[:nf].reshape(1, -1), cfg.perception.fingers, frame)
-                    assert torch.allclose(f.origin[..., :2],
-                                          torch.zeros(2, dtype=torch.float64), atol=1e-12)
-                assert ret == demo.result.ret and ok == demo.result.success
-                # the same world-frame grasp: the frame only translates, so the grasp-to-via
-                # offset and the orientation are the demonstration's
-                theta = torch.as_tensor(demo.theta, dtype=torch.float64)
-                assert torch.allclose(th_local[:3] - th_local[3:6], theta[:3] - theta[3:6],
-                                      atol=1e-12)
-                assert torch.allclose(th_local[6:], theta[6:], atol=1e-12)
-                # and the frame's origin puts the candidate's contacts on the demo's cloud
-                origin = theta[:3] - th_local[:3]
-                if frame == "object":  # origin under the cloud's centroid, for all
-                    assert torch.allclose(origin[:2], cloud[:, :2].mean(0), atol=1e-12)
-                    assert abs(float(origin[2])) < 1e-12
-                for sl in (slice(0, 3), slice(6, 9)):
-                    gap = (cloud - (s_local[sl] + origin)).norm(dim=1).min()
-                    assert gap < 0.01, gap
-                n += 1
-    assert n > len(demos)
+def test_perceived_examples_start_the_learner(demos):
     # with the examples, the learner starts from them: one GP row per demonstration, and
     # a policy whose window holds the perceived contexts
     cfg_a = dataclasses.replace(CFG, demos=dataclasses.replace(CFG.demos, candidates=4))
@@ -248,39 +209,6 @@ def test_perceived_demonstrations_are_the_same_grasp_in_each_candidates_frame(de
     for g, m in aug.models.items():
         assert m.gp.n_train == sum(int(d.grasp_type) == g for d in demos)
         assert len(m.window) == CFG.policy.window  # filled by the extra examples
-
-
-def test_object_frame_is_the_clouds_centroid_for_every_candidate():
-    from hgrasp_torch.exceptions import InputError
-    from hgrasp_torch.learning.learner import make_frames
-
-    g = torch.Generator().manual_seed(3)
-    cloud = torch.rand(200, 3, generator=g, dtype=torch.float64) * 0.05 + torch.tensor(
-        [0.6, -0.02, 0.0], dtype=torch.float64)
-    ctx = torch.rand(5, 12, generator=g, dtype=torch.float64)
-    frames = make_frames(ctx, ("thumb", "index"), "object", cloud.numpy())
-    expected = torch.tensor([*cloud[:, :2].mean(0), 0.0], dtype=torch.float64)
-    assert torch.allclose(frames.origin, expected.expand(5, 3), atol=1e-15)
-    assert torch.equal(frames.yaw, torch.zeros(5, dtype=torch.float64))
-    # a pure translation: grasp-to-via offsets, normals and orientations are unchanged
-    theta = torch.rand(5, 10, generator=g, dtype=torch.float64)
-    theta[:, 6:] = theta[:, 6:] / theta[:, 6:].norm(dim=1, keepdim=True)
-    local = frames.theta_to_local(theta)
-    assert torch.allclose(local[:, :3], theta[:, :3] - expected, atol=1e-15)
-    assert torch.allclose(local[:, 6:], theta[:, 6:], atol=1e-15)
-    assert torch.allclose(frames.theta_to_world(local), theta, atol=1e-14)
-    s_local = frames.context_to_local(ctx)
-    assert torch.allclose(s_local[:, 3:6], ctx[:, 3:6], atol=1e-15)
-    assert torch.allclose(s_local[:, 6:9], ctx[:, 6:9] - expected, atol=1e-15)
-    # moving the object (cloud and contacts together) leaves everything local unchanged
-    shift = torch.tensor([0.013, -0.007, 0.0], dtype=torch.float64)
-    moved = ctx.clone()
-    moved[:, 0:3] += shift
-    moved[:, 6:9] += shift
-    f2 = make_frames(moved, ("thumb", "index"), "object", (cloud + shift).numpy())
-    assert torch.allclose(f2.context_to_local(moved), s_local, atol=1e-14)
-    with pytest.raises(InputError, match="cloud"):
-        make_frames(ctx, ("thumb", "index"), "object")
 
 
 def test_cloud_descriptors_end_every_context_the_policies_and_gps_see(demos):
@@ -315,30 +243,6 @@ def test_cloud_descriptors_end_every_context_the_policies_and_gps_see(demos):
     assert torch.equal(b[1, :-2], gp_input_bounds(cfg0, 22)[1])
     with pytest.raises(ConfigError, match="descriptors"):
         load_config(None, ["perception.descriptors=[volume]"])
-
-
-def test_checkpoint_frees_the_models_it_replaces(demos, monkeypatch):
-    """A replaced GP is a reference cycle: it stays in memory until a full garbage
-    collection, which checkpoint() runs once the replaced models' estimated size passes
-    GARBAGE_BUDGET (without it, a 2,000-trial run grew by about 1 MB a trial)."""
-    import gc
-    import weakref
-
-    from hgrasp_torch.learning import learner as learner_module
-
-    gc.collect()
-    gc.disable()  # only the collections checkpoint() runs
-    try:
-        for budget, freed in ((10**12, False), (0, True)):
-            monkeypatch.setattr(learner_module, "GARBAGE_BUDGET", budget)
-            learner, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
-            rec = learner.run_trial(0).record
-            old = weakref.ref(learner.models[rec.grasp_type].gp)
-            learner.checkpoint()
-            assert learner.models[rec.grasp_type].gp is not old()
-            assert (old() is None) == freed
-    finally:
-        gc.enable()
 
 
 def _with_collision(**kw):

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from hgrasp_torch.exceptions import InputError, NonFiniteError, ShapeError
-from hgrasp_torch.perception.frames import CandidateFrame, quaternion_multiply
+from hgrasp_torch.perception.frames import CandidateFrame, make_frames, quaternion_multiply
 
 FINGERS2 = ("thumb", "index")
 
@@ -118,3 +118,33 @@ def test_single_frame_broadcasts_and_bad_inputs_raise():
         CandidateFrame.from_context(torch.full((1, 12), float("nan")), FINGERS2)
     with pytest.raises(InputError):
         CandidateFrame.from_context(s, ("thumb", "pinky"))
+
+
+def test_object_frame_is_the_clouds_centroid_for_every_candidate():
+    g = torch.Generator().manual_seed(3)
+    cloud = torch.rand(200, 3, generator=g, dtype=torch.float64) * 0.05 + torch.tensor(
+        [0.6, -0.02, 0.0], dtype=torch.float64)
+    ctx = torch.rand(5, 12, generator=g, dtype=torch.float64)
+    frames = make_frames(ctx, ("thumb", "index"), "object", cloud.numpy())
+    expected = torch.tensor([*cloud[:, :2].mean(0), 0.0], dtype=torch.float64)
+    assert torch.allclose(frames.origin, expected.expand(5, 3), atol=1e-15)
+    assert torch.equal(frames.yaw, torch.zeros(5, dtype=torch.float64))
+    # a pure translation: grasp-to-via offsets, normals and orientations are unchanged
+    theta = torch.rand(5, 10, generator=g, dtype=torch.float64)
+    theta[:, 6:] = theta[:, 6:] / theta[:, 6:].norm(dim=1, keepdim=True)
+    local = frames.theta_to_local(theta)
+    assert torch.allclose(local[:, :3], theta[:, :3] - expected, atol=1e-15)
+    assert torch.allclose(local[:, 6:], theta[:, 6:], atol=1e-15)
+    assert torch.allclose(frames.theta_to_world(local), theta, atol=1e-14)
+    s_local = frames.context_to_local(ctx)
+    assert torch.allclose(s_local[:, 3:6], ctx[:, 3:6], atol=1e-15)
+    assert torch.allclose(s_local[:, 6:9], ctx[:, 6:9] - expected, atol=1e-15)
+    # moving the object (cloud and contacts together) leaves everything local unchanged
+    shift = torch.tensor([0.013, -0.007, 0.0], dtype=torch.float64)
+    moved = ctx.clone()
+    moved[:, 0:3] += shift
+    moved[:, 6:9] += shift
+    f2 = make_frames(moved, ("thumb", "index"), "object", (cloud + shift).numpy())
+    assert torch.allclose(f2.context_to_local(moved), s_local, atol=1e-14)
+    with pytest.raises(InputError, match="cloud"):
+        make_frames(ctx, ("thumb", "index"), "object")
