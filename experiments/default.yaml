@@ -70,3 +70,6 @@ eval:
   poses: 5
 diagnostic:
   own_type_given: false # true only to measure the lower level (experiments/own_type_given.yaml)
+parallel:
+  trials: 1             # rollouts a round (q > 1: q simulators at once, see config.py)
+  backend: process      # process | ray

@@ -56,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "--set policy.method=rwr (repeatable)")
     learn.add_argument("--trials", type=int, help="number of learning trials (default 400)")
     learn.add_argument("--seed", type=int, help="the run's seed (default 0)")
+    learn.add_argument("--parallel", type=int, metavar="Q", help="run trials in rounds of Q "
+                       "rollouts at once on Q simulators (parallel.trials; default 1)")
     learn.add_argument("--out", metavar="RUN", help="new run directory (default runs/<time>)")
     learn.add_argument("--resume", metavar="RUN", help="continue the run in RUN to its "
                        "configured number of trials (--trials raises the target)")
@@ -178,10 +180,10 @@ def _cmd_learn(args: argparse.Namespace) -> int:
     from hgrasp_torch.learning.run import RunOptions, run_learning
 
     if args.resume and (args.config or args.overrides or args.seed is not None or args.out
-                        or args.demos_from):
+                        or args.demos_from or args.parallel is not None):
         raise ConfigError("--resume continues a run with its own configuration; only --trials "
-                          "may be given with it (not --config, --set, --seed, --out or "
-                          "--demos-from)")
+                          "may be given with it (not --config, --set, --seed, --out, "
+                          "--parallel or --demos-from)")
     if args.trials is not None and args.trials < 0:
         raise ConfigError(f"--trials: expected a number >= 0, got {args.trials}")
     if args.resume:
@@ -193,6 +195,8 @@ def _cmd_learn(args: argparse.Namespace) -> int:
             overrides.append(f"trials={args.trials}")
         if args.seed is not None:
             overrides.append(f"seed={args.seed}")
+        if args.parallel is not None:
+            overrides.append(f"parallel.trials={args.parallel}")
         config = load_config(args.config, overrides)
         if args.out:
             out = pathlib.Path(args.out)

@@ -60,6 +60,7 @@ __all__ = [
     "RecordConfig",
     "EvalConfig",
     "DiagnosticConfig",
+    "ParallelConfig",
     "LearnConfig",
     "load_config",
     "config_from_dict",
@@ -371,6 +372,27 @@ class DiagnosticConfig:
 
 
 @dataclass(frozen=True)
+class ParallelConfig:
+    """Trials run in rounds of several rollouts at once, each on its own simulator.
+
+    Attributes:
+        trials: rollouts a round (``q``). 1 runs Algorithm 2 as the paper does, one trial
+            after another. With ``q > 1`` each round selects ``q`` (location, type) pairs,
+            each selection with the GPs conditioned on the round's earlier ones at their
+            predicted mean (a Kriging believer), runs the ``q`` rollouts in parallel and
+            then updates the learner with each result in order. Rounds never cross the
+            checkpoint grid (``record.checkpoint_every``), so a resumed run makes the same
+            rounds. The trials differ from a ``q = 1`` run's from the first round on.
+        backend: where the simulators run: ``process`` (local worker processes) or ``ray``
+            (Ray actors, on the local Ray instance or the cluster ``ray.init`` finds). Both
+            make the same trials.
+    """
+
+    trials: int = field(default=1, metadata=_range(1, None))
+    backend: str = field(default="process", metadata=_choices("process", "ray"))
+
+
+@dataclass(frozen=True)
 class LearnConfig:
     """The whole configuration of a learning run.
 
@@ -398,6 +420,7 @@ class LearnConfig:
     record: RecordConfig = RecordConfig()
     eval: EvalConfig = EvalConfig()
     diagnostic: DiagnosticConfig = DiagnosticConfig()
+    parallel: ParallelConfig = ParallelConfig()
 
 
 # ----------------------------------------------------------------------------- validation
@@ -593,10 +616,10 @@ def inert_settings(cfg: LearnConfig) -> frozenset[str]:
     (``collision.enabled: false``), its weight, margin and integral's reduction do nothing,
     and unless samples are also checked against the table (``collision.reject_samples``:
     the clearance) neither do its obstacles, table and body; ``collision.max_draws`` counts
-    only with ``reject_samples``.
+    only with ``reject_samples``. ``parallel.backend`` says only where the rollouts run.
     """
     c = cfg.collision
-    out = {"collision.record"}
+    out = {"collision.record", "parallel.backend"}
     if not c.enabled:
         out |= {"collision.weight", "collision.reduction", "collision.margin"}
         if not c.reject_samples:

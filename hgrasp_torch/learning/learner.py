@@ -56,7 +56,7 @@ Randomness
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Generator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -276,6 +276,8 @@ class HierarchicalLearner:
         self.fingers = tuple(config.perception.fingers)
         self._collision_cost = collision_cost
         self._search = _make_policy_search(config)
+        # type -> its GP conditioned on the pending selections of a round (run_round)
+        self._fantasies: dict[int, Any] = {}
         #: compute the planned path and body points of each trial for observers (review)
         self.review_geometry = bool(config.record.rerun)
         #: ask the environment for link traces (robot animation in review), when it can
@@ -490,6 +492,88 @@ class HierarchicalLearner:
             The committed-to-be :class:`TrialRecord` and the trial's artifacts. Nothing is
             written anywhere: the caller commits.
         """
+        steps = self._trial_steps(trial, learn=learn, greedy=greedy, object_name=object_name,
+                                  env_seed=env_seed)
+        request = next(steps)
+        while True:
+            try:
+                answer = getattr(self.env, request.method)(*request.args, **request.kwargs)
+            except Exception as exc:  # noqa: BLE001 - the trial records it
+                answer = exc
+            try:
+                request = steps.send(answer)
+            except StopIteration as stop:
+                return stop.value
+
+    def run_round(self, trials: Sequence[int], envs: Sequence[Environment], *,
+                  learn: bool = True) -> list[TrialOutcome]:
+        """Runs trials ``trials`` at once, trial ``trials[k]`` on simulator ``envs[k]``.
+
+        The scenes are set up and the rollouts executed in parallel (``envs`` are
+        :class:`~hgrasp_torch.sim.workers.RemoteEnvironment` workers, whose ``submit`` does
+        not wait); the selections run one after the other in the order of ``trials``, each
+        with the GPs conditioned on the selections before it in this round at their
+        predicted mean (a Kriging believer: a pending rollout counts as returning what the
+        model expects, so the next selection does not pick the same uncertain candidate
+        again for its bonus). Once every rollout is back the fantasies are dropped and the
+        trials update the learner in order, as ``run_trial`` would. One trial's scene is
+        the one ``run_trial`` of that index sets up.
+
+        Returns:
+            One outcome a trial, in the order of ``trials``; nothing is written.
+        """
+        if len(envs) < len(trials):
+            raise ConfigError(f"a round of {len(trials)} trials needs as many simulators, "
+                              f"got {len(envs)}")
+        gens = [self._trial_steps(t, learn=learn) for t in trials]
+        requests = [next(gen) for gen in gens]
+        outcomes: list[TrialOutcome | None] = [None] * len(gens)
+        self._fantasies = {}
+        try:
+            # the scenes, all at once
+            answers = _gather([_submit(env, req)
+                               for env, req in zip(envs, requests, strict=False)])
+            # perception and selection in order, each seeing the ones before as fantasies
+            for k, gen in enumerate(gens):
+                try:
+                    requests[k] = gen.send(answers[k])
+                except StopIteration as stop:  # failed before execution
+                    outcomes[k] = stop.value
+                    requests[k] = None
+                    continue
+                if requests[k].fantasy is not None:
+                    self._add_fantasy(*requests[k].fantasy)
+            live = [k for k, r in enumerate(requests) if r is not None]
+            answers = _gather([_submit(envs[k], requests[k]) for k in live])
+        finally:
+            self._fantasies = {}
+        for k, answer in zip(live, answers, strict=True):
+            try:
+                gens[k].send(answer)
+                raise RuntimeError("a trial asked for more than a reset and a rollout")
+            except StopIteration as stop:
+                outcomes[k] = stop.value
+        return [o for o in outcomes if o is not None]
+
+    def _add_fantasy(self, g: int, z: torch.Tensor, value: float) -> None:
+        """Conditions type ``g``'s GP (for this round's later selections) on ``value`` at
+        ``z``, with no refit."""
+        gp = self._fantasies.get(g, self.models[g].gp)
+        z = torch.as_tensor(z, dtype=torch.float64).reshape(1, -1)
+        self._fantasies[g] = gp.condition_on_observations(
+            z, torch.tensor([[float(value)]], dtype=torch.float64))
+
+    def _gp(self, g: int) -> Any:
+        """Type ``g``'s GP as the selection sees it: with this round's fantasies, if any."""
+        return self._fantasies.get(g, self.models[g].gp)
+
+    def _trial_steps(self, trial: int, *, learn: bool = True, greedy: bool = False,
+                     object_name: str | None = None, env_seed: int | None = None
+                     ) -> Generator[_Request, Any, TrialOutcome]:
+        """One trial as a generator: it yields what it asks of the simulator (the scene's
+        reset, then the rollout) and is sent the answer (or the exception it raised); it
+        returns the trial's outcome. :meth:`run_trial` drives it with ``self.env``,
+        :meth:`run_round` drives several with their own simulators."""
         seeds = trial_seeds(self.config.seed, trial)
         times = dict.fromkeys(PHASES, 0.0)
         t_start = time.perf_counter()
@@ -526,7 +610,10 @@ class HierarchicalLearner:
         # 1. observe
         t0 = time.perf_counter()
         try:
-            obs = self.env.reset(object_name, seed=seeds.env if env_seed is None else env_seed)
+            obs = yield _Request("reset", (object_name,),
+                                 {"seed": seeds.env if env_seed is None else env_seed})
+            if isinstance(obs, BaseException):
+                raise obs
             fields["object"] = obs.object_name
             if obs.own_grasp_type is not None:
                 fields["own_grasp_type"] = int(obs.own_grasp_type)
@@ -584,10 +671,14 @@ class HierarchicalLearner:
             fields["theta_local"] = tuple(float(v) for v in theta_local)
             fields["theta"] = tuple(float(v) for v in theta_world)
             fields["clearance"] = clearance
-            if self.record_trace and _accepts_record_trace(self.env):
-                result = self.env.execute(theta_world, GraspType(g), record_trace=True)
-            else:
-                result = self.env.execute(theta_world, GraspType(g))
+            trace = ({"record_trace": True}
+                     if self.record_trace and _accepts_record_trace(self.env) else {})
+            z = torch.cat([torch.as_tensor(sel.mu_theta_local, dtype=torch.float64).reshape(-1),
+                           s_local])
+            result = yield _Request("execute", (theta_world, GraspType(g)), trace,
+                                    (g, z, sel.pred_mean))
+            if isinstance(result, BaseException):
+                raise result
         except Exception as exc:  # noqa: BLE001
             times["execution"] = time.perf_counter() - t0
             return finish("execution", exc)
@@ -694,7 +785,8 @@ class HierarchicalLearner:
         d = mu_z.shape[1]
         spread = self.config.acquisition.variance
         model = GraspTypeReturnModel({
-            g: UncertainInputModel(m.gp, theta_block_covariance(m.policy.covariance, d),
+            g: UncertainInputModel(self._gp(g),
+                                   theta_block_covariance(m.policy.covariance, d),
                                    variance=spread)
             for g, m in self.models.items()})
         X = torch.cat([torch.as_tensor(cands.grasp_types, dtype=torch.float64).reshape(-1, 1),
@@ -723,7 +815,7 @@ class HierarchicalLearner:
                 mask = cands.grasp_types == g
                 if not mask.any():
                     continue
-                pred = m.gp.predict_uncertain_parts(
+                pred = self._gp(g).predict_uncertain_parts(
                     mu_z[torch.as_tensor(mask)], theta_block_covariance(m.policy.covariance, d))
                 means[mask] = _np(pred.mean)
                 parts[mask] = np.stack([_np(pred.expected_variance), _np(pred.variance_of_mean),
@@ -828,6 +920,52 @@ def _candidate_records(cands: CandidateSet, sel: _Selection) -> tuple[CandidateR
             var_expectation=float(sel.variance_parts[k, 2]), acq_value=float(sel.values[k]),
             cost=float(sel.costs[k]), clearance=float(sel.clearances[k]))
         for k in range(len(cands.grasp_types)))
+
+
+class _Request(NamedTuple):
+    """What a trial asks of its simulator: ``method(*args, **kwargs)``; for the rollout
+    also ``(grasp type, z, predicted mean)`` of its selection (a round's fantasy)."""
+
+    method: str
+    args: tuple[Any, ...]
+    kwargs: dict[str, Any]
+    fantasy: tuple[int, torch.Tensor, float] | None = None
+
+
+class _Done:
+    """An answer already computed (a simulator without ``submit``)."""
+
+    def __init__(self, value: Any) -> None:
+        self.value = value
+
+    def result(self) -> Any:
+        return self.value
+
+
+def _submit(env: Environment, request: _Request) -> Any:
+    """Starts ``request`` on ``env``: without waiting where the simulator can (``submit``),
+    else at once."""
+    submit = getattr(env, "submit", None)
+    if callable(submit):
+        try:
+            return submit(request.method, *request.args, **request.kwargs)
+        except Exception as exc:  # noqa: BLE001 - the trial records it
+            return _Done(exc)
+    try:
+        return _Done(getattr(env, request.method)(*request.args, **request.kwargs))
+    except Exception as exc:  # noqa: BLE001
+        return _Done(exc)
+
+
+def _gather(futures: Sequence[Any]) -> list[Any]:
+    """Each future's value, or the exception it raised."""
+    out = []
+    for f in futures:
+        try:
+            out.append(f.result())
+        except Exception as exc:  # noqa: BLE001
+            out.append(exc)
+    return out
 
 
 class _NoCandidates(HGraspError):

@@ -387,6 +387,7 @@ def run_learning(
     t_wall = time.perf_counter()
     run_dir = pathlib.Path(run_dir)
     env: Environment | None = None
+    workers: list[Any] = []  # the simulators of parallel trials (config.parallel)
     given_demos: list[Any] | None = None
     if resume:
         store = RunStore.open(run_dir, write=True)
@@ -434,11 +435,16 @@ def run_learning(
         if env is None:
             env = (options.env_factory or make_environment)(config)
         every = config.record.checkpoint_every
+        q = config.parallel.trials
+        pending: list[Any] = []  # trials of a replayed round that were never committed
         if resume and (store.num_committed() > 0 or store.checkpoint_path(None).is_file()):
             n_done, last_ckpt, state = store.resume_state(every)
             learner = HierarchicalLearner.from_state_dict(env, config, state,
                                                           acquisition=options.acquisition)
-            _replay(store, learner, last_ckpt + 1, n_done, every, options.progress)
+            if q > 1 and n_done > last_ckpt + 1:
+                workers = _start_workers(config, options)
+            pending = _replay(store, learner, last_ckpt + 1, n_done, target, every,
+                              options.progress, workers)
         else:  # a new run, or one stopped before its initial checkpoint: initialise
             demos = given_demos if given_demos is not None else _setup_demonstrations(
                 store, env, config, options, resume)
@@ -466,36 +472,39 @@ def run_learning(
         successes = sum(r.success for r in records)
         bar = _progress(options.progress, target, n_done)
         this: list[TrialRecord] = []
+        if q > 1 and not workers and n_done < target:
+            workers = _start_workers(config, options)
         i = n_done
         while i < target and (options.stop_after is None or len(this) < options.stop_after):
-            outcome = learner.run_trial(i)
-            # on the checkpoint grid, the learner continues from its rebuilt state
-            checkpoint = learner.checkpoint() if (i + 1) % every == 0 else None
-            rec = outcome.record
-            this.append(rec)
-            successes += rec.success
-            recent_s.append(rec.success)
-            if math.isfinite(rec.pred_mean):
-                recent_e.append(abs(rec.pred_mean - rec.ret))
-            art = replace(outcome.artifacts,
-                          success_rate=float(np.mean(recent_s)) if recent_s else math.nan,
-                          gp_error=float(np.mean(recent_e)) if recent_e else math.nan)
-            # observers (the Rerun recording) see the trial before it is committed: a kill
-            # in between re-runs it on resume (the same trial, logged again), where the
-            # other order could leave a committed trial that no recording ever holds
-            for ob in list(all_obs):
-                try:
-                    ob(art)
-                except Exception as exc:  # noqa: BLE001 - review must not stop learning
-                    warnings.warn(f"observer {ob!r} failed on trial {i} and is dropped: "
-                                  f"{type(exc).__name__}: {exc}", stacklevel=1)
-                    all_obs.remove(ob)
-            store.commit_trial(rec, checkpoint)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix_str(f"success {100 * successes / (i + 1):.0f}% "
-                                    f"(last {len(recent_s)}: {100 * np.mean(recent_s):.0f}%)")
-            i += 1
+            for outcome in pending or _next_trials(learner, i, target, every, workers):
+                pending = []
+                # on the checkpoint grid, the learner continues from its rebuilt state
+                checkpoint = learner.checkpoint() if (i + 1) % every == 0 else None
+                rec = outcome.record
+                this.append(rec)
+                successes += rec.success
+                recent_s.append(rec.success)
+                if math.isfinite(rec.pred_mean):
+                    recent_e.append(abs(rec.pred_mean - rec.ret))
+                art = replace(outcome.artifacts,
+                              success_rate=float(np.mean(recent_s)) if recent_s else math.nan,
+                              gp_error=float(np.mean(recent_e)) if recent_e else math.nan)
+                # observers (the Rerun recording) see the trial before it is committed: a kill
+                # in between re-runs it on resume (the same trial, logged again), where the
+                # other order could leave a committed trial that no recording ever holds
+                for ob in list(all_obs):
+                    try:
+                        ob(art)
+                    except Exception as exc:  # noqa: BLE001 - review must not stop learning
+                        warnings.warn(f"observer {ob!r} failed on trial {i} and is dropped: "
+                                      f"{type(exc).__name__}: {exc}", stacklevel=1)
+                        all_obs.remove(ob)
+                store.commit_trial(rec, checkpoint)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(f"success {100 * successes / (i + 1):.0f}% "
+                                        f"(last {len(recent_s)}: {100 * np.mean(recent_s):.0f}%)")
+                i += 1
         if bar is not None:
             bar.close()
         if i > 0 and not store.checkpoint_path(i - 1).is_file():
@@ -506,6 +515,8 @@ def run_learning(
         all_records = store.trials()
         store.set_meta("status", "finished" if len(all_records) >= target else "partial")
     finally:
+        for w in workers:
+            _close_env(w)
         _close_env(env)
         store.close()
     return _summary(run_dir, config, all_records, this, time.perf_counter() - t_wall)
@@ -552,37 +563,94 @@ def _setup_demonstrations(store: RunStore, env: Environment, config: LearnConfig
 
 
 def _replay(store: RunStore, learner: HierarchicalLearner, start: int, stop: int,
-            every: int, progress: bool) -> None:
+            target: int, every: int, progress: bool, workers: Sequence[Any]) -> list[Any]:
     """Re-runs the committed trials ``start .. stop - 1`` after the checkpoint the learner
     was rebuilt from, as the run computed them, checking each against its row.
 
     A replay that crosses the checkpoint grid (a salvaged run whose later checkpoints were
     lost) rebuilds the learner there, as the run did, and writes the checkpoint it lacks.
+    With parallel trials the rounds are replayed whole: the outcomes of a round's trials
+    that were never committed are returned, to be committed next.
 
     Raises:
         RunStoreError: a replayed trial differs from its committed row (the run is not
             deterministic here: a different machine, library or code version).
     """
     if stop <= start:
-        return
+        return []
     bar = _progress(progress, stop, start)
     if bar is not None:
         bar.set_description("replaying")
+    leftover: list[Any] = []
     try:
-        for j in range(start, stop):
-            rec = learner.run_trial(j).record
-            if store.row_of(rec) != store.stored_row(j):
-                raise RunStoreError(
-                    f"run {str(store.root)!r}: replaying trial {j} after the checkpoint of "
-                    f"trial {start - 1} did not reproduce its committed row (a different "
-                    f"machine, library or code version?); it cannot be resumed exactly")
-            if (j + 1) % every == 0:
-                store.save_checkpoint(j, learner.checkpoint())
-            if bar is not None:
-                bar.update(1)
+        j = start
+        while j < stop:
+            for out in _next_trials(learner, j, target, every, workers):
+                rec = out.record
+                if j >= stop:
+                    leftover.append(out)
+                elif store.row_of(rec) != store.stored_row(j):
+                    raise RunStoreError(
+                        f"run {str(store.root)!r}: replaying trial {j} after the checkpoint "
+                        f"of trial {start - 1} did not reproduce its committed row (a "
+                        "different machine, library or code version?); it cannot be resumed "
+                        "exactly")
+                elif (j + 1) % every == 0:
+                    store.save_checkpoint(j, learner.checkpoint())
+                if bar is not None and j < stop:
+                    bar.update(1)
+                j += 1
     finally:
         if bar is not None:
             bar.close()
+    return leftover
+
+
+def trial_rounds(start: int, stop: int, q: int, every: int) -> list[range]:
+    """The rounds of parallel trials that cover trials ``start .. stop - 1``.
+
+    Rounds are ``q`` trials long, start on the checkpoint grid (every ``every`` trials) and
+    never cross it, so a run resumed from a checkpoint makes the rounds it would have made;
+    the last round of the run is cut at ``stop``. ``start`` must begin a round (a
+    checkpoint boundary, or where the previous round ended).
+    """
+    out = []
+    i = start
+    while i < stop:
+        grid = (i // every + 1) * every
+        base = (i // every) * every
+        end = min(base + ((i - base) // q + 1) * q, grid, stop)
+        out.append(range(i, end))
+        i = end
+    return out
+
+
+def _next_trials(learner: HierarchicalLearner, i: int, target: int, every: int,
+                 workers: Sequence[Any]) -> list[Any]:
+    """The outcomes of the trial (or, with simulator workers, the round) that starts at
+    ``i``."""
+    if not workers:
+        return [learner.run_trial(i)]
+    round_ = trial_rounds(i, min(target, i + len(workers)), len(workers), every)[0]
+    return learner.run_round(list(round_), workers[:len(round_)])
+
+
+def _start_workers(config: LearnConfig, options: RunOptions) -> list[Any]:
+    """``config.parallel.trials`` simulators in workers, each built as the run's own."""
+    import functools
+
+    from hgrasp_torch.sim.workers import start_workers
+
+    factory = functools.partial(worker_environment, config, options.env_factory)
+    return start_workers(factory, config.parallel.trials, backend=config.parallel.backend)
+
+
+def worker_environment(config: LearnConfig,
+                       env_factory: Callable[[LearnConfig], Environment] | None = None
+                       ) -> Environment:
+    """A simulator worker's environment: the run's, with the run's thread limits."""
+    limit_threads(config.threads)
+    return (env_factory or make_environment)(config)
 
 
 def _export_database(store: RunStore, learner: HierarchicalLearner) -> None:

@@ -402,3 +402,34 @@ def test_a_run_with_a_users_acquisition_notes_it_and_asks_for_it_on_resume(tmp_p
     assert done.trials == 6
     with RunStore.open(tmp_path / "ucb") as a, RunStore.open(tmp_path / "mine") as b:
         assert all(_same(x, y) for x, y in zip(a.trials(), b.trials(), strict=True))
+
+
+def test_a_round_selects_with_the_pending_trials_as_fantasies(demos):
+    """``run_round``: its first trial is ``run_trial``'s (nothing pending before it); a
+    fantasy conditions a copy of the GP (its mean at the point moves to the believed value
+    and its spread there shrinks, the learner's own GP untouched); after the round only the
+    real results are in the GPs, one per trial."""
+    ref, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
+    alone = ref.run_trial(0).record
+    lrn, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
+    n_train = {g: m.gp.n_train for g, m in lrn.models.items()}
+    g = next(iter(lrn.models))
+    gp = lrn.models[g].gp
+    z = gp.train_Z_raw[:1].clone()
+    z[0, :3] += 0.05  # away from the data: a wide posterior
+    with torch.no_grad():
+        before = gp.posterior(z)
+        m, v = float(before.mean), float(before.variance)
+        lrn._add_fantasy(g, z[0], m + 1.0)
+        after = lrn._gp(g).posterior(z)
+    # one noisy observation y at z: v' = v s2 / (v + s2), m' = m + v / (v + s2) (y - m),
+    # so m' - m = (1 - v' / v) (y - m) whatever the noise s2
+    assert float(after.variance) < v
+    assert float(after.mean) - m == pytest.approx(1.0 - float(after.variance) / v, rel=1e-6)
+    assert gp.n_train == n_train[g] and lrn._gp(g) is not gp
+    lrn._fantasies = {}
+    outs = lrn.run_round([0, 1, 2], [ToyEnvironment() for _ in range(3)])
+    assert [o.record.trial for o in outs] == [0, 1, 2]
+    assert _same(outs[0].record, alone)
+    assert lrn._fantasies == {}
+    assert sum(m.gp.n_train for m in lrn.models.values()) == sum(n_train.values()) + 3

@@ -27,11 +27,16 @@ import torch
 from hgrasp_torch.exceptions import AssetError, RunStoreError
 from hgrasp_torch.learning.config import load_config
 from hgrasp_torch.learning.learner import HierarchicalLearner
-from hgrasp_torch.learning.run import RunOptions, run_learning, save_demonstrations
+from hgrasp_torch.learning.run import (
+    RunOptions,
+    run_learning,
+    save_demonstrations,
+    trial_rounds,
+)
 from hgrasp_torch.learning.store import RunStore, salvage_run
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from toy_env import ToyEnvironment, toy_demonstrations  # noqa: E402
+from toy_env import ToyEnvironment, toy_demonstrations, toy_environment  # noqa: E402
 
 CFG = load_config(None, ["perception.num_candidates=3", "trials=6", "record.rerun=false",
                          "demos.per_type=4", "policy.window=10", "record.checkpoint_every=2"])
@@ -332,3 +337,67 @@ def test_two_creators_of_one_run_directory_cannot_both_start(tmp_path):
     with pytest.raises(RunStoreError, match="already holds a run"):
         RunStore.create(tmp_path / "run", "seed: 0\n")
 
+
+
+# ------------------------------------------------------------------ parallel trials
+
+@pytest.mark.parametrize(("start", "stop", "q", "every"),
+                         [(0, 23, 3, 4), (8, 30, 4, 10), (0, 7, 1, 3), (10, 12, 5, 10)])
+def test_rounds_cover_the_trials_and_never_cross_the_checkpoint_grid(start, stop, q, every):
+    rounds = trial_rounds(start, stop, q, every)
+    assert [t for r in rounds for t in r] == list(range(start, stop))
+    for r in rounds:
+        assert 1 <= len(r) <= q
+        assert r[0] // every == r[-1] // every  # one checkpoint interval
+    # a resume from any checkpoint makes the same rounds from there on
+    for c in range(start, stop):
+        if c % every == 0:
+            assert trial_rounds(c, stop, q, every) == [r for r in rounds if r[0] >= c]
+
+
+PARALLEL = dataclasses.replace(CFG, trials=8, parallel=dataclasses.replace(
+    CFG.parallel, trials=3), record=dataclasses.replace(CFG.record, checkpoint_every=4))
+
+
+@pytest.fixture(scope="module")
+def parallel_reference(tmp_path_factory, demos):
+    root = tmp_path_factory.mktemp("parallel")
+    run_learning(root / "run", config=PARALLEL, options=RunOptions(**_opts(
+        demos, env_factory=toy_environment)))
+    return _rows(root / "run")
+
+
+def test_a_parallel_run_makes_the_scenes_of_a_serial_one(tmp_path, demos, parallel_reference):
+    """Rounds of 3 trials in worker processes: the trials' scenes are the serial run's,
+    the first trial (nothing pending) is the serial run's first trial, and the run is its
+    own afterwards (selections before the round's updates)."""
+    serial = dataclasses.replace(PARALLEL, parallel=dataclasses.replace(PARALLEL.parallel,
+                                                                         trials=1))
+    run_learning(tmp_path / "serial", config=serial, options=RunOptions(**_opts(demos)))
+    rows = _rows(tmp_path / "serial")
+    assert len(parallel_reference) == len(rows) == 8
+    with RunStore.open(tmp_path / "serial") as st:
+        objects = [r.object for r in st.trials()]
+    assert parallel_reference[0] == rows[0]
+    assert parallel_reference != rows
+    assert all(objects[i] in str(parallel_reference[i]) for i in range(8))
+
+
+@pytest.mark.parametrize("stop_at", [5, 7])
+def test_a_parallel_run_stopped_in_a_round_resumes_to_its_uninterrupted_trials(
+        tmp_path, demos, parallel_reference, stop_at):
+    """Stopped before trial ``stop_at`` is committed (in the middle of the round 4-6, or
+    before the last round): the resume replays the round from the checkpoint of trial 3,
+    commits what was not committed and continues; every trial equals the uninterrupted
+    run's."""
+    def stop(art):
+        if art.record.trial == stop_at:
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        run_learning(tmp_path / "run", config=PARALLEL, observers=[stop],
+                     options=RunOptions(**_opts(demos, env_factory=toy_environment)))
+    assert len(_rows(tmp_path / "run")) == stop_at
+    run_learning(tmp_path / "run", resume=True,
+                 options=RunOptions(**_opts(demos, env_factory=toy_environment)))
+    assert _rows(tmp_path / "run") == parallel_reference

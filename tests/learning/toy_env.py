@@ -129,3 +129,9 @@ def toy_demonstrations(env: ToyEnvironment, per_type: int = 6, seed: int = 0) ->
             out.append(ToyDemo(name, obs, theta, kind, env.execute(theta, kind)))
     env.calls = {"reset": 0, "execute": 0}
     return out
+
+
+def toy_environment(config: object = None) -> ToyEnvironment:
+    """A run's environment factory (``config -> Environment``), importable by a simulator
+    worker process."""
+    return ToyEnvironment()

@@ -1,0 +1,104 @@
+"""Simulators in worker processes: the same observations and rollouts as a local simulator,
+rollouts that overlap in time, typed errors, and a crashed worker replaced."""
+
+from __future__ import annotations
+
+import functools
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from hgrasp_torch.environment import Environment, GraspType
+from hgrasp_torch.exceptions import AssetError, ConfigError
+from hgrasp_torch.sim import GraspSimulator
+from hgrasp_torch.sim.workers import WorkerCrashedError, start_workers
+
+# a worker imports its factory: the package's own classes, not this test module's functions
+_simulator = functools.partial(GraspSimulator, seed=0)
+
+
+@pytest.fixture(scope="module")
+def workers():
+    envs = start_workers(_simulator, 2)
+    yield envs
+    for e in envs:
+        e.close()
+
+
+def test_a_worker_reproduces_the_local_simulator(sim, workers) -> None:
+    """Oracle: the local simulator, which is deterministic in the scene seed."""
+    remote = workers[0]
+    assert isinstance(remote, Environment)
+    assert list(remote.grasp_types) == list(sim.grasp_types)
+    obs_r = remote.reset("W2", seed=11)
+    obs_l = sim.reset("W2", seed=11)
+    np.testing.assert_array_equal(obs_r.points, obs_l.points)
+    np.testing.assert_array_equal(obs_r.object_pose, obs_l.object_pose)
+    th = sim.scripted_theta(GraspType.POWER, np.random.default_rng(5))
+    r_l = sim.execute(th, GraspType.POWER)
+    r_r = remote.execute(th, GraspType.POWER)
+    assert r_r.outcome == r_l.outcome and r_r.ret == r_l.ret
+    assert r_r.lift_height == r_l.lift_height
+    np.testing.assert_array_equal(r_r.joint_path, r_l.joint_path)
+    np.testing.assert_array_equal(remote.observe().points, sim.observe().points)
+
+
+def test_workers_run_their_rollouts_at_the_same_time(sim, workers) -> None:
+    """Two submitted rollouts overlap: the pair takes less than the two one after the other
+    (each worker is its own process; on one core they would take the sum)."""
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("needs two cores")
+    sim.reset("M1", seed=4)
+    th = sim.scripted_theta(GraspType.MEDIUM_WRAP, np.random.default_rng(2))
+    for w in workers:
+        w.reset("M1", seed=4)
+    t0 = time.perf_counter()
+    for w in workers:
+        w.execute(th, GraspType.MEDIUM_WRAP)
+    serial = time.perf_counter() - t0
+    for w in workers:
+        w.reset("M1", seed=4)
+    t0 = time.perf_counter()
+    futures = [w.submit("execute", th, GraspType.MEDIUM_WRAP) for w in workers]
+    results = [f.result() for f in futures]
+    overlapped = time.perf_counter() - t0
+    assert results[0].ret == results[1].ret
+    assert overlapped < 0.8 * serial, (overlapped, serial)
+
+
+def test_a_simulator_error_reaches_the_caller_and_the_worker_stays(workers) -> None:
+    w = workers[1]
+    with pytest.raises(ConfigError, match="unknown object"):
+        w.reset("no-such-object", seed=1)
+    assert w.reset("P1", seed=2).object_name == "P1"
+    with pytest.raises(ConfigError, match="serves"):
+        w.submit("close")
+
+
+def test_a_factory_that_fails_is_its_own_error() -> None:
+    with pytest.raises(AssetError):
+        start_workers(functools.partial(GraspSimulator, robot="nope"), 1)
+    with pytest.raises(ConfigError):
+        start_workers(_simulator, 0)
+    with pytest.raises(ConfigError, match="backend"):
+        start_workers(_simulator, 1, backend="threads")
+
+
+def test_a_killed_worker_fails_its_call_and_is_restarted(sim) -> None:
+    sim.reset("P2", seed=3)
+    th = sim.scripted_theta(GraspType.PRECISION, np.random.default_rng(0))
+    (env,) = start_workers(_simulator, 1)
+    try:
+        env.reset("P2", seed=3)
+        pid = env.pid
+        fut = env.submit("execute", th, GraspType.PRECISION)
+        os.kill(pid, signal.SIGKILL)
+        with pytest.raises(WorkerCrashedError, match="died"):
+            fut.result()
+        obs = env.reset("P2", seed=3)  # a fresh worker from the same factory
+        assert obs.object_name == "P2" and env.pid != pid
+    finally:
+        env.close()
