@@ -34,6 +34,11 @@ from hgrasp_torch.kinematics.rotations import (
     quat_multiply,
     quat_to_matrix,
 )
+from hgrasp_torch.sim.bullet_robot import (
+    load_in_pybullet,
+    pybullet_joint_indices,
+    pybullet_link_indices,
+)
 
 DT = torch.float64
 
@@ -64,9 +69,9 @@ def main() -> None:
     torch.set_num_threads(1)
     model = RobotModel("iiwa_shadow")
     cid = p.connect(p.DIRECT)
-    body = model.load_in_pybullet(cid)
-    jidx = model.pybullet_joint_indices(body, cid)
-    lidx = model.pybullet_link_indices(body, cid)
+    body = load_in_pybullet(model, cid)
+    jidx = pybullet_joint_indices(model, body, cid)
+    lidx = pybullet_link_indices(model, body, cid)
     links = [lk for lk, i in lidx.items() if i >= 0]
     li = [lidx[lk] for lk in links]
     print("kinematics: iiwa + Shadow Hand (31 DOF, 40 links), float64, one torch thread")

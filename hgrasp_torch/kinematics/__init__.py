@@ -1,14 +1,18 @@
 """Robot descriptions, kinematics, trajectories and the collision cost.
 
 - :mod:`~hgrasp_torch.kinematics.robot`: ``robots/*.yaml`` descriptions and the combined URDF.
-- :mod:`~hgrasp_torch.kinematics.model`: :class:`RobotModel` (batched FK, body points, IK).
+- :mod:`~hgrasp_torch.kinematics.model`: :class:`RobotModel` (the URDF chain, batched FK,
+  body points, the arm's lean chain).
+- :mod:`~hgrasp_torch.kinematics.ik`: batched damped-least-squares IK of the arm
+  (:class:`IKOptions`, :class:`IKResult`).
 - :mod:`~hgrasp_torch.kinematics.trajectory`: theta -> task path -> joint path.
 - :mod:`~hgrasp_torch.kinematics.rotations`: quaternion (w, x, y, z) helpers.
 - :mod:`~hgrasp_torch.kinematics.sdf`: signed distance functions (table, boxes, point clouds).
 - :mod:`~hgrasp_torch.kinematics.collision`: the CHOMP obstacle cost (eq. 24-25) and the
   acquisition's cost hook.
 
-Nothing here imports ``sim``, ``learning`` or ``viz``.
+Nothing here imports ``sim``, ``learning`` or ``viz`` (PyBullet included: loading a model
+into PyBullet is :mod:`hgrasp_torch.sim.bullet_robot`).
 """
 
 from hgrasp_torch.kinematics.collision import (
@@ -16,7 +20,8 @@ from hgrasp_torch.kinematics.collision import (
     chomp_obstacle_cost,
     make_cost_hook,
 )
-from hgrasp_torch.kinematics.model import IKResult, RobotModel
+from hgrasp_torch.kinematics.ik import IKOptions, IKResult
+from hgrasp_torch.kinematics.model import RobotModel
 from hgrasp_torch.kinematics.robot import DEFAULT_ROBOT, RobotDescription
 from hgrasp_torch.kinematics.sdf import (
     BoxSDF,
@@ -46,6 +51,7 @@ __all__ = [
     "chomp_obstacle_cost",
     "make_cost_hook",
     "table_sdf",
+    "IKOptions",
     "IKResult",
     "JointPath",
     "RobotDescription",

@@ -225,7 +225,8 @@ class TrajectoryCollisionCost:
         self.duration = float(duration)
         self.body = body
         self.q_hand = (
-            model.hand_rest if q_hand is None else model._as_tensor("q_hand", q_hand, model.n_hand)
+            model.hand_rest if q_hand is None
+            else model.checked_tensor("q_hand", q_hand, model.n_hand)
         )
         self.q_seed = q_seed
         self.unreachable_cost = float(unreachable_cost)
@@ -259,7 +260,7 @@ class TrajectoryCollisionCost:
         """``J_hand`` (one for all) or ``n x J_hand`` hand postures."""
         if q_hand is None:
             return self.q_hand
-        qh = self.model._as_tensor("q_hand", q_hand, self.model.n_hand)
+        qh = self.model.checked_tensor("q_hand", q_hand, self.model.n_hand)
         if qh.dim() > 1:
             qh = qh.reshape(-1, self.model.n_hand)
             if qh.shape[0] != n:

@@ -3,15 +3,15 @@
 The grasp path of one learning trial solves batches of 1 to ~55 problems with 7 joints; there
 torch spends its time on per-operation dispatch, not arithmetic (cProfile: ~1.5 ms per DLS
 iteration, of which a few microseconds are flops). These kernels are the same math as
-:meth:`RobotModel._arm_kin <hgrasp_torch.kinematics.model.RobotModel._arm_kin>`,
+:meth:`RobotModel.arm_kinematics <hgrasp_torch.kinematics.model.RobotModel.arm_kinematics>`,
 :func:`~hgrasp_torch.kinematics.rotations.rotation_error` and
-:meth:`RobotModel._dls <hgrasp_torch.kinematics.model.RobotModel._dls>` in NumPy float64,
+:func:`~hgrasp_torch.kinematics.ik.dls` in NumPy float64,
 without autograd: the same formulas in the same order (results agree to rounding), the same
 damping switch, step limit, joint clamping and early stop.
 
-:class:`RobotModel` chooses them (``backend="auto"``) for a CPU float64 model when nothing
-needs gradients; the torch implementations remain the path for other dtypes and devices and
-for differentiable use, and the tests cross-check the two.
+:func:`~hgrasp_torch.kinematics.ik.solve_ik` chooses them (``backend="auto"``) for a CPU
+float64 model when nothing needs gradients; the torch implementations remain the path for
+other dtypes and devices and for differentiable use, and the tests cross-check the two.
 """
 
 from __future__ import annotations
@@ -122,7 +122,8 @@ def dls_np(
     tol: tuple[float, float] | None = None,
     groups: int = 1,
 ) -> np.ndarray:
-    """:meth:`RobotModel._dls` on NumPy arrays; returns ``N x J`` (``q`` is not modified).
+    """:func:`~hgrasp_torch.kinematics.ik.dls` on NumPy arrays; returns ``N x J`` (``q`` is
+    not modified).
 
     ``t_r``, ``t_p``: ``N x 3 x 3`` and ``N x 3`` targets; ``tool``: the last joint -> tool
     transform, shared (``4 x 4``) or one per row (``N x 4 x 4``). The null-space step

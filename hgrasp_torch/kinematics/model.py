@@ -6,18 +6,20 @@ pytorch-kinematics chain and exposes
 - forward kinematics of any links and of the description's body points (batched over any
   leading dimensions, differentiable),
 - the tool frame's pose (the frame theta refers to),
-- batched damped-least-squares inverse kinematics of the arm (:meth:`RobotModel.ik`) with
-  the hand held at a fixed posture,
-- the mapping from its canonical joint order to PyBullet's joint indices.
+- the arm's lean serial chain (tool pose and Jacobian, body points along arm paths) that
+  the inverse kinematics of :mod:`.ik` iterates on (:meth:`RobotModel.ik` solves with it).
+
+Loading the model into PyBullet and mapping its joints and links to PyBullet's indices is
+:mod:`hgrasp_torch.sim.bullet_robot`.
 
 Canonical joint order: the arm joints in the description's order, then the hand's actuated
 joints in the order they appear in the hand URDF (which is PyBullet's order for that URDF).
 ``q`` tensors always use this order; ``J = J_arm + J_hand``.
 
 World frame: z up, the table top at z = 0. The root link's URDF frame sits at the
-description's base pose. PyBullet reports and sets a base by its centre of mass (for the iiwa
-offset (-0.1, 0, 0.07) from the URDF frame): :meth:`RobotModel.load_in_pybullet` and
-:meth:`RobotModel.pybullet_base_com_pose` handle that.
+description's base pose. A simulator that places a base by its centre of mass (PyBullet;
+for the iiwa offset (-0.1, 0, 0.07) from the URDF frame) finds that frame in
+:meth:`RobotModel.root_inertial_transform`.
 """
 
 from __future__ import annotations
@@ -27,9 +29,8 @@ import os
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
-import numpy as np
 import pytorch_kinematics as pk
 import torch
 from torch import Tensor
@@ -39,14 +40,9 @@ from hgrasp_torch.exceptions import (
     KinematicsError,
     NonFiniteError,
     ShapeError,
-    UnreachableError,
 )
-from hgrasp_torch.kinematics.dls_numpy import (
-    DAMPING_SWITCH,
-    ArmChainNP,
-    dls_np,
-    rotation_error_np,
-)
+from hgrasp_torch.kinematics.dls_numpy import ArmChainNP
+from hgrasp_torch.kinematics.ik import IKOptions, IKResult, ik_strict, solve_ik
 from hgrasp_torch.kinematics.robot import DEFAULT_ROBOT, RobotDescription
 from hgrasp_torch.kinematics.rotations import (
     matrix_to_quat,
@@ -55,33 +51,10 @@ from hgrasp_torch.kinematics.rotations import (
     rotation_error,
 )
 
-__all__ = ["IKResult", "RobotModel"]
-
-#: Weighted pose error (m) below which a problem switches to the small damping (one constant
-#: for both backends).
-_DAMPING_SWITCH = DAMPING_SWITCH
-
-#: IK / joint-path backends: "auto" (NumPy where it applies, else torch), "torch", "numpy"
-BACKENDS = ("auto", "torch", "numpy")
+__all__ = ["RobotModel", "urdf_origin_matrix"]
 
 #: hand postures whose root -> tool transform :meth:`RobotModel.tool_in_root` keeps
 _TOOL_CACHE_SIZE = 32
-
-
-class IKResult(NamedTuple):
-    """Result of a batched IK solve.
-
-    Attributes:
-        q: ``B x J_arm`` arm joint angles (the best restart per target; within limits).
-        position_error: ``B`` tool-frame position error (m).
-        rotation_error: ``B`` tool-frame rotation error (rad).
-        success: ``B`` bool, both errors within tolerance.
-    """
-
-    q: Tensor
-    position_error: Tensor
-    rotation_error: Tensor
-    success: Tensor
 
 
 def _check_finite(name: str, x: Tensor) -> None:
@@ -325,7 +298,13 @@ class RobotModel:
             )
         return self._frame_index[link]
 
-    def _as_tensor(self, name: str, x: Any, last: int | None = None) -> Tensor:
+    def checked_tensor(self, name: str, x: Any, last: int | None = None) -> Tensor:
+        """``x`` as a tensor of the model's dtype and device, checked finite and (with
+        ``last``) of shape ``... x last``.
+
+        Raises:
+            ShapeError, NonFiniteError: it is not.
+        """
         t = torch.as_tensor(x, dtype=self.dtype, device=self.device)
         if last is not None and (t.dim() == 0 or t.shape[-1] != last):
             raise ShapeError(
@@ -338,7 +317,7 @@ class RobotModel:
     def _base_matrix(self, base_pose: Tensor | None, batch: torch.Size) -> Tensor:
         if base_pose is None:
             return self._base
-        bp = self._as_tensor("base_pose", base_pose, 7)
+        bp = self.checked_tensor("base_pose", base_pose, 7)
         return pose_to_matrix(bp[..., :3], bp[..., 3:])
 
     def full_q(self, q_arm: Tensor | None = None, q_hand: Tensor | None = None) -> Tensor:
@@ -354,9 +333,10 @@ class RobotModel:
         qa = (
             self.home[: self.n_arm]
             if q_arm is None
-            else self._as_tensor("q_arm", q_arm, self.n_arm)
+            else self.checked_tensor("q_arm", q_arm, self.n_arm)
         )
-        qh = self.hand_rest if q_hand is None else self._as_tensor("q_hand", q_hand, self.n_hand)
+        qh = (self.hand_rest if q_hand is None
+              else self.checked_tensor("q_hand", q_hand, self.n_hand))
         shape = torch.broadcast_shapes(qa.shape[:-1], qh.shape[:-1])
         return torch.cat([qa.expand(*shape, self.n_arm), qh.expand(*shape, self.n_hand)], -1)
 
@@ -375,7 +355,7 @@ class RobotModel:
         Returns:
             ``... x L x 4 x 4`` homogeneous transforms, differentiable in q (and base_pose).
         """
-        q = self._as_tensor("q", q, self.n_joints)
+        q = self.checked_tensor("q", q, self.n_joints)
         batch = q.shape[:-1]
         idx = torch.tensor([self._frame(lk) for lk in links], device=self.device)
         th = q.reshape(-1, self.n_joints)[:, self._pk_perm]
@@ -464,8 +444,8 @@ class RobotModel:
         Returns:
             ``... x 7`` root poses ``[x, y, z, qw, qx, qy, qz]``.
         """
-        pos = self._as_tensor("position", position, 3)
-        quat = quat_normalize(self._as_tensor("quaternion", quaternion, 4))
+        pos = self.checked_tensor("position", position, 3)
+        quat = quat_normalize(self.checked_tensor("quaternion", quaternion, 4))
         world_tool = pose_to_matrix(pos, quat)
         root_tool = self.tool_in_root(q_hand)
         if self.n_arm:
@@ -477,8 +457,14 @@ class RobotModel:
         w = world_tool @ torch.linalg.inv(root_tool)
         return torch.cat([w[..., :3, 3], matrix_to_quat(w[..., :3, :3])], -1)
 
-    # ------------------------------------------------------------------------ PyBullet
-    def _root_com(self) -> Tensor:
+    # ------------------------------------------------------------------------ base
+    @property
+    def base_transform(self) -> Tensor:
+        """``4 x 4`` world transform of the root's URDF frame (the description's base)."""
+        return self._base
+
+    # ------------------------------------------------------------------------ inertia
+    def root_inertial_transform(self) -> Tensor:
         """``4 x 4`` root URDF frame -> root centre-of-mass (inertial) frame."""
         if "_root_com_t" not in self.__dict__:
             root = ET.parse(self.urdf_path).getroot()
@@ -486,101 +472,6 @@ class RobotModel:
             org = None if link is None else link.find("inertial/origin")
             self._root_com_t = urdf_origin_matrix(org, self.dtype).to(self.device)
         return self._root_com_t
-
-    def pybullet_base_com_pose(
-        self, base_pose: Tensor | None = None
-    ) -> tuple[list[float], list[float]]:
-        """The root's centre-of-mass pose PyBullet uses for the base (xyz, xyzw quaternion).
-
-        ``resetBasePositionAndOrientation``, ``getBasePositionAndOrientation`` and base
-        constraints use the base's inertial frame, not its URDF frame (the iiwa's is
-        offset (-0.1, 0, 0.07), the Shadow forearm's (0, 0, 0.09)). This returns the pose to
-        give PyBullet so that the URDF frame lands on ``base_pose`` (``7``: ``[x, y, z, qw,
-        qx, qy, qz]``, e.g. from :meth:`base_pose_for_tool`), or on the description's base.
-        """
-        if base_pose is None:
-            base = self._base
-        else:
-            bp = self._as_tensor("base_pose", base_pose, 7)
-            if bp.dim() != 1:
-                raise ShapeError(f"base_pose: expected 7 values, got {tuple(bp.shape)}")
-            base = pose_to_matrix(bp[:3], bp[3:])
-        w = base @ self._root_com()
-        q = matrix_to_quat(w[:3, :3])
-        return w[:3, 3].tolist(), [q[1].item(), q[2].item(), q[3].item(), q[0].item()]
-
-    def base_pose_from_pybullet(
-        self, com_position: Sequence[float], com_orientation_xyzw: Sequence[float]
-    ) -> Tensor:
-        """Inverse of :meth:`pybullet_base_com_pose`: PyBullet's base COM pose -> ``7`` root
-        URDF-frame pose ``[x, y, z, qw, qx, qy, qz]`` (what :meth:`fk` takes as base_pose)."""
-        x, y, z, w = (float(v) for v in com_orientation_xyzw)
-        com = pose_to_matrix(
-            torch.tensor([float(v) for v in com_position], dtype=self.dtype, device=self.device),
-            torch.tensor([w, x, y, z], dtype=self.dtype, device=self.device),
-        )
-        t = com @ torch.linalg.inv(self._root_com())
-        return torch.cat([t[:3, 3], matrix_to_quat(t[:3, :3])])
-
-    def load_in_pybullet(self, client_id: int = 0, flags: int | None = None, **kwargs: Any) -> int:
-        """Loads the combined URDF into a PyBullet client at the description's base pose.
-
-        Args:
-            client_id: PyBullet physics client id.
-            flags: ``loadURDF`` flags (default ``URDF_USE_INERTIA_FROM_FILE``).
-            **kwargs: passed to ``loadURDF`` (for example ``useFixedBase``; default: the
-                description's ``base.fixed``).
-
-        Returns:
-            The body id. Its base's URDF frame is at the description's base pose (PyBullet's
-            base position is the centre of mass; see :meth:`pybullet_base_com_pose`).
-        """
-        import pybullet as p
-
-        if flags is None:
-            flags = p.URDF_USE_INERTIA_FROM_FILE
-        kwargs.setdefault("useFixedBase", self.description.fixed_base)
-        q = self.base_quaternion.tolist()
-        body = p.loadURDF(
-            str(self.urdf_path),
-            basePosition=self.base_position.tolist(),
-            baseOrientation=[q[1], q[2], q[3], q[0]],
-            flags=flags,
-            physicsClientId=client_id,
-            **kwargs,
-        )
-        pos, orn = self.pybullet_base_com_pose()
-        p.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=client_id)
-        return body
-
-    def pybullet_joint_indices(self, body_id: int, client_id: int = 0) -> tuple[int, ...]:
-        """PyBullet joint index of each joint in :attr:`joint_names` (canonical order).
-
-        Raises:
-            KinematicsError: the body lacks one of the joints (a different URDF was loaded).
-        """
-        import pybullet as p
-
-        by_name = {}
-        for i in range(p.getNumJoints(body_id, physicsClientId=client_id)):
-            info = p.getJointInfo(body_id, i, physicsClientId=client_id)
-            by_name[info[1].decode()] = i
-        missing = [n for n in self.joint_names if n not in by_name]
-        if missing:
-            raise KinematicsError(
-                f"PyBullet body {body_id} lacks joints {missing}; load {self.urdf_path} "
-                f"(RobotModel.load_in_pybullet)"
-            )
-        return tuple(by_name[n] for n in self.joint_names)
-
-    def pybullet_link_indices(self, body_id: int, client_id: int = 0) -> dict[str, int]:
-        """Link name -> PyBullet link index (the root link is -1)."""
-        import pybullet as p
-
-        out = {p.getBodyInfo(body_id, physicsClientId=client_id)[0].decode(): -1}
-        for i in range(p.getNumJoints(body_id, physicsClientId=client_id)):
-            out[p.getJointInfo(body_id, i, physicsClientId=client_id)[12].decode()] = i
-        return out
 
     # ------------------------------------------------------------------------ arm chain (IK)
     def _build_arm_chain(self) -> dict[str, Any]:
@@ -649,10 +540,12 @@ class RobotModel:
             "identity_order": order == list(range(self.n_arm)),
         }
 
-    def _arm_kin(self, q_arm: Tensor, m_r: Tensor, m_p: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def arm_kinematics(self, q_arm: Tensor, m_r: Tensor, m_p: Tensor
+                       ) -> tuple[Tensor, Tensor, Tensor]:
         """Lean arm FK + Jacobian: ``N x J_arm`` -> (R ``N x 3 x 3``, p ``N x 3``, J ``N x 6 x J``).
 
-        ``m_r``, ``m_p``: rotation and translation of last-joint -> tool (post @ root_tool).
+        ``m_r``, ``m_p``: rotation and translation of last-joint -> tool
+        (:meth:`tool_post`).
         """
         ac = self._arm_chain
         qo = q_arm if ac["identity_order"] else q_arm[:, ac["order"]]
@@ -703,7 +596,8 @@ class RobotModel:
 
         Returns ``(frame_index B, offsets B x 3)`` for :meth:`_arm_frames` (cached per q_hand).
         """
-        qh = self.hand_rest if q_hand is None else self._as_tensor("q_hand", q_hand, self.n_hand)
+        qh = (self.hand_rest if q_hand is None
+              else self.checked_tensor("q_hand", q_hand, self.n_hand))
         if qh.dim() != 1:
             raise ShapeError(
                 f"q_hand: expected a single posture of {self.n_hand}, got {tuple(qh.shape)}"
@@ -743,14 +637,17 @@ class RobotModel:
         """
         if self._arm_chain is None:
             raise KinematicsError(f"robot {self.description.name!r} has no arm joints")
-        qa = self._as_tensor("q_arm", q_arm, self.n_arm)
+        qa = self.checked_tensor("q_arm", q_arm, self.n_arm)
         shape = qa.shape[:-1]
         fidx, local = self._fixed_hand_points(q_hand)
         r, p = self._arm_frames(qa.reshape(-1, self.n_arm))
         out = torch.einsum("nbij,bj->nbi", r[:, fidx], local) + p[:, fidx]
         return out.reshape(*shape, len(fidx), 3)
 
-    def _tool_post(self, root_tool: Tensor) -> tuple[Tensor, Tensor]:
+    def tool_post(self, root_tool: Tensor) -> tuple[Tensor, Tensor]:
+        """Rotation and translation of the last arm joint -> tool, given the hand-root ->
+        tool transform ``root_tool`` (:meth:`tool_in_root`): what :meth:`arm_kinematics`
+        takes."""
         m = self._arm_chain["post"] @ root_tool
         return m[..., :3, :3], m[..., :3, 3]
 
@@ -767,127 +664,20 @@ class RobotModel:
         """
         if self._arm_chain is None:
             raise KinematicsError(f"robot {self.description.name!r} has no arm joints")
-        m_r, m_p = self._tool_post(root_tool)
-        r, p, jac = self._arm_kin(q_arm, m_r, m_p)
+        m_r, m_p = self.tool_post(root_tool)
+        r, p, jac = self.arm_kinematics(q_arm, m_r, m_p)
         top = torch.cat([r, p.unsqueeze(-1)], -1)
         bottom = torch.zeros_like(top[:, :1, :])
         bottom[:, 0, 3] = 1
         return torch.cat([top, bottom], 1), jac
 
-    def _dls(
-        self,
-        q: Tensor,
-        target: Tensor,
-        root_tool: Tensor,
-        q_null: Tensor,
-        iterations: int,
-        damping: Sequence[float],
-        rotation_weight: float,
-        null_gain: float,
-        max_step: float,
-        tol: tuple[float, float] | None = None,
-        groups: int = 1,
-    ) -> Tensor:
-        """Damped-least-squares iterations on ``N`` problems; returns ``N x J_arm``.
-
-        ``target``: ``N x 4 x 4``. With ``tol`` (checked every 5 iterations), a problem whose
-        group has a member within tolerance (``groups`` consecutive blocks of ``N / groups``
-        rows: the restarts of one target) is frozen and dropped from the batch, so that the
-        remaining (hard or unreachable) targets do not keep the whole batch iterating.
-        """
-        if self._arm_chain is None:
-            raise KinematicsError(f"robot {self.description.name!r} has no arm joints")
-        lo, hi = self.lower[: self.n_arm], self.upper[: self.n_arm]
-        eye6 = torch.eye(6, dtype=self.dtype, device=self.device)
-        lam0, lam1 = float(damping[0]) ** 2, float(damping[-1]) ** 2
-        w = torch.tensor(
-            [1.0, 1.0, 1.0, rotation_weight, rotation_weight, rotation_weight],
-            dtype=self.dtype,
-            device=self.device,
-        )
-        m_r, m_p = self._tool_post(root_tool)
-        t_r, t_p = target[:, :3, :3], target[:, :3, 3]
-        n_switch = int(round(0.6 * iterations)) if len(damping) > 1 else iterations
-        n_rows = q.shape[0]
-        per_group = n_rows // groups
-        out = q  # rows frozen by the early stop are written here
-        rows: Tensor | None = None  # active rows (None: all)
-        for it in range(iterations):
-            r, p, jac = self._arm_kin(q, m_r, m_p)
-            ep = t_p - p
-            er, ang = rotation_error(t_r, r)
-            if tol is not None and it % 5 == 0:
-                ok = (ep.norm(dim=-1) < tol[0]) & (ang < tol[1])
-                idx = torch.arange(n_rows, device=q.device) if rows is None else rows
-                target_id = idx % per_group
-                done = torch.zeros(per_group, dtype=torch.bool, device=q.device)
-                done[target_id[ok]] = True
-                keep = ~done[target_id]
-                if not bool(keep.all()):
-                    if rows is None:
-                        out = q.clone()
-                    out[idx] = q
-                    if not bool(keep.any()):
-                        return out
-                    rows = idx[keep]
-                    q, q_null, t_r, t_p = q[keep], q_null[keep], t_r[keep], t_p[keep]
-                    if m_r.dim() == 3:
-                        m_r, m_p = m_r[keep], m_p[keep]
-                    r, p, jac, ep, er = r[keep], p[keep], jac[keep], ep[keep], er[keep]
-            e = torch.cat([ep, er], -1) * w
-            if it < n_switch and lam0 != lam1:
-                # per problem: the large damping while the weighted error exceeds 1 cm, then
-                # the small one (fast final convergence); all small after the switch iteration
-                lam2 = torch.where(e.norm(dim=-1) > _DAMPING_SWITCH, lam0, lam1)
-            else:
-                lam2 = torch.full_like(e[:, 0], lam1)
-            jw = jac * w[:, None]
-            jwt = jw.transpose(1, 2)
-            a = jw @ jwt + lam2[:, None, None] * eye6
-            if null_gain > 0:
-                z = null_gain * (q_null - q)
-                rhs = torch.stack([e, (jw @ z.unsqueeze(-1)).squeeze(-1)], -1)  # N x 6 x 2
-                sol = jwt @ torch.linalg.solve(a, rhs)  # N x J x 2
-                dq = sol[..., 0] + z - sol[..., 1]
-            else:
-                dq = (jwt @ torch.linalg.solve(a, e.unsqueeze(-1))).squeeze(-1)
-            mx = dq.abs().amax(-1, keepdim=True)
-            dq = dq * torch.clamp(max_step / mx.clamp_min(1e-12), max=1.0)
-            q = torch.minimum(torch.maximum(q + dq, lo), hi)
-        if rows is None:
-            return q
-        out[rows] = q
-        return out
-
-    def _np_arm(self) -> ArmChainNP:
+    def arm_chain_numpy(self) -> ArmChainNP:
         """The arm chain as NumPy arrays (built once; the fast path's kinematics)."""
         if "_arm_np" not in self.__dict__:
             if self._arm_chain is None:
                 raise KinematicsError(f"robot {self.description.name!r} has no arm joints")
             self._arm_np = ArmChainNP(self._arm_chain)
         return self._arm_np
-
-    def _use_numpy(self, backend: str, *tensors: Tensor) -> bool:
-        """Whether an IK solve runs on the NumPy kernels (:mod:`.dls_numpy`).
-
-        ``"auto"``: yes for a float64 CPU model unless one of ``tensors`` needs gradients (the
-        torch path keeps the autograd graph); ``"numpy"`` insists (float64 CPU models only);
-        ``"torch"``: never.
-        """
-        if backend not in BACKENDS:
-            raise ConfigError(f"backend: expected one of {BACKENDS}, got {backend!r}")
-        if backend == "torch":
-            return False
-        fits = self.dtype == torch.float64 and self.device.type == "cpu"
-        if backend == "numpy":
-            if not fits:
-                raise ConfigError(
-                    f"backend='numpy' needs a float64 CPU model, this one is {self.dtype} on "
-                    f"{self.device}; use backend='torch' or 'auto'"
-                )
-            return True
-        grad = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
-        return fits and not grad
 
     def tool_errors(
         self, q_arm: Tensor, target_pos: Tensor, target_quat: Tensor, q_hand: Tensor | None = None
@@ -906,228 +696,27 @@ class RobotModel:
         q_hand: Tensor | None = None,
         *,
         q_rest: Tensor | None = None,
-        iterations: int = 120,
-        restarts: int = 6,
-        restart_noise: float = 0.5,
-        position_tolerance: float = 1e-3,
-        rotation_tolerance: float = 1e-2,
-        rotation_weight: float = 0.5,
-        damping: Sequence[float] = (0.05, 0.005),
-        null_space_gain: float = 0.02,
-        max_step: float = 0.3,
+        options: IKOptions | None = None,
         generator: torch.Generator | None = None,
-        backend: str = "auto",
     ) -> IKResult:
-        """Batched damped-least-squares IK of the arm for tool-frame targets.
-
-        The hand is held at ``q_hand``. Each target is solved from ``restarts`` seeds in one
-        batch: the first is ``q_init`` (default the rest pose), half of the others perturb it
-        uniformly by ``+-restart_noise`` times each joint's range, the rest are uniform within
-        the limits. Every iteration takes a damped least-squares step on the weighted pose error
-        ``[e_pos, rotation_weight * e_rot]`` (lambda ``damping[0]`` while a problem's weighted
-        error exceeds 1 cm during the first 60% of the iterations, else ``damping[-1]``), adds a
-        null-space pull towards ``q_rest`` (default ``q_init`` if given, else the rest pose),
-        limits the largest joint change to ``max_step`` and clamps into the joint limits.
-        Iterations stop early once every target has a restart within 1% of both tolerances.
-        Among the restarts that meet both tolerances the one closest to the seed is returned;
-        otherwise the one with the smallest weighted error, flagged ``success=False``
-        (unreachable targets are reported, not hidden).
-
-        Args:
-            target_pos: ``B x 3`` tool-frame positions (world, m).
-            target_quat: ``B x 4`` tool-frame orientations (w, x, y, z).
-            q_init: ``B x J_arm`` or ``J_arm`` seeds (default the arm's rest pose).
-            q_hand: ``J_hand`` or ``B x J_hand`` hand posture held during IK (default rest).
-            q_rest: ``B x J_arm`` or ``J_arm`` null-space target.
-            iterations: iterations per solve.
-            restarts: seeds per target (>= 1).
-            restart_noise: perturbation of the seed, as a fraction of each joint's range.
-            position_tolerance: success threshold on the position error (m).
-            rotation_tolerance: success threshold on the rotation error (rad).
-            rotation_weight: metres per radian in the pose error.
-            damping: lambda schedule.
-            null_space_gain: gain of the null-space pull per iteration.
-            max_step: largest joint change per iteration (rad).
-            generator: torch random generator for the restarts (reproducibility).
-            backend: ``"auto"`` (the NumPy float64 kernels of :mod:`.dls_numpy` for a float64
-                CPU model when no input needs gradients, else torch), ``"torch"`` or
-                ``"numpy"``. Both draw the same restarts from ``generator`` and agree to
-                rounding; NumPy is 3-4x faster on the learner's small batches
-                (``benchmarks/bench_kinematics.py``).
-
-        Returns:
-            :class:`IKResult` with ``q: B x J_arm``.
-
-        Raises:
-            ShapeError, NonFiniteError: malformed targets or seeds.
-            KinematicsError: the robot has no arm (use :meth:`base_pose_for_tool`).
-        """
-        if self.n_arm == 0:
-            raise KinematicsError(
-                f"robot {self.description.name!r} has no arm joints; a free hand's root pose "
-                f"follows from base_pose_for_tool()"
-            )
-        pos = self._as_tensor("target_pos", target_pos, 3)
-        quat = self._as_tensor("target_quat", target_quat, 4)
-        if pos.dim() != 2 or quat.dim() != 2 or pos.shape[0] != quat.shape[0]:
-            raise ShapeError(
-                f"target_pos and target_quat: expected B x 3 and B x 4, got {tuple(pos.shape)} "
-                f"and {tuple(quat.shape)}"
-            )
-        if restarts < 1 or iterations < 1:
-            raise ConfigError(f"restarts and iterations must be >= 1, got {restarts}, {iterations}")
-        b = pos.shape[0]
-        na = self.n_arm
-        lo, hi = self.lower[:na], self.upper[:na]
-        seed = self._seed("q_init", q_init, b, self.rest[:na])
-        qr = self._seed("q_rest", q_rest, b, seed if q_init is not None else self.rest[:na])
-        root_tool = self.tool_in_root(q_hand)
-        if root_tool.dim() == 3:
-            if root_tool.shape[0] != b:
-                raise ShapeError(
-                    f"q_hand: expected {self.n_hand} or {b} x {self.n_hand} (one posture per "
-                    f"target), got {tuple(torch.as_tensor(q_hand).shape)}"
-                )
-            root_tool = root_tool.repeat(restarts, 1, 1)
-        target = pose_to_matrix(pos, quat_normalize(quat))
-
-        seeds = [seed]
-        rng = hi - lo
-        n_pert = restarts // 2  # seeds 1..n_pert perturb q_init, the rest are uniform
-        for k in range(1, restarts):
-            u = torch.rand(b, na, generator=generator, dtype=self.dtype).to(self.device)
-            if k <= n_pert:
-                s = seed + (2 * u - 1) * restart_noise * rng
-            else:
-                s = lo + u * rng
-            seeds.append(torch.minimum(torch.maximum(s, lo), hi))
-        q0 = torch.cat(seeds, 0)  # (R*B) x J
-        tol = (position_tolerance * 0.01, rotation_tolerance * 0.01)
-        if self._use_numpy(backend, pos, quat, seed, qr, root_tool):
-            return self._ik_numpy(
-                q0,
-                target,
-                root_tool,
-                qr,
-                seed,
-                restarts,
-                iterations,
-                damping,
-                rotation_weight,
-                null_space_gain,
-                max_step,
-                tol,
-                position_tolerance,
-                rotation_tolerance,
-            )
-        q = self._dls(
-            q0,
-            target.repeat(restarts, 1, 1),
-            root_tool,
-            qr.repeat(restarts, 1),
-            iterations,
-            damping,
-            rotation_weight,
-            null_space_gain,
-            max_step,
-            tol=tol,
-            groups=restarts,
-        )
-        t, _ = self.arm_tool_kinematics(q, root_tool)
-        ep = (target.repeat(restarts, 1, 1)[:, :3, 3] - t[:, :3, 3]).norm(dim=-1)
-        _, er = rotation_error(target.repeat(restarts, 1, 1)[:, :3, :3], t[:, :3, :3])
-        ep, er, q = ep.reshape(restarts, b), er.reshape(restarts, b), q.reshape(restarts, b, na)
-        ok = (ep < position_tolerance) & (er < rotation_tolerance)
-        dist = (q - seed.unsqueeze(0)).norm(dim=-1)
-        score = torch.where(ok, dist, 1e6 + ep + rotation_weight * er)
-        best = score.argmin(0)
-        ar = torch.arange(b, device=self.device)
-        return IKResult(q[best, ar], ep[best, ar], er[best, ar], ok[best, ar])
-
-    def _ik_numpy(
-        self,
-        q0: Tensor,
-        target: Tensor,
-        root_tool: Tensor,
-        q_rest: Tensor,
-        seed: Tensor,
-        restarts: int,
-        iterations: int,
-        damping: Sequence[float],
-        rotation_weight: float,
-        null_space_gain: float,
-        max_step: float,
-        tol: tuple[float, float],
-        position_tolerance: float,
-        rotation_tolerance: float,
-    ) -> IKResult:
-        """The end of :meth:`ik` on the NumPy kernels (the same iterations and selection)."""
-        na = self.n_arm
-        b = target.shape[0]
-        ch = self._np_arm()
-        rt = root_tool.detach().numpy()
-        tool = ch.tool_post(rt)
-        tgt = np.tile(target.detach().numpy(), (restarts, 1, 1))
-        t_r, t_p = tgt[:, :3, :3], tgt[:, :3, 3]
-        lo = self.lower[:na].numpy()
-        hi = self.upper[:na].numpy()
-        q = dls_np(
-            ch,
-            q0.detach().numpy(),
-            t_r,
-            t_p,
-            tool,
-            np.tile(q_rest.detach().numpy(), (restarts, 1)),
-            lo,
-            hi,
-            iterations,
-            damping,
-            rotation_weight,
-            null_space_gain,
-            max_step,
-            tol=tol,
-            groups=restarts,
-        )
-        r, p, _ = ch.kin(q, tool)
-        d = t_p - p
-        ep = np.sqrt(np.einsum("ni,ni->n", d, d))
-        _, er = rotation_error_np(t_r, r)
-        ep, er, q = ep.reshape(restarts, b), er.reshape(restarts, b), q.reshape(restarts, b, na)
-        ok = (ep < position_tolerance) & (er < rotation_tolerance)
-        dq = q - seed.detach().numpy()[None]
-        dist = np.sqrt(np.einsum("rbj,rbj->rb", dq, dq))
-        score = np.where(ok, dist, 1e6 + ep + rotation_weight * er)
-        best = score.argmin(0)
-        ar = np.arange(b)
-        return IKResult(
-            torch.from_numpy(q[best, ar]),
-            torch.from_numpy(ep[best, ar]),
-            torch.from_numpy(er[best, ar]),
-            torch.from_numpy(ok[best, ar]),
-        )
+        """Batched IK of the arm for tool-frame targets, the hand held at ``q_hand``:
+        :func:`hgrasp_torch.kinematics.ik.solve_ik` on this model (``options``: the solver's
+        :class:`~hgrasp_torch.kinematics.ik.IKOptions`)."""
+        return solve_ik(self, target_pos, target_quat, q_init, q_hand, q_rest=q_rest,
+                        options=options, generator=generator)
 
     def ik_strict(
-        self, target_pos: Tensor, target_quat: Tensor, *args: Any, **kwargs: Any
+        self,
+        target_pos: Tensor,
+        target_quat: Tensor,
+        q_init: Tensor | None = None,
+        q_hand: Tensor | None = None,
+        *,
+        q_rest: Tensor | None = None,
+        options: IKOptions | None = None,
+        generator: torch.Generator | None = None,
     ) -> IKResult:
-        """:meth:`ik`, raising :class:`UnreachableError` if any target is not reached."""
-        res = self.ik(target_pos, target_quat, *args, **kwargs)
-        if not bool(res.success.all()):
-            bad = (~res.success).nonzero().flatten().tolist()
-            raise UnreachableError(
-                f"IK did not reach targets {bad[:10]} (of {res.success.numel()}): position "
-                f"errors {res.position_error[bad[:5]].tolist()} m, rotation errors "
-                f"{res.rotation_error[bad[:5]].tolist()} rad; move the targets into the "
-                f"workspace, or raise restarts/iterations"
-            )
-        return res
-
-    def _seed(self, name: str, x: Tensor | None, b: int, default: Tensor) -> Tensor:
-        na = self.n_arm
-        if x is None:
-            return default.expand(b, na).clone() if default.dim() == 1 else default.clone()
-        t = self._as_tensor(name, x, na)
-        if t.dim() == 1:
-            t = t.expand(b, na)
-        if t.shape != (b, na):
-            raise ShapeError(f"{name}: expected {na} or {b} x {na}, got {tuple(t.shape)}")
-        return torch.minimum(torch.maximum(t, self.lower[:na]), self.upper[:na]).clone()
+        """:meth:`ik`, raising :class:`~hgrasp_torch.exceptions.UnreachableError` if any
+        target is not reached."""
+        return ik_strict(self, target_pos, target_quat, q_init, q_hand, q_rest=q_rest,
+                         options=options, generator=generator)

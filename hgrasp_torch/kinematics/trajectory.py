@@ -25,6 +25,7 @@ Geometry of the grasp path (batched over ``B`` candidates):
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import numpy as np
@@ -34,6 +35,7 @@ from torch import Tensor
 from hgrasp_torch.environment import THETA_DIM
 from hgrasp_torch.exceptions import ConfigError, NonFiniteError, ShapeError
 from hgrasp_torch.kinematics.dls_numpy import dls_np, rotation_error_np
+from hgrasp_torch.kinematics.ik import IKOptions, dls, use_numpy
 from hgrasp_torch.kinematics.model import RobotModel
 from hgrasp_torch.kinematics.rotations import (
     pose_to_matrix,
@@ -312,13 +314,15 @@ def solve_joint_path(
         quat[:, 0],
         q_init=q_seed,
         q_hand=q_hand,
-        restarts=restarts,
-        iterations=seed_iterations,
-        position_tolerance=position_tolerance,
-        rotation_tolerance=rotation_tolerance,
-        rotation_weight=rotation_weight,
+        options=IKOptions(
+            restarts=restarts,
+            iterations=seed_iterations,
+            position_tolerance=position_tolerance,
+            rotation_tolerance=rotation_tolerance,
+            rotation_weight=rotation_weight,
+            backend=backend,
+        ),
         generator=generator,
-        backend=backend,
     )
     root_tool = model.tool_in_root(q_hand)  # 4 x 4, or B x 4 x 4 for one posture per path
     if root_tool.dim() == 3 and root_tool.shape[0] != b:
@@ -330,7 +334,7 @@ def solve_joint_path(
     keys = list(range(0, t_n, stride))
     if keys[-1] != t_n - 1:
         keys.append(t_n - 1)
-    if model._use_numpy(backend, pos, quat, root_tool, first.q):
+    if use_numpy(model, backend, pos, quat, root_tool, first.q):
         qp, ep, er = _track_numpy(
             model,
             first.q,
@@ -354,20 +358,13 @@ def solve_joint_path(
             max_joint_step,
         )
     root_tool_all = root_tool.repeat_interleave(t_n, 0) if root_tool.dim() == 3 else root_tool
+    track = IKOptions(iterations=iterations_per_step, damping=(damping,),
+                      rotation_weight=rotation_weight, null_space_gain=null_space_gain,
+                      max_step=0.3)
     qk = [first.q]
     q = first.q
     for k in keys[1:]:
-        q = model._dls(
-            q,
-            targets[:, k],
-            root_tool,
-            q,
-            iterations_per_step,
-            (damping,),
-            rotation_weight,
-            null_space_gain,
-            max_step=0.3,
-        )
+        q = dls(model, q, targets[:, k], root_tool, q, track)
         qk.append(q)
     qkey = torch.stack(qk, 1)  # B x K x J
     if len(keys) == t_n:
@@ -382,17 +379,9 @@ def solve_joint_path(
         qp = qkey[:, lo] + w * (qkey[:, hi] - qkey[:, lo])
     flat_t = targets.reshape(b * t_n, 4, 4)
     if polish_iterations > 0:
-        qf = model._dls(
-            qp.reshape(b * t_n, -1),
-            flat_t,
-            root_tool_all,
-            qp.reshape(b * t_n, -1),
-            polish_iterations,
-            (damping,),
-            rotation_weight,
-            null_space_gain,
-            max_step=0.3,
-        )
+        polish = dataclasses.replace(track, iterations=polish_iterations)
+        qf = dls(model, qp.reshape(b * t_n, -1), flat_t, root_tool_all,
+                 qp.reshape(b * t_n, -1), polish)
         qp = qf.reshape(b, t_n, -1)
     tt, _ = model.arm_tool_kinematics(qp.reshape(b * t_n, -1), root_tool_all)
     ep = (flat_t[:, :3, 3] - tt[:, :3, 3]).norm(dim=-1).reshape(b, t_n)
@@ -446,7 +435,7 @@ def _track_numpy(
 
     Returns ``(q B x T x J, position errors B x T, rotation errors B x T)``.
     """
-    ch = model._np_arm()
+    ch = model.arm_chain_numpy()
     na = model.n_arm
     b, t_n = targets.shape[:2]
     lo = model.lower[:na].numpy()
@@ -551,8 +540,8 @@ def plan_joint_move(
         :class:`JointPath` with ``q: B x T x J_arm`` (position errors are zero: no task-space
         target except the waypoint, whose error is reported).
     """
-    qa = model._as_tensor("q_from", q_from, model.n_arm)
-    qb = model._as_tensor("q_to", q_to, model.n_arm)
+    qa = model.checked_tensor("q_from", q_from, model.n_arm)
+    qb = model.checked_tensor("q_to", q_to, model.n_arm)
     shape = torch.broadcast_shapes(qa.shape, qb.shape)
     qa, qb = qa.expand(shape).reshape(-1, model.n_arm), qb.expand(shape).reshape(-1, model.n_arm)
     if num_points < 2 or not duration > 0:

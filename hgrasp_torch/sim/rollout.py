@@ -57,6 +57,7 @@ from hgrasp_torch.environment import (
 )
 from hgrasp_torch.exceptions import HGraspError
 from hgrasp_torch.kinematics import TaskPath, plan_grasp_motion, solve_joint_path
+from hgrasp_torch.sim.bullet_robot import pybullet_base_com_pose
 from hgrasp_torch.sim.config import PhysicsConfig, RewardConfig, RolloutConfig
 from hgrasp_torch.sim.grasps import GraspRecipe, matrix_to_quat, quat_to_matrix
 from hgrasp_torch.sim.quality import grasp_quality
@@ -190,7 +191,7 @@ class RolloutEngine:
             # PyBullet base COM poses [x, y, z, qx, qy, qz, qw] for the base constraint
             with torch.no_grad():
                 roots = self.model.base_pose_for_tool(pos[0], quat[0], q_hand)
-            com = np.array([sum(self.model.pybullet_base_com_pose(r), []) for r in roots])
+            com = np.array([sum(pybullet_base_com_pose(self.model, r), []) for r in roots])
             return PlannedPath(q=com, n_approach=n_app, dt=dt)
         jp = solve_joint_path(self.model, path, q_hand=q_hand, generator=generator)
         if not bool(jp.success[0]):

@@ -15,6 +15,12 @@ import numpy as np
 import pybullet as p
 
 from hgrasp_torch.exceptions import AssetError, SimulationError
+from hgrasp_torch.sim.bullet_robot import (
+    load_in_pybullet,
+    pybullet_base_com_pose,
+    pybullet_joint_indices,
+    pybullet_link_indices,
+)
 from hgrasp_torch.sim.config import PhysicsConfig, SceneConfig
 from hgrasp_torch.sim.grasps import ObjectGeometry
 from hgrasp_torch.sim.objects import ObjectSpec
@@ -129,9 +135,9 @@ class Scene:
                                                      -he[2]], physicsClientId=c)
         p.changeDynamics(self.table, -1, lateralFriction=ph.table_friction,
                          spinningFriction=ph.spinning_friction, physicsClientId=c)
-        self.robot = self.model.load_in_pybullet(c)
-        self.joint_indices = list(self.model.pybullet_joint_indices(self.robot, c))
-        self.link_index = dict(self.model.pybullet_link_indices(self.robot, c))
+        self.robot = load_in_pybullet(self.model, c)
+        self.joint_indices = list(pybullet_joint_indices(self.model, self.robot, c))
+        self.link_index = dict(pybullet_link_indices(self.model, self.robot, c))
         self.index_link = {v: k for k, v in self.link_index.items()}
         n_links = p.getNumJoints(self.robot, physicsClientId=c)
         for i in range(-1, n_links):
@@ -149,7 +155,7 @@ class Scene:
         # constraint to the world, moved with changeConstraint (set_base / move_base)
         self.base_constraint = -1
         if not self.model.description.fixed_base:
-            pos, orn = self.model.pybullet_base_com_pose()
+            pos, orn = pybullet_base_com_pose(self.model)
             self.base_constraint = p.createConstraint(
                 self.robot, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos,
                 childFrameOrientation=orn, physicsClientId=c)
@@ -179,7 +185,7 @@ class Scene:
         # them: without these a rollout depended on which rollout ran before it
         self.release_motors(self.model.home.detach().cpu().numpy())
         if self.base_constraint >= 0:
-            self.move_base(*self.model.pybullet_base_com_pose())
+            self.move_base(*pybullet_base_com_pose(self.model))
 
     def set_robot(self, q: np.ndarray) -> None:
         """Teleports all actuated joints (``J``, model order) with zero velocity."""

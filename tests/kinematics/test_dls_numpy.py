@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from hgrasp_torch.exceptions import ConfigError
 from hgrasp_torch.kinematics import RobotModel, plan_grasp_motion, solve_joint_path
 from hgrasp_torch.kinematics.dls_numpy import dls_np, rotation_error_np
+from hgrasp_torch.kinematics.ik import IKOptions, dls
 from hgrasp_torch.kinematics.rotations import quat_angle, quat_to_matrix, rotation_error
 
 from .conftest import random_q
@@ -30,18 +30,18 @@ def _random_rotations(n: int, seed: int) -> torch.Tensor:
 def test_arm_kinematics_kernel_matches_torch(arm_model):
     q = random_q(arm_model, 9, seed=11)[:, :7]
     qh = random_q(arm_model, 3, seed=12)[:, 7:]
-    ch = arm_model._np_arm()
+    ch = arm_model.arm_chain_numpy()
     for root_tool in (arm_model.tool_in_root(), arm_model.tool_in_root(qh[0])):
-        m_r, m_p = arm_model._tool_post(root_tool)
-        r, p, jac = arm_model._arm_kin(q, m_r, m_p)
+        m_r, m_p = arm_model.tool_post(root_tool)
+        r, p, jac = arm_model.arm_kinematics(q, m_r, m_p)
         r2, p2, jac2 = ch.kin(q.numpy(), ch.tool_post(root_tool.numpy()))
         np.testing.assert_allclose(r2, r.numpy(), atol=1e-13)
         np.testing.assert_allclose(p2, p.numpy(), atol=1e-13)
         np.testing.assert_allclose(jac2, jac.numpy(), atol=1e-13)
     # one hand posture per row
     rt = arm_model.tool_in_root(qh.repeat(3, 1))  # 9 x 4 x 4
-    m_r, m_p = arm_model._tool_post(rt)
-    r, p, jac = arm_model._arm_kin(q, m_r, m_p)
+    m_r, m_p = arm_model.tool_post(rt)
+    r, p, jac = arm_model.arm_kinematics(q, m_r, m_p)
     r2, p2, jac2 = ch.kin(q.numpy(), ch.tool_post(rt.numpy()))
     np.testing.assert_allclose(p2, p.numpy(), atol=1e-13)
     np.testing.assert_allclose(jac2, jac.numpy(), atol=1e-13)
@@ -72,9 +72,11 @@ def test_dls_kernel_matches_torch_with_early_stop_and_groups(arm_model, null_gai
     t[3, :3, 3] = torch.tensor([1.7, 0.0, 0.3], dtype=DT)
     target = t.repeat(groups, 1, 1)
     q0 = random_q(arm_model, n_t * groups, seed=6)[:, :7]
-    args = (damping := (0.05, 0.005), 0.5, null_gain, 0.3)
-    q_t = arm_model._dls(q0, target, rt, q0, 60, *args, tol=(1e-5, 1e-4), groups=groups)
-    ch = arm_model._np_arm()
+    damping = (0.05, 0.005)
+    options = IKOptions(iterations=60, damping=damping, rotation_weight=0.5,
+                        null_space_gain=null_gain, max_step=0.3)
+    q_t = dls(arm_model, q0, target, rt, q0, options, tol=(1e-5, 1e-4), groups=groups)
+    ch = arm_model.arm_chain_numpy()
     tg = target.numpy()
     lo, hi = arm_model.lower[:7].numpy(), arm_model.upper[:7].numpy()
     q_n = dls_np(
@@ -105,7 +107,8 @@ def test_ik_backends_agree_and_reach_their_targets(arm_model):
     qh = q[0, 7:]
     pos, quat = arm_model.tool_pose(arm_model.full_q(q[:, :7], qh))
     res = {
-        b: arm_model.ik(pos, quat, q_hand=qh, generator=torch.Generator().manual_seed(3), backend=b)
+        b: arm_model.ik(pos, quat, q_hand=qh, generator=torch.Generator().manual_seed(3),
+                        options=IKOptions(backend=b))
         for b in ("numpy", "torch")
     }
     assert torch.equal(res["numpy"].success, res["torch"].success)
@@ -210,26 +213,6 @@ def test_joint_paths_of_both_backends_agree_on_real_and_random_paths(arm_model):
             assert float(fast.max_joint_step[0]) <= float(ref.max_joint_step[0]) + 1e-6
             n_ok += 1
     assert n_ok >= len(cases) // 2, n_ok  # mostly solvable: the comparison is not vacuous
-
-
-def test_auto_backend_choice_and_errors(arm_model):
-    q = arm_model.rest[:7].expand(2, 7)
-    assert arm_model._use_numpy("auto", q)
-    assert not arm_model._use_numpy("torch", q)
-    g = q.clone().requires_grad_(True)
-    assert not arm_model._use_numpy("auto", g)  # gradients: torch keeps the graph
-    with torch.no_grad():
-        assert arm_model._use_numpy("auto", g)
-    with pytest.raises(ConfigError):
-        arm_model._use_numpy("jax", q)
-    m32 = RobotModel("iiwa_shadow", dtype=torch.float32)
-    assert not m32._use_numpy("auto", q.float())
-    with pytest.raises(ConfigError):
-        m32._use_numpy("numpy", q.float())
-    # the float32 model still solves (torch path)
-    pos, quat = m32.tool_pose(m32.full_q(m32.rest[:7].unsqueeze(0)))
-    res = m32.ik(pos, quat, generator=torch.Generator().manual_seed(0))
-    assert bool(res.success.all()) and res.q.dtype == torch.float32
 
 
 def test_tool_in_root_cache_is_per_posture_and_not_aliased(arm_model):

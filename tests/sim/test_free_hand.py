@@ -13,6 +13,7 @@ import torch
 from hgrasp_torch.environment import GraspType, Outcome
 from hgrasp_torch.exceptions import SimulationError
 from hgrasp_torch.sim import GraspSimulator
+from hgrasp_torch.sim.bullet_robot import pybullet_base_com_pose
 from hgrasp_torch.sim.grasps import quat_to_matrix
 
 
@@ -69,5 +70,5 @@ def test_free_hand_is_repeatable_and_reset_restores_the_base(free_sim) -> None:
     np.testing.assert_array_equal(a.contacts.points, b.contacts.points)
     sim.reset("W2", seed=4)
     pos, _ = p.getBasePositionAndOrientation(sim.scene.robot, physicsClientId=sim.scene.client)
-    want, _ = sim.model.pybullet_base_com_pose()
+    want, _ = pybullet_base_com_pose(sim.model)
     np.testing.assert_allclose(pos, want, atol=2e-3)
