@@ -71,7 +71,7 @@ def type_state(m: TypeModel) -> dict[str, Any]:
         "gp": m.gp.checkpoint().as_dict(),
         "window": m.window.to_dict(),
     }
-    gen = getattr(m.gp, "_restart_gen", None)  # restarts of cold refits (see report)
+    gen = getattr(m.gp, "restart_generator", None)  # restarts of cold refits
     if isinstance(gen, torch.Generator):
         entry["gp_restart_gen"] = gen.get_state()
     return entry
@@ -83,9 +83,9 @@ def type_from_state(entry: Mapping[str, Any]) -> TypeModel:
     from hgrasp_torch.policies import ContextualGaussianPolicy, RolloutWindow
 
     gp = ReturnGP.from_checkpoint(entry["gp"])
-    if "gp_restart_gen" in entry and isinstance(getattr(gp, "_restart_gen", None),
+    if "gp_restart_gen" in entry and isinstance(getattr(gp, "restart_generator", None),
                                                 torch.Generator):
-        gp._restart_gen.set_state(entry["gp_restart_gen"])
+        gp.restart_generator.set_state(entry["gp_restart_gen"])
     return TypeModel(ContextualGaussianPolicy.from_dict(entry["policy"]), gp,
                      RolloutWindow.from_dict(entry["window"]))
 

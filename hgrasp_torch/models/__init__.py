@@ -1,13 +1,15 @@
 """Return models: one exact GP per grasp type and the uncertain-input predictive layer.
 
 - :class:`ReturnGP` — exact SE-kernel GP over ``z = [theta, s]`` (eq. 11-13), a BoTorch model,
-  with warm-started refits and checkpoints.
+  with warm-started refits and checkpoints; :mod:`~hgrasp_torch.models.fit` fits its
+  hyperparameters (:class:`FitReport`).
 - :func:`moment_match` / :meth:`ReturnGP.predict_uncertain` — mean and variance of the return
   under ``z ~ N(mu_z, Sigma_z)`` by exact moment matching (eq. 14-19).
 - :class:`UncertainInputModel` / :class:`GraspTypeReturnModel` — BoTorch models whose
   ``posterior(X)`` is that moment-matched Gaussian (one grasp type / all grasp types).
 """
 
+from hgrasp_torch.models.fit import FitReport
 from hgrasp_torch.models.moment_matching import (
     SEGPStats,
     UncertainMoments,
@@ -16,7 +18,6 @@ from hgrasp_torch.models.moment_matching import (
     moment_parts,
 )
 from hgrasp_torch.models.return_gp import (
-    FitReport,
     GPHyperparameters,
     ReturnGP,
     ReturnGPCheckpoint,

@@ -31,17 +31,11 @@ Normalisation, and why warm starts stay valid
 
 Fitting
     :meth:`ReturnGP.fit` minimises the negative log marginal likelihood per datum (plus
-    priors) with SciPy's L-BFGS-B on the raw (unconstrained) GPyTorch parameters. The
-    objective is the same number GPyTorch's ``ExactMarginalLogLikelihood`` computes, written
-    out with one Cholesky factor so that an evaluation costs about a millisecond at
-    ``n = 400``. A warm fit starts from the current hyperparameters (``warm_maxiter``
-    iterations); it is accepted unless it failed or its loss is worse than the loss at the
-    default initialisation by more than ``poor_fit_tol``, in which case a cold fit with
-    ``restarts`` random restarts runs. Cholesky failures escalate a diagonal jitter
-    (``1e-8`` .. ``1e-2`` of the mean diagonal); non-finite losses are rejected by the line
-    search; any failure that survives all of that restores the previous hyperparameters and
-    is recorded in the returned :class:`FitReport` (and :attr:`ReturnGP.fit_history`) —
-    a bad fit never raises.
+    priors) with SciPy's L-BFGS-B on the raw (unconstrained) GPyTorch parameters, warm from
+    the current hyperparameters or cold from several starts; the engine is
+    :mod:`hgrasp_torch.models.fit`. A bad fit never raises: it keeps the previous
+    hyperparameters and says so in the returned :class:`~hgrasp_torch.models.fit.FitReport`
+    (and :attr:`ReturnGP.fit_history`).
 
 Growing data sets
     Up to ``full_refit_until`` points (500 by default: every run of a few hundred trials)
@@ -68,10 +62,9 @@ Example:
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import math
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal, NamedTuple
 
@@ -91,7 +84,6 @@ from gpytorch.means import ConstantMean, ZeroMean
 from gpytorch.models import ExactGP
 from gpytorch.priors import GammaPrior, LogNormalPrior
 from linear_operator.utils.errors import NotPSDError as LinearOperatorNotPSDError
-from scipy.optimize import minimize
 from torch import Tensor
 
 from hgrasp_torch.exceptions import ConfigError, InputError, ShapeError
@@ -100,6 +92,12 @@ from hgrasp_torch.models._checks import (
     check_covariance,
     check_finite,
     check_last_dim,
+)
+from hgrasp_torch.models.fit import (
+    FitReport,
+    cholesky_with_jitter,
+    fit_hyperparameters,
+    single_torch_thread,
 )
 from hgrasp_torch.models.moment_matching import (
     SEGPStats,
@@ -113,37 +111,10 @@ __all__ = [
     "ReturnGP",
     "ReturnGPConfig",
     "ReturnGPCheckpoint",
-    "FitReport",
     "GPHyperparameters",
 ]
 
 _DTYPE = torch.float64
-_JITTERS = (0.0, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
-_LOG2PI = math.log(2.0 * math.pi)
-
-
-@contextlib.contextmanager
-def _single_torch_thread() -> Iterator[None]:
-    """Runs the block with one torch intra-op thread, then restores the previous count.
-
-    SciPy's L-BFGS-B step runs between torch calls; with several OpenMP threads, torch's
-    idle threads spin and starve it (measured 10x slower fits on 2 cores). The GP matrices
-    (n <= a few thousand) gain little from threads anyway.
-    """
-    old = torch.get_num_threads()
-    if old > 1:
-        torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        if old > 1:
-            torch.set_num_threads(old)
-
-
-class _CholeskyFailure(RuntimeError):
-    """The kernel matrix stayed indefinite after every jitter level."""
-
-
 @dataclass(frozen=True)
 class ReturnGPConfig:
     """Options of a :class:`ReturnGP` (see its docstring for their meaning).
@@ -209,32 +180,6 @@ class ReturnGPConfig:
 
 
 @dataclass(frozen=True)
-class FitReport:
-    """What one :meth:`ReturnGP.fit` did.
-
-    Attributes:
-        success: True if new hyperparameters were accepted; False if the previous ones were
-            kept (``message`` says why).
-        mode: ``"warm"``, ``"cold"``, ``"warm+cold"`` (warm was poor or failed) or ``"kept"``.
-        n_iterations: L-BFGS iterations, summed over all starts.
-        n_evaluations: loss-and-gradient evaluations, summed over all starts.
-        loss: final negative log marginal likelihood (+ log prior) per datum, standardised.
-        n_train: number of training points.
-        message: the optimiser's or the failure's explanation.
-        jitter: diagonal jitter the final kernel matrix needed (0 when none).
-    """
-
-    success: bool
-    mode: str
-    n_iterations: int
-    n_evaluations: int
-    loss: float
-    n_train: int
-    message: str = ""
-    jitter: float = 0.0
-
-
-@dataclass(frozen=True)
 class GPHyperparameters:
     """Hyperparameters in raw (un-normalised) units.
 
@@ -296,17 +241,6 @@ class ReturnGPCheckpoint:
             fitted=bool(data.get("fitted", False)),
             n_at_fit=None if data.get("n_at_fit") is None else int(data["n_at_fit"]),
         )
-
-
-@dataclass
-class _OptResult:
-    x: np.ndarray
-    loss: float
-    nit: int
-    nfev: int
-    ok: bool
-    message: str
-    jitter: float = 0.0
 
 
 @dataclass
@@ -464,11 +398,10 @@ class ReturnGP(ExactGP, GPyTorchModel):
         self._stats_cache: SEGPStats | None = None
         self._factors: _Factors | None = None
         self._n_at_fit = int(z.shape[0])
-        self._jitter = 0.0
         self._ls0: float | None = None
         self._restart_gen = torch.Generator().manual_seed(int(config.seed))
         self.to(_DTYPE)
-        self._set_vector(self._default_start())
+        self.set_raw_vector(self.default_start())
 
     def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> ReturnGP:
         """Honours device moves and casts to float64, ignores casts to any other float dtype.
@@ -520,7 +453,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
             ls = self.covar_module.base_kernel.lengthscale.reshape(-1).to(_DTYPE)
             ls = ls.expand(self.dim) * self.x_scale
             ys2 = float(self.y_std.square())
-            c = float(self._constant()) * float(self.y_std) + float(self.y_mean)
+            c = float(self.normalised_constant()) * float(self.y_std) + float(self.y_mean)
             return GPHyperparameters(
                 lengthscale=ls.clone(),
                 outputscale=float(self.covar_module.outputscale) * ys2,
@@ -554,7 +487,8 @@ class ReturnGP(ExactGP, GPyTorchModel):
             y_std = torch.ones((), dtype=_DTYPE)
         return _Normalisation(lo, scale, y_mean, y_std)
 
-    def _constant(self) -> Tensor:
+    def normalised_constant(self) -> Tensor:
+        """The prior mean in standardised units (0 for the zero mean)."""
         if isinstance(self.mean_module, ConstantMean):
             return self.mean_module.constant.reshape(())
         return torch.zeros((), dtype=_DTYPE)
@@ -572,7 +506,8 @@ class ReturnGP(ExactGP, GPyTorchModel):
             s2 = float((self.y_std / norm.y_std).square())
             os_ = self.covar_module.outputscale.detach() * s2
             noise = self.likelihood.noise.detach() * s2
-            c_new = (self._constant() * self.y_std + self.y_mean - norm.y_mean) / norm.y_std
+            c_new = ((self.normalised_constant() * self.y_std + self.y_mean - norm.y_mean)
+                     / norm.y_std)
             kern.lengthscale = ls.clamp_min(1.0001e-4)
             self.covar_module.outputscale = os_.clamp_min(1.0001e-6)
             self.likelihood.noise = noise.clamp_min(self.config.noise_floor * 1.0001)
@@ -584,17 +519,20 @@ class ReturnGP(ExactGP, GPyTorchModel):
             self.y_std.copy_(norm.y_std)
 
     # ------------------------------------------------------------------ parameter vector
-    def _opt_params(self) -> list[torch.nn.Parameter]:
+    def raw_parameters(self) -> list[torch.nn.Parameter]:
+        """The raw (unconstrained) GPyTorch parameters a fit optimises, in name order."""
         return [p for _, p in sorted(self.named_parameters(), key=lambda kv: kv[0])]
 
-    def _get_vector(self) -> np.ndarray:
-        return torch.cat([p.detach().reshape(-1) for p in self._opt_params()]).cpu().numpy()
+    def raw_vector(self) -> np.ndarray:
+        """:meth:`raw_parameters` as one vector."""
+        return torch.cat([p.detach().reshape(-1) for p in self.raw_parameters()]).cpu().numpy()
 
-    def _set_vector(self, vec: np.ndarray | Tensor) -> None:
+    def set_raw_vector(self, vec: np.ndarray | Tensor) -> None:
+        """Sets :meth:`raw_parameters` from one vector (and drops the cached factors)."""
         v = torch.as_tensor(vec, dtype=_DTYPE)
         i = 0
         with torch.no_grad():
-            for p in self._opt_params():
+            for p in self.raw_parameters():
                 k = p.numel()
                 p.copy_(v[i:i + k].reshape(p.shape).to(p))
                 i += k
@@ -626,33 +564,41 @@ class ReturnGP(ExactGP, GPyTorchModel):
             return 0.5 * math.sqrt(self.dim)
         return float(vals.median().clamp(0.05, 10.0 * math.sqrt(self.dim)))
 
-    def _default_start(self, refresh: bool = False) -> np.ndarray:
-        """Median-heuristic lengthscale, unit outputscale, noise 1e-2 (median cached between
-        cold fits: a warm refit's sanity check must stay cheap)."""
-        saved = self._get_vector()
+    def default_start(self, refresh: bool = False) -> np.ndarray:
+        """A fit's default start as a raw vector: median-heuristic lengthscale, unit
+        outputscale, noise 1e-2 (the median cached between cold fits, ``refresh`` recomputes
+        it: a warm refit's sanity check must stay cheap)."""
+        saved = self.raw_vector()
         if refresh or self._ls0 is None:
             self._ls0 = self._median_lengthscale()
         ls = torch.full((self.dim if self.config.ard else 1,), self._ls0, dtype=_DTYPE)
         self._set_natural(ls, 1.0, 1e-2, 0.0)
-        out = self._get_vector()
-        self._set_vector(saved)
+        out = self.raw_vector()
+        self.set_raw_vector(saved)
         return out
 
-    def _random_start(self) -> np.ndarray:
+    def random_start(self) -> np.ndarray:
+        """A cold fit's random start as a raw vector, drawn from :attr:`restart_generator`."""
         g = self._restart_gen
-        saved = self._get_vector()
+        saved = self.raw_vector()
         k = self.dim if self.config.ard else 1
         ls = self._median_lengthscale() * torch.exp(
             torch.rand(k, generator=g, dtype=_DTYPE) * 3.0 - 1.5)
         noise = 10.0 ** float(torch.rand((), generator=g, dtype=_DTYPE) * 3.5 - 4.0)
         os_ = 10.0 ** float(torch.rand((), generator=g, dtype=_DTYPE) - 0.5)
         self._set_natural(ls, os_, noise, 0.0)
-        out = self._get_vector()
-        self._set_vector(saved)
+        out = self.raw_vector()
+        self.set_raw_vector(saved)
         return out
 
-    # ------------------------------------------------------------------ objective
-    def _kernel_matrix(self) -> Tensor:
+    @property
+    def restart_generator(self) -> torch.Generator:
+        """The generator of cold fits' random starts (its state is part of a checkpoint of
+        the learner)."""
+        return self._restart_gen
+
+    # ------------------------------------------------------------------ kernel matrix
+    def noisy_kernel_matrix(self) -> Tensor:
         """``n x n`` noisy kernel matrix ``K + s2 I`` in normalised units (differentiable)."""
         x = self.train_inputs[0]
         ls = self.covar_module.base_kernel.lengthscale.reshape(1, -1)
@@ -664,147 +610,6 @@ class ReturnGP(ExactGP, GPyTorchModel):
         dist = dist.clamp_min(0.0) * (1.0 - eye)
         k = self.covar_module.outputscale * torch.exp(-0.5 * dist)
         return k + self.likelihood.noise.reshape(()) * eye
-
-    @staticmethod
-    def _cholesky(a: Tensor) -> tuple[Tensor, float]:
-        """Cholesky factor with jitter escalation; raises :class:`_CholeskyFailure`."""
-        scale = float(torch.diagonal(a).detach().mean().abs()) or 1.0
-        eye = torch.eye(a.shape[0], dtype=a.dtype)
-        for rel in _JITTERS:
-            jit = rel * scale
-            chol, info = torch.linalg.cholesky_ex(a + jit * eye if jit else a)
-            if int(info) == 0 and bool(torch.isfinite(torch.diagonal(chol)).all()):
-                return chol, jit
-        raise _CholeskyFailure(
-            f"kernel matrix not positive definite even with jitter {_JITTERS[-1]:g} x mean diag"
-        )
-
-    def _neg_mll(self) -> Tensor:
-        """Negative log marginal likelihood plus log priors, per datum (standardised units).
-
-        Equal to ``-ExactMarginalLogLikelihood(likelihood, model)(model(X), y)`` of GPyTorch.
-        """
-        y = self.train_targets
-        n = y.shape[0]
-        a = self._kernel_matrix()
-        chol, self._jitter = self._cholesky(a)
-        r = (y - self._constant()).unsqueeze(-1)
-        alpha = torch.cholesky_solve(r, chol)
-        loglik = (-0.5 * (r * alpha).sum() - torch.log(torch.diagonal(chol)).sum()
-                  - 0.5 * n * _LOG2PI)
-        for _, module, prior, closure, _ in self.named_priors():
-            loglik = loglik + prior.log_prob(closure(module)).sum()
-        return -loglik / n
-
-    def _loss_and_grad(self) -> tuple[float, np.ndarray]:
-        """:meth:`_neg_mll` and its gradient w.r.t. the raw parameter vector.
-
-        The kernel-matrix part of the gradient is analytic,
-        ``d(-loglik)/dA = (A^-1 - alpha alpha^T) / 2`` contracted with ``dA/dtheta`` for the
-        lengthscale(s), outputscale, noise and constant; autograd handles only the cheap
-        constraint transforms and priors. About 4x cheaper than back-propagating through
-        the Cholesky factorisation. For the model this class builds, the constraint
-        transforms and priors are in closed form as well (:func:`_closed_form_spec`; measured
-        2.7 against 3.9 ms an evaluation at 20-40 points, on a loaded machine).
-        """
-        params = self._opt_params()
-        for p in params:
-            p.grad = None
-        kern = self.covar_module.base_kernel
-        fast = _closed_form_spec(self)  # read at every call: the model may have changed
-        with torch.set_grad_enabled(fast is None):
-            ls_t = kern.lengthscale.reshape(-1)
-            sf2_t = self.covar_module.outputscale.reshape(())
-            noise_t = self.likelihood.noise.reshape(())
-            c_t = self._constant()
-        y = self.train_targets
-        n = y.shape[0]
-        with torch.no_grad():
-            x = self.train_inputs[0]
-            xc = x - x.mean(0, keepdim=True)
-            ls, sf2, noise = ls_t.detach(), sf2_t.detach(), noise_t.detach()
-            xs = xc / ls
-            sq = xs.square().sum(-1)
-            dist = (sq.unsqueeze(-1) + sq.unsqueeze(-2) - 2.0 * xs @ xs.transpose(-2, -1))
-            dist.clamp_min_(0.0).fill_diagonal_(0.0)
-            kse = torch.exp(-0.5 * dist).mul_(sf2)
-            a = kse.clone()
-            a.diagonal().add_(noise)
-            chol, self._jitter = self._cholesky(a)
-            r = (y - c_t.detach()).unsqueeze(-1)
-            kinv = torch.cholesky_inverse(chol)
-            alpha = kinv @ r
-            data_loss = (0.5 * (r * alpha).sum() + torch.log(torch.diagonal(chol)).sum()
-                         + 0.5 * n * _LOG2PI)
-            w = kinv.sub_(alpha @ alpha.transpose(-2, -1))  # A^-1 - alpha alpha^T
-            g_noise = 0.5 * torch.diagonal(w).sum()
-            pmat = w.mul_(kse)
-            g_sf2 = 0.5 * pmat.sum() / sf2
-            srow = pmat.sum(1)
-            tk = 2.0 * (srow @ xc.square()) - 2.0 * (xc * (pmat @ xc)).sum(0)  # d
-            g_ls = 0.5 * tk / ls.pow(3) if ls.numel() > 1 else (0.5 * tk / ls.pow(3)).sum(
-                ).reshape(1)
-            g_c = -alpha.sum()
-        if fast is not None:
-            # the constraint transforms and the priors in closed form too: no autograd
-            return _closed_form_finish(self, fast, float(data_loss), n,
-                                       (g_ls, g_sf2, g_noise), g_c)
-        surrogate = ((ls_t * g_ls).sum() + sf2_t * g_sf2 + noise_t * g_noise) / n
-        if isinstance(self.mean_module, ConstantMean):
-            surrogate = surrogate + c_t * g_c / n
-        logprior = torch.zeros((), dtype=_DTYPE)
-        for _, module, prior, closure, _ in self.named_priors():
-            logprior = logprior + prior.log_prob(closure(module)).sum()
-        (surrogate - logprior / n).backward()
-        val = float(data_loss) / n - float(logprior.detach()) / n
-        grad = torch.cat([
-            (p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
-            for p in params]).cpu().numpy()
-        for p in params:
-            p.grad = None
-        return val, grad
-
-    def _loss_at(self, vec: np.ndarray) -> float:
-        saved = self._get_vector()
-        try:
-            self._set_vector(vec)
-            with torch.no_grad():
-                val = float(self._neg_mll())
-        except _CholeskyFailure:
-            val = math.inf
-        finally:
-            self._set_vector(saved)
-        return val if math.isfinite(val) else math.inf
-
-    def _optimize(self, x0: np.ndarray, maxiter: int, ftol: float = 2.2e-9) -> _OptResult:
-        params = self._opt_params()
-        best = {"loss": math.inf, "x": x0.copy(), "jitter": 0.0}
-
-        def fun(vec: np.ndarray) -> tuple[float, np.ndarray]:
-            self._set_vector(vec)
-            try:
-                val, grad = self._loss_and_grad()
-            except _CholeskyFailure:
-                return 1e10, np.zeros_like(vec)
-            if not (math.isfinite(val) and np.all(np.isfinite(grad))):
-                return 1e10, np.zeros_like(vec)
-            if val < best["loss"]:
-                best["loss"], best["x"], best["jitter"] = val, vec.copy(), self._jitter
-            return val, grad
-
-        try:
-            with _single_torch_thread():
-                res = minimize(fun, x0, jac=True, method="L-BFGS-B",
-                               options={"maxiter": int(maxiter), "gtol": 1e-6, "ftol": ftol})
-            nit, nfev, msg = int(res.nit), int(res.nfev), str(res.message)
-        except (RuntimeError, ValueError, FloatingPointError) as exc:
-            nit, nfev, msg = 0, 0, f"optimiser raised {type(exc).__name__}: {exc}"
-        finally:
-            for p in params:
-                p.grad = None
-        ok = math.isfinite(best["loss"]) and best["loss"] < 1e9
-        self._set_vector(best["x"])
-        return _OptResult(best["x"], best["loss"], nit, nfev, ok, msg, best["jitter"])
 
     # ------------------------------------------------------------------ fitting
     def fit(self, mode: Literal["auto", "warm", "cold"] = "auto") -> FitReport:
@@ -822,52 +627,13 @@ class ReturnGP(ExactGP, GPyTorchModel):
             raise ConfigError(f"mode must be 'auto', 'warm' or 'cold'; got {mode!r}.")
         if mode == "auto":
             mode = "warm" if self._fitted else "cold"
-        with _single_torch_thread():
-            report = self._fit(mode)
-        self.fit_history.append(report)
-        return report
-
-    def _fit(self, mode: str) -> FitReport:
         self._n_at_fit = self.n_train
-        previous = self._get_vector()
-        was_training = self.training
-        self.train()
-        nit = nfev = 0
-        try:
-            results: list[_OptResult] = []
-            used = mode
-            if mode == "warm":
-                warm = self._optimize(previous, self.config.warm_maxiter, self.config.warm_ftol)
-                nit, nfev = warm.nit, warm.nfev
-                results.append(warm)
-                ref = self._loss_at(self._default_start())
-                nfev += 1
-                if not warm.ok or warm.loss > ref + self.config.poor_fit_tol:
-                    used = "warm+cold"
-            if used != "warm":
-                starts = [self._default_start(refresh=True)] + [
-                    self._random_start() for _ in range(self.config.restarts)]
-                for x0 in starts:
-                    res = self._optimize(x0, self.config.cold_maxiter)
-                    nit += res.nit
-                    nfev += res.nfev
-                    results.append(res)
-            good = [r for r in results if r.ok]
-            if not good:
-                raise RuntimeError("; ".join(r.message for r in results) or "no start succeeded")
-            best = min(good, key=lambda r: r.loss)
-            self._set_vector(best.x)
+        with single_torch_thread():
+            report = fit_hyperparameters(self, mode)
+        if report.success:
             self._fitted = True
-            report = FitReport(True, used, nit, nfev, float(best.loss), self.n_train,
-                               best.message, best.jitter)
-        except Exception as exc:  # a bad fit must never stop a learning run
-            self._set_vector(previous)
-            report = FitReport(False, "kept", nit, nfev, self._loss_at(previous), self.n_train,
-                               f"fit failed, previous hyperparameters kept: "
-                               f"{type(exc).__name__}: {exc}")
-        finally:
-            self.train(was_training)
-            self._clear_cache()
+        self._clear_cache()
+        self.fit_history.append(report)
         return report
 
     def condition_on(self, Z: Tensor, R: Tensor, refit: bool = True) -> FitReport | None:
@@ -1002,7 +768,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
 
     def gp_stats(self) -> SEGPStats:
         """Detached float64 statistics for moment matching (cached per hyperparameters/data)."""
-        key = torch.cat([torch.as_tensor(self._get_vector(), dtype=_DTYPE),
+        key = torch.cat([torch.as_tensor(self.raw_vector(), dtype=_DTYPE),
                          torch.tensor([float(self.n_train)], dtype=_DTYPE)])
         if self._stats_cache is not None and self._stats_key is not None and torch.equal(
                 key, self._stats_key):
@@ -1010,12 +776,12 @@ class ReturnGP(ExactGP, GPyTorchModel):
         with torch.no_grad():
             factors = self._extended_factors(key[:-1])
             if factors is None:
-                a_mat = self._kernel_matrix().to(_DTYPE)
-                chol, jit = self._cholesky(a_mat)
+                a_mat = self.noisy_kernel_matrix().to(_DTYPE)
+                chol, jit = cholesky_with_jitter(a_mat)
                 factors = _Factors(key[:-1].clone(), chol, torch.cholesky_inverse(chol), jit)
             self._factors = factors
             chol, kinv, jit = factors.chol, factors.kinv, factors.jitter
-            c = self._constant().to(_DTYPE)
+            c = self.normalised_constant().to(_DTYPE)
             beta = kinv @ (self.train_targets - c) if factors.extended else torch.cholesky_solve(
                 (self.train_targets - c).unsqueeze(-1), chol).squeeze(-1)
             ls = self.covar_module.base_kernel.lengthscale.reshape(-1).to(_DTYPE)
@@ -1164,105 +930,3 @@ class ReturnGP(ExactGP, GPyTorchModel):
         gp._fitted = ckpt.fitted
         gp._n_at_fit = gp.n_train if ckpt.n_at_fit is None else int(ckpt.n_at_fit)
         return gp
-
-
-def _softplus_greater_than(constraint: Any) -> float | None:
-    """The lower bound of a GPyTorch ``GreaterThan`` that is ``softplus(raw) + bound``."""
-    t = getattr(constraint, "_transform", None)
-    if type(constraint) is not GreaterThan or not isinstance(t, torch.nn.Softplus):
-        return None
-    if t.beta != 1 or not constraint.enforced:
-        return None
-    return float(constraint.lower_bound)
-
-
-def _log_density_and_slope(prior: Any) -> Any:
-    """``x -> (sum log p(x), d log p / dx)`` of a log-normal or gamma prior; else None."""
-    if type(prior) is LogNormalPrior:
-        # torch.distributions.Normal's own arithmetic: log(scale) and scale**2 in the
-        # parameters' dtype (float32 for GPyTorch's priors), so the value is the same
-        mu = float(prior.loc)
-        var = float(prior.scale**2)
-        const = -float(prior.scale.log()) - math.log(math.sqrt(2 * math.pi))
-
-        def lognormal(x: Tensor) -> tuple[float, Tensor]:
-            lx = torch.log(x)
-            dev = lx - mu
-            return (float((const - dev.square() / (2 * var) - lx).sum()),
-                    (-1.0 - dev / var) / x)
-
-        return lognormal
-    if type(prior) is GammaPrior:
-        a, b = float(prior.concentration), float(prior.rate)
-        const = a * math.log(b) - math.lgamma(a)
-
-        def gamma(x: Tensor) -> tuple[float, Tensor]:
-            return float((const + (a - 1) * torch.log(x) - b * x).sum()), (a - 1) / x - b
-
-        return gamma
-    return None
-
-
-#: torch.nn.Softplus(beta=1, threshold=20): identity above its threshold
-_SOFTPLUS_THRESHOLD = 20.0
-
-
-class _ClosedForm(NamedTuple):
-    bounds: tuple[float, float, float]  # lengthscale, outputscale, noise lower bounds
-    priors: tuple[Any, Any, Any]  # their log densities and slopes (or None)
-    constant: bool  # a constant mean (its raw parameter last)
-
-
-def _closed_form_spec(gp: ReturnGP) -> _ClosedForm | None:
-    """What :meth:`ReturnGP._loss_and_grad` needs to finish without autograd, for the model
-    the class builds (softplus ``GreaterThan`` constraints; log-normal or gamma priors on
-    lengthscale, outputscale and noise, or none); ``None`` for any other structure (a
-    user's own prior or constraint), which keeps the autograd path."""
-    kern = gp.covar_module.base_kernel
-    noise_covar = gp.likelihood.noise_covar
-    names = [n for n, _ in sorted(gp.named_parameters(), key=lambda kv: kv[0])]
-    constant = isinstance(gp.mean_module, ConstantMean)
-    expected = ["covar_module.base_kernel.raw_lengthscale", "covar_module.raw_outputscale",
-                "likelihood.noise_covar.raw_noise"] + (["mean_module.raw_constant"] if constant
-                                                       else [])
-    if names != expected or not isinstance(gp.mean_module, ConstantMean | ZeroMean):
-        return None
-    constraints = (kern.raw_lengthscale_constraint, gp.covar_module.raw_outputscale_constraint,
-                   noise_covar.raw_noise_constraint)
-    bounds = [_softplus_greater_than(c) for c in constraints]
-    if any(b is None for b in bounds) or any(
-            float(c._transform.threshold) != _SOFTPLUS_THRESHOLD for c in constraints):
-        return None
-    slots = {"covar_module.base_kernel.lengthscale_prior": 0,
-             "covar_module.outputscale_prior": 1, "likelihood.noise_covar.noise_prior": 2}
-    priors: list[Any] = [None, None, None]
-    for name, _, prior, _, _ in gp.named_priors():
-        fn = _log_density_and_slope(prior)
-        if name not in slots or fn is None or priors[slots[name]] is not None:
-            return None
-        priors[slots[name]] = fn
-    return _ClosedForm(tuple(bounds), tuple(priors), constant)  # type: ignore[arg-type]
-
-
-def _closed_form_finish(gp: ReturnGP, spec: _ClosedForm, data_loss: float, n: int,
-                        g_natural: tuple[Tensor, Tensor, Tensor], g_c: Tensor
-                        ) -> tuple[float, np.ndarray]:
-    """Value and raw-parameter gradient from the data term's natural-parameter gradients:
-    the priors' terms and the softplus chain rule, at ``gp``'s current parameters."""
-    raws = (gp.covar_module.base_kernel.raw_lengthscale.detach().reshape(-1),
-            gp.covar_module.raw_outputscale.detach().reshape(-1),
-            gp.likelihood.noise_covar.raw_noise.detach().reshape(-1))
-    grads, logprior = [], 0.0
-    for raw, bound, prior, g in zip(raws, spec.bounds, spec.priors, g_natural, strict=True):
-        above = raw > _SOFTPLUS_THRESHOLD
-        soft = torch.where(above, raw, torch.nn.functional.softplus(raw))
-        slope = torch.where(above, torch.ones_like(raw), torch.sigmoid(raw))
-        d_nat = g.reshape(-1) / n
-        if prior is not None:
-            lp, dlp = prior(soft + bound)
-            logprior += lp
-            d_nat = d_nat - dlp / n
-        grads.append(d_nat * slope)
-    if spec.constant:
-        grads.append(g_c.reshape(-1) / n)
-    return data_loss / n - logprior / n, torch.cat(grads).cpu().numpy()
