@@ -21,6 +21,7 @@ import time
 import pybullet as p
 import torch
 
+from hgrasp_torch.geometry import quat_multiply
 from hgrasp_torch.kinematics import (
     BoxSDF,
     PointCloudSDF,
@@ -33,7 +34,6 @@ from hgrasp_torch.kinematics import (
     table_sdf,
 )
 from hgrasp_torch.kinematics.collision import SceneCollisionCost
-from hgrasp_torch.kinematics.rotations import quat_multiply
 
 TARGET_MS = 20.0
 N_CAND, T = 60, 32

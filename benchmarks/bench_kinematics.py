@@ -27,13 +27,13 @@ import numpy as np
 import pybullet as p
 import torch
 
-from hgrasp_torch.kinematics import RobotModel, plan_grasp_motion, solve_joint_path
-from hgrasp_torch.kinematics.rotations import (
+from hgrasp_torch.geometry import (
     matrix_to_quat,
     quat_angle,
     quat_multiply,
     quat_to_matrix,
 )
+from hgrasp_torch.kinematics import RobotModel, plan_grasp_motion, solve_joint_path
 from hgrasp_torch.sim.bullet_robot import (
     load_in_pybullet,
     pybullet_joint_indices,

@@ -6,12 +6,12 @@
 - :mod:`~hgrasp_torch.kinematics.ik`: batched damped-least-squares IK of the arm
   (:class:`IKOptions`, :class:`IKResult`).
 - :mod:`~hgrasp_torch.kinematics.trajectory`: theta -> task path -> joint path.
-- :mod:`~hgrasp_torch.kinematics.rotations`: quaternion (w, x, y, z) helpers.
 - :mod:`~hgrasp_torch.kinematics.sdf`: signed distance functions (table, boxes, point clouds).
 - :mod:`~hgrasp_torch.kinematics.collision`: the CHOMP obstacle cost (eq. 24-25) and the
   acquisition's cost hook.
 
-Nothing here imports ``sim``, ``learning`` or ``viz`` (PyBullet included: loading a model
+Quaternion and pose maths (w, x, y, z) is :mod:`hgrasp_torch.geometry`. Nothing here
+imports ``sim``, ``learning`` or ``viz`` (PyBullet included: loading a model
 into PyBullet is :mod:`hgrasp_torch.sim.bullet_robot`).
 """
 

@@ -40,8 +40,8 @@ from torch import Tensor
 
 from hgrasp_torch.environment import THETA_DIM
 from hgrasp_torch.exceptions import ConfigError, NonFiniteError, ShapeError
+from hgrasp_torch.geometry import quat_to_matrix
 from hgrasp_torch.kinematics.model import RobotModel
-from hgrasp_torch.kinematics.rotations import quat_to_matrix
 from hgrasp_torch.kinematics.sdf import (
     BoxSDF,
     PointCloudSDF,

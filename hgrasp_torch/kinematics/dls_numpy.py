@@ -4,7 +4,7 @@ The grasp path of one learning trial solves batches of 1 to ~55 problems with 7 
 torch spends its time on per-operation dispatch, not arithmetic (cProfile: ~1.5 ms per DLS
 iteration, of which a few microseconds are flops). These kernels are the same math as
 :meth:`RobotModel.arm_kinematics <hgrasp_torch.kinematics.model.RobotModel.arm_kinematics>`,
-:func:`~hgrasp_torch.kinematics.rotations.rotation_error` and
+:func:`~hgrasp_torch.geometry.rotation_error` and
 :func:`~hgrasp_torch.kinematics.ik.dls` in NumPy float64,
 without autograd: the same formulas in the same order (results agree to rounding), the same
 damping switch, step limit, joint clamping and early stop.
@@ -91,7 +91,7 @@ class ArmChainNP:
 
 
 def rotation_error_np(r_target: np.ndarray, r_current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`~hgrasp_torch.kinematics.rotations.rotation_error` for ``N x 3 x 3`` arrays."""
+    """:func:`~hgrasp_torch.geometry.rotation_error` for ``N x 3 x 3`` arrays."""
     re = r_target @ r_current.transpose(0, 2, 1)
     v = 0.5 * (re[:, _I2, _I1] - re[:, _I1, _I2])  # (re21 - re12, re02 - re20, re10 - re01) / 2
     s = np.sqrt(np.einsum("ni,ni->n", v, v))

@@ -20,8 +20,8 @@ import torch
 from torch import Tensor
 
 from hgrasp_torch.exceptions import ConfigError, KinematicsError, ShapeError, UnreachableError
+from hgrasp_torch.geometry import pose_to_matrix, quat_normalize, rotation_error
 from hgrasp_torch.kinematics.dls_numpy import DAMPING_SWITCH, dls_np, rotation_error_np
-from hgrasp_torch.kinematics.rotations import pose_to_matrix, quat_normalize, rotation_error
 
 if TYPE_CHECKING:
     from hgrasp_torch.kinematics.model import RobotModel

@@ -41,15 +41,15 @@ from hgrasp_torch.exceptions import (
     NonFiniteError,
     ShapeError,
 )
-from hgrasp_torch.kinematics.dls_numpy import ArmChainNP
-from hgrasp_torch.kinematics.ik import IKOptions, IKResult, ik_strict, solve_ik
-from hgrasp_torch.kinematics.robot import DEFAULT_ROBOT, RobotDescription
-from hgrasp_torch.kinematics.rotations import (
+from hgrasp_torch.geometry import (
     matrix_to_quat,
     pose_to_matrix,
     quat_normalize,
     rotation_error,
 )
+from hgrasp_torch.kinematics.dls_numpy import ArmChainNP
+from hgrasp_torch.kinematics.ik import IKOptions, IKResult, ik_strict, solve_ik
+from hgrasp_torch.kinematics.robot import DEFAULT_ROBOT, RobotDescription
 
 __all__ = ["RobotModel", "urdf_origin_matrix"]
 

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from hgrasp_torch.exceptions import ConfigError, NonFiniteError, PointCloudError, ShapeError
-from hgrasp_torch.kinematics.rotations import quat_normalize, quat_to_matrix
+from hgrasp_torch.geometry import quat_normalize, quat_to_matrix
 
 __all__ = [
     "SignedDistance",

@@ -34,15 +34,15 @@ from torch import Tensor
 
 from hgrasp_torch.environment import THETA_DIM
 from hgrasp_torch.exceptions import ConfigError, NonFiniteError, ShapeError
-from hgrasp_torch.kinematics.dls_numpy import dls_np, rotation_error_np
-from hgrasp_torch.kinematics.ik import IKOptions, dls, use_numpy
-from hgrasp_torch.kinematics.model import RobotModel
-from hgrasp_torch.kinematics.rotations import (
+from hgrasp_torch.geometry import (
     pose_to_matrix,
     quat_normalize,
     quat_slerp,
     rotation_error,
 )
+from hgrasp_torch.kinematics.dls_numpy import dls_np, rotation_error_np
+from hgrasp_torch.kinematics.ik import IKOptions, dls, use_numpy
+from hgrasp_torch.kinematics.model import RobotModel
 
 __all__ = [
     "TaskPath",

@@ -53,7 +53,6 @@ from hgrasp_torch.perception.database import (
     AddResult,
     ContactDatabase,
     ContactPatch,
-    pose_to_matrix,
 )
 from hgrasp_torch.perception.frames import CandidateFrame, make_frames, quaternion_multiply
 from hgrasp_torch.perception.icp import (
@@ -84,7 +83,6 @@ __all__ = [
     "AddResult",
     "ContactDatabase",
     "ContactPatch",
-    "pose_to_matrix",
     "GraspCandidates",
     "context_dim",
     "find_candidates_by_type",

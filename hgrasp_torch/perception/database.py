@@ -36,43 +36,13 @@ from torch import Tensor
 
 from hgrasp_torch.environment import FINGERS, GraspType
 from hgrasp_torch.exceptions import InputError, PointCloudError, RunStoreError, ShapeError
+from hgrasp_torch.geometry import pose_rotation_translation
 from hgrasp_torch.perception.cloud import as_cloud, knn
 
-__all__ = ["ContactPatch", "ContactDatabase", "AddResult", "pose_to_matrix"]
+__all__ = ["ContactPatch", "ContactDatabase", "AddResult"]
 
 _FORMAT = "hgrasp-contact-db"
 _VERSION = 1
-
-
-def pose_to_matrix(pose: Any, dtype: torch.dtype = torch.float64) -> tuple[Tensor, Tensor]:
-    """Rotation and translation of a pose.
-
-    Args:
-        pose: ``7`` vector ``[x, y, z, qw, qx, qy, qz]`` (quaternion normalised here) or a
-            ``4 x 4`` homogeneous matrix (object frame -> world).
-
-    Returns:
-        ``(R, t)``: ``3 x 3`` and ``3`` with ``world = R @ local + t``.
-    """
-    p = torch.as_tensor(pose, dtype=dtype)
-    if p.shape == (4, 4):
-        return p[:3, :3].clone(), p[:3, 3].clone()
-    if p.shape != (7,):
-        raise ShapeError(
-            f"object_pose: expected a 7-vector [x, y, z, qw, qx, qy, qz] or a 4 x 4 matrix, "
-            f"got shape {tuple(p.shape)}"
-        )
-    if not bool(torch.isfinite(p).all()) or float(p[3:].norm()) < 1e-12:
-        raise InputError(f"object_pose: expected finite values and a non-zero quaternion, got {p}")
-    w, x, y, z = (p[3:] / p[3:].norm()).unbind()
-    r = torch.stack(
-        [
-            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
-            torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
-            torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
-        ]
-    )
-    return r, p[:3].clone()
 
 
 @dataclass(frozen=True, eq=False)
@@ -240,7 +210,7 @@ class ContactDatabase:
                 )
             nrm = torch.nn.functional.normalize(nrm, dim=1)
         if object_pose is not None:
-            r, t = pose_to_matrix(object_pose)
+            r, t = pose_rotation_translation(object_pose)
             to_local = lambda x: (x - t) @ r  # noqa: E731  (R^T (x - t), row-wise)
             pts = to_local(pts)
             contacts = [to_local(c) for c in contacts]

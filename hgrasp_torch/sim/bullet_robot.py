@@ -18,8 +18,8 @@ import torch
 from torch import Tensor
 
 from hgrasp_torch.exceptions import KinematicsError, ShapeError
+from hgrasp_torch.geometry import matrix_to_quat, pose_to_matrix
 from hgrasp_torch.kinematics.model import RobotModel
-from hgrasp_torch.kinematics.rotations import matrix_to_quat, pose_to_matrix
 
 __all__ = [
     "base_pose_from_pybullet",

@@ -28,6 +28,7 @@ import numpy as np
 
 from hgrasp_torch.environment import GraspType
 from hgrasp_torch.exceptions import ConfigError
+from hgrasp_torch.geometry import matrix_to_quat_array, quat_to_matrix_array
 
 __all__ = [
     "ClosingStage",
@@ -35,42 +36,9 @@ __all__ = [
     "ObjectGeometry",
     "load_recipes",
     "scripted_theta",
-    "quat_to_matrix",
-    "matrix_to_quat",
 ]
 
 _RULES = ("pinch_from_above", "palm_on_top", "side_wrap")
-
-
-def quat_to_matrix(q: Sequence[float]) -> np.ndarray:
-    """(w, x, y, z) -> ``3 x 3`` rotation matrix."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def matrix_to_quat(r: np.ndarray) -> np.ndarray:
-    """``3 x 3`` rotation matrix -> normalised (w, x, y, z), w >= 0."""
-    m = np.asarray(r, dtype=np.float64)
-    t = np.trace(m)
-    if t > 0:
-        s = math.sqrt(t + 1.0) * 2
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
 
 
 @dataclass(frozen=True)
@@ -318,8 +286,8 @@ def scripted_theta(
         rz = _rotz(dyaw)
         palm, via = palm + dp, via + dp
         r = rz @ r
-    rt = quat_to_matrix(tool_quaternion)
+    rt = quat_to_matrix_array(tool_quaternion)
     tool_pos = palm + r @ np.asarray(tool_position, dtype=np.float64)
     via_tool = via + r @ np.asarray(tool_position, dtype=np.float64)
-    q = matrix_to_quat(r @ rt)
+    q = matrix_to_quat_array(r @ rt)
     return np.concatenate([tool_pos, via_tool, q])

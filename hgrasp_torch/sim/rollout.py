@@ -56,10 +56,11 @@ from hgrasp_torch.environment import (
     RolloutTrace,
 )
 from hgrasp_torch.exceptions import HGraspError
+from hgrasp_torch.geometry import matrix_to_quat_array, quat_to_matrix_array
 from hgrasp_torch.kinematics import TaskPath, plan_grasp_motion, solve_joint_path
 from hgrasp_torch.sim.bullet_robot import pybullet_base_com_pose
 from hgrasp_torch.sim.config import PhysicsConfig, RewardConfig, RolloutConfig
-from hgrasp_torch.sim.grasps import GraspRecipe, matrix_to_quat, quat_to_matrix
+from hgrasp_torch.sim.grasps import GraspRecipe
 from hgrasp_torch.sim.quality import grasp_quality
 from hgrasp_torch.sim.scene import Scene
 
@@ -363,10 +364,10 @@ class RolloutEngine:
         cfg, dt = self.cfg, self.physics.time_step
         pal = p.getLinkState(self.scene.robot, self.palm_link, physicsClientId=self.scene.client)
         tool = self.model.description.tool
-        r_palm = quat_to_matrix([pal[5][3], pal[5][0], pal[5][1], pal[5][2]])
+        r_palm = quat_to_matrix_array([pal[5][3], pal[5][0], pal[5][1], pal[5][2]])
         centre = np.asarray(pal[4]) + r_palm @ np.asarray(tool.position, dtype=np.float64)
         c0 = q_end[:3]
-        r0 = quat_to_matrix([q_end[6], q_end[3], q_end[4], q_end[5]])
+        r0 = quat_to_matrix_array([q_end[6], q_end[3], q_end[4], q_end[5]])
         ax, az = cfg.shake_amplitudes
         k = 0
         for s in range(0, n_shake, CONTROL_EVERY):
@@ -376,7 +377,7 @@ class RolloutEngine:
             rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
             rz = np.array([[cb, -sb, 0], [sb, cb, 0], [0, 0, 1]])
             rr = rz @ rx
-            w, x, y, z = matrix_to_quat(rr @ r0)
+            w, x, y, z = matrix_to_quat_array(rr @ r0)
             pose = np.concatenate([centre + rr @ (c0 - centre), [x, y, z, w]])
             self._command(pose, np.zeros(7), qh)
             self._step(min(CONTROL_EVERY, n_shake - s))
@@ -405,7 +406,7 @@ class RolloutEngine:
         # lying, nor by turning about the vertical)
         x, y, z, w = q
         up = (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
-        up0 = quat_to_matrix(self.scene.obj.quaternion)[2]  # at placement, (w, x, y, z)
+        up0 = quat_to_matrix_array(self.scene.obj.quaternion)[2]  # at placement, (w, x, y, z)
         cos_tilt = float(up0[0] * up[0] + up0[1] * up[1] + up0[2] * up[2])
         return pos, lin, math.acos(max(-1.0, min(1.0, cos_tilt)))
 

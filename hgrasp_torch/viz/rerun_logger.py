@@ -83,6 +83,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from hgrasp_torch.environment import GraspType
+from hgrasp_torch.geometry import quat_to_matrix_array
 from hgrasp_torch.learning.artifacts import TrialArtifacts
 
 __all__ = ["RerunTrialLogger", "open_run_recording", "review_blueprint", "TYPE_COLORS",
@@ -183,13 +184,7 @@ def _quat_inverse(q_wxyz: np.ndarray) -> np.ndarray:
 
 
 def _quat_rotate(q_wxyz: np.ndarray, v: np.ndarray) -> np.ndarray:
-    w, x, y, z = q_wxyz
-    r = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-    return v @ r.T
+    return v @ quat_to_matrix_array(q_wxyz).T
 
 
 class RerunTrialLogger:

@@ -9,13 +9,13 @@ import pytest
 import torch
 
 from hgrasp_torch.exceptions import ConfigError, NonFiniteError, ShapeError
+from hgrasp_torch.geometry import quat_multiply
 from hgrasp_torch.kinematics.collision import (
     TrajectoryCollisionCost,
     chomp_local_cost,
     chomp_obstacle_cost,
     make_cost_hook,
 )
-from hgrasp_torch.kinematics.rotations import quat_multiply
 from hgrasp_torch.kinematics.sdf import BoxSDF, UnionSDF, table_sdf
 
 DT = torch.float64

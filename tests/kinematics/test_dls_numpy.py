@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 
+from hgrasp_torch.geometry import quat_angle, quat_to_matrix, rotation_error
 from hgrasp_torch.kinematics import RobotModel, plan_grasp_motion, solve_joint_path
 from hgrasp_torch.kinematics.dls_numpy import dls_np, rotation_error_np
 from hgrasp_torch.kinematics.ik import IKOptions, dls
-from hgrasp_torch.kinematics.rotations import quat_angle, quat_to_matrix, rotation_error
 
 from .conftest import random_q
 

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from hgrasp_torch.exceptions import ConfigError, UnreachableError
+from hgrasp_torch.geometry import quat_angle
 from hgrasp_torch.kinematics import IKOptions, RobotModel
 from hgrasp_torch.kinematics.ik import solve_ik, use_numpy
-from hgrasp_torch.kinematics.rotations import quat_angle
 
 from .conftest import random_q
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from hgrasp_torch.exceptions import KinematicsError, NonFiniteError, ShapeError
-from hgrasp_torch.kinematics.rotations import quat_angle
+from hgrasp_torch.geometry import quat_angle
 
 from .conftest import random_q
 

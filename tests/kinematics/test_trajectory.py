@@ -8,12 +8,12 @@ import pytest
 import torch
 
 from hgrasp_torch.exceptions import ConfigError, NonFiniteError, ShapeError
+from hgrasp_torch.geometry import quat_angle, quat_multiply
 from hgrasp_torch.kinematics import (
     plan_grasp_motion,
     plan_joint_move,
     solve_joint_path,
 )
-from hgrasp_torch.kinematics.rotations import quat_angle, quat_multiply
 from hgrasp_torch.kinematics.trajectory import body_points_along, min_jerk, planned_tool_path
 
 from .conftest import random_q

@@ -10,7 +10,8 @@ import torch
 
 from hgrasp_torch.environment import GraspType
 from hgrasp_torch.exceptions import InputError, PointCloudError, RunStoreError
-from hgrasp_torch.perception.database import ContactDatabase, pose_to_matrix
+from hgrasp_torch.geometry import pose_rotation_translation
+from hgrasp_torch.perception.database import ContactDatabase
 
 
 def _surface_point(pts, direction):
@@ -50,7 +51,7 @@ def test_object_frame_storage_is_pose_invariant(shapes):
     db.add(GraspType.POWER, pts, contacts, object_pose=_pose(0.0, (0, 0, 0)),
            object_normals=nrm)
     pose = _pose(1.1, (0.4, -0.3, 0.0))
-    r, t = pose_to_matrix(pose)
+    r, t = pose_rotation_translation(pose)
     moved = {k: v @ r.T + t for k, v in contacts.items()}
     p2 = db.make_patch(GraspType.POWER, pts @ r.T + t, moved, object_pose=pose,
                        object_normals=nrm @ r.T)

@@ -8,8 +8,8 @@ import pybullet as p
 import pytest
 import torch
 
+from hgrasp_torch.geometry import quat_angle, quat_to_matrix
 from hgrasp_torch.kinematics import RobotModel
-from hgrasp_torch.kinematics.rotations import quat_angle, quat_to_matrix
 from hgrasp_torch.sim.bullet_robot import (
     base_pose_from_pybullet,
     load_in_pybullet,

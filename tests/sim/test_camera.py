@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from hgrasp_torch.exceptions import PointCloudError
-from hgrasp_torch.sim.grasps import quat_to_matrix
+from hgrasp_torch.geometry import quat_to_matrix_array
 
 
 def _local(obs, spec_pose):
-    r = quat_to_matrix(spec_pose[3:])
+    r = quat_to_matrix_array(spec_pose[3:])
     return (obs.points - spec_pose[:3]) @ r
 
 
@@ -30,7 +30,7 @@ def test_cloud_on_surface_and_facing_camera(sim, name: str) -> None:
     assert np.mean(np.sum(obs.normals * (cam - obs.points), axis=1) > 0) == 1.0
     # only the camera-facing side: the ray from each point to the camera never re-enters
     # the object (points on the far side would have the object in between)
-    r = quat_to_matrix(obs.object_pose[3:])
+    r = quat_to_matrix_array(obs.object_pose[3:])
     ray = (cam - obs.points) / np.linalg.norm(cam - obs.points, axis=1, keepdims=True)
     outside = np.ones(len(obs.points), dtype=bool)
     for t in (0.02, 0.04, 0.08):  # a far-side point's ray runs through the object

@@ -12,9 +12,9 @@ import torch
 
 from hgrasp_torch.environment import GraspType, Outcome
 from hgrasp_torch.exceptions import SimulationError
+from hgrasp_torch.geometry import quat_to_matrix_array
 from hgrasp_torch.sim import GraspSimulator
 from hgrasp_torch.sim.bullet_robot import pybullet_base_com_pose
-from hgrasp_torch.sim.grasps import quat_to_matrix
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +53,7 @@ def test_free_hand_grasps_its_own_objects(free_sim, grasp_type, obj) -> None:
     closing = sum(v for key, v in tm.items() if key.startswith("simulated.close"))
     t_mid = tm["simulated.settle"] + tm["simulated.approach"] + closing / 2
     k = int(np.argmin(np.abs(tr.times - t_mid)))
-    at = tr.positions[k, palm] + quat_to_matrix(tr.quaternions[k, palm]) @ np.asarray(
+    at = tr.positions[k, palm] + quat_to_matrix_array(tr.quaternions[k, palm]) @ np.asarray(
         tool.position)
     assert np.linalg.norm(at[:2] - th[:2]) < 0.005 and abs(at[2] - th[2]) < 0.02, (at, th[:3])
     c = sim.scene.client

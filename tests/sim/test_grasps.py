@@ -8,13 +8,12 @@ import yaml
 
 from hgrasp_torch.environment import GraspType
 from hgrasp_torch.exceptions import ConfigError
+from hgrasp_torch.geometry import quat_to_matrix_array
 from hgrasp_torch.kinematics import RobotDescription
 from hgrasp_torch.sim.grasps import (
     GraspRecipe,
     ObjectGeometry,
     load_recipes,
-    matrix_to_quat,
-    quat_to_matrix,
     scripted_theta,
 )
 
@@ -78,15 +77,6 @@ def test_unknown_grasp_type_in_file() -> None:
         load_recipes({"hook": _entry()}, JOINTS)
 
 
-def test_quaternion_round_trip() -> None:
-    rng = np.random.default_rng(0)
-    for _ in range(20):
-        q = rng.normal(size=4)
-        q /= np.linalg.norm(q)
-        q = q if q[0] >= 0 else -q
-        np.testing.assert_allclose(matrix_to_quat(quat_to_matrix(q)), q, atol=1e-12)
-
-
 def test_scripted_rules_place_the_palm_as_documented() -> None:
     data = yaml.safe_load(open(RobotDescription.load("iiwa_shadow").grasps_file))
     from hgrasp_torch.kinematics import RobotModel
@@ -98,7 +88,7 @@ def test_scripted_rules_place_the_palm_as_documented() -> None:
     for r in rec.values():
         th = scripted_theta(r, geo, tool_p, tool_q)
         assert th.shape == (10,)
-        rot = quat_to_matrix(th[6:])
+        rot = quat_to_matrix_array(th[6:])
         if r.approach["rule"] == "side_wrap":
             assert th[2] == pytest.approx(r.approach["palm_height"])
             np.testing.assert_allclose(rot[:, 0], [0, 0, 1], atol=1e-12)  # thumb up

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hgrasp_torch.environment import GraspType, Outcome
-from hgrasp_torch.sim.grasps import quat_to_matrix
+from hgrasp_torch.geometry import quat_to_matrix_array
 from hgrasp_torch.sim.objects import (
     ALL_OBJECTS,
     TRAINING_OBJECTS,
@@ -110,7 +110,7 @@ def wide_sim():
 def _up_in_object(q_xyzw) -> np.ndarray:
     """The world's up direction in the object's frame, from a PyBullet quaternion."""
     x, y, z, w = q_xyzw
-    return quat_to_matrix((w, x, y, z))[2]
+    return quat_to_matrix_array((w, x, y, z))[2]
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -126,7 +126,7 @@ def test_object_loads_rests_stably_and_is_seen(wide_sim, name) -> None:
         body = sim.scene.obj.body
         assert obs.object_name == name
         # placed as asked: upright with a yaw, or lying (its own z axis horizontal)
-        placed = quat_to_matrix(sim.scene.obj.quaternion)
+        placed = quat_to_matrix_array(sim.scene.obj.quaternion)
         if spec.lying:
             assert abs(placed[2, 2]) < 1e-6
         else:
