@@ -4,7 +4,9 @@ Paper Section 3.2 (Algorithm 1, eq. 4, 5, 9). Everything works on point clouds g
 tensors (``n x 3``, world frame unless stated) and follows their device.
 
 - :mod:`~hgrasp_torch.perception.cloud`       validation, normals, downsampling, outliers
-- :mod:`~hgrasp_torch.perception.icp`         batched point-to-point ICP with a spatial index
+- :mod:`~hgrasp_torch.perception.icp`         batched point-to-point ICP, coarse to fine
+- :mod:`~hgrasp_torch.perception.icp_index`   its targets' spatial index, nearest neighbours
+- :mod:`~hgrasp_torch.perception.icp_fit`     its rigid fits (Kabsch, point-to-plane)
 - :mod:`~hgrasp_torch.perception.database`    the contact database D_contact per grasp type
 - :mod:`~hgrasp_torch.perception.candidates`  Algorithm 1 and the contexts s of eq. 9
 - :mod:`~hgrasp_torch.perception.frames`      the candidate-local frame of s and theta
@@ -55,13 +57,12 @@ from hgrasp_torch.perception.database import (
     ContactPatch,
 )
 from hgrasp_torch.perception.frames import CandidateFrame, make_frames, quaternion_multiply
-from hgrasp_torch.perception.icp import (
-    ICPResult,
+from hgrasp_torch.perception.icp import ICPResult, icp
+from hgrasp_torch.perception.icp_fit import transform_points
+from hgrasp_torch.perception.icp_index import (
     TargetIndex,
     build_target_index,
-    icp,
     nearest_neighbors,
-    transform_points,
 )
 
 __all__ = [

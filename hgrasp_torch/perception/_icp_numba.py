@@ -5,8 +5,8 @@ The torch core of :mod:`hgrasp_torch.perception.icp` runs every pair of a batch 
 step with vectorised tensor operations. On a CPU, with batches of thousands of small pairs
 (Algorithm 1 screens 16-point patches), its time goes into the few hundred tensor
 operations per iteration, not into arithmetic. These kernels run the same algorithm on
-the same :class:`~hgrasp_torch.perception.icp.TargetIndex` one pair at a time in compiled
-loops: the warm-started matching (local-grid lookup, greedy steps on the k-NN graph, the
+the same :class:`~hgrasp_torch.perception.icp_index.TargetIndex` one pair at a time in
+compiled loops: the warm-started matching (local-grid lookup, greedy steps on the k-NN graph, the
 bisector-plane margins of settled pairs), Kabsch by the Newton polar iteration (with
 Horn's quaternion method where the torch core falls back to an SVD) or the linearised
 point-to-plane step, the over-relaxation and Open3D's stopping rule, step for step as in
@@ -25,8 +25,9 @@ import math
 import numpy as np
 from numba import njit
 
-# the torch core's constants (hgrasp_torch.perception.icp), repeated here because compiled
-# code reads module globals as constants; they must stay equal (the tests check)
+# the torch core's constants (hgrasp_torch.perception.icp, icp_index and icp_fit),
+# repeated here because compiled code reads module globals as constants; they must stay
+# equal (the tests check)
 _G = 5
 _G0 = 12
 _ACCEL_COS = 0.9
@@ -333,7 +334,7 @@ def _transform(x, r, t, ln, y):
 def _plane_fit(x_moved, cur, w, ln, flat, normals, r, t, rn, tn, am, bv, a_keep, b_keep, dv,
                jac, dr):
     """One linearised point-to-plane step from ``(r, t)`` into ``(rn, tn)`` (the torch
-    core's ``_plane_step``): the 6 x 6 normal equations of the inliers, ridge 1e-9 trace."""
+    core's ``point_to_plane_step``): the 6 x 6 normal equations of the inliers, ridge 1e-9 trace."""
     for i in range(6):
         bv[i] = 0.0
         for j in range(6):
@@ -375,7 +376,7 @@ def _plane_fit(x_moved, cur, w, ln, flat, normals, r, t, rn, tn, am, bv, a_keep,
 
 @njit(**_OPTS)
 def _kabsch_fit(x, cur, w, ln, flat, rn, tn, s, xk, cof, nxt, a4, v4):
-    """The rigid fit of the inlier matches into ``(rn, tn)`` (the torch core's ``_kabsch``)."""
+    """The rigid fit of the inlier matches into ``(rn, tn)`` (the torch core's ``kabsch_fit``)."""
     ws = 0.0
     mx0 = mx1 = mx2 = 0.0
     mp0 = mp1 = mp2 = 0.0
@@ -570,7 +571,7 @@ def plane_score_kernel(src, lens, rot, trans, centroid, tid, flat, nbr, coarse_l
     """Truncated point-to-plane RMSE of each moved source (``candidates._plane_score``).
 
     Each valid point of ``src[b]`` (original coordinates), moved by ``rot[b]``,
-    ``trans[b]``, is matched as :func:`~hgrasp_torch.perception.icp.nearest_neighbors`
+    ``trans[b]``, is matched as :func:`~hgrasp_torch.perception.icp_index.nearest_neighbors`
     does: from the coarse grid, by greedy descent (at most 32 steps on the full graph);
     ``target``/``target_normals`` are the target's original points and normals, whose row
     of flat index ``f`` is ``f - base[b]``.

@@ -57,13 +57,7 @@ from hgrasp_torch.environment import FINGERS, GraspType
 from hgrasp_torch.exceptions import InputError
 from hgrasp_torch.perception.cloud import as_cloud, estimate_normals, knn
 from hgrasp_torch.perception.database import ContactDatabase, ContactPatch
-from hgrasp_torch.perception.icp import (
-    build_target_index,
-    icp,
-    nearest_neighbors,
-    subsample,
-    transform_points,
-)
+from hgrasp_torch.perception.icp import icp, subsample
 from hgrasp_torch.perception.icp_backend import (
     as_f64,
     as_i64,
@@ -71,6 +65,8 @@ from hgrasp_torch.perception.icp_backend import (
     numba_kernels,
     use_numba,
 )
+from hgrasp_torch.perception.icp_fit import transform_points
+from hgrasp_torch.perception.icp_index import build_target_index, nearest_neighbors
 
 __all__ = ["GraspCandidates", "find_grasp_candidates", "find_candidates_by_type", "context_dim",
            "warm_up"]

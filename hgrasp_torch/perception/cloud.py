@@ -9,7 +9,7 @@ what came and how to fix it.
 
 Neighbourhood queries here are exact and chunked (``n x chunk`` distance blocks), which is
 fine for the clouds a depth camera gives of one object (a few thousand points); the batched
-ICP in :mod:`hgrasp_torch.perception.icp` has its own spatial index for the hot loop.
+ICP has its own spatial index for the hot loop (:mod:`hgrasp_torch.perception.icp_index`).
 """
 
 from __future__ import annotations

@@ -8,17 +8,11 @@ the moved source point and ``w_i`` rejects correspondences farther than
 stored contact patch against each of a few target subsets, so a batch may name a small set
 of ``T`` targets shared by ``B`` pairs through ``target_ids``.
 
-How the nearest neighbours are found (measured in ``benchmarks/bench_icp.py``): a dense
-``n x m`` distance matrix per pair and iteration is bandwidth-bound and about 25x too slow
-on a CPU. Instead :func:`build_target_index` prepares, once per target (and Algorithm 1
-shares each target among all patches),
-
-* a 16-nearest-neighbour graph over the target points, with each point's neighbour list
-  stored as one contiguous row ``[-2x, -2y, -2z, |p|^2]`` so a greedy step is one row gather
-  and three fused multiply-adds,
-* a small local lookup grid around every target point (``5 x 5 x 5`` cells of half the
-  target's point spacing; each cell holds the two points nearest to its centre), and
-* a coarse grid over the target's bounding box for the very first matches.
+The nearest neighbours come from a spatial index built once per target
+(:mod:`hgrasp_torch.perception.icp_index`: a k-NN graph, local lookup grids around every
+target point and a coarse grid); the rigid fits (Kabsch, point-to-plane, the rotation
+updates) are :mod:`hgrasp_torch.perception.icp_fit`; this module is the driver that
+iterates them, coarse to fine.
 
 Each iteration starts every correspondence from the previous one (warm start): one cell
 lookup in the local grid of the current match; queries that moved beyond that grid take
@@ -70,7 +64,6 @@ and compare them pair by pair.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import torch
@@ -82,31 +75,33 @@ from hgrasp_torch.perception.icp_backend import (
     numba_loop,
     use_numba,
 )
+from hgrasp_torch.perception.icp_fit import (
+    kabsch_fit,
+    log_so3,
+    point_to_plane_step,
+    rodrigues,
+    transform_points,
+)
+from hgrasp_torch.perception.icp_index import (
+    REFINE_STEPS,
+    TargetIndex,
+    brute_force_neighbors,
+    build_target_index,
+    coarse_lookup,
+    greedy_descent,
+    local_lookup,
+    squared_distances,
+)
 
-__all__ = [
-    "ICPResult",
-    "TargetIndex",
-    "build_target_index",
-    "icp",
-    "nearest_neighbors",
-    "transform_points",
-]
+__all__ = ["ICPResult", "icp", "subsample"]
 
-_K_LOCAL = 16  # neighbours considered when filling a point's local grid
-_K_GRAPH = 16  # neighbours per greedy-descent step ("exact" matching)
-_K_NEAR = 8  # neighbours per greedy-descent step ("fast" matching)
-_G = 5  # local grid cells per axis
-_LOCAL_CELL = 0.5  # local cell edge in units of the target's median point spacing
-_G0 = 12  # coarse grid cells per axis (first correspondence only)
 _FAR_STEPS = 1  # extra greedy steps (8-NN graph) for queries outside their match's local grid
 _ACCEL_COS = 0.9  # updates this aligned with the previous one are over-relaxed
 _KEEP_STEPS = 1  # greedy steps per iteration for every match of a settled pair
 _SETTLE = 0.05  # a pair settles when its RMSE changes by less than this x point spacing
-_REFINE_STEPS = 8  # the most greedy steps for the first matches
 _COARSE_POINTS = 96  # default coarse-to-fine source size of icp()
 _COARSE_TOL = 10.0  # the coarse stage stops at this x tolerance (the fine stage polishes)
 _MARGIN_EPS = 2e-3  # x point spacing, subtracted from each match's margin (rounding)
-_CHUNK = 1024
 
 
 class ICPResult(NamedTuple):
@@ -133,372 +128,6 @@ class ICPResult(NamedTuple):
     iterations: Tensor
 
 
-def transform_points(points: Tensor, rotation: Tensor, translation: Tensor) -> Tensor:
-    """Applies ``R x + t`` to batched points.
-
-    Args:
-        points: ``B x n x 3``.
-        rotation: ``B x 3 x 3``.
-        translation: ``B x 3``.
-
-    Returns:
-        ``B x n x 3``.
-    """
-    # (R X^T)^T: the same products as X R^T, but one GEMM per pair of shape 3 x 3 by 3 x n
-    # is about 2x faster than n x 3 by 3 x 3 on a CPU; the copy restores the row-major
-    # layout that the callers' reductions over the coordinates are fast on
-    out = (rotation @ points.transpose(-1, -2)).transpose(-1, -2).contiguous()
-    return out.add_(translation[..., None, :])
-
-
-@dataclass(frozen=True, eq=False)
-class TargetIndex:
-    """Spatial index over ``T`` padded target clouds, built by :func:`build_target_index`.
-
-    Coordinates are stored relative to each target's centroid (better float32 precision).
-
-    Attributes:
-        points: ``T x m x 3`` padded targets (original coordinates).
-        lengths: ``T`` valid points per target.
-        centroid: ``T x 3``.
-        flat: ``(T * m) x 3`` centred points; row ``t * m + j`` is point ``j`` of target ``t``.
-        neighbors: ``(T * m) x (1 + k)`` flat indices of each point and its k nearest
-            neighbours (self first; padded with self), ``k = 16``.
-        neighbors_near: the first ``1 + 8`` columns of ``neighbors`` ("fast" matching).
-        rows: ``(T * m) x 4 x (1 + k)``: for the points of each ``neighbors`` row,
-            ``-2x, -2y, -2z`` and ``|p|^2`` (centred coordinates), for greedy descent.
-        rows_near: the same for ``neighbors_near``.
-        local_table: ``(T * m * G^3) x 2`` flat indices of the two points nearest to each
-            local cell's centre.
-        local_inv_cell: ``T`` inverse local cell size.
-        coarse_lo: ``T x 3`` lower corner of the coarse grid (centred coordinates).
-        coarse_inv_cell: ``T x 3`` inverse coarse cell sizes.
-        coarse_table: ``(T * G0^3)`` flat index of the nearest point to each coarse cell.
-        spacing: ``T`` median nearest-neighbour distance of each target.
-        normals: ``(T * m) x 3`` unit target normals (for point-to-plane ICP), or ``None``.
-        inv_sep: ``(T * m) x (1 + k)``: ``1 / (2 |p_j - p_i|)`` for the points ``p_j`` of
-            each ``neighbors`` row ``i`` (0 for the point itself, padding and duplicates):
-            a query's distance to the bisector plane of ``p_i`` and ``p_j`` is its squared
-            distance difference times this (how far it may move with ``p_i`` staying
-            nearer).
-    """
-
-    points: Tensor
-    lengths: Tensor
-    centroid: Tensor
-    flat: Tensor
-    neighbors: Tensor
-    neighbors_near: Tensor
-    rows: Tensor
-    rows_near: Tensor
-    local_table: Tensor
-    local_inv_cell: Tensor
-    coarse_lo: Tensor
-    coarse_inv_cell: Tensor
-    coarse_table: Tensor
-    spacing: Tensor
-    normals: Tensor | None = None
-    inv_sep: Tensor | None = None
-
-    @property
-    def num_targets(self) -> int:
-        return int(self.points.shape[0])
-
-    @property
-    def device(self) -> torch.device:
-        return self.points.device
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.points.dtype
-
-
-def _rows(flat: Tensor, nbr: Tensor) -> Tensor:
-    """``[-2x, -2y, -2z, |p|^2]`` of each neighbour list, ``r x 4 x k`` (contiguous)."""
-    p = flat[nbr]  # r x k x 3
-    return torch.cat([-2.0 * p, p.square().sum(-1, keepdim=True)], -1).transpose(1, 2).contiguous()
-
-
-def _grid_offsets(g: int, device: torch.device, dtype: torch.dtype) -> Tensor:
-    r = torch.arange(g, device=device, dtype=dtype)
-    gx, gy, gz = torch.meshgrid(r, r, r, indexing="ij")
-    return torch.stack([gx, gy, gz], dim=-1).reshape(-1, 3)  # g^3 x 3, x slowest
-
-
-def build_target_index(
-    target: Tensor | Sequence[Any],
-    target_lengths: Tensor | Sequence[int] | None = None,
-    target_normals: Tensor | Sequence[Any] | None = None,
-) -> TargetIndex:
-    """Builds the spatial index :func:`icp` uses, once per set of targets.
-
-    Args:
-        target: ``T x m x 3`` padded targets (with ``target_lengths``) or a sequence of
-            ``m_t x 3`` clouds. Each needs at least 3 points.
-        target_lengths: ``T`` valid points per padded target, or ``None`` for full.
-        target_normals: normals laid out like ``target`` (needed for point-to-plane ICP).
-
-    Returns:
-        A :class:`TargetIndex` on the targets' device and dtype.
-    """
-    pts, lens = pad_clouds(target, target_lengths, name="target", min_points=3)
-    t_count, m, _ = pts.shape
-    dev, dt = pts.device, pts.dtype
-    ar_m = torch.arange(m, device=dev)
-    valid = ar_m[None, :] < lens[:, None]  # T x m
-    centroid = (pts * valid[..., None]).sum(1) / lens[:, None].to(dt)
-    pc = torch.where(valid[..., None], pts - centroid[:, None, :], torch.zeros((), dtype=dt))
-    inf = torch.tensor(float("inf"), dtype=dt, device=dev)
-    base = (torch.arange(t_count, device=dev) * m)[:, None, None]  # T x 1 x 1
-
-    # k-NN graph within each target (exact; chunked over targets to bound memory).
-    kk = min(_K_LOCAL, m - 1)
-    nbr_d = torch.empty(t_count, m, kk, dtype=dt, device=dev)
-    nbr_i = torch.empty(t_count, m, kk, dtype=torch.long, device=dev)
-    step = max(1, (1 << 22) // max(1, m * m))
-    for s in range(0, t_count, step):
-        d = torch.cdist(pc[s : s + step], pc[s : s + step]).square_()
-        d.masked_fill_(~valid[s : s + step, None, :], inf)
-        d.diagonal(dim1=1, dim2=2).fill_(inf)
-        v, i = torch.topk(d, kk, dim=2, largest=False, sorted=True)
-        nbr_d[s : s + step] = v
-        nbr_i[s : s + step] = i
-    self_i = ar_m[None, :, None].expand(t_count, m, 1)
-    nbr_i = torch.where(torch.isfinite(nbr_d), nbr_i, self_i)
-    nbr_i = torch.where(valid[..., None], nbr_i, self_i)
-    nn1 = torch.where(valid, nbr_d[..., 0].sqrt(), torch.full((), float("nan"), dtype=dt))
-    spacing = torch.nanmedian(nn1, dim=1).values
-    good = torch.isfinite(spacing) & (spacing > 0)
-    spacing = torch.where(good, spacing, torch.ones_like(spacing))
-    cand = torch.cat([self_i, nbr_i], dim=2) + base  # T x m x (1 + kk), flat indices
-    flat = pc.reshape(-1, 3).contiguous()
-    neighbors = cand[..., : 1 + min(_K_GRAPH, kk)].reshape(t_count * m, -1).contiguous()
-    neighbors_near = cand[..., : 1 + min(_K_NEAR, kk)].reshape(t_count * m, -1).contiguous()
-    rows = _rows(flat, neighbors)
-    rows_near = _rows(flat, neighbors_near)
-    sep = (flat[neighbors] - flat[:, None, :]).norm(dim=-1)  # (T * m) x (1 + k)
-    inv_sep = torch.where(sep > 0, 0.5 / sep.clamp_min(1e-30), torch.zeros((), dtype=dt))
-
-    nflat = None
-    if target_normals is not None:
-        nrm, _ = pad_clouds(target_normals, lens if isinstance(target_normals, Tensor) else None,
-                            name="target_normals")
-        if nrm.shape != pts.shape:
-            raise ShapeError(
-                f"target_normals: expected the layout of target {tuple(pts.shape)}, got "
-                f"{tuple(nrm.shape)}"
-            )
-        nflat = torch.nn.functional.normalize(nrm.to(dt), dim=-1).reshape(-1, 3).contiguous()
-
-    # Local grids: for each point, the nearest of (itself + its neighbours) to each cell centre.
-    cell = _LOCAL_CELL * spacing  # T
-    offs = (_grid_offsets(_G, dev, dt) - (_G - 1) / 2.0)  # G^3 x 3, in cells
-    cand_flat = cand.reshape(t_count * m, -1)
-    cell_flat = cell[:, None].expand(t_count, m).reshape(-1)
-    # Padding rows point at themselves (they are never a match); only valid rows are filled.
-    # For a point p, a cell centre p + o * cell and a candidate q (d = p - q):
-    # |p + o cell - q|^2 = |d|^2 + 2 cell o.d + cell^2 |o|^2, and the last term is the same
-    # for every candidate, so one small matmul per chunk ranks them (no cdist of centres).
-    local = torch.arange(t_count * m, device=dev)[:, None, None].expand(-1, _G**3, 2).clone()
-    rows_valid = valid.reshape(-1).nonzero().squeeze(1)
-    for s in range(0, rows_valid.numel(), _CHUNK):
-        r = rows_valid[s : s + _CHUNK]
-        c = cand_flat[r]  # c x K
-        dvec = flat[r, None, :] - flat[c]  # c x K x 3
-        score = torch.addmm(  # one GEMM writes the c x K x G^3 scores (no extra passes)
-            dvec.square().sum(-1).reshape(-1, 1),
-            (dvec * (2.0 * cell_flat[r, None, None])).reshape(-1, 3), offs.T,
-        ).view(c.shape[0], c.shape[1], -1)
-        a1 = score.min(dim=1, keepdim=True).indices  # (min is faster than argmin here)
-        a2 = score.scatter_(1, a1, float("inf")).min(dim=1, keepdim=True).indices
-        two = torch.cat([a1, a2], 1).transpose(1, 2)  # c x G^3 x 2: nearest, second nearest
-        local[r] = c[:, None, :].expand(-1, _G**3, -1).gather(2, two)
-    local_table = local.reshape(-1, 2)
-
-    # Coarse grid over each target's bounding box.
-    big = torch.tensor(float("inf"), dtype=dt, device=dev)
-    lo = torch.where(valid[..., None], pc, big).amin(1)
-    hi = torch.where(valid[..., None], pc, -big).amax(1)
-    ext = (hi - lo).clamp_min(1e-9) * (1 + 1e-6)
-    csize = ext / _G0
-    goffs = _grid_offsets(_G0, dev, dt) + 0.5  # G0^3 x 3
-    centres = lo[:, None, :] + goffs[None] * csize[:, None, :]  # T x G0^3 x 3
-    # nearest point to each centre c: argmin |p|^2 - 2 c.p (|c|^2 is the same for every p),
-    # one batched GEMM; padding points get |p|^2 = inf
-    p_sq = torch.where(valid, pc.square().sum(-1), inf)
-    d = torch.baddbmm(p_sq[:, None, :], centres, pc.transpose(1, 2), alpha=-2.0)
-    coarse_table = (d.min(dim=2).indices + base[:, :, 0]).reshape(-1)
-    return TargetIndex(
-        points=pts,
-        lengths=lens,
-        centroid=centroid,
-        flat=flat,
-        neighbors=neighbors,
-        neighbors_near=neighbors_near,
-        rows=rows,
-        rows_near=rows_near,
-        local_table=local_table,
-        local_inv_cell=1.0 / cell,
-        coarse_lo=lo,
-        coarse_inv_cell=1.0 / csize,
-        coarse_table=coarse_table,
-        spacing=spacing,
-        normals=nflat,
-        inv_sep=inv_sep,
-    )
-
-
-def _coarse_lookup(index: TargetIndex, q: Tensor, tid: Tensor) -> Tensor:
-    """Flat index of a near point for each query. ``q``: ``b x n x 3``; ``tid``: ``b``."""
-    return _coarse_flat(index, q.reshape(-1, 3), tid.repeat_interleave(q.shape[1])).reshape(
-        q.shape[:2]
-    )
-
-
-def _coarse_flat(index: TargetIndex, q: Tensor, tid: Tensor) -> Tensor:
-    """As :func:`_coarse_lookup` for ``r x 3`` queries with ``r`` target ids."""
-    lo = index.coarse_lo.to(q.dtype).index_select(0, tid)
-    inv = index.coarse_inv_cell.to(q.dtype).index_select(0, tid)
-    c = ((q - lo) * inv).floor_().clamp_(0, _G0 - 1).to(torch.long)
-    lin = (c[:, 0] * _G0 + c[:, 1]) * _G0 + c[:, 2] + tid * _G0**3
-    return index.coarse_table.index_select(0, lin)
-
-
-def _local_step(
-    index: TargetIndex, q: Tensor, cur: Tensor, cur_pt: Tensor, inv_cell: Tensor
-) -> tuple[Tensor, Tensor]:
-    """One warm-started lookup. ``q, cur_pt``: ``b x n x 3``; ``cur``: ``b x n``;
-    ``inv_cell``: ``b``. Returns the new flat indices ``b x n`` (the nearer of the cell's
-    two stored points) and a ``b x n`` mask of queries outside the local grid (moved too
-    far for the lookup to be trusted)."""
-    c = (q - cur_pt).mul_(inv_cell[:, None, None]).add_(_G / 2.0).floor_()
-    far = (c.amin(-1) < 0) | (c.amax(-1) > _G - 1)
-    # cell index (x slowest) by one GEMV on the float cell coordinates (exact integers)
-    key = (c.dtype, c.device)
-    if key not in _CELL_W:
-        _CELL_W[key] = torch.tensor([_G * _G, _G, 1], dtype=c.dtype, device=c.device)
-    lin = (c.clamp_(0, _G - 1) @ _CELL_W[key]).to(torch.long).add_(cur * _G**3)
-    two = index.local_table.index_select(0, lin.reshape(-1))  # r x 2
-    qf = q.reshape(-1, 3)
-    d0 = _sqdist(index.flat.index_select(0, two[:, 0]), qf)
-    d1 = _sqdist(index.flat.index_select(0, two[:, 1]), qf)
-    pick = (d1 < d0).to(torch.long)
-    return two.gather(1, pick[:, None]).reshape(lin.shape), far
-
-
-_CELL_W: dict[tuple[torch.dtype, torch.device], Tensor] = {}
-
-
-def _greedy(
-    index: TargetIndex,
-    q: Tensor,
-    cur: Tensor,
-    steps: int,
-    near: bool = False,
-    margin: bool = False,
-) -> Tensor | tuple[Tensor, Tensor]:
-    """Greedy descent on the k-NN graph. ``q``: ``r x 3``; ``cur``: ``r``.
-
-    Each step gathers one precomputed row per query, ``[-2x, -2y, -2z, |p|^2]`` of the
-    current point and its neighbours (structure of arrays), and ranks them by
-    ``|p|^2 - 2 p.q`` (the squared distance less ``|q|^2``): three fused multiply-adds,
-    no ``r x k x 3`` difference tensor. After the first step only the queries whose match
-    moved take further steps (the others are at a local minimum already).
-
-    With ``margin=True`` (one step only) also returns, per query, how far it may move with
-    the returned match staying nearer than every other candidate of that step (its
-    distance to the nearest bisector plane; 0 where the match moved, so it is not known to
-    be a local minimum yet).
-    """
-    table = index.neighbors_near if near else index.neighbors
-    rows = index.rows_near if near else index.rows
-    k1 = table.shape[1]
-    flat_nbr = table.reshape(-1)
-    q = q.to(rows.dtype)
-
-    def step(qq: Tensor, cc: Tensor, want_margin: bool = False):
-        blk = rows.index_select(0, cc)  # r x 4 x (1 + k)
-        qx, qy, qz = (c[:, None] for c in qq.unbind(1))
-        score = blk[:, 3].addcmul(blk[:, 0], qx).addcmul_(blk[:, 1], qy).addcmul_(blk[:, 2], qz)
-        if not want_margin:
-            return flat_nbr.index_select(0, cc * k1 + score.min(dim=1).indices), None
-        a = score.min(dim=1).indices
-        if index.inv_sep is not None:
-            # distance to the nearest bisector plane between the match and a neighbour
-            inv = index.inv_sep.index_select(0, cc)[:, 1:k1]
-            gap = (score[:, 1:] - score[:, :1]).mul_(inv).amin(dim=1)
-        else:
-            # half the distance difference to the runner-up (a weaker bound)
-            s1 = score[:, 0].clone()
-            score[:, 0] = float("inf")
-            qn = qq.square().sum(1)
-            gap = (score.amin(dim=1) + qn).clamp_min_(0).sqrt_()
-            gap = gap.sub_((s1 + qn).clamp_min_(0).sqrt_()).mul_(0.5)
-        gap.masked_fill_(a != 0, 0.0)  # column 0 is the current point itself
-        return flat_nbr.index_select(0, cc * k1 + a), gap
-
-    new, gap = step(q, cur, margin and steps == 1)
-    if margin:
-        return new, gap if gap is not None else torch.zeros_like(q[:, 0])
-    if steps == 1:
-        return new
-    act = (new != cur).nonzero().squeeze(1)
-    cur = new
-    for _ in range(1, steps):
-        if act.numel() == 0:
-            break
-        c = cur.index_select(0, act)
-        na, _ = step(q.index_select(0, act), c)
-        cur.index_copy_(0, act, na)
-        act = act[na != c]
-    return cur
-
-
-def nearest_neighbors(
-    index: TargetIndex, points: Tensor, target_ids: Tensor | None = None
-) -> tuple[Tensor, Tensor]:
-    """Nearest target point of each query point, by the index's graph search.
-
-    Args:
-        index: a :class:`TargetIndex` over ``T`` targets.
-        points: ``b x n x 3`` query points (original coordinates).
-        target_ids: ``b`` target of each row (default ``arange(b)``).
-
-    Returns:
-        ``(idx, sq_dist)``: ``b x n`` indices into each target's points (``0 <= idx <
-        lengths[t]``) and squared distances.
-    """
-    b, n, _ = points.shape
-    tid = torch.arange(b, device=points.device) if target_ids is None else target_ids
-    q = points.to(index.flat.dtype) - index.centroid.to(index.flat.dtype)[tid][:, None, :]
-    cur = _coarse_lookup(index, q, tid)
-    cur = _greedy(index, q.reshape(-1, 3), cur.reshape(-1), 4 * _REFINE_STEPS).reshape(b, n)
-    d2 = _sqdist(q, index.flat[cur]).to(points.dtype)
-    return cur - (tid * index.points.shape[1])[:, None], d2
-
-
-def _brute(index: TargetIndex, q: Tensor, tid: Tensor) -> Tensor:
-    """Exact nearest neighbours by brute force. ``q``: ``b x n x 3``; ``tid``: ``b``."""
-    m = index.points.shape[1]
-    pc = index.flat.reshape(-1, m, 3)[tid].to(q.dtype)
-    d = torch.cdist(q, pc)
-    valid = torch.arange(m, device=q.device)[None, :] < index.lengths[tid][:, None]
-    d.masked_fill_(~valid[:, None, :], float("inf"))
-    return d.argmin(dim=2) + (tid * m)[:, None]
-
-
-_ONES3: dict[tuple[torch.dtype, torch.device], Tensor] = {}
-
-def _sqdist(a: Tensor, b: Tensor) -> Tensor:
-    """Squared distances of matching rows, ``... x 3 -> ...`` (a GEMV is faster than sum)."""
-    key = (a.dtype, a.device)
-    if key not in _ONES3:
-        _ONES3[key] = torch.ones(3, dtype=a.dtype, device=a.device)
-    d = a - b
-    d.square_()
-    return d @ _ONES3[key]
-
-
 def _metrics(
     d2: Tensor, valid: Tensor, lens: Tensor, gate2: float
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -509,134 +138,6 @@ def _metrics(
     rmse = (sse / cnt.clamp_min(1).to(d2.dtype)).sqrt()
     fit = cnt.to(d2.dtype) / lens.to(d2.dtype)
     return w, cnt, rmse, fit
-
-
-def _kabsch(x: Tensor, p: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
-    """Weighted rigid fit ``R x + t ~ p``. ``x, p``: ``b x n x 3``; ``w``: ``b x n``."""
-    ws = w.sum(1).clamp_min(1e-12)
-    xw = x * w[..., None]
-    mx = xw.sum(1) / ws[:, None]
-    mp = (p * w[..., None]).sum(1) / ws[:, None]
-    s = xw.transpose(1, 2) @ p - ws[:, None, None] * mx[:, :, None] * mp[:, None, :]
-    r = _kabsch_rotation(s.to(torch.float64)).to(x.dtype)
-    t = mp - (r @ mx[..., None])[..., 0]
-    return r, t
-
-
-_POLAR_DET = 1e-6  # det(S) / |S|_F^3 at or below this: SVD (reflections, near rank 2)
-_POLAR_MAX_IT = 20  # scaled Newton needs about 5-9 iterations at det ratios above 1e-6
-_POLAR_TOL = 1e-8  # Frobenius change of the iterate that ends the iterations (the last
-# iterate's error is about its square: quadratic convergence)
-# cofactors of a 3 x 3 matrix stored as 9 rows (row-major): cof = X[_A] * X[_B] - X[_C] * X[_D]
-_COF = torch.tensor([[4, 5, 3, 7, 8, 6, 1, 2, 0], [8, 6, 7, 2, 0, 1, 5, 3, 4],
-                     [5, 3, 4, 8, 6, 7, 2, 0, 1], [7, 8, 6, 1, 2, 0, 4, 5, 3]]).reshape(-1)
-
-
-def _kabsch_rotation(s: Tensor) -> Tensor:
-    """The rotation ``R`` maximising ``trace(R S)`` for cross-covariances ``S = sum x p^T``,
-    ``b x 3 x 3`` (float64): ``R = V diag(1, 1, d) U^T`` with ``S = U Sigma V^T`` and
-    ``d = sign det(V U^T)`` (Kabsch).
-
-    Where ``det S`` is clearly positive, ``R`` is the orthogonal polar factor of ``S^T``,
-    computed by Newton's iteration ``X <- (g X + X^-T / g) / 2`` with determinant scaling
-    ``g = |det X|^(-1/3)`` and the closed-form 3 x 3 inverse (cofactors); the batch is
-    stored as 9 rows of ``b`` entries, so each step is a few vectorised elementwise ops
-    instead of one LAPACK SVD per matrix. Rows with ``det S <= 1e-6 |S|_F^3`` (a
-    reflection is the best orthogonal fit, or the points are nearly planar or collinear,
-    where the sign of ``det`` is not resolved) and rows the iteration has not settled on
-    take the SVD as before.
-    """
-    b = s.shape[0]
-    x = s.transpose(1, 2).reshape(b, 9)
-    x = (x / torch.linalg.vector_norm(x, dim=1, keepdim=True).clamp_min(1e-300)).T  # 9 x b
-    cof_idx = _COF.to(x.device)
-    cof = x.index_select(0, cof_idx).view(4, 9, b)
-    cof = cof[0] * cof[1] - cof[2] * cof[3]
-    det = (x[:3] * cof[:3]).sum(0)  # along the first row: the cofactor expansion
-    polar = det > _POLAR_DET
-    out = torch.empty(b, 3, 3, dtype=s.dtype, device=s.device)
-    rows = polar.nonzero().squeeze(1)
-    if rows.numel():
-        xp = x
-        if rows.numel() < b:
-            xp, cof, det = x[:, rows], cof[:, rows], det[rows]
-        for _ in range(_POLAR_MAX_IT):
-            g = det.pow(-1.0 / 3.0)
-            nxt = torch.addcmul(xp * (0.5 * g), cof, (0.5 / (g * det)))
-            change = (nxt - xp).square_().sum(0)
-            xp = nxt
-            if float(change.max()) <= _POLAR_TOL**2:
-                break
-            cof = xp.index_select(0, cof_idx).view(4, 9, -1)
-            cof = cof[0] * cof[1] - cof[2] * cof[3]
-            det = (xp[:3] * cof[:3]).sum(0)
-        ok = change <= _POLAR_TOL**2
-        out[rows[ok]] = xp[:, ok].T.reshape(-1, 3, 3)
-        polar[rows[~ok]] = False
-    rest = (~polar).nonzero().squeeze(1)
-    if rest.numel():
-        out[rest] = _kabsch_svd(s[rest])
-    return out
-
-
-def _det3(x: Tensor) -> Tensor:
-    """Determinants of ``b x 3 x 3`` matrices (triple product of the columns)."""
-    return (x[:, :, 0] * torch.linalg.cross(x[:, :, 1], x[:, :, 2], dim=1)).sum(1)
-
-
-def _kabsch_svd(s: Tensor) -> Tensor:
-    """:func:`_kabsch_rotation` by SVD, for every row."""
-    u, _, vh = torch.linalg.svd(s)
-    v = vh.transpose(1, 2)
-    det = _det3(v @ u.transpose(1, 2))  # +-1
-    v = torch.cat([v[..., :2], v[..., 2:] * torch.where(det < 0, -1.0, 1.0)[:, None, None]], -1)
-    return v @ u.transpose(1, 2)
-
-
-def _log_so3(r: Tensor) -> Tensor:
-    """Rotation vectors of rotation matrices ``b x 3 x 3`` (angles below pi)."""
-    cos = ((r.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
-    ang = torch.acos(cos)
-    v = torch.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], 1)
-    scale = torch.where(ang > 1e-6, ang / (2 * torch.sin(ang).clamp_min(1e-12)), 0.5)
-    return v * scale[:, None]
-
-
-def _rodrigues(w: Tensor) -> Tensor:
-    """Rotation matrices of rotation vectors ``b x 3``: ``cos I + sin K + (1 - cos) a a^T``
-    (``K`` the cross-product matrix of the unit axis ``a``; ``K^2 = a a^T - I``)."""
-    ang = w.norm(dim=1, keepdim=True)
-    axis = w / ang.clamp_min(1e-12)
-    x, y, z = axis.unbind(1)
-    o = torch.zeros_like(x)
-    s, c = ang.sin()[..., None], ang.cos()[..., None]
-    k = torch.stack([o, -z, y, z, o, -x, -y, x, o], 1).reshape(-1, 3, 3)
-    eye = torch.eye(3, dtype=w.dtype, device=w.device)
-    return (axis[:, :, None] * axis[:, None, :]).mul_(1 - c).add_(k.mul_(s)).add_(eye * c)
-
-
-def _plane_step(
-    y: Tensor, p: Tensor, nq: Tensor, w: Tensor, r: Tensor, t: Tensor
-) -> tuple[Tensor, Tensor]:
-    """One linearised point-to-plane update of ``(r, t)`` given moved points ``y``, matches
-    ``p`` with normals ``nq`` (all ``b x n x 3``) and weights ``w``.
-
-    Works on ``b x 3 x n`` (coordinate-major) copies, so the cross products and residuals
-    are contiguous row operations and the normal equations one batched GEMM."""
-    res = ((y - p) * nq).sum(-1) * w  # b x n
-    y = y.transpose(1, 2).contiguous()
-    nt = nq.transpose(1, 2).contiguous()
-    y0, y1, y2 = y.unbind(1)
-    n0, n1, n2 = nt.unbind(1)
-    jac = torch.stack([y1 * n2 - y2 * n1, y2 * n0 - y0 * n2, y0 * n1 - y1 * n0, n0, n1, n2], 1)
-    jw = jac * w[:, None, :]  # b x 6 x n
-    a = (jw @ jac.transpose(1, 2)).to(torch.float64)
-    b = (jw @ res[..., None])[..., 0].to(torch.float64)
-    lam = 1e-9 * a.diagonal(dim1=1, dim2=2).sum(-1).clamp_min(1e-18)
-    a = a + lam[:, None, None] * torch.eye(6, dtype=torch.float64, device=y.device)
-    d = -torch.linalg.solve(a, b).to(y.dtype)
-    dr = _rodrigues(d[:, :3])
-    return dr @ r, (dr @ t[..., None])[..., 0] + d[:, 3:]
 
 
 def icp(
@@ -980,10 +481,10 @@ def _torch_loop(
     y = transform_points(xa, ra, tra)
     it = torch.zeros(b, dtype=torch.long, device=dev)
     # first matches: coarse grid, then greedy descent on the 16-NN graph
-    cur = _coarse_lookup(index, y, ta)
-    cur = _greedy(index, y.reshape(-1, 3), cur.reshape(-1), _REFINE_STEPS).reshape(b, n)
+    cur = coarse_lookup(index, y, ta)
+    cur = greedy_descent(index, y.reshape(-1, 3), cur.reshape(-1), REFINE_STEPS).reshape(b, n)
     p = flat[cur]
-    w, cnt, rmse, fit = _metrics(_sqdist(y, p), va, la, gate2)
+    w, cnt, rmse, fit = _metrics(squared_distances(y, p), va, la, gate2)
 
     settled = torch.zeros(b, dtype=torch.bool, device=dev)
     spacing_a = index.spacing.to(wdt)[tid]
@@ -998,12 +499,12 @@ def _torch_loop(
         ok = ~failed
         if plane:
             nq = index.normals.to(wdt).index_select(0, cur.reshape(-1)).reshape(-1, n, 3)
-            r_new, t_new = _plane_step(y, p, nq, w, ra, tra)  # y: the current moved points
+            r_new, t_new = point_to_plane_step(y, p, nq, w, ra, tra)  # y: the current moved points
         else:
-            r_new, t_new = _kabsch(xa, p, w)
+            r_new, t_new = kabsch_fit(xa, p, w)
         if accel > 1.0:
             # over-relaxation: when the last two updates point the same way, go further
-            w_inc = _log_so3(r_new @ ra.transpose(1, 2))
+            w_inc = log_so3(r_new @ ra.transpose(1, 2))
             d_t = t_new - tra
             delta = torch.cat([w_inc * radius_a[:, None], d_t], 1)
             cosang = (delta * prev_delta).sum(1) / (
@@ -1011,7 +512,7 @@ def _torch_loop(
             ).clamp_min(1e-30)
             boost = (ok & (cosang > _ACCEL_COS) & accel_ok).nonzero().squeeze(1)
             if boost.numel():  # only the boosted rows' rotations are rebuilt
-                r_new[boost] = _rodrigues(w_inc[boost] * accel) @ ra[boost]
+                r_new[boost] = rodrigues(w_inc[boost] * accel) @ ra[boost]
                 t_new[boost] = tra[boost] + accel * d_t[boost]
             prev_delta = torch.where(ok[:, None], delta, prev_delta)
         y_prev = y
@@ -1027,12 +528,13 @@ def _torch_loop(
                 (y, cur, p, inv_cell) if uns is None
                 else (y[uns], cur[uns], p[uns], inv_cell[uns])
             )
-            cu, far = _local_step(index, yu, cu, pu, iu)
+            cu, far = local_lookup(index, yu, cu, pu, iu)
             if bool(far.any()):
                 # ... queries that moved beyond it continue by greedy descent
                 rows = far.reshape(-1).nonzero().squeeze(1)
                 qf = yu.reshape(-1, 3).index_select(0, rows)
-                cf = _greedy(index, qf, cu.reshape(-1).index_select(0, rows), _FAR_STEPS, True)
+                cf = greedy_descent(index, qf, cu.reshape(-1).index_select(0, rows), _FAR_STEPS,
+                                    True)
                 cu = cu.reshape(-1).index_copy(0, rows, cf).reshape(cu.shape)
             cur = cu if uns is None else cur.index_copy(0, uns, cu)
         if all_settled or bool(settled.any()):
@@ -1040,14 +542,14 @@ def _torch_loop(
             # while the residual still drops fast, the lookup suffices), except where the
             # point has moved, since its last check, by less than its distance then to the
             # nearest bisector plane of its match and a neighbour: the check would keep it.
-            slack = slack - _sqdist(y, y_prev).sqrt_()
+            slack = slack - squared_distances(y, y_prev).sqrt_()
             need = slack < 0
             need &= va
             if not all_settled:
                 need &= settled[:, None]
             rows = need.reshape(-1).nonzero().squeeze(1)
             if rows.numel():
-                cn, gap = _greedy(
+                cn, gap = greedy_descent(
                     index, y.reshape(-1, 3).index_select(0, rows),
                     cur.reshape(-1).index_select(0, rows), _KEEP_STEPS, near, margin=True,
                 )
@@ -1056,7 +558,7 @@ def _torch_loop(
                 slack = slack.reshape(-1).index_copy(0, rows, gap).reshape(slack.shape)
         p = flat.index_select(0, cur.reshape(-1)).reshape(cur.shape[0], n, 3)
         prev_rmse, prev_fit = rmse, fit
-        w, cnt, rmse, fit = _metrics(_sqdist(y, p), va, la, gate2)
+        w, cnt, rmse, fit = _metrics(squared_distances(y, p), va, la, gate2)
         crit = ((rmse - prev_rmse).abs() < tolerance) & ((fit - prev_fit).abs() < tolerance)
         crit = crit & settled  # the rule counts only on checked matches
         if accel > 1.0:
@@ -1095,8 +597,8 @@ def _finish(
     trans = out_t + ct - (rot @ cx[..., None])[..., 0]
     if exact:
         y = transform_points(xc, rot, out_t)
-        cur = _brute(index, y, tid)
-        d2 = _sqdist(y, flat[cur])
+        cur = brute_force_neighbors(index, y, tid)
+        d2 = squared_distances(y, flat[cur])
         _, _, out_rmse, out_fit = _metrics(d2, valid_all, xl, gate2)
     if not bool(torch.isfinite(rot).all()):
         raise PointCloudError(

@@ -3,7 +3,7 @@
 ``backend="torch"`` runs the torch core (any device); ``"numba"`` the compiled CPU kernels of
 :mod:`hgrasp_torch.perception._icp_numba`; ``"auto"`` (the default) the compiled kernels on a
 CPU when Numba loads, else the torch core with one warning. :func:`index_arrays` holds a
-:class:`~hgrasp_torch.perception.icp.TargetIndex` as the float64 / int64 NumPy arrays the
+:class:`~hgrasp_torch.perception.icp_index.TargetIndex` as the float64 / int64 NumPy arrays the
 kernels read (cached per index).
 """
 
@@ -20,7 +20,7 @@ from torch import Tensor
 from hgrasp_torch.exceptions import InputError
 
 if TYPE_CHECKING:
-    from hgrasp_torch.perception.icp import TargetIndex
+    from hgrasp_torch.perception.icp_index import TargetIndex
 
 __all__ = ["BACKENDS", "numba_kernels", "use_numba", "as_f64", "as_i64", "index_arrays",
            "numba_loop"]

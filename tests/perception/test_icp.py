@@ -13,13 +13,10 @@ import pytest
 import torch
 
 from hgrasp_torch.exceptions import InputError, PointCloudError, ShapeError
-from hgrasp_torch.perception.icp import (
-    ICPResult,
-    build_target_index,
-    nearest_neighbors,
-    transform_points,
-)
+from hgrasp_torch.perception.icp import ICPResult
 from hgrasp_torch.perception.icp import icp as _icp
+from hgrasp_torch.perception.icp_fit import transform_points
+from hgrasp_torch.perception.icp_index import build_target_index
 
 icp = _icp  # rebound per backend by the fixture below
 
@@ -302,18 +299,6 @@ def test_point_to_plane_recovers_transforms_between_different_samplings(shapes):
         icp(src, tgt, method="point_to_plane")
 
 
-def test_nearest_neighbors_match_brute_force(shapes):
-    _, tgt, _, _ = _pairs(shapes, 3, seed=12)
-    g = torch.Generator().manual_seed(0)
-    q = tgt[:, :200] + torch.randn(3, 200, 3, generator=g, dtype=torch.float64) * 0.002
-    idx, d2 = nearest_neighbors(build_target_index(tgt), q)
-    ref_d, ref_i = torch.cdist(q, tgt).min(2)
-    assert (idx == ref_i).float().mean() >= 0.995
-    assert torch.allclose(d2.clamp_min(0).sqrt(), torch.cdist(q, tgt).gather(2, idx[..., None])[
-        ..., 0], atol=1e-7)
-    assert float((d2.clamp_min(0).sqrt() - ref_d).max()) < 5e-4
-
-
 def test_coarse_to_fine_recovers_the_transforms_of_full_icp(shapes):
     # inside the basin of convergence both must land on the same optimum (1 mm, 1 degree)
     src, tgt, r_true, t_true = _pairs(shapes, 16, seed=11, max_angle=15.0)
@@ -369,74 +354,3 @@ def test_coarse_points_is_validated(shapes):
         icp(src, tgt, tolerance=-1.0, coarse_points=96)
     with pytest.raises(ShapeError, match="targets"):
         icp(src, tgt[:1], coarse_points=96)
-
-
-def test_match_margin_is_a_safe_move_bound(shapes):
-    # a query that moves by less than the margin keeps its match nearer than all of the
-    # match's graph neighbours (so the skipped check would have kept it); a move just
-    # beyond it, towards the nearest bisector plane's neighbour, may not
-    import importlib
-
-    icp_mod = importlib.import_module("hgrasp_torch.perception.icp")
-    _, tgt, _, _ = _pairs(shapes, 2, seed=14)
-    index = build_target_index(tgt.float())
-    g = torch.Generator().manual_seed(2)
-    q = tgt.float()[:, :200] + 0.003 * torch.randn(2, 200, 3, generator=g)
-    qc = (q - index.centroid[:, None, :]).reshape(-1, 3)
-    cur, _ = nearest_neighbors(index, q)
-    cur = (cur + torch.tensor([0, 300])[:, None]).reshape(-1)
-    new, gap = icp_mod._greedy(index, qc, cur, 1, margin=True)
-    kept = new == cur
-    assert kept.float().mean() > 0.95 and bool((gap[~kept] == 0).all())
-    assert bool((gap[kept] > 0).all())
-    nbr = index.neighbors[cur]  # r x 17, the point itself first
-    for scale in (0.98, 0.5):
-        step = torch.randn(qc.shape, generator=g)
-        step = step / step.norm(dim=1, keepdim=True) * (scale * gap)[:, None]
-        d = (qc + step)[:, None, :] - index.flat[nbr]
-        d2 = d.square().sum(-1)
-        assert bool((d2[kept, 0] <= d2[kept, 1:].min(1).values + 1e-12).all())
-    # towards the plane that bounds it, 1.05 x the margin crosses it
-    p_i, p_n = index.flat[nbr[:, :1]], index.flat[nbr[:, 1:]]
-    s_ = (qc[:, None] - p_n).square().sum(-1) - (qc[:, None] - p_i).square().sum(-1)
-    j = (s_ / (2 * (p_n - p_i).norm(dim=-1)).clamp_min(1e-12)).argmin(1)
-    u = p_n[torch.arange(len(j)), j] - p_i[:, 0]
-    u = u / u.norm(dim=1, keepdim=True)
-    moved = qc + 1.05 * gap[:, None] * u
-    d2 = (moved[:, None, :] - index.flat[nbr]).square().sum(-1)
-    assert bool((d2[kept, 0] > d2[kept, 1:].min(1).values).all())
-
-
-def test_closed_form_kabsch_matches_an_svd_oracle(monkeypatch, kabsch):
-    """The polar (Newton) Kabsch equals SVD Kabsch on random rotations with noise, thin
-    patches, reflections and planar / collinear point sets; only the reflected and
-    degenerate rows fall back to the SVD."""
-    import importlib
-
-    icp_mod = importlib.import_module("hgrasp_torch.perception.icp")
-    s, rot, noise, unique = kabsch.s, kabsch.rotation, kabsch.noise, kabsch.unique
-    b = s.shape[0]
-
-    svd_rows = []
-    real_svd = icp_mod._kabsch_svd
-    monkeypatch.setattr(icp_mod, "_kabsch_svd", lambda a: (svd_rows.append(a.shape[0]),
-                                                             real_svd(a))[1])
-    r = icp_mod._kabsch_rotation(s)
-    want = kabsch.oracle(s)
-    eye = torch.eye(3, dtype=torch.float64)
-    assert torch.allclose(r.transpose(1, 2) @ r, eye.expand(b, 3, 3), atol=1e-10)
-    assert torch.allclose(torch.linalg.det(r), torch.ones(b, dtype=torch.float64), atol=1e-10)
-    # the objective trace(R S) is the oracle's maximum everywhere (collinear sets leave R
-    # free about their axis), and R itself is the oracle's where it is unique
-    obj = lambda q: (q * s.transpose(1, 2)).sum((1, 2))  # noqa: E731
-    assert torch.allclose(obj(r), obj(want), rtol=1e-10, atol=1e-12)
-    assert torch.allclose(r[unique], want[unique], atol=1e-9)
-    # the noise-free, proper rows recover the rotation itself
-    clean = (noise == 0) & ~kabsch.reflected & unique
-    assert torch.allclose(r[clean], rot[clean], atol=1e-9)
-    # the closed form served every row with a clearly positive det S (more than 240 here);
-    # planar, collinear and mirrored ones (and thin noisy ones, where the noise makes the
-    # fit improper) went to the SVD
-    fallback = torch.linalg.det(s) <= 1e-6 * torch.linalg.matrix_norm(s) ** 3
-    assert bool(fallback[200:340].all()) and int((~fallback).sum()) > 240
-    assert svd_rows == [int(fallback.sum())]

@@ -18,7 +18,8 @@ from hgrasp_torch.environment import GraspType
 from hgrasp_torch.exceptions import InputError
 from hgrasp_torch.perception import ContactDatabase
 from hgrasp_torch.perception.candidates import find_candidates_by_type
-from hgrasp_torch.perception.icp import build_target_index, icp
+from hgrasp_torch.perception.icp import icp
+from hgrasp_torch.perception.icp_index import build_target_index
 
 icp_mod = importlib.import_module("hgrasp_torch.perception.icp")
 kern = importlib.import_module("hgrasp_torch.perception._icp_numba")
@@ -108,10 +109,16 @@ def test_compiled_plane_solve_matches_numpy():
 
 
 def test_kernel_constants_equal_the_torch_cores():
-    for name in ("_G", "_G0", "_ACCEL_COS", "_SETTLE", "_REFINE_STEPS", "_MARGIN_EPS",
-                 "_POLAR_DET", "_POLAR_MAX_IT", "_POLAR_TOL"):
-        assert getattr(kern, name) == getattr(icp_mod, name), name
-    assert kern._NN_STEPS == 4 * icp_mod._REFINE_STEPS  # as nearest_neighbors
+    index_mod = importlib.import_module("hgrasp_torch.perception.icp_index")
+    fit_mod = importlib.import_module("hgrasp_torch.perception.icp_fit")
+    homes = {"_G": (index_mod, "_G"), "_G0": (index_mod, "_G0"),
+             "_ACCEL_COS": (icp_mod, "_ACCEL_COS"), "_SETTLE": (icp_mod, "_SETTLE"),
+             "_REFINE_STEPS": (index_mod, "REFINE_STEPS"),
+             "_MARGIN_EPS": (icp_mod, "_MARGIN_EPS"), "_POLAR_DET": (fit_mod, "_POLAR_DET"),
+             "_POLAR_MAX_IT": (fit_mod, "_POLAR_MAX_IT"), "_POLAR_TOL": (fit_mod, "_POLAR_TOL")}
+    for name, (mod, torch_name) in homes.items():
+        assert getattr(kern, name) == getattr(mod, torch_name), name
+    assert kern._NN_STEPS == 4 * index_mod.REFINE_STEPS  # as nearest_neighbors
 
 
 def _two_type_db(shapes):
