@@ -87,11 +87,27 @@ most 1/5. The mesh objects collide with their convex hulls, close to what the ca
 only the balls rest on a pedestal. The lying cylinder has a little rolling friction
 (:attr:`ObjectSpec.rolling_friction`): without it, Bullet's contacts on its curved side
 roll it away from rest by about a centimetre a second.
+
+The soft object ``deformable`` (:data:`DEFORMABLE_OBJECT`, paper Sec. 4.3 and Fig. 9: a
+slippery plastic bag of cables) is a tetrahedral soft body: deformable-gym's
+``pillow_small.vtk`` (131 nodes, 329 tetrahedra) scaled to 12 x 8 x 5 cm, 100 g, friction
+0.5 (the low end of the rigid objects' 0.5-1.2; Bullet multiplies it with the hand's 1.0),
+simulated as a NeoHookean solid (:class:`SoftBodySpec`) in PyBullet's deformable world
+(:class:`~hgrasp_torch.sim.scene.Scene` builds that world only for a soft object). It is
+not in any learning set: name it (``env.objects: [deformable]``). The recipes' pinch
+(thumb against index and middle, about 5.6 cm apart when open) cannot span the bag's
+8 cm width: closed on its top skin it slips out as the hand lifts; lowered 2-3 cm, around
+its centre, the fingertips sink in and squeeze it, and it holds through the shake
+(``tests/sim/test_rollout.py``; the failure the paper's Fig. 10 shows on the real bag).
+The power grasp presses the bag flat against the table and never lifts it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -192,6 +208,10 @@ def check_urdf_file(path: str | Path) -> None:
 __all__ = [
     "ObjectSpec",
     "PedestalSpec",
+    "SoftBodySpec",
+    "DEFORMABLE_OBJECT",
+    "scaled_vtk",
+    "read_vtk_points",
     "TRAINING_OBJECTS",
     "TRANSFER_OBJECTS",
     "UNSEEN_WIDE_OBJECTS",
@@ -201,7 +221,141 @@ __all__ = [
     "get_object",
 ]
 
-_SHAPES = ("box", "cylinder", "sphere", "capsule", "urdf", "mesh")
+_SHAPES = ("box", "cylinder", "sphere", "capsule", "urdf", "mesh", "soft")
+
+_SOFT_MODELS = ("neo_hookean", "mass_spring")
+
+
+@dataclass(frozen=True)
+class SoftBodySpec:
+    """How PyBullet simulates a soft object (``p.loadSoftBody``'s parameters).
+
+    The defaults are deformable-gym's pillow material (Young's modulus 10 kPa, Poisson's
+    ratio 0.2: ``mu = E / (2 (1 + nu))``, ``lambda = E nu / ((1 + nu) (1 - 2 nu))``, damping
+    0.005, a 0.5 mm margin) at a 1/960 s step: the bag settles on the table (it sags about
+    a tenth) and then stays put, and stays stable through whole rollouts
+    (``tests/sim/test_scene.py``, ``tests/sim/test_rollout.py``).
+
+    Attributes:
+        model: ``neo_hookean`` (a tetrahedral NeoHookean solid) or ``mass_spring`` (springs
+            along the mesh's edges).
+        neo_hookean_mu: NeoHookean shear modulus (Pa).
+        neo_hookean_lambda: NeoHookean first Lame parameter (Pa).
+        damping: NeoHookean damping, or the springs' damping stiffness.
+        spring_stiffness: the springs' elastic stiffness (``mass_spring``).
+        bending_stiffness: the bending springs' stiffness (``mass_spring``; 0: none).
+        collision_margin: contact margin of the nodes and faces (m).
+        self_collision: let the body collide with itself.
+        face_contact: contacts on faces as well as nodes (slower; finer).
+        time_step: the physics step (s) of a scene with this body, in place of
+            ``PhysicsConfig.time_step``: at the rigid objects' 1/480 s the fingertips'
+            contacts with the 131-node body are too coarse for a pinch that squeezes it to
+            hold it (it slips out in the lift, or the body blows up); at 1/960 s it holds.
+    """
+
+    model: str = "neo_hookean"
+    neo_hookean_mu: float = 4167.0
+    neo_hookean_lambda: float = 2778.0
+    damping: float = 0.005
+    spring_stiffness: float = 100.0
+    bending_stiffness: float = 0.0
+    collision_margin: float = 0.0005
+    self_collision: bool = False
+    face_contact: bool = False
+    time_step: float = 1.0 / 960.0
+
+    def __post_init__(self) -> None:
+        if self.model not in _SOFT_MODELS:
+            raise ConfigError(f"soft body model must be one of {_SOFT_MODELS}, got "
+                              f"{self.model!r}")
+        for n in ("neo_hookean_mu", "neo_hookean_lambda", "spring_stiffness",
+                  "collision_margin", "time_step"):
+            v = getattr(self, n)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"soft body {n} must be a finite number > 0, got {v!r}")
+        for n in ("damping", "bending_stiffness"):
+            v = getattr(self, n)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"soft body {n} must be a finite number >= 0, got {v!r}")
+
+    def load_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of ``p.loadSoftBody`` for this model."""
+        kw: dict[str, Any] = {"collisionMargin": float(self.collision_margin),
+                              "useSelfCollision": int(self.self_collision),
+                              "useFaceContact": int(self.face_contact)}
+        if self.model == "neo_hookean":
+            kw.update(useNeoHookean=1, NeoHookeanMu=float(self.neo_hookean_mu),
+                      NeoHookeanLambda=float(self.neo_hookean_lambda),
+                      NeoHookeanDamping=float(self.damping))
+        else:
+            kw.update(useMassSpring=1, springElasticStiffness=float(self.spring_stiffness),
+                      springDampingStiffness=float(self.damping),
+                      useBendingSprings=int(self.bending_stiffness > 0),
+                      springBendingStiffness=float(self.bending_stiffness))
+        return kw
+
+
+def read_vtk_points(path: str | Path) -> np.ndarray:
+    """The node positions (``n x 3``) of a legacy ASCII VTK unstructured grid.
+
+    Raises:
+        AssetError: the file is not one (no ``POINTS`` section with ``n`` finite points).
+    """
+    lines, start, n = _vtk_lines(path)
+    try:
+        pts = np.array([[float(x) for x in lines[i].split()[:3]]
+                        for i in range(start, start + n)], dtype=np.float64)
+    except (ValueError, IndexError) as exc:
+        raise AssetError(f"VTK file {path}: unreadable POINTS ({exc})") from None
+    if pts.shape != (n, 3) or not np.isfinite(pts).all() or n < 4:
+        raise AssetError(f"VTK file {path}: needs at least four finite 3-D points")
+    return pts
+
+
+def _vtk_lines(path: str | Path) -> tuple[list[str], int, int]:
+    p = Path(path)
+    try:
+        lines = p.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise AssetError(f"VTK file {p} is not readable ({exc})") from None
+    for i, line in enumerate(lines):
+        parts = line.split()
+        if parts and parts[0] == "POINTS":
+            try:
+                n = int(parts[1])
+            except (IndexError, ValueError):
+                break
+            # one point a line (the files PyBullet and Gmsh write)
+            return lines, i + 1, n
+    raise AssetError(f"VTK file {p} has no POINTS section: not a legacy VTK mesh")
+
+
+def scaled_vtk(path: str | Path, half_extents: tuple[float, float, float]) -> Path:
+    """A copy of the VTK mesh at ``path`` whose nodes fill the box ``+-half_extents``
+    (centred on the origin; ``p.loadSoftBody`` scales uniformly only). Written once into
+    the temporary directory, named by a hash of the source and the size (atomic: parallel
+    processes may write it at the same time).
+
+    Raises:
+        AssetError: the file is not a legacy VTK mesh.
+    """
+    src = Path(path)
+    lines, start, n = _vtk_lines(src)
+    pts = read_vtk_points(src)
+    lo, hi = pts.min(0), pts.max(0)
+    ext = np.maximum(hi - lo, 1e-12)
+    q = (pts - (lo + hi) / 2) / ext * 2 * np.asarray(half_extents, dtype=np.float64)
+    body = "\n".join(lines[:start] + [" ".join(f"{v:.9g}" for v in r) for r in q]
+                      + lines[start + n:]) + "\n"
+    key = hashlib.sha1(body.encode()).hexdigest()[:16]
+    out_dir = Path(tempfile.gettempdir()) / "hgrasp_soft_meshes"
+    out = out_dir / f"{src.stem}_{key}.vtk"
+    if not out.is_file():
+        out_dir.mkdir(parents=True, exist_ok=True)
+        tmp = out_dir / f".{out.name}.{os.getpid()}"
+        tmp.write_text(body)
+        os.replace(tmp, out)
+    return out
 
 
 @dataclass(frozen=True)
@@ -225,10 +379,12 @@ class ObjectSpec:
 
     Attributes:
         name: unique name.
-        shape: ``box``, ``cylinder``, ``sphere``, ``capsule``, ``urdf`` or ``mesh``.
+        shape: ``box``, ``cylinder``, ``sphere``, ``capsule``, ``urdf``, ``mesh`` or
+            ``soft`` (a soft body from a tetrahedral ``.vtk`` mesh).
         size: primitive dimensions: box ``(hx, hy, hz)`` half extents; cylinder and capsule
             ``(radius, height)`` (capsule height between the hemisphere centres); sphere
-            ``(radius,)``; empty for files.
+            ``(radius,)``; empty for files; a soft body ``(hx, hy, hz)``: the half extents
+            its mesh is scaled to at rest (:func:`scaled_vtk`).
         mass: kg (a URDF's own masses are kept when ``None``).
         friction: lateral friction (``None`` keeps a URDF's own).
         spinning_friction: spinning friction.
@@ -242,6 +398,8 @@ class ObjectSpec:
         rolling_friction: rolling friction (Bullet's rolling resistance, m): 0 for most
             objects; a lying cylinder needs a little, else Bullet's contacts on its curved
             side roll it away from rest.
+        soft: a soft body's simulation parameters (``soft`` shape only; its default
+            :class:`SoftBodySpec` when ``None``).
     """
 
     name: str
@@ -257,6 +415,7 @@ class ObjectSpec:
     grasp_type: GraspType | None = None
     color: tuple[float, float, float, float] = (0.85, 0.45, 0.2, 1.0)
     rolling_friction: float = 0.0
+    soft: SoftBodySpec | None = None
 
     def __post_init__(self) -> None:
         if self.shape not in _SHAPES:
@@ -264,6 +423,21 @@ class ObjectSpec:
                 f"object {self.name!r}: shape must be one of {_SHAPES}, got {self.shape!r}"
             )
         need = {"box": 3, "cylinder": 2, "capsule": 2, "sphere": 1}
+        if self.shape == "soft":
+            if len(self.size) != 3 or not all(math.isfinite(s) and s > 0 for s in self.size):
+                raise ConfigError(f"object {self.name!r}: a soft body needs 3 positive half "
+                                  f"extents, got {self.size!r}")
+            if self.soft is None:
+                object.__setattr__(self, "soft", SoftBodySpec())
+            if self.pedestal is not None or self.lying:
+                raise ConfigError(f"object {self.name!r}: a soft body rests on the table "
+                                  "(no pedestal, not lying)")
+            if self.mass is None or self.friction is None:
+                raise ConfigError(f"object {self.name!r}: a soft body needs a mass and a "
+                                  "friction")
+        elif self.soft is not None:
+            raise ConfigError(f"object {self.name!r}: soft body parameters need the 'soft' "
+                              f"shape, not {self.shape!r}")
         if self.shape in need:
             if len(self.size) != need[self.shape] or not all(
                 math.isfinite(s) and s > 0 for s in self.size
@@ -348,10 +522,15 @@ class ObjectSpec:
     def is_primitive(self) -> bool:
         return self.shape in ("box", "cylinder", "sphere", "capsule")
 
+    @property
+    def is_soft(self) -> bool:
+        """A soft body (simulated in PyBullet's deformable world)."""
+        return self.shape == "soft"
+
     def local_half_extents(self) -> np.ndarray:
         """``3`` half extents of the object's axis-aligned box in its own frame (primitives)."""
         s = self.size
-        if self.shape == "box":
+        if self.shape in ("box", "soft"):  # a soft body: its box at rest
             he = np.array(s)
         elif self.shape == "sphere":
             he = np.full(3, s[0])
@@ -360,13 +539,15 @@ class ObjectSpec:
         elif self.shape == "capsule":
             he = np.array([s[0], s[0], s[1] / 2 + s[0]])
         else:
-            raise ConfigError(f"object {self.name!r}: half extents are known for primitives only")
+            raise ConfigError(f"object {self.name!r}: half extents are known for primitives "
+                              "and soft bodies only")
         if self.lying:
             he = he[[2, 1, 0]]
         return he
 
     def signed_distance(self, points_local: np.ndarray) -> np.ndarray:
-        """Signed distance of points (object frame) to the primitive (negative inside).
+        """Signed distance of points (object frame) to the primitive (negative inside); for
+        a soft body, to its box at rest.
 
         Args:
             points_local: ``n x 3`` points in the object's frame (centre of the primitive).
@@ -380,7 +561,7 @@ class ObjectSpec:
         s = self.size
         if self.shape == "sphere":
             return np.linalg.norm(p, axis=1) - s[0]
-        if self.shape == "box":
+        if self.shape in ("box", "soft"):
             q = np.abs(p) - np.array(s)
             return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
         if self.shape == "cylinder":
@@ -500,8 +681,27 @@ UNSEEN_WIDE_OBJECTS: tuple[ObjectSpec, ...] = tuple(o for o, _ in _WIDE)
 #: every unseen object, so no diagnostic mode tells a learner the type).
 UNSEEN_WIDE_TYPES: dict[str, GraspType] = {o.name: g for o, g in _WIDE}
 
+
+
+def _deformable() -> ObjectSpec | None:
+    try:
+        import deformable_gym
+    except ImportError:  # pragma: no cover - a declared dependency
+        return None
+    path = Path(deformable_gym.__file__).parent / "assets" / "objects" / "pillow_small.vtk"
+    if not path.is_file():  # pragma: no cover
+        return None
+    return ObjectSpec("deformable", "soft", (0.06, 0.04, 0.025), 0.1, 0.5, path=path,
+                      color=(0.55, 0.75, 0.9, 1.0), soft=SoftBodySpec())
+
+
+#: The soft bag of cables (paper Sec. 4.3, Fig. 9), or ``None`` without deformable-gym's
+#: meshes; see the module docstring. Its name is ``deformable``.
+DEFORMABLE_OBJECT: ObjectSpec | None = _deformable()
+
 ALL_OBJECTS: dict[str, ObjectSpec] = {
     o.name: o for o in TRAINING_OBJECTS + TRANSFER_OBJECTS + UNSEEN_WIDE_OBJECTS
+    + ((DEFORMABLE_OBJECT,) if DEFORMABLE_OBJECT is not None else ())
 }
 
 

@@ -11,6 +11,8 @@ from hgrasp_torch.sim.objects import (
     TRAINING_OBJECTS,
     TRANSFER_OBJECTS,
     ObjectSpec,
+    PedestalSpec,
+    SoftBodySpec,
     get_object,
     training_objects,
 )
@@ -74,3 +76,65 @@ def test_pybullet_data_meshes_resolve() -> None:
     for o in TRANSFER_OBJECTS:
         if o.shape in ("urdf", "mesh"):
             assert o.path is not None and o.path.is_file()
+
+
+# ---------------------------------------------------------------------- the soft object
+def test_the_deformable_object_is_a_small_slippery_soft_bag() -> None:
+    from hgrasp_torch.sim.objects import (
+        DEFORMABLE_OBJECT,
+        UNSEEN_WIDE_OBJECTS,
+        read_vtk_points,
+    )
+
+    bag = get_object("deformable")
+    assert bag is DEFORMABLE_OBJECT and bag.is_soft and not bag.is_primitive
+    assert 2 * np.array(bag.size) == pytest.approx([0.12, 0.08, 0.05])
+    assert 0.1 <= bag.mass <= 0.3 and bag.friction <= 0.5  # a bag of cables, slippery
+    assert bag.path.name == "pillow_small.vtk" and len(read_vtk_points(bag.path)) == 131
+    assert isinstance(bag.soft, SoftBodySpec) and bag.grasp_type is None
+    learning_sets = TRAINING_OBJECTS + TRANSFER_OBJECTS + UNSEEN_WIDE_OBJECTS
+    assert bag.name not in {o.name for o in learning_sets}  # only when named
+    # its rest box stands in for primitive geometry
+    assert bag.local_half_extents() == pytest.approx(bag.size)
+    assert bag.surface_distance(np.array([[0.08, 0.0, 0.0]]))[0] == pytest.approx(0.02)
+
+
+def test_scaled_vtk_fills_the_box_and_keeps_the_cells(tmp_path) -> None:
+    from hgrasp_torch.sim.objects import read_vtk_points, scaled_vtk
+
+    bag = get_object("deformable")
+    out = scaled_vtk(bag.path, (0.06, 0.04, 0.025))
+    pts = read_vtk_points(out)
+    np.testing.assert_allclose(pts.min(0), [-0.06, -0.04, -0.025], atol=1e-8)
+    np.testing.assert_allclose(pts.max(0), [0.06, 0.04, 0.025], atol=1e-8)
+    src = read_vtk_points(bag.path)  # an affine image of the source, node for node
+    span = np.ptp(src, axis=0)
+    np.testing.assert_allclose((src - src.min(0)) / span, (pts - pts.min(0)) / np.ptp(pts, 0),
+                               atol=1e-7)
+    tail = lambda f: f.read_text().split("CELLS")[1]  # noqa: E731
+    assert tail(out) == tail(bag.path)
+    assert scaled_vtk(bag.path, (0.06, 0.04, 0.025)) == out  # written once
+    assert scaled_vtk(bag.path, (0.05, 0.04, 0.025)) != out
+    bad = tmp_path / "bad.vtk"
+    bad.write_text("# vtk DataFile Version 2.0\nnothing\nASCII\n")
+    with pytest.raises(AssetError):
+        scaled_vtk(bad, (0.01, 0.01, 0.01))
+
+
+def test_soft_specs_are_checked() -> None:
+    bag = get_object("deformable")
+    with pytest.raises(ConfigError):
+        SoftBodySpec(model="jelly")
+    with pytest.raises(ConfigError):
+        SoftBodySpec(neo_hookean_mu=-1.0)
+    with pytest.raises(ConfigError):
+        SoftBodySpec(time_step=0.0)
+    with pytest.raises(ConfigError):  # soft parameters on a rigid shape
+        ObjectSpec("x", "box", (0.01, 0.01, 0.01), soft=SoftBodySpec())
+    with pytest.raises(ConfigError):  # a soft body rests on the table
+        bag.with_(pedestal=PedestalSpec())
+    with pytest.raises(ConfigError):
+        bag.with_(size=(0.06, 0.04))
+    assert bag.with_(soft=None).soft == SoftBodySpec()  # the default parameters
+    kw = SoftBodySpec(model="mass_spring", bending_stiffness=1.0).load_kwargs()
+    assert kw["useMassSpring"] == 1 and kw["useBendingSprings"] == 1 and "useNeoHookean" not in kw
