@@ -113,14 +113,17 @@ class DepthCamera:
         full_d[y0:y1, x0:x1], full_s[y0:y1, x0:x1], full_c[y0:y1, x0:x1] = depth_buf, seg, rgb
         return full_d, full_s, full_c
 
-    def object_window(self, client_id: int, body_id: int, margin: int = 2
+    def object_window(self, client_id: int, body_id: int, margin: int = 2,
+                      bounds: tuple[np.ndarray, np.ndarray] | None = None
                       ) -> tuple[int, int, int, int] | None:
         """The pixel window ``(row0, row1, col0, col1)`` that holds the body's bounding box
-        as the camera sees it (``margin`` pixels around it), or ``None`` when the box is not
-        wholly in front of the camera."""
+        (PyBullet's, or ``bounds`` ``(lo, hi)`` when given: a soft body's nodes') as the
+        camera sees it (``margin`` pixels around it), or ``None`` when the box is not wholly
+        in front of the camera."""
         c = self.config
-        lo, hi = (np.asarray(v, dtype=np.float64) for v in p.getAABB(
-            body_id, physicsClientId=client_id))
+        if bounds is None:
+            bounds = p.getAABB(body_id, physicsClientId=client_id)
+        lo, hi = (np.asarray(v, dtype=np.float64) for v in bounds)
         corners = np.array([[x, y, z, 1.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                             for z in (lo[2], hi[2])])
         clip = corners @ self._pv.T
@@ -140,6 +143,7 @@ class DepthCamera:
     def capture(
         self, client_id: int, body_id: int, rng: np.random.Generator | None = None,
         hidden: Sequence[int] = (),
+        bounds: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> CameraCapture:
         """Renders and returns the points of one body.
 
@@ -152,12 +156,16 @@ class DepthCamera:
             rng: generator for depth noise (required when ``depth_noise > 0``).
             hidden: bodies left out of the render (made transparent for it and restored):
                 they neither appear nor occlude.
+            bounds: the body's axis-aligned box ``(lo, hi)`` for the rendered window, when
+                PyBullet's is not the body's own (a soft body's: its nodes'; PyBullet's box
+                of a soft body holds its collision margin).
 
         Raises:
             PointCloudError: the body is not visible.
         """
         c = self.config
-        window = self.object_window(client_id, body_id) if c.crop_to_object else None
+        window = (self.object_window(client_id, body_id, bounds=bounds) if c.crop_to_object
+                  else None)
         depth_buf, seg, rgb = self._render(client_id, hidden, window)
         mask = seg == body_id
         if c.depth_noise > 0:

@@ -32,6 +32,22 @@ Phases (durations from :class:`~hgrasp_torch.sim.config.RolloutConfig` and the r
 Non-finite or exploding states end the trial as ``PHYSICS_BLOWUP``; any other exception
 as ``ERROR``. Nothing raises to the caller.
 
+A soft object (:attr:`~hgrasp_torch.sim.objects.ObjectSpec.is_soft`) goes through the same
+phases and rules; its position is the mean of its nodes, its tilt the angle that the
+best-fitting rotation of its settled nodes onto the current ones
+(:func:`~hgrasp_torch.sim.scene.kabsch_rotation`) turns the vertical by, its speed the
+fastest node's between two checks, and "still touches the hand" a hand-object contact
+point. Its blow-ups are read from the nodes at every check: a node faster than
+``PhysicsConfig.blowup_speed``, or what
+:func:`~hgrasp_torch.sim.scene.soft_body_blowup` finds (non-finite nodes, a node far outside
+the workspace, a body stretched to several times its size, or one through the table).
+The tilt of a soft body bends with it and is not a knock: before closure only its
+displacement counts (``RolloutConfig.knock_distance``).
+
+Each check from the lift on also records the object's and the tool frame's positions
+(:class:`ObjectTrack`, :attr:`RolloutEngine.last_track`): what a judge watching the
+rollout sees (:mod:`hgrasp_torch.sim.judges`).
+
 Per-step Python overhead is kept low: one ``setJointMotorControlArray`` call every
 ``CONTROL_EVERY`` physics steps (the arm's joints alone while the hand's targets are the ones
 it holds), outcome checks every ``check_interval`` seconds, no per-step contact queries.
@@ -62,9 +78,9 @@ from hgrasp_torch.sim.bullet_robot import pybullet_base_com_pose
 from hgrasp_torch.sim.config import PhysicsConfig, RewardConfig, RolloutConfig
 from hgrasp_torch.sim.grasps import GraspRecipe
 from hgrasp_torch.sim.quality import grasp_quality
-from hgrasp_torch.sim.scene import Scene
+from hgrasp_torch.sim.scene import Scene, kabsch_rotation, soft_body_blowup
 
-__all__ = ["RolloutEngine", "PlannedPath", "finger_of_link", "shake_profile"]
+__all__ = ["RolloutEngine", "PlannedPath", "ObjectTrack", "finger_of_link", "shake_profile"]
 
 #: Physics steps between motor-target updates.
 CONTROL_EVERY = 1
@@ -95,6 +111,29 @@ class _Stop(Exception):
     def __init__(self, outcome: Outcome, reason: str) -> None:
         super().__init__(reason)
         self.outcome, self.reason = outcome, reason
+
+
+@dataclass(frozen=True)
+class ObjectTrack:
+    """The object and the hand from the lift on, at every outcome check of one rollout.
+
+    Attributes:
+        times: ``T`` simulated seconds since the rollout began.
+        phases: ``T`` phase names (``lift``, ``hold``, ``shake``, ``settle_back``).
+        object_positions: ``T x 3`` the object's position (a soft body's: its nodes' mean).
+        tool_positions: ``T x 3`` the tool frame's (palm's) position.
+        lift_start: ``(object z, tool z)`` when the lift began (the grasp pose).
+    """
+
+    times: np.ndarray
+    phases: tuple[str, ...]
+    object_positions: np.ndarray
+    tool_positions: np.ndarray
+    lift_start: tuple[float, float]
+
+    def relative(self) -> np.ndarray:
+        """``T x 3`` the object's position relative to the tool frame's."""
+        return self.object_positions - self.tool_positions
 
 
 @dataclass(frozen=True)
@@ -159,6 +198,8 @@ class RolloutEngine:
         self.palm_link = scene.link_index[d.tool.link]
         self.table_forbidden = scene.arm_links | {scene.link_index[n] for n in d.palm_links
                                                   if n in scene.link_index}
+        #: the last rollout's :class:`ObjectTrack` (``None`` before the lift or any rollout)
+        self.last_track: ObjectTrack | None = None
 
     # ================================================================== planning
     def plan(
@@ -238,6 +279,10 @@ class RolloutEngine:
         self._phase = "settle"
         self._phase_wall: dict[str, float] = {}
         self._phase_sim: dict[str, float] = {}
+        self._soft_prev: tuple[float, np.ndarray] | None = None
+        self._track: list[tuple[float, str, np.ndarray, np.ndarray]] = []
+        self._track_start: tuple[float, float] | None = None
+        self.last_track = None
         joint_path = None
         contacts: ContactSet | None = None
         quality, fc, lift = 0.0, False, 0.0
@@ -291,6 +336,13 @@ class RolloutEngine:
             timings[f"simulated.{ph}"] = self._phase_sim[ph]
         timings["total"] = time.perf_counter() - t_start
         trace = self._build_trace() if record_trace else None
+        if self._track and self._track_start is not None:
+            self.last_track = ObjectTrack(
+                times=np.array([t[0] for t in self._track]),
+                phases=tuple(t[1] for t in self._track),
+                object_positions=np.stack([t[2] for t in self._track]),
+                tool_positions=np.stack([t[3] for t in self._track]),
+                lift_start=self._track_start)
         return RolloutResult(
             outcome=outcome, ret=float(ret), quality=float(quality), force_closure=bool(fc),
             contacts=contacts, lift_height=float(lift), reason=reason, timings=dict(timings),
@@ -323,10 +375,10 @@ class RolloutEngine:
             p.stepSimulation(physicsClientId=c)
         w = time.perf_counter() - t0
         self._phys += w
-        self._sim_t += n * self.physics.time_step
+        self._sim_t += n * self.scene.time_step
         ph = self._phase
         self._phase_wall[ph] = self._phase_wall.get(ph, 0.0) + w
-        self._phase_sim[ph] = self._phase_sim.get(ph, 0.0) + n * self.physics.time_step
+        self._phase_sim[ph] = self._phase_sim.get(ph, 0.0) + n * self.scene.time_step
         if self._trace is not None:
             self._record()
 
@@ -361,7 +413,7 @@ class RolloutEngine:
         """A free hand's shake: the base rotates about the tool frame's origin, by
         ``shake_amplitudes[0]`` about the world x axis and ``[1]`` about the world z axis
         (the arm's shake turns joints 6 and 7), on the same windowed profile."""
-        cfg, dt = self.cfg, self.physics.time_step
+        cfg, dt = self.cfg, self.scene.time_step
         pal = p.getLinkState(self.scene.robot, self.palm_link, physicsClientId=self.scene.client)
         tool = self.model.description.tool
         r_palm = quat_to_matrix_array([pal[5][3], pal[5][0], pal[5][1], pal[5][2]])
@@ -389,7 +441,33 @@ class RolloutEngine:
     def _iterations(self, n: int) -> None:
         p.setPhysicsEngineParameter(numSolverIterations=int(n), physicsClientId=self.scene.client)
 
+    def _soft_state(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """A soft body's centre, velocity and tilt from its nodes; its blow-ups (see the
+        module docstring) raise ``PHYSICS_BLOWUP``."""
+        sc = self.scene
+        nodes = sc.object_nodes()
+        rest = sc.obj.rest_nodes
+        why = soft_body_blowup(nodes, rest)
+        if why is not None:
+            raise _Stop(Outcome.PHYSICS_BLOWUP, f"{why}, in the {self._phase.replace('_', ' ')}")
+        pos = nodes.mean(0)
+        lin = np.zeros(3)
+        if self._soft_prev is not None and self._sim_t > self._soft_prev[0]:
+            t_prev, n_prev = self._soft_prev
+            dt = self._sim_t - t_prev
+            speed = float(np.linalg.norm(nodes - n_prev, axis=1).max()) / dt
+            if speed > self.physics.blowup_speed:
+                raise _Stop(Outcome.PHYSICS_BLOWUP, f"soft body exploded: a node moved at "
+                                                    f"{speed:.1f} m/s, in the "
+                                                    f"{self._phase.replace('_', ' ')}")
+            lin = (pos - n_prev.mean(0)) / dt
+        self._soft_prev = (self._sim_t, nodes)
+        r = kabsch_rotation(rest, nodes)
+        return pos, lin, math.acos(max(-1.0, min(1.0, float(r[2, 2]))))
+
     def _object_state(self) -> tuple[np.ndarray, np.ndarray, float]:
+        if self.scene.obj.soft:
+            return self._soft_state()
         c, b = self.scene.client, self.scene.obj.body
         pos, q = p.getBasePositionAndOrientation(b, physicsClientId=c)
         lin, _ = p.getBaseVelocity(b, physicsClientId=c)
@@ -411,11 +489,14 @@ class RolloutEngine:
         return pos, lin, math.acos(max(-1.0, min(1.0, cos_tilt)))
 
     def _palm_z(self) -> float:
+        return float(self._palm_position()[2])
+
+    def _palm_position(self) -> np.ndarray:
         s = p.getLinkState(self.scene.robot, self.palm_link, physicsClientId=self.scene.client)
-        z = s[4][2]
-        if not math.isfinite(z) or abs(z) > 10:
+        pos = np.asarray(s[4], dtype=np.float64)
+        if not math.isfinite(pos[2]) or abs(pos[2]) > 10:
             raise _Stop(Outcome.PHYSICS_BLOWUP, "non-finite or exploded robot state")
-        return float(z)
+        return pos
 
     def _collision_check(self) -> None:
         sc = self.scene
@@ -436,7 +517,7 @@ class RolloutEngine:
 
     def _physics(self, plan: PlannedPath, recipe: GraspRecipe, timings: dict) -> tuple:
         sc, cfg, ph = self.scene, self.cfg, self.physics
-        dt = ph.time_step
+        dt = sc.time_step  # PhysicsConfig.time_step, or a soft body's own
         self._all_j = self.arm_j + self.hand_j
         self._zero_hand = [0.0] * self.n_hand
         self._hand_commanded: list[float] | None = None  # the hand targets last commanded
@@ -482,7 +563,9 @@ class RolloutEngine:
         def approach_check() -> None:
             pos, _, tilt = self._object_state()
             d = float(np.linalg.norm(pos - obj0))
-            if d > cfg.knock_distance or tilt > cfg.knock_tilt:
+            # a soft body's fitted rotation bends with it where the hand presses: not a tilt
+            tilted = tilt > cfg.knock_tilt and not sc.obj.soft
+            if d > cfg.knock_distance or tilted:
                 raise _Stop(Outcome.COLLISION, f"the object was knocked before closure "
                                                f"(moved {d * 100:.1f} cm, tilted {tilt:.2f} rad)")
             self._collision_check()
@@ -527,10 +610,13 @@ class RolloutEngine:
         # lift
         z0 = float(obj0[2])
         palm0 = self._palm_z()
+        self._track_start = (float(self._object_state()[0][2]), palm0)
 
         def lift_check() -> None:
             pos, _, _ = self._object_state()
-            hand_rise = self._palm_z() - palm0
+            palm = self._palm_position()
+            self._track.append((self._sim_t, self._phase, pos.copy(), palm))
+            hand_rise = float(palm[2]) - palm0
             self._lift = float(pos[2] - z0)
             if hand_rise - self._lift > cfg.slip_margin:
                 raise _Stop(Outcome.SLIPPED,
@@ -579,8 +665,12 @@ class RolloutEngine:
                 lift_check()
         lift_check()
         # still held: within 5 mm of the hand (exact contact flickers between steps)
-        touching = len(p.getClosestPoints(sc.robot, sc.obj.body, 0.005,
-                                          physicsClientId=sc.client)) > 0
+        if sc.obj.soft:  # PyBullet gives no closest points to a soft body: its contacts
+            touching = len(p.getContactPoints(sc.robot, sc.obj.body,
+                                              physicsClientId=sc.client)) > 0
+        else:
+            touching = len(p.getClosestPoints(sc.robot, sc.obj.body, 0.005,
+                                              physicsClientId=sc.client)) > 0
         need = cfg.success_fraction * cfg.lift_height
         if self._lift < need or not touching:
             raise _Stop(Outcome.SLIPPED, f"the object is risen {self._lift * 100:.1f} cm after "
@@ -633,6 +723,10 @@ class RolloutEngine:
         states = p.getLinkStates(sc.robot, idx, physicsClientId=c)
         pos = np.array([s[4] for s in states])
         quat = np.array([[s[5][3], s[5][0], s[5][1], s[5][2]] for s in states])
+        if sc.obj.soft:
+            pose = sc.object_pose()
+            self._trace.append((self._sim_t, pos, quat, pose[:3], pose[3:]))
+            return
         op, oq = p.getBasePositionAndOrientation(sc.obj.body, physicsClientId=c)
         self._trace.append((self._sim_t, pos, quat, np.array(op),
                             np.array([oq[3], oq[0], oq[1], oq[2]])))

@@ -3,6 +3,16 @@
 The world is built once per :class:`Scene` (the robot's URDF loads in about 0.2 s); a trial
 removes the previous object and obstacles, restores the robot, and places new ones. Objects
 and obstacles never collide with the links the robot description filters (forearm, wrist).
+
+A soft object (:attr:`ObjectSpec.is_soft`) needs PyBullet's deformable world
+(``resetSimulation(RESET_USE_DEFORMABLE_WORLD)``); the scene builds that world only while
+its object is soft, and the ordinary rigid world for every other object
+(:meth:`Scene.use_world` rebuilds it when the kind changes), so rigid trials are the same
+whatever soft trials ran before them. A soft body has no base pose: its position,
+orientation and bounds come from its nodes (:meth:`Scene.object_nodes`,
+:meth:`Scene.object_pose`, :meth:`Scene.object_bounds`). It is placed in its rest shape
+just above the table and settled there (:data:`SOFT_SETTLE`) before anything observes it;
+the world then steps at the body's own time step (:attr:`Scene.time_step`).
 """
 
 from __future__ import annotations
@@ -14,7 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 
-from hgrasp_torch.exceptions import AssetError, SimulationError
+from hgrasp_torch.exceptions import AssetError, PhysicsBlowUpError, SimulationError
+from hgrasp_torch.geometry import matrix_to_quat_array, quat_to_matrix_array
 from hgrasp_torch.sim.bullet_robot import (
     load_in_pybullet,
     pybullet_base_com_pose,
@@ -23,9 +34,49 @@ from hgrasp_torch.sim.bullet_robot import (
 )
 from hgrasp_torch.sim.config import PhysicsConfig, SceneConfig
 from hgrasp_torch.sim.grasps import ObjectGeometry
-from hgrasp_torch.sim.objects import ObjectSpec
+from hgrasp_torch.sim.objects import ObjectSpec, scaled_vtk
 
-__all__ = ["Scene", "PlacedObject"]
+__all__ = ["Scene", "PlacedObject", "SOFT_SETTLE", "kabsch_rotation", "soft_body_blowup",
+           "SOFT_WORKSPACE", "SOFT_MAX_STRETCH", "SOFT_SUNK_DEPTH", "SOFT_SUNK_NODES"]
+
+#: Seconds a soft body settles on the table after it is placed in its rest shape (it sags
+#: under its weight; after this its nodes move less than 1 mm/s).
+SOFT_SETTLE = 0.3
+
+#: A soft-body node farther than this (m) from the body's settled centre: a blow-up.
+SOFT_WORKSPACE = 1.5
+
+#: A soft body whose node spread exceeds this many times its settled spread: a blow-up.
+SOFT_MAX_STRETCH = 4.0
+
+#: A soft-body node deeper than this (m) below the table top has gone into the table.
+SOFT_SUNK_DEPTH = 0.01
+
+#: More than this share of a soft body's nodes into the table: it went through (a blow-up).
+SOFT_SUNK_NODES = 0.2
+
+
+def soft_body_blowup(nodes: np.ndarray, rest: np.ndarray) -> str | None:
+    """Why a soft body's nodes (``n x 3``) show a blow-up against its settled ones
+    (``rest``), or ``None``: non-finite nodes, a node farther than :data:`SOFT_WORKSPACE`
+    from the settled centre, a spread beyond :data:`SOFT_MAX_STRETCH` times the settled
+    one, or more than :data:`SOFT_SUNK_NODES` of the nodes deeper than
+    :data:`SOFT_SUNK_DEPTH` below the table top (through the table)."""
+    bad = ~np.isfinite(nodes).all(axis=1)
+    if bad.any():
+        return f"non-finite soft-body nodes ({int(bad.sum())} of {len(nodes)})"
+    far = float(np.linalg.norm(nodes - rest.mean(0), axis=1).max())
+    if far > SOFT_WORKSPACE:
+        return f"soft body exploded: a node {far:.2f} m from where it settled"
+    spread, spread0 = float(np.ptp(nodes, axis=0).max()), float(np.ptp(rest, axis=0).max())
+    if spread > SOFT_MAX_STRETCH * spread0:
+        return (f"soft body exploded: stretched to {spread * 100:.0f} cm ({spread0 * 100:.0f} "
+                f"cm at rest)")
+    sunk = float(np.mean(nodes[:, 2] < -SOFT_SUNK_DEPTH))
+    if sunk > SOFT_SUNK_NODES:
+        return (f"soft body went through the table: {sunk * 100:.0f}% of its nodes more than "
+                f"{SOFT_SUNK_DEPTH * 100:.0f} cm below its top")
+    return None
 
 
 @dataclass(frozen=True)
@@ -42,6 +93,8 @@ class PlacedObject:
         center_offset: ``3`` bounding-box centre minus base position at placement (world).
         friction: the object's lateral friction in the simulation.
         size_scale: a characteristic radius (m) for torque scaling in the quality metric.
+        rest_nodes: a soft body's ``n x 3`` node positions (world) after it settled, the
+            reference of its pose (:meth:`Scene.object_pose`); ``None`` for rigid objects.
     """
 
     spec: ObjectSpec
@@ -53,6 +106,22 @@ class PlacedObject:
     center_offset: np.ndarray
     friction: float
     size_scale: float
+    rest_nodes: np.ndarray | None = None
+
+    @property
+    def soft(self) -> bool:
+        """A soft body (its state comes from its nodes)."""
+        return self.rest_nodes is not None
+
+
+def kabsch_rotation(reference: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """The ``3 x 3`` rotation that best maps ``reference`` points (``n x 3``, centred on
+    their mean) onto ``current`` ones (least squares, Kabsch; a proper rotation)."""
+    a = reference - reference.mean(0)
+    b = current - current.mean(0)
+    u, _, vt = np.linalg.svd(a.T @ b)
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    return vt.T @ np.diag([1.0, 1.0, d]) @ u.T
 
 
 def _box_cuts_segments(center: np.ndarray, half: np.ndarray, yaw: float, start: np.ndarray,
@@ -91,6 +160,8 @@ class Scene:
         physics: the physics setting.
         scene: object and obstacle placement.
         gui: open PyBullet's GUI instead of DIRECT.
+        deformable: build the deformable world from the start (for a soft object;
+            :meth:`place_object` switches the world to the object's kind in any case).
 
     Raises:
         SimulationError: PyBullet could not connect.
@@ -98,11 +169,16 @@ class Scene:
     """
 
     def __init__(
-        self, model, physics: PhysicsConfig, scene: SceneConfig, gui: bool = False
+        self, model, physics: PhysicsConfig, scene: SceneConfig, gui: bool = False,
+        deformable: bool = False,
     ) -> None:
         self.model = model
         self.physics = physics
         self.config = scene
+        self.deformable = bool(deformable)
+        #: the physics step (s) now: ``physics.time_step``, or a soft body's own
+        #: (:attr:`SoftBodySpec.time_step`) while one is in the scene
+        self.time_step = physics.time_step
         mode = p.GUI if gui else p.DIRECT
         self.client = p.connect(mode)
         if self.client < 0:
@@ -120,7 +196,14 @@ class Scene:
     # ------------------------------------------------------------------ building
     def _build_world(self) -> None:
         c, ph, sc = self.client, self.physics, self.config
-        p.resetSimulation(physicsClientId=c)
+        # the soft-body parameters this world's elastic forces carry: PyBullet adds each soft
+        # body to the world's first force of its kind, with that force's parameters
+        self._world_soft = None
+        self.time_step = ph.time_step
+        if self.deformable:
+            p.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD, physicsClientId=c)
+        else:
+            p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -ph.gravity, physicsClientId=c)
         p.setPhysicsEngineParameter(
             fixedTimeStep=ph.time_step, numSolverIterations=ph.solver_iterations,
@@ -162,6 +245,25 @@ class Scene:
             p.changeConstraint(self.base_constraint, pos, orn, maxForce=ph.base_force,
                                physicsClientId=c)
         self._clean_state = p.saveState(physicsClientId=c)
+
+    def use_world(self, deformable: bool, rebuild: bool = False) -> None:
+        """Makes the world deformable (for a soft object) or rigid (for any other), building
+        it again when it is the other kind (or ``rebuild``): the object and obstacles are
+        removed and the robot is at its clean state, as after :meth:`clear`.
+
+        Raises:
+            AssetError: the robot's URDF could not be loaded again.
+        """
+        if bool(deformable) == self.deformable and not rebuild:
+            return
+        self.obj, self.obstacles = None, []
+        self.obstacle_boxes = np.zeros((0, 10))
+        self.deformable = bool(deformable)
+        try:
+            self._build_world()
+        except p.error as exc:
+            raise AssetError(f"could not load the robot's URDF {self.model.urdf_path}: "
+                             f"{exc}") from exc
 
     def _filter(self, body: int) -> None:
         for li in self.filtered_links:
@@ -228,9 +330,22 @@ class Scene:
     def place_object(self, spec: ObjectSpec, xy: Sequence[float], yaw: float) -> PlacedObject:
         """Loads ``spec`` resting on the table (or its pedestal) at ``xy`` with ``yaw``.
 
+        A soft body is placed in its rest shape just above the table, in the deformable
+        world (built first if the world is rigid), and settled for :data:`SOFT_SETTLE`
+        seconds; its geometry is read from its settled nodes.
+
         Raises:
             AssetError: a URDF or mesh file could not be loaded.
         """
+        # a soft body whose parameters differ from those of the soft bodies this world has
+        # held needs a fresh world (PyBullet would give it the first body's elasticity)
+        stale = spec.is_soft and self._world_soft not in (None, spec.soft)
+        if spec.is_soft != self.deformable or stale:
+            if self.obj is not None or self.obstacles:
+                self.clear()
+            self.use_world(spec.is_soft, rebuild=stale)
+        if spec.is_soft:
+            return self._place_soft(spec, xy, yaw)
         c = self.client
         base_q = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
         if spec.lying:
@@ -279,6 +394,54 @@ class Scene:
             size_scale=float(max(half.max(), 0.01)),
         )
         return self.obj
+
+    def _place_soft(self, spec: ObjectSpec, xy: Sequence[float], yaw: float) -> PlacedObject:
+        c = self.client
+        assert spec.soft is not None and spec.mass is not None and spec.friction is not None
+        base_q = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+        mesh = scaled_vtk(spec.path, tuple(spec.size))
+        z = spec.size[2] + spec.soft.collision_margin + 1e-3
+        try:
+            body = p.loadSoftBody(str(mesh), basePosition=[float(xy[0]), float(xy[1]), z],
+                                  baseOrientation=_xyzw(base_q), scale=1.0,
+                                  mass=float(spec.mass), frictionCoeff=float(spec.friction),
+                                  physicsClientId=c, **spec.soft.load_kwargs())
+        except p.error as exc:
+            raise AssetError(f"object {spec.name!r}: PyBullet could not load the soft body "
+                             f"{spec.path} ({exc})") from exc
+        if body < 0:
+            raise AssetError(f"object {spec.name!r}: PyBullet could not load {spec.path}")
+        self._world_soft = spec.soft
+        self.time_step = float(spec.soft.time_step)
+        p.setPhysicsEngineParameter(fixedTimeStep=self.time_step, physicsClientId=c)
+        p.changeVisualShape(body, -1, rgbaColor=list(spec.color), physicsClientId=c)
+        self._filter(body)
+        for _ in range(max(1, int(round(SOFT_SETTLE / self.time_step)))):
+            p.stepSimulation(physicsClientId=c)
+        nodes = self._nodes(body)
+        # against the box it was placed in (the mesh fills it, centred on its position)
+        placed = np.array([float(xy[0]), float(xy[1]), z])
+        half = np.asarray(spec.size, dtype=np.float64)
+        why = soft_body_blowup(nodes, np.stack([placed - half, placed + half]))
+        if why is not None:
+            raise PhysicsBlowUpError(f"object {spec.name!r}: {why} while it settled on the "
+                                     "table (its soft-body parameters are unstable)")
+        lo, hi = nodes.min(0), nodes.max(0)
+        center = nodes.mean(0)
+        geometry = ObjectGeometry(center=center.copy(), top=float(hi[2]),
+                                  half_width=float(min(spec.size[0], spec.size[1])),
+                                  yaw=float(yaw), is_box=False)
+        self.obj = PlacedObject(
+            spec=spec, body=body, pedestal=-1, position=center.copy(), quaternion=base_q,
+            geometry=geometry, center_offset=np.zeros(3), friction=float(spec.friction),
+            size_scale=float(max(0.5 * (hi - lo).max(), 0.01)), rest_nodes=nodes,
+        )
+        return self.obj
+
+    def _nodes(self, body: int) -> np.ndarray:
+        _, verts = p.getMeshData(body, -1, flags=p.MESH_DATA_SIMULATION_MESH,
+                                 physicsClientId=self.client)
+        return np.asarray(verts, dtype=np.float64).reshape(-1, 3)
 
     def _load_body(self, spec: ObjectSpec, q_wxyz: np.ndarray) -> int:
         c = self.client
@@ -368,8 +531,7 @@ class Scene:
         he = np.asarray(sc.obstacle_half_extents, dtype=np.float64)
         targets = None
         if keep_visible_from is not None:
-            lo, hi = (np.asarray(v, dtype=np.float64)
-                      for v in p.getAABB(self.obj.body, physicsClientId=c))
+            lo, hi = self.object_bounds()
             grid = np.array([[a, b, d] for a in (0.0, 0.5, 1.0) for b in (0.0, 0.5, 1.0)
                              for d in (0.0, 0.5, 1.0)])
             targets = lo + grid * (hi - lo)  # 27: corners, edge and face centres, centre
@@ -397,10 +559,37 @@ class Scene:
 
     # ------------------------------------------------------------------ queries
     def object_pose(self) -> np.ndarray:
-        """``7`` current object pose ``[x, y, z, qw, qx, qy, qz]``."""
+        """``7`` current object pose ``[x, y, z, qw, qx, qy, qz]``; a soft body's is the
+        mean of its nodes and the placement's orientation turned by the rotation that best
+        maps its settled nodes onto the current ones (:func:`kabsch_rotation`)."""
         assert self.obj is not None
+        if self.obj.soft:
+            nodes = self.object_nodes()
+            r = kabsch_rotation(self.obj.rest_nodes, nodes)
+            q = matrix_to_quat_array(r @ quat_to_matrix_array(self.obj.quaternion))
+            return np.concatenate([nodes.mean(0), q])
         pos, q = p.getBasePositionAndOrientation(self.obj.body, physicsClientId=self.client)
         return np.array([*pos, q[3], q[0], q[1], q[2]])
+
+    def object_nodes(self) -> np.ndarray:
+        """A soft body's ``n x 3`` node positions now (world frame).
+
+        Raises:
+            SimulationError: the object is rigid (it has no nodes).
+        """
+        assert self.obj is not None
+        if not self.obj.soft:
+            raise SimulationError(f"object {self.obj.spec.name!r} is rigid: it has no nodes")
+        return self._nodes(self.obj.body)
+
+    def object_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The object's axis-aligned bounds now, ``(lo, hi)`` (a soft body's: its nodes')."""
+        assert self.obj is not None
+        if self.obj.soft:
+            nodes = self.object_nodes()
+            return nodes.min(0), nodes.max(0)
+        lo, hi = p.getAABB(self.obj.body, physicsClientId=self.client)
+        return np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
 
     def close(self) -> None:
         """Disconnects from PyBullet (idempotent)."""

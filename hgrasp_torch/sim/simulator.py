@@ -14,6 +14,12 @@ object's size as torque scale. With ``RewardConfig.require_success`` (the defaul
 any trial that did not lift, hold and shake the object (``Outcome.SUCCESS``); Q and
 ``force_closure`` are still reported for every trial that reached closure.
 
+A soft object (``"deformable"``, :attr:`~hgrasp_torch.sim.objects.ObjectSpec.is_soft`) goes
+through the same reset, camera and rollout; its scene is PyBullet's deformable world at the
+body's own time step, every rigid object's the rigid world (see
+:mod:`hgrasp_torch.sim.scene`). For the paper's binary returns of a person's judgement
+(Sec. 4.3) wrap the simulator in :class:`~hgrasp_torch.sim.judges.JudgedEnvironment`.
+
 Randomness: one seed. ``reset(seed=s)`` draws the object's position and yaw and the
 obstacles from ``numpy.random.default_rng(s)``; ``execute`` seeds the IK restarts from the
 same stream, and every ``execute`` restores the world as ``reset`` left it, so a rollout is a
@@ -88,7 +94,11 @@ class GraspSimulator:
             self.objects[spec.name] = spec
         if not self.objects:
             raise ConfigError("the object set is empty")
-        self.scene = Scene(self.model, self.config.physics, self.config.scene, gui=gui)
+        # the deformable world from the start when every object is soft (placing an object
+        # of the other kind rebuilds the world: Scene.use_world)
+        soft = all(o.is_soft for o in self.objects.values())
+        self.scene = Scene(self.model, self.config.physics, self.config.scene, gui=gui,
+                           deformable=soft)
         self.camera = DepthCamera(self.config.camera)
         self.engine = RolloutEngine(self.scene, self.recipes, self.config.physics,
                                     self.config.rollout, self.config.reward)
@@ -162,8 +172,9 @@ class GraspSimulator:
             return self._obs
         t0 = time.perf_counter()
         hidden = () if self.camera.config.render_robot else (self.scene.robot,)
+        bounds = self.scene.object_bounds() if self.scene.obj.soft else None
         cap = self.camera.capture(self.scene.client, self.scene.obj.body, self._trial_rng,
-                                  hidden=hidden)
+                                  hidden=hidden, bounds=bounds)
         self.last_camera_seconds = time.perf_counter() - t0
         return Observation(
             points=cap.points, normals=cap.normals, camera_position=cap.camera_position,
@@ -202,6 +213,13 @@ class GraspSimulator:
         return RolloutResult(**{**res.__dict__, "timings": t})
 
     # ------------------------------------------------------------------ helpers
+    @property
+    def last_track(self):
+        """The last rollout's :class:`~hgrasp_torch.sim.rollout.ObjectTrack` (the object and
+        the tool frame at every check from the lift on), or ``None`` when it ended before
+        the lift."""
+        return self.engine.last_track
+
     def scripted_theta(
         self, grasp_type: GraspType | int | str, rng: np.random.Generator | None = None,
         jitter_scale: float = 1.0,
