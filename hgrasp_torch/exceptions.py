@@ -21,6 +21,7 @@ Hierarchy::
     │   └── UnreachableError                   IK could not reach a target within tolerance
     ├── SimulationError
     │   └── PhysicsBlowUpError                 non-finite or exploding physics state
+    ├── JudgeError                             a judge that cannot answer (no terminal)
     └── RunStoreError                          a run directory that cannot be opened or resumed
 """
 
@@ -41,6 +42,7 @@ __all__ = [
     "UnreachableError",
     "SimulationError",
     "PhysicsBlowUpError",
+    "JudgeError",
     "RunStoreError",
 ]
 
@@ -99,6 +101,11 @@ class SimulationError(HGraspError):
 
 class PhysicsBlowUpError(SimulationError):
     """The physics state became non-finite or exploded."""
+
+
+class JudgeError(HGraspError):
+    """A judge of grasps cannot give its answers: a person's judge with no terminal to ask
+    on (standard input closed or not a terminal), or input that ended mid-question."""
 
 
 class RunStoreError(HGraspError):
