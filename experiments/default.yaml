@@ -73,3 +73,6 @@ diagnostic:
 parallel:
   trials: 1             # rollouts a round (q > 1: q simulators at once, see config.py)
   backend: process      # process | ray
+evaluator:
+  judge: physics        # physics (eq. 27) | sim | human: a yes / no judge's return
+  success_return: 1.0   # the return of a grasp judged successful (0 when not)

@@ -58,6 +58,15 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("--seed", type=int, help="the run's seed (default 0)")
     learn.add_argument("--parallel", type=int, metavar="Q", help="run trials in rounds of Q "
                        "rollouts at once on Q simulators (parallel.trials; default 1)")
+    learn.add_argument("--init-from", metavar="RUN", help="start from the final policies, GPs "
+                       "and contact database of RUN (with its configuration) instead of "
+                       "demonstrations: refine them on other objects or with a judge")
+    learn.add_argument("--objects", metavar="SET|NAME", help="the objects of the trials "
+                       "(env.objects: training, unseen, unseen_wide, deformable, a name, a "
+                       "URDF or mesh path)")
+    learn.add_argument("--evaluator", choices=("physics", "sim", "human"),
+                       help="who judges each grasp (evaluator.judge): the simulator's return, "
+                       "a simulated person's or your yes / no")
     learn.add_argument("--out", metavar="RUN", help="new run directory (default runs/<time>)")
     learn.add_argument("--resume", metavar="RUN", help="continue the run in RUN to its "
                        "configured number of trials (--trials raises the target)")
@@ -180,10 +189,14 @@ def _cmd_learn(args: argparse.Namespace) -> int:
     from hgrasp_torch.learning.run import RunOptions, run_learning
 
     if args.resume and (args.config or args.overrides or args.seed is not None or args.out
-                        or args.demos_from or args.parallel is not None):
+                        or args.demos_from or args.parallel is not None or args.init_from
+                        or args.objects or args.evaluator):
         raise ConfigError("--resume continues a run with its own configuration; only --trials "
                           "may be given with it (not --config, --set, --seed, --out, "
-                          "--parallel or --demos-from)")
+                          "--parallel, --objects, --evaluator, --init-from or --demos-from)")
+    if args.init_from and args.config:
+        raise ConfigError("--init-from RUN continues with RUN's configuration; change it with "
+                          "--set, --objects, --evaluator or --trials, not --config")
     if args.trials is not None and args.trials < 0:
         raise ConfigError(f"--trials: expected a number >= 0, got {args.trials}")
     if args.resume:
@@ -197,7 +210,16 @@ def _cmd_learn(args: argparse.Namespace) -> int:
             overrides.append(f"seed={args.seed}")
         if args.parallel is not None:
             overrides.append(f"parallel.trials={args.parallel}")
-        config = load_config(args.config, overrides)
+        if args.objects:
+            overrides.append(f"env.objects={args.objects}")
+        if args.evaluator:
+            overrides.append(f"evaluator.judge={args.evaluator}")
+        if args.init_from:
+            from hgrasp_torch.learning.run import refinement_config
+
+            config = refinement_config(args.init_from, overrides)
+        else:
+            config = load_config(args.config, overrides)
         if args.out:
             out = pathlib.Path(args.out)
         else:
@@ -220,6 +242,7 @@ def _cmd_learn(args: argparse.Namespace) -> int:
         trials=args.trials if args.resume else None,
         observer_factory=recorder,
         demos_from=args.demos_from,
+        init_from=args.init_from,
     )
     try:
         summary = run_learning(out, config=config, resume=bool(args.resume), options=opts,

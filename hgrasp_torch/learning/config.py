@@ -61,6 +61,7 @@ __all__ = [
     "EvalConfig",
     "DiagnosticConfig",
     "ParallelConfig",
+    "EvaluatorConfig",
     "LearnConfig",
     "load_config",
     "config_from_dict",
@@ -372,6 +373,26 @@ class DiagnosticConfig:
 
 
 @dataclass(frozen=True)
+class EvaluatorConfig:
+    """Who says what a rollout returned.
+
+    Attributes:
+        judge: ``physics``: the simulator's return (eq. 27: the grasp's quality and force
+            closure; the success test of the rollout). ``sim``: a simulated person's yes / no
+            (:class:`~hgrasp_torch.sim.judges.SimulatedJudge`: lifted, held firmly, not
+            sliding in the hand). ``human``: a person's yes / no on the terminal for each
+            grasp, shown as a picture (:class:`~hgrasp_torch.sim.judges.InteractiveJudge`;
+            a run without a terminal stops at its start). With a judge the return is
+            ``success_return`` on yes and 0 on no, as in the paper's refinement on the
+            deformable object (Sec. 4.3).
+        success_return: the return of a grasp judged successful.
+    """
+
+    judge: str = field(default="physics", metadata=_choices("physics", "sim", "human"))
+    success_return: float = field(default=1.0, metadata=_range(0.0, None, lo_open=True))
+
+
+@dataclass(frozen=True)
 class ParallelConfig:
     """Trials run in rounds of several rollouts at once, each on its own simulator.
 
@@ -421,6 +442,7 @@ class LearnConfig:
     eval: EvalConfig = EvalConfig()
     diagnostic: DiagnosticConfig = DiagnosticConfig()
     parallel: ParallelConfig = ParallelConfig()
+    evaluator: EvaluatorConfig = EvaluatorConfig()
 
 
 # ----------------------------------------------------------------------------- validation
@@ -616,10 +638,13 @@ def inert_settings(cfg: LearnConfig) -> frozenset[str]:
     (``collision.enabled: false``), its weight, margin and integral's reduction do nothing,
     and unless samples are also checked against the table (``collision.reject_samples``:
     the clearance) neither do its obstacles, table and body; ``collision.max_draws`` counts
-    only with ``reject_samples``. ``parallel.backend`` says only where the rollouts run.
+    only with ``reject_samples``. ``parallel.backend`` says only where the rollouts run, and
+    ``evaluator.success_return`` counts only with a judge.
     """
     c = cfg.collision
     out = {"collision.record", "parallel.backend"}
+    if cfg.evaluator.judge == "physics":
+        out.add("evaluator.success_return")
     if not c.enabled:
         out |= {"collision.weight", "collision.reduction", "collision.margin"}
         if not c.reject_samples:

@@ -736,17 +736,7 @@ def evaluate_run(run: str | os.PathLike[str], *, objects: str | Sequence[str] | 
         raise InputError(f"tile_size: expected at least 16 x 16 pixels, got {tile_size}")
     with RunStore.open(run) as store:
         config = config_from_dict(yaml.safe_load(store.config_yaml) or {})
-        n = store.num_committed()
-        try:
-            state = store.load_checkpoint(n - 1 if n > 0 else None)
-        except RunStoreError:
-            if n == 0:
-                raise
-            # a run written without per-trial checkpoints: fall back to the newest one
-            trials = store.checkpoint_trials()
-            if not trials:
-                raise
-            state = store.load_checkpoint(trials[-1])
+        _, state = store.final_state()
         recording_id = store.get_meta("recording_id") or f"hgrasp-{run.resolve().name}"
     objs = config.eval.objects if objects is None else objects
     if isinstance(objs, list):

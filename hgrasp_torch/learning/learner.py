@@ -72,7 +72,7 @@ from hgrasp_torch.environment import (
     Outcome,
     RolloutResult,
 )
-from hgrasp_torch.exceptions import ConfigError, HGraspError, InputError
+from hgrasp_torch.exceptions import ConfigError, HGraspError, InputError, JudgeError
 from hgrasp_torch.learning.artifacts import TrialArtifacts
 from hgrasp_torch.learning.checkpoints import CheckpointCache, TypeModel, restore
 from hgrasp_torch.learning.config import LearnConfig
@@ -679,6 +679,8 @@ class HierarchicalLearner:
                                     (g, z, sel.pred_mean))
             if isinstance(result, BaseException):
                 raise result
+        except JudgeError:
+            raise  # nobody left to say yes or no: the run stops, it does not fail trials
         except Exception as exc:  # noqa: BLE001
             times["execution"] = time.perf_counter() - t0
             return finish("execution", exc)

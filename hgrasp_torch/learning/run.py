@@ -144,7 +144,29 @@ def make_environment(config: LearnConfig, *, seed: int | None = None,
     }
     if ec.robot:
         kwargs["robot"] = ec.robot
-    return GraspSimulator(**kwargs)
+    judge = make_judge(config)  # before the simulator: no terminal for a person fails fast
+    env = GraspSimulator(**kwargs)
+    if judge is None:
+        return env
+    from hgrasp_torch.sim.judges import JudgedEnvironment
+
+    return JudgedEnvironment(env, judge)
+
+
+def make_judge(config: LearnConfig) -> Any:
+    """The judge of ``config.evaluator`` (``None`` for the simulator's own return).
+
+    Raises:
+        JudgeError: ``human`` with no terminal to ask on.
+    """
+    from hgrasp_torch.sim.judges import InteractiveJudge, SimulatedJudge
+
+    ev = config.evaluator
+    if ev.judge == "sim":
+        return SimulatedJudge(ev.success_return)
+    if ev.judge == "human":
+        return InteractiveJudge(ev.success_return)
+    return None
 
 
 def save_demonstrations(path: pathlib.Path, demos: Sequence[Any]) -> None:
@@ -348,6 +370,11 @@ class RunOptions:
             :data:`~hgrasp_torch.learning.learner.AcquisitionFactory`): a user's BoTorch
             ``AcquisitionFunction`` subclass or a factory. The run store notes its name
             (meta ``acquisition``), and resuming such a run asks for it again.
+        init_from: start from the final state of another run (its policies, GPs and
+            contact database; that run is only read) instead of demonstrations: a policy
+            trained on rigid objects refined on another object, by another judge. The
+            configuration must keep what that state depends on (grasp types, context,
+            models); :func:`refinement_config` makes one from the other run's.
     """
 
     progress: bool = True
@@ -358,6 +385,7 @@ class RunOptions:
                                Sequence[Observer]] | None = None
     stop_after: int | None = None
     demos_from: str | os.PathLike[str] | None = None
+    init_from: str | os.PathLike[str] | None = None
     extra_meta: Mapping[str, str] = field(default_factory=dict)
     acquisition: Any = None
 
@@ -416,6 +444,13 @@ def run_learning(
                 **options.extra_meta}
         if options.acquisition is not None:
             meta["acquisition"] = _describe(options.acquisition)
+        if options.init_from is not None and options.demos_from is not None:
+            raise ConfigError("a run starts from demonstrations (--demos-from) or from "
+                              "another run's state (--init-from), not both")
+        if options.init_from is not None:
+            source, init_trial, init_state = _source_state(options.init_from)
+            meta.update(init_from=str(source), init_trial=str(init_trial),
+                        init_sha256=_sha256(_state_file(source, init_trial)))
         if options.demos_from is not None:
             source = demonstrations_file(options.demos_from).resolve()
             given_demos = load_demonstrations(source)
@@ -434,6 +469,10 @@ def run_learning(
         warm_up()  # compile the ICP kernels here, not in the first trial's perception
         if env is None:
             env = (options.env_factory or make_environment)(config)
+        judge = getattr(env, "judge", None)
+        if hasattr(judge, "image_dir"):  # a person's judge shows its pictures from the run
+            judge.image_dir = store.root / "judge"
+            judge.image_dir.mkdir(exist_ok=True)
         every = config.record.checkpoint_every
         q = config.parallel.trials
         pending: list[Any] = []  # trials of a replayed round that were never committed
@@ -445,6 +484,14 @@ def run_learning(
                 workers = _start_workers(config, options)
             pending = _replay(store, learner, last_ckpt + 1, n_done, target, every,
                               options.progress, workers)
+        elif options.init_from is not None or (resume and store.get_meta("init_from")):
+            # a refinement: the other run's final state is this run's initial checkpoint
+            if options.init_from is None:
+                init_state = _recorded_source_state(store)
+            learner = HierarchicalLearner.from_state_dict(env, config, init_state,
+                                                          acquisition=options.acquisition)
+            store.save_checkpoint(None, learner.checkpoint())
+            n_done = 0
         else:  # a new run, or one stopped before its initial checkpoint: initialise
             demos = given_demos if given_demos is not None else _setup_demonstrations(
                 store, env, config, options, resume)
@@ -520,6 +567,65 @@ def run_learning(
         _close_env(env)
         store.close()
     return _summary(run_dir, config, all_records, this, time.perf_counter() - t_wall)
+
+
+def _state_file(run: pathlib.Path, trial: int | None) -> pathlib.Path:
+    with RunStore.open(run) as store:
+        return store.checkpoint_path(trial)
+
+
+def _source_state(run: str | os.PathLike[str]) -> tuple[pathlib.Path, int | None, Any]:
+    """``(run directory, trial, state)``: the final state of the run a refinement starts
+    from.
+
+    Raises:
+        RunStoreError: not a run, or no readable checkpoint.
+    """
+    source = pathlib.Path(run).resolve()
+    with RunStore.open(source) as store:
+        trial, state = store.final_state()
+    return source, trial, state
+
+
+def _recorded_source_state(store: RunStore) -> Any:
+    """The state a refinement stopped before its initial checkpoint started from, checked
+    against the digest recorded when it started.
+
+    Raises:
+        RunStoreError: that run's checkpoint is gone or has changed since.
+    """
+    source = pathlib.Path(store.get_meta("init_from") or "")
+    raw = store.get_meta("init_trial")
+    trial = None if raw in (None, "", "None") else int(raw)
+    path = source / "checkpoints" / ("init.pt" if trial is None else f"ckpt_{trial:06d}.pt")
+    if not path.is_file() or _sha256(path) != store.get_meta("init_sha256"):
+        raise RunStoreError(
+            f"run {str(store.root)!r} started from the state of {str(source)!r} (trial "
+            f"{raw}), which is gone or has changed since, and stopped before it saved its "
+            "own: it cannot be initialised as it was started (start a new run)")
+    with RunStore.open(source) as src:
+        return src.load_checkpoint(trial)
+
+
+def refinement_config(run: str | os.PathLike[str], overrides: Sequence[str] = ()
+                      ) -> LearnConfig:
+    """The configuration of a run that refines ``run``'s final policy: ``run``'s own (its
+    grasp types, context and models, which its state depends on), a new name, no
+    demonstrations' settings in play, then ``overrides`` (``KEY=VALUE``, as ``--set``:
+    typically the objects, the judge and the trials).
+
+    Raises:
+        RunStoreError: ``run`` is not a run.
+        ConfigError: an invalid override.
+    """
+    import yaml
+
+    from hgrasp_torch.learning.config import apply_overrides
+
+    with RunStore.open(pathlib.Path(run)) as store:
+        base = yaml.safe_load(store.config_yaml) or {}
+    base["name"] = f"{base.get('name', 'run')}-refined"
+    return config_from_dict(apply_overrides(base, list(overrides)))
 
 
 def _close_env(env: Environment | None) -> None:

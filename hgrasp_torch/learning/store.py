@@ -603,6 +603,27 @@ class RunStore:
         except Exception as exc:  # noqa: BLE001 - any unpickling failure is a store error
             raise RunStoreError(f"checkpoint {str(path)!r} is unreadable: {exc}") from None
 
+    def final_state(self) -> tuple[int | None, dict[str, Any]]:
+        """The learner's state after the last committed trial: ``(trial, state)``.
+
+        A finished run writes that checkpoint; a run written without one (stopped between
+        checkpoints) gives its newest checkpoint, and a run with no trial its initial one
+        (``trial`` ``None``).
+
+        Raises:
+            RunStoreError: no checkpoint at all, or an unreadable one.
+        """
+        n = self.num_committed()
+        if n == 0:
+            return None, self.load_checkpoint(None)
+        try:
+            return n - 1, self.load_checkpoint(n - 1)
+        except RunStoreError:
+            trials = self.checkpoint_trials()
+            if not trials:
+                raise
+            return trials[-1], self.load_checkpoint(trials[-1])
+
     def checkpoint_trials(self) -> list[int]:
         """Trial indices that have a checkpoint file, ascending."""
         if not self.checkpoint_dir.is_dir():

@@ -29,6 +29,7 @@ import time
 
 import numpy as np
 import pytest
+import yaml
 
 pytest.importorskip("hgrasp_torch.sim")
 
@@ -362,3 +363,28 @@ def test_eval_refuses_a_bad_asset_before_any_trial(base_run, tmp_path):
                    timeout=120)
         _one_line_error(res, needle)
         assert res.stdout == ""
+
+
+def test_a_refinement_on_the_soft_bag_with_the_simulated_judge(base_run, tmp_path):
+    """`hgrasp learn --init-from RUN --objects deformable --evaluator sim`: the base run's
+    final policies on the soft bag, each rollout judged yes / no; the trials and the
+    judge's answers are in the new run's store (returns 0 or the configured constant), the
+    base run's trials are untouched, and a resume of the finished run changes nothing."""
+    before = _rows(base_run)
+    run = tmp_path / "bag"
+    argv = ["learn", "--init-from", str(base_run), "--objects", "deformable", "--evaluator",
+            "sim", "--trials", "3", "--out", str(run), "--no-progress", "--no-rerun",
+            "--set", "evaluator.success_return=3.0"]
+    assert hgrasp(argv) == 0
+    assert _rows(base_run) == before
+    with RunStore.open(run) as st:
+        recs = st.trials()
+        cfg = yaml.safe_load(st.config_yaml)
+    assert len(recs) == 3 and cfg["evaluator"] == {"judge": "sim", "success_return": 3.0}
+    assert {r.object for r in recs} == {"deformable"}
+    for r in recs:
+        assert r.ret in (0.0, 3.0) and r.success == (r.ret == 3.0)
+        assert "judge: yes" in r.reason or "judge: no" in r.reason
+    rows = _rows(run)
+    assert hgrasp(["learn", "--resume", str(run), "--no-progress"]) == 0
+    assert _rows(run) == rows

@@ -24,11 +24,12 @@ import sys
 import pytest
 import torch
 
-from hgrasp_torch.exceptions import AssetError, RunStoreError
+from hgrasp_torch.exceptions import AssetError, JudgeError, RunStoreError
 from hgrasp_torch.learning.config import load_config
 from hgrasp_torch.learning.learner import HierarchicalLearner
 from hgrasp_torch.learning.run import (
     RunOptions,
+    refinement_config,
     run_learning,
     save_demonstrations,
     trial_rounds,
@@ -36,7 +37,12 @@ from hgrasp_torch.learning.run import (
 from hgrasp_torch.learning.store import RunStore, salvage_run
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from toy_env import ToyEnvironment, toy_demonstrations, toy_environment  # noqa: E402
+from toy_env import (  # noqa: E402
+    ToyEnvironment,
+    judged_toy_environment,
+    toy_demonstrations,
+    toy_environment,
+)
 
 CFG = load_config(None, ["perception.num_candidates=3", "trials=6", "record.rerun=false",
                          "demos.per_type=4", "policy.window=10", "record.checkpoint_every=2"])
@@ -401,3 +407,79 @@ def test_a_parallel_run_stopped_in_a_round_resumes_to_its_uninterrupted_trials(
     run_learning(tmp_path / "run", resume=True,
                  options=RunOptions(**_opts(demos, env_factory=toy_environment)))
     assert _rows(tmp_path / "run") == parallel_reference
+
+
+# ------------------------------------------------------------------ refinement from a run
+
+def _refine_opts(source, **kw) -> dict:
+    return dict(progress=False, env_factory=judged_toy_environment, init_from=source, **kw)
+
+
+@pytest.fixture(scope="module")
+def refined(tmp_path_factory, reference):
+    """A 4-trial refinement of the reference run with a yes / no judge."""
+    root = tmp_path_factory.mktemp("refined")
+    source = pathlib.Path(reference[0]).parent / "run"
+    cfg = refinement_config(source, ["trials=4"])
+    run_learning(root / "run", config=cfg, options=RunOptions(**_refine_opts(source)))
+    return source, cfg, root / "run"
+
+
+def test_a_refinement_starts_from_the_other_runs_final_state_and_leaves_it_alone(
+        refined, reference):
+    """Oracle: a learner rebuilt from the source run's last checkpoint, run on the judged
+    environment, makes the refinement's first trial; the source's trials are unchanged;
+    every return is the judge's (2 on yes, 0 on no) and its answer is in the reason."""
+    source, cfg, run = refined
+    assert _rows(source) == reference[1]
+    with RunStore.open(source) as st:
+        trial, state = st.final_state()
+    assert trial == CFG.trials - 1
+    lrn = HierarchicalLearner.from_state_dict(judged_toy_environment(), cfg, state)
+    first = lrn.run_trial(0).record
+    with RunStore.open(run) as st:
+        recs = st.trials()
+        assert st.get_meta("init_from") == str(source.resolve())
+    assert len(recs) == 4 and cfg.name == "run-refined"
+    with RunStore.open(run) as st:
+        assert st.row_of(first) == st.stored_row(0)
+    for r in recs:
+        assert r.ret in (0.0, 2.0) and r.success == (r.ret == 2.0)
+        assert "toy judge: " in r.reason
+
+
+@pytest.mark.parametrize("where", ["in setup", "after a trial"])
+def test_a_stopped_refinement_resumes_to_its_uninterrupted_trials(tmp_path, refined,
+                                                                  monkeypatch, where):
+    source, cfg, run = refined
+    if where == "in setup":  # stopped before its initial checkpoint was written
+        orig = RunStore.save_checkpoint
+
+        def stop(self, trial, state):
+            if trial is None:
+                raise _Stop
+            return orig(self, trial, state)
+
+        monkeypatch.setattr(RunStore, "save_checkpoint", stop)
+        with pytest.raises(_Stop):
+            run_learning(tmp_path / "r", config=cfg, options=RunOptions(**_refine_opts(source)))
+        monkeypatch.undo()
+    else:
+        def stop_at_2(art):
+            if art.record.trial == 2:
+                raise _Stop
+
+        with pytest.raises(_Stop):
+            run_learning(tmp_path / "r", config=cfg, observers=[stop_at_2],
+                         options=RunOptions(**_refine_opts(source)))
+        assert len(_rows(tmp_path / "r")) == 2
+    run_learning(tmp_path / "r", resume=True, options=RunOptions(
+        progress=False, env_factory=judged_toy_environment))
+    assert _rows(tmp_path / "r") == _rows(run)
+
+
+def test_a_persons_judge_with_no_terminal_stops_the_run_before_anything_is_written(tmp_path):
+    cfg = load_config(None, ["evaluator.judge=human", "trials=2"])
+    with pytest.raises(JudgeError, match="terminal"):
+        run_learning(tmp_path / "run", config=cfg, options=RunOptions(progress=False))
+    assert not (tmp_path / "run").exists()

@@ -135,3 +135,19 @@ def toy_environment(config: object = None) -> ToyEnvironment:
     """A run's environment factory (``config -> Environment``), importable by a simulator
     worker process."""
     return ToyEnvironment()
+
+
+class ToyJudge:
+    """A yes / no judge of toy rollouts: yes when the toy return is above 0.5."""
+
+    def judge(self, env, result, theta, grasp_type):
+        from hgrasp_torch.sim.judges import Judgement
+
+        yes = result.ret > 0.5
+        return Judgement(yes, 2.0 if yes else 0.0, f"toy judge: {'yes' if yes else 'no'}")
+
+
+def judged_toy_environment(config: object = None):
+    from hgrasp_torch.sim.judges import JudgedEnvironment
+
+    return JudgedEnvironment(ToyEnvironment(), ToyJudge())
