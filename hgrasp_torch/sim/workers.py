@@ -57,6 +57,10 @@ class _Host:
     def call(self, method: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
         if method == "getattr":
             return getattr(self.env, args[0])
+        # Ray hands NumPy arguments over as read-only views of its object store; the
+        # simulator may write into what it is given, as it may in a local call
+        args = tuple(_writable(a) for a in args)
+        kwargs = {k: _writable(v) for k, v in kwargs.items()}
         return getattr(self.env, method)(*args, **kwargs)
 
     def close(self) -> None:
@@ -64,6 +68,12 @@ class _Host:
         if callable(close):
             with contextlib.suppress(Exception):
                 close()
+
+
+def _writable(x: Any) -> Any:
+    import numpy as np
+
+    return x.copy() if isinstance(x, np.ndarray) and not x.flags.writeable else x
 
 
 def _serve(conn: Any, factory: Callable[[], Environment]) -> None:
@@ -231,6 +241,9 @@ class _RayWorker:
                 self._actor = None
                 raise WorkerCrashedError(f"simulator actor {self.name} died: {exc}") from None
             except RayTaskError as exc:
+                cause = getattr(exc, "cause", None)  # what the simulator raised, as raised
+                if isinstance(cause, BaseException):
+                    raise cause from None
                 raise exc.as_instanceof_cause() from None
 
         return _Future(get)

@@ -102,3 +102,25 @@ def test_a_killed_worker_fails_its_call_and_is_restarted(sim) -> None:
         assert obs.object_name == "P2" and env.pid != pid
     finally:
         env.close()
+
+
+def test_a_ray_actor_reproduces_the_local_simulator_and_its_errors(sim) -> None:
+    """The same as a worker process, hosted by a Ray actor on a local Ray instance."""
+    ray = pytest.importorskip("ray")
+    started = ray.is_initialized()
+    (env,) = start_workers(_simulator, 1, backend="ray")
+    try:
+        obs_r = env.reset("W2", seed=11)
+        obs_l = sim.reset("W2", seed=11)
+        np.testing.assert_array_equal(obs_r.points, obs_l.points)
+        th = sim.scripted_theta(GraspType.POWER, np.random.default_rng(5))
+        r_l = sim.execute(th, GraspType.POWER)
+        r_r = env.execute(th, GraspType.POWER)
+        assert (r_r.outcome, r_r.ret, r_r.reason) == (r_l.outcome, r_l.ret, r_l.reason)
+        with pytest.raises(ConfigError, match="unknown object") as err:
+            env.reset("no-such-object", seed=1)
+        assert type(err.value) is ConfigError
+    finally:
+        env.close()
+        if not started:
+            ray.shutdown()
