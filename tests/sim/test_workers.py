@@ -6,7 +6,6 @@ from __future__ import annotations
 import functools
 import os
 import signal
-import time
 
 import numpy as np
 import pytest
@@ -46,27 +45,23 @@ def test_a_worker_reproduces_the_local_simulator(sim, workers) -> None:
     np.testing.assert_array_equal(remote.observe().points, sim.observe().points)
 
 
-def test_workers_run_their_rollouts_at_the_same_time(sim, workers) -> None:
-    """Two submitted rollouts overlap: the pair takes less than the two one after the other
-    (each worker is its own process; on one core they would take the sum)."""
-    if (os.cpu_count() or 1) < 2:
-        pytest.skip("needs two cores")
+def test_submitted_rollouts_run_in_their_own_processes(sim, workers) -> None:
+    """Two workers are two processes (neither this one); calls submitted to both before
+    either is waited for each come back with the local simulator's answer. How much the
+    rollouts overlap in time is measured in benchmarks/bench_parallel.py."""
+    pids = {w.pid for w in workers}
+    assert len(pids) == 2 and os.getpid() not in pids and None not in pids
     sim.reset("M1", seed=4)
     th = sim.scripted_theta(GraspType.MEDIUM_WRAP, np.random.default_rng(2))
-    for w in workers:
-        w.reset("M1", seed=4)
-    t0 = time.perf_counter()
-    for w in workers:
-        w.execute(th, GraspType.MEDIUM_WRAP)
-    serial = time.perf_counter() - t0
-    for w in workers:
-        w.reset("M1", seed=4)
-    t0 = time.perf_counter()
+    expected = sim.execute(th, GraspType.MEDIUM_WRAP)
+    resets = [w.submit("reset", "M1", seed=4) for w in workers]
+    for f in resets:
+        f.result()
     futures = [w.submit("execute", th, GraspType.MEDIUM_WRAP) for w in workers]
-    results = [f.result() for f in futures]
-    overlapped = time.perf_counter() - t0
-    assert results[0].ret == results[1].ret
-    assert overlapped < 0.8 * serial, (overlapped, serial)
+    for f in futures:
+        r = f.result()
+        assert (r.outcome, r.ret, r.lift_height) == (
+            expected.outcome, expected.ret, expected.lift_height)
 
 
 def test_a_simulator_error_reaches_the_caller_and_the_worker_stays(workers) -> None:
