@@ -63,3 +63,32 @@ def small_disk(tmp_path):
         pytest.skip("mounting a tmpfs needs root (a real full disk and read-only file system)")
     yield SmallDisk(disk)
     subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+# ---------------------------------------------------- robot models and PyBullet clients
+# (the kinematics tests and the simulator's bridge tests share them)
+
+@pytest.fixture(scope="session")
+def arm_model():
+    """The iiwa + Shadow Hand :class:`~hgrasp_torch.kinematics.RobotModel`."""
+    from hgrasp_torch.kinematics import RobotModel
+
+    return RobotModel("iiwa_shadow")
+
+
+@pytest.fixture(scope="session")
+def free_model():
+    """The free-floating Shadow Hand's :class:`~hgrasp_torch.kinematics.RobotModel`."""
+    from hgrasp_torch.kinematics import RobotModel
+
+    return RobotModel("shadow_hand_free")
+
+
+@pytest.fixture()
+def bullet():
+    """A PyBullet DIRECT client, disconnected after the test."""
+    import pybullet as p
+
+    cid = p.connect(p.DIRECT)
+    yield cid
+    p.disconnect(cid)

@@ -555,11 +555,13 @@ class HierarchicalLearner:
                 outcomes[k] = stop.value
         return [o for o in outcomes if o is not None]
 
-    def _add_fantasy(self, g: int, z: torch.Tensor, value: float) -> None:
+    def _add_fantasy(self, g: int, mu_theta: torch.Tensor, s: torch.Tensor,
+                     value: float) -> None:
         """Conditions type ``g``'s GP (for this round's later selections) on ``value`` at
-        ``z``, with no refit."""
-        gp = self._fantasies.get(g, self.models[g].gp)
-        z = torch.as_tensor(z, dtype=torch.float64).reshape(1, -1)
+        ``z = [mu_theta, s]``, with no refit."""
+        gp = self._gp(g)
+        z = torch.cat([torch.as_tensor(mu_theta, dtype=torch.float64).reshape(-1),
+                       torch.as_tensor(s, dtype=torch.float64).reshape(-1)]).reshape(1, -1)
         self._fantasies[g] = gp.condition_on_observations(
             z, torch.tensor([[float(value)]], dtype=torch.float64))
 
@@ -673,10 +675,8 @@ class HierarchicalLearner:
             fields["clearance"] = clearance
             trace = ({"record_trace": True}
                      if self.record_trace and _accepts_record_trace(self.env) else {})
-            z = torch.cat([torch.as_tensor(sel.mu_theta_local, dtype=torch.float64).reshape(-1),
-                           s_local])
             result = yield _Request("execute", (theta_world, GraspType(g)), trace,
-                                    (g, z, sel.pred_mean))
+                                    (g, sel.mu_theta_local, s_local, sel.pred_mean))
             if isinstance(result, BaseException):
                 raise result
         except JudgeError:
@@ -926,12 +926,13 @@ def _candidate_records(cands: CandidateSet, sel: _Selection) -> tuple[CandidateR
 
 class _Request(NamedTuple):
     """What a trial asks of its simulator: ``method(*args, **kwargs)``; for the rollout
-    also ``(grasp type, z, predicted mean)`` of its selection (a round's fantasy)."""
+    also ``(grasp type, mu_theta, s, predicted mean)`` of its selection (a round's
+    fantasy)."""
 
     method: str
     args: tuple[Any, ...]
     kwargs: dict[str, Any]
-    fantasy: tuple[int, torch.Tensor, float] | None = None
+    fantasy: tuple[int, torch.Tensor, torch.Tensor, float] | None = None
 
 
 class _Done:

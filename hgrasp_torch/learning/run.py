@@ -448,9 +448,8 @@ def run_learning(
             raise ConfigError("a run starts from demonstrations (--demos-from) or from "
                               "another run's state (--init-from), not both")
         if options.init_from is not None:
-            source, init_trial, init_state = _source_state(options.init_from)
-            meta.update(init_from=str(source), init_trial=str(init_trial),
-                        init_sha256=_sha256(_state_file(source, init_trial)))
+            source, init_trial, init_state, digest = _source_state(options.init_from)
+            meta.update(init_from=str(source), init_trial=str(init_trial), init_sha256=digest)
         if options.demos_from is not None:
             source = demonstrations_file(options.demos_from).resolve()
             given_demos = load_demonstrations(source)
@@ -569,14 +568,10 @@ def run_learning(
     return _summary(run_dir, config, all_records, this, time.perf_counter() - t_wall)
 
 
-def _state_file(run: pathlib.Path, trial: int | None) -> pathlib.Path:
-    with RunStore.open(run) as store:
-        return store.checkpoint_path(trial)
-
-
-def _source_state(run: str | os.PathLike[str]) -> tuple[pathlib.Path, int | None, Any]:
-    """``(run directory, trial, state)``: the final state of the run a refinement starts
-    from.
+def _source_state(run: str | os.PathLike[str]
+                  ) -> tuple[pathlib.Path, int | None, Any, str]:
+    """``(run directory, trial, state, the checkpoint's SHA-256)``: the final state of the
+    run a refinement starts from.
 
     Raises:
         RunStoreError: not a run, or no readable checkpoint.
@@ -584,7 +579,8 @@ def _source_state(run: str | os.PathLike[str]) -> tuple[pathlib.Path, int | None
     source = pathlib.Path(run).resolve()
     with RunStore.open(source) as store:
         trial, state = store.final_state()
-    return source, trial, state
+        digest = _sha256(store.checkpoint_path(trial))
+    return source, trial, state, digest
 
 
 def _recorded_source_state(store: RunStore) -> Any:
@@ -597,13 +593,18 @@ def _recorded_source_state(store: RunStore) -> Any:
     source = pathlib.Path(store.get_meta("init_from") or "")
     raw = store.get_meta("init_trial")
     trial = None if raw in (None, "", "None") else int(raw)
-    path = source / "checkpoints" / ("init.pt" if trial is None else f"ckpt_{trial:06d}.pt")
-    if not path.is_file() or _sha256(path) != store.get_meta("init_sha256"):
-        raise RunStoreError(
-            f"run {str(store.root)!r} started from the state of {str(source)!r} (trial "
-            f"{raw}), which is gone or has changed since, and stopped before it saved its "
-            "own: it cannot be initialised as it was started (start a new run)")
-    with RunStore.open(source) as src:
+    gone = RunStoreError(
+        f"run {str(store.root)!r} started from the state of {str(source)!r} (trial {raw}), "
+        "which is gone or has changed since, and stopped before it saved its own: it cannot "
+        "be initialised as it was started (start a new run)")
+    try:
+        src = RunStore.open(source)
+    except RunStoreError:
+        raise gone from None
+    with src:
+        path = src.checkpoint_path(trial)
+        if not path.is_file() or _sha256(path) != store.get_meta("init_sha256"):
+            raise gone
         return src.load_checkpoint(trial)
 
 

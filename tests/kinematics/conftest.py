@@ -1,29 +1,11 @@
-"""Shared fixtures for the kinematics tests: models and PyBullet clients (module scope)."""
+"""Shared helpers of the kinematics tests (the models and PyBullet clients are fixtures of
+tests/conftest.py, shared with the simulator's tests)."""
 
 from __future__ import annotations
 
-import pybullet as p
-import pytest
 import torch
 
 from hgrasp_torch.kinematics import RobotModel
-
-
-@pytest.fixture(scope="session")
-def arm_model() -> RobotModel:
-    return RobotModel("iiwa_shadow")
-
-
-@pytest.fixture(scope="session")
-def free_model() -> RobotModel:
-    return RobotModel("shadow_hand_free")
-
-
-@pytest.fixture()
-def bullet():
-    cid = p.connect(p.DIRECT)
-    yield cid
-    p.disconnect(cid)
 
 
 def random_q(model: RobotModel, n: int, seed: int, margin: float = 0.0) -> torch.Tensor:

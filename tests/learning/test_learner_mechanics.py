@@ -420,7 +420,7 @@ def test_a_round_selects_with_the_pending_trials_as_fantasies(demos):
     with torch.no_grad():
         before = gp.posterior(z)
         m, v = float(before.mean), float(before.variance)
-        lrn._add_fantasy(g, z[0], m + 1.0)
+        lrn._add_fantasy(g, z[0, :10], z[0, 10:], m + 1.0)
         after = lrn._gp(g).posterior(z)
     # one noisy observation y at z: v' = v s2 / (v + s2), m' = m + v / (v + s2) (y - m),
     # so m' - m = (1 - v' / v) (y - m) whatever the noise s2

@@ -370,7 +370,12 @@ def parallel_reference(tmp_path_factory, demos):
     root = tmp_path_factory.mktemp("parallel")
     run_learning(root / "run", config=PARALLEL, options=RunOptions(**_opts(
         demos, env_factory=toy_environment)))
-    return _rows(root / "run")
+    return root / "run"
+
+
+def _scenes(run: pathlib.Path) -> list[tuple]:
+    with RunStore.open(run) as st:
+        return [(r.object, r.pose) for r in st.trials()]
 
 
 def test_a_parallel_run_makes_the_scenes_of_a_serial_one(tmp_path, demos, parallel_reference):
@@ -380,13 +385,11 @@ def test_a_parallel_run_makes_the_scenes_of_a_serial_one(tmp_path, demos, parall
     serial = dataclasses.replace(PARALLEL, parallel=dataclasses.replace(PARALLEL.parallel,
                                                                          trials=1))
     run_learning(tmp_path / "serial", config=serial, options=RunOptions(**_opts(demos)))
-    rows = _rows(tmp_path / "serial")
-    assert len(parallel_reference) == len(rows) == 8
-    with RunStore.open(tmp_path / "serial") as st:
-        objects = [r.object for r in st.trials()]
-    assert parallel_reference[0] == rows[0]
-    assert parallel_reference != rows
-    assert all(objects[i] in str(parallel_reference[i]) for i in range(8))
+    rows, par = _rows(tmp_path / "serial"), _rows(parallel_reference)
+    assert len(par) == len(rows) == 8
+    assert _scenes(parallel_reference) == _scenes(tmp_path / "serial")
+    assert par[0] == rows[0]
+    assert par != rows
 
 
 @pytest.mark.parametrize("stop_at", [5, 7])
@@ -406,7 +409,7 @@ def test_a_parallel_run_stopped_in_a_round_resumes_to_its_uninterrupted_trials(
     assert len(_rows(tmp_path / "run")) == stop_at
     run_learning(tmp_path / "run", resume=True,
                  options=RunOptions(**_opts(demos, env_factory=toy_environment)))
-    assert _rows(tmp_path / "run") == parallel_reference
+    assert _rows(tmp_path / "run") == _rows(parallel_reference)
 
 
 # ------------------------------------------------------------------ refinement from a run

@@ -86,6 +86,30 @@ def random_rotations(g: torch.Generator, b: int) -> Tensor:
     ], 1).reshape(b, 3, 3)
 
 
+def icp_pairs(b: int, seed: int, max_angle: float = 25.0, n_src: int = 220
+               ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Targets: the whole bumpy object (300 points, a different sampling each pair, centred);
+    sources: random subsets of them, moved by a known rigid transform.
+
+    Returns source (b x n x 3), target (b x 300 x 3), true R, t with R @ src + t = target.
+    """
+    g = torch.Generator().manual_seed(seed)
+    tgts, srcs, rs, ts = [], [], [], []
+    for _ in range(b):
+        v = torch.randn(300, 3, generator=g, dtype=torch.float64)
+        v = v / v.norm(dim=1, keepdim=True)
+        near = v * blob_radius(v)[:, None]
+        near = near - near.mean(0)
+        r = random_rotation(g, math.radians(max_angle))
+        t = (torch.rand(3, generator=g, dtype=torch.float64) - 0.5) * 0.01
+        sub = near[torch.randperm(300, generator=g)[:n_src]]
+        srcs.append((sub - t) @ r)  # R^T (y - t): so R x + t = y
+        tgts.append(near)
+        rs.append(r)
+        ts.append(t)
+    return torch.stack(srcs), torch.stack(tgts), torch.stack(rs), torch.stack(ts)
+
+
 def kabsch_cases() -> SimpleNamespace:
     """400 cross-covariances ``S`` of 16-point sets for the Kabsch tests, with the truth.
 
@@ -124,10 +148,11 @@ def kabsch() -> SimpleNamespace:
 
 @pytest.fixture
 def shapes() -> SimpleNamespace:
-    """The helpers above: ``blob``, ``blob_directions``, ``yaw_matrix``, ``random_rotation``."""
+    """The helpers above: ``blob``, ``blob_directions``, ``yaw_matrix``, ``random_rotation``,
+    ``pairs`` (:func:`icp_pairs`)."""
     return SimpleNamespace(
         blob=blob, blob_radius=blob_radius, blob_directions=blob_directions, yaw_matrix=yaw_matrix,
-        random_rotation=random_rotation,
+        random_rotation=random_rotation, pairs=icp_pairs,
     )
 
 

@@ -33,29 +33,6 @@ def _angle_deg(r_est: torch.Tensor, r_true: torch.Tensor) -> torch.Tensor:
     return torch.rad2deg(torch.acos(((tr - 1) / 2).clamp(-1, 1)))
 
 
-def _pairs(shapes, b: int, seed: int, max_angle: float = 25.0, n_src: int = 220):
-    """Targets: the whole bumpy object (300 points, a different sampling each pair, centred);
-    sources: random subsets of them, moved by a known rigid transform.
-
-    Returns source (b x n x 3), target (b x 300 x 3), true R, t with R @ src + t = target.
-    """
-    g = torch.Generator().manual_seed(seed)
-    tgts, srcs, rs, ts = [], [], [], []
-    for _ in range(b):
-        v = torch.randn(300, 3, generator=g, dtype=torch.float64)
-        v = v / v.norm(dim=1, keepdim=True)
-        near = v * shapes.blob_radius(v)[:, None]
-        near = near - near.mean(0)
-        r = shapes.random_rotation(g, math.radians(max_angle))
-        t = (torch.rand(3, generator=g, dtype=torch.float64) - 0.5) * 0.01
-        sub = near[torch.randperm(300, generator=g)[:n_src]]
-        srcs.append((sub - t) @ r)  # R^T (y - t): so R x + t = y
-        tgts.append(near)
-        rs.append(r)
-        ts.append(t)
-    return torch.stack(srcs), torch.stack(tgts), torch.stack(rs), torch.stack(ts)
-
-
 def _dense_reference(src, tgt, iters, tol, gate):
     """Straightforward dense ICP with the same stopping rule (an independent oracle)."""
     b = src.shape[0]
@@ -99,7 +76,7 @@ def _dense_reference(src, tgt, iters, tol, gate):
 
 
 def test_recovers_random_rigid_transforms(shapes):
-    src, tgt, r_true, t_true = _pairs(shapes, 24, seed=0)
+    src, tgt, r_true, t_true = shapes.pairs(24, seed=0)
     res = icp(src, tgt, max_iterations=50, max_correspondence_distance=0.02)
     assert isinstance(res, ICPResult)
     assert res.rotation.shape == (24, 3, 3) and res.translation.shape == (24, 3)
@@ -118,7 +95,7 @@ def test_recovers_random_rigid_transforms(shapes):
 
 
 def test_residuals_match_an_independent_dense_implementation(shapes):
-    src, tgt, _, _ = _pairs(shapes, 16, seed=1, max_angle=15.0)
+    src, tgt, _, _ = shapes.pairs(16, seed=1, max_angle=15.0)
     ours = icp(src, tgt, max_iterations=30, tolerance=1e-7, max_correspondence_distance=0.01,
                acceleration=1.0)
     r_ref, t_ref, rmse_ref, _ = _dense_reference(src, tgt, 30, 1e-7, 0.01)
@@ -137,7 +114,7 @@ def test_residuals_match_an_independent_dense_implementation(shapes):
 
 
 def test_batch_equals_loop(shapes):
-    src, tgt, _, _ = _pairs(shapes, 6, seed=2)
+    src, tgt, _, _ = shapes.pairs(6, seed=2)
     batch = icp(src, tgt, max_correspondence_distance=0.02, dtype=torch.float64)
     for i in range(6):
         one = icp(src[i : i + 1], tgt[i : i + 1], max_correspondence_distance=0.02,
@@ -151,7 +128,7 @@ def test_batch_equals_loop(shapes):
 
 def test_ragged_batches_equal_unpadded_singles(shapes):
     g = torch.Generator().manual_seed(3)
-    src, tgt, _, _ = _pairs(shapes, 4, seed=3)
+    src, tgt, _, _ = shapes.pairs(4, seed=3)
     n_src = [220, 150, 90, 200]
     n_tgt = [300, 260, 210, 180]
     srcs = [src[i, torch.randperm(220, generator=g)[: n_src[i]]] for i in range(4)]
@@ -175,7 +152,7 @@ def test_ragged_batches_equal_unpadded_singles(shapes):
 
 
 def test_shared_targets_equal_repeated_targets(shapes):
-    src, tgt, _, _ = _pairs(shapes, 3, seed=4)
+    src, tgt, _, _ = shapes.pairs(3, seed=4)
     ids = torch.tensor([0, 1, 2, 0, 1, 2])
     s6 = torch.cat([src, src.flip(1)])
     shared = icp(s6, build_target_index(tgt), target_ids=ids, max_correspondence_distance=0.02,
@@ -186,7 +163,7 @@ def test_shared_targets_equal_repeated_targets(shapes):
 
 
 def test_result_does_not_depend_on_point_order(shapes):
-    src, tgt, _, _ = _pairs(shapes, 4, seed=5)
+    src, tgt, _, _ = shapes.pairs(4, seed=5)
     g = torch.Generator().manual_seed(0)
     a = icp(src, tgt, max_correspondence_distance=0.02, dtype=torch.float64)
     b = icp(src[:, torch.randperm(src.shape[1], generator=g)],
@@ -197,7 +174,7 @@ def test_result_does_not_depend_on_point_order(shapes):
 
 
 def test_gate_rejects_outliers(shapes):
-    src, tgt, r_true, t_true = _pairs(shapes, 4, seed=6, max_angle=10.0)
+    src, tgt, r_true, t_true = shapes.pairs(4, seed=6, max_angle=10.0)
     far = torch.full((4, 40, 3), 0.5, dtype=torch.float64)  # 40 outliers 0.5 m away
     res = icp(torch.cat([src, far], 1), tgt, max_correspondence_distance=0.01)
     assert torch.allclose(res.fitness, torch.full((4,), 220 / 260, dtype=torch.float64),
@@ -207,7 +184,7 @@ def test_gate_rejects_outliers(shapes):
 
 
 def test_init_transform_is_used(shapes):
-    src, tgt, r_true, t_true = _pairs(shapes, 2, seed=7, max_angle=5.0)
+    src, tgt, r_true, t_true = shapes.pairs(2, seed=7, max_angle=5.0)
     # start exactly at the answer: nothing to do, zero residual after one fit
     res = icp(src, tgt, init_rotation=r_true, init_translation=t_true,
               max_correspondence_distance=0.01)
@@ -216,14 +193,14 @@ def test_init_transform_is_used(shapes):
 
 
 def test_float32_inputs_give_float32_results(shapes):
-    src, tgt, r_true, _ = _pairs(shapes, 3, seed=8)
+    src, tgt, r_true, _ = shapes.pairs(3, seed=8)
     res = icp(src.float(), tgt.float(), max_correspondence_distance=0.02)
     assert res.rotation.dtype == torch.float32 and res.rmse.dtype == torch.float32
     assert (_angle_deg(res.rotation.double(), r_true) < 1.0).float().mean() >= 2 / 3
 
 
 def test_bad_inputs_raise_typed_errors(shapes):
-    src, tgt, _, _ = _pairs(shapes, 2, seed=9)
+    src, tgt, _, _ = shapes.pairs(2, seed=9)
     with pytest.raises(ShapeError, match="B x n x 3"):
         icp(src[0], tgt)
     with pytest.raises(ShapeError, match="targets"):
@@ -254,7 +231,7 @@ def test_bad_inputs_raise_typed_errors(shapes):
 def test_runs_on_gpu_and_matches_cpu(shapes, backend):
     if backend == "numba":
         pytest.skip("the numba backend is CPU only (the GPU runs the torch core)")
-    src, tgt, _, _ = _pairs(shapes, 4, seed=10)
+    src, tgt, _, _ = shapes.pairs(4, seed=10)
     cpu = icp(src, tgt, max_correspondence_distance=0.02, dtype=torch.float64)
     gpu = icp(src.cuda(), tgt.cuda(), max_correspondence_distance=0.02, dtype=torch.float64)
     assert gpu.rotation.device.type == "cuda"
@@ -301,7 +278,7 @@ def test_point_to_plane_recovers_transforms_between_different_samplings(shapes):
 
 def test_coarse_to_fine_recovers_the_transforms_of_full_icp(shapes):
     # inside the basin of convergence both must land on the same optimum (1 mm, 1 degree)
-    src, tgt, r_true, t_true = _pairs(shapes, 16, seed=11, max_angle=15.0)
+    src, tgt, r_true, t_true = shapes.pairs(16, seed=11, max_angle=15.0)
     kw = dict(max_iterations=50, max_correspondence_distance=0.02)
     full = icp(src, tgt, coarse_points=0, **kw)
     c2f = icp(src, tgt, coarse_points=96, **kw)
@@ -324,7 +301,7 @@ def test_coarse_to_fine_recovers_the_transforms_of_full_icp(shapes):
 
 
 def test_coarse_to_fine_batch_equals_loop_and_ignores_point_order(shapes):
-    src, tgt, _, _ = _pairs(shapes, 5, seed=12)
+    src, tgt, _, _ = shapes.pairs(5, seed=12)
     lens = [220, 60, 200, 150, 220]  # one source below coarse_points: all points throughout
     kw = dict(max_correspondence_distance=0.02, dtype=torch.float64, coarse_points=96)
     batch = icp(src, tgt, source_lengths=lens, **kw)
@@ -346,7 +323,7 @@ def test_coarse_to_fine_batch_equals_loop_and_ignores_point_order(shapes):
 
 
 def test_coarse_points_is_validated(shapes):
-    src, tgt, _, _ = _pairs(shapes, 2, seed=13)
+    src, tgt, _, _ = shapes.pairs(2, seed=13)
     for bad in (-1, 2, 1.5):
         with pytest.raises(InputError, match="coarse_points"):
             icp(src, tgt, coarse_points=bad)

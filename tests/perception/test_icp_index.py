@@ -3,8 +3,6 @@ which a settled match may move without its check being needed."""
 
 from __future__ import annotations
 
-import math
-
 import torch
 
 from hgrasp_torch.perception.icp_index import (
@@ -14,31 +12,8 @@ from hgrasp_torch.perception.icp_index import (
 )
 
 
-def _pairs(shapes, b: int, seed: int, max_angle: float = 25.0, n_src: int = 220):
-    """Targets: the whole bumpy object (300 points, a different sampling each pair, centred);
-    sources: random subsets of them, moved by a known rigid transform.
-
-    Returns source (b x n x 3), target (b x 300 x 3), true R, t with R @ src + t = target.
-    """
-    g = torch.Generator().manual_seed(seed)
-    tgts, srcs, rs, ts = [], [], [], []
-    for _ in range(b):
-        v = torch.randn(300, 3, generator=g, dtype=torch.float64)
-        v = v / v.norm(dim=1, keepdim=True)
-        near = v * shapes.blob_radius(v)[:, None]
-        near = near - near.mean(0)
-        r = shapes.random_rotation(g, math.radians(max_angle))
-        t = (torch.rand(3, generator=g, dtype=torch.float64) - 0.5) * 0.01
-        sub = near[torch.randperm(300, generator=g)[:n_src]]
-        srcs.append((sub - t) @ r)  # R^T (y - t): so R x + t = y
-        tgts.append(near)
-        rs.append(r)
-        ts.append(t)
-    return torch.stack(srcs), torch.stack(tgts), torch.stack(rs), torch.stack(ts)
-
-
 def test_nearest_neighbors_match_brute_force(shapes):
-    _, tgt, _, _ = _pairs(shapes, 3, seed=12)
+    _, tgt, _, _ = shapes.pairs(3, seed=12)
     g = torch.Generator().manual_seed(0)
     q = tgt[:, :200] + torch.randn(3, 200, 3, generator=g, dtype=torch.float64) * 0.002
     idx, d2 = nearest_neighbors(build_target_index(tgt), q)
@@ -53,7 +28,7 @@ def test_match_margin_is_a_safe_move_bound(shapes):
     # a query that moves by less than the margin keeps its match nearer than all of the
     # match's graph neighbours (so the skipped check would have kept it); a move just
     # beyond it, towards the nearest bisector plane's neighbour, may not
-    _, tgt, _, _ = _pairs(shapes, 2, seed=14)
+    _, tgt, _, _ = shapes.pairs(2, seed=14)
     index = build_target_index(tgt.float())
     g = torch.Generator().manual_seed(2)
     q = tgt.float()[:, :200] + 0.003 * torch.randn(2, 200, 3, generator=g)

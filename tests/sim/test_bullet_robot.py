@@ -19,23 +19,6 @@ from hgrasp_torch.sim.bullet_robot import (
 )
 
 
-@pytest.fixture(scope="module")
-def arm_model() -> RobotModel:
-    return RobotModel("iiwa_shadow")
-
-
-@pytest.fixture(scope="module")
-def free_model() -> RobotModel:
-    return RobotModel("shadow_hand_free")
-
-
-@pytest.fixture()
-def bullet():
-    cid = p.connect(p.DIRECT)
-    yield cid
-    p.disconnect(cid)
-
-
 def random_q(model: RobotModel, n: int, seed: int) -> torch.Tensor:
     """``n x J`` configurations uniform within the joint limits."""
     g = torch.Generator().manual_seed(seed)
