@@ -19,6 +19,7 @@ from hgrasp_torch.policies.features import (
 )
 from hgrasp_torch.policies.gaussian import (
     ContextualGaussianPolicy,
+    fit_mean_weights,
     floor_covariance,
     weighted_ridge_regression,
 )
@@ -40,6 +41,7 @@ __all__ = [
     "bandwidth_heuristic",
     "features_from_dict",
     "ContextualGaussianPolicy",
+    "fit_mean_weights",
     "floor_covariance",
     "weighted_ridge_regression",
     "EpisodicPolicySearch",

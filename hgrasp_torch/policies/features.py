@@ -13,6 +13,17 @@ plus, here, a constant bias feature ``phi_0(s) = 1`` (on by default) so that a p
 have a non-zero mean far from every centre and a constant context reduces to plain episodic
 policy search.
 
+A linear trend
+--------------
+Away from every centre the squared-exponential features vanish and the mean falls back to
+the bias: one theta for every new context. Given ``linear_dims``, the features also hold
+those context dimensions, centred and scaled, ``(s_k - c_k) / a_k``, after the bias: the
+*trend* columns ``[1, (s_k - c_k) / a_k ...]``. The mean is then a linear trend in those
+dimensions plus squared-exponential corrections, and far from the data it follows the
+trend. :func:`~hgrasp_torch.policies.gaussian.fit_mean_weights` fits such features in two
+stages (the trend on the data, then the corrections on what the trend leaves), so that the
+centres, which can also separate the data, do not take over what the trend explains.
+
 Refreshing the centres
 ----------------------
 :meth:`SquaredExponentialFeatures.refreshed` draws new centres (and, by default, new
@@ -26,7 +37,7 @@ ridge least squares so that the new mean matches the old one on the contexts it 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import torch
@@ -148,6 +159,10 @@ class SquaredExponentialFeatures:
         bandwidth_rule: the rule :meth:`refreshed` re-applies (``"median"``, ``"std"``), or
             ``None`` to keep these bandwidths on refresh.
         bandwidth_scale: the scale :meth:`refreshed` re-applies.
+        linear_dims: context dimensions that also enter linearly (the trend), none by
+            default.
+        linear_offset: ``len(linear_dims)`` offsets ``o_k`` (default 0).
+        linear_scale: ``len(linear_dims)`` scales ``a_k`` > 0 (default 1).
 
     Instances are immutable; they copy their inputs.
     """
@@ -160,6 +175,9 @@ class SquaredExponentialFeatures:
         *,
         bandwidth_rule: BandwidthRule | None = None,
         bandwidth_scale: float = 1.0,
+        linear_dims: Sequence[int] = (),
+        linear_offset: Tensor | Any | None = None,
+        linear_scale: Tensor | Any | None = None,
     ) -> None:
         c = as_float64(centres, "centres", ndim=2, allow_empty=True,
                        hint="Centres are M x ds (use shape (0, ds) for no centres).")
@@ -175,11 +193,28 @@ class SquaredExponentialFeatures:
         if bandwidth_rule is not None and bandwidth_rule not in ("median", "std"):
             raise InputError(f"bandwidth_rule must be 'median', 'std' or None; "
                              f"got {bandwidth_rule!r}.")
+        dims = tuple(linear_dims)
+        if any(isinstance(k, bool) or not isinstance(k, int) or not 0 <= k < c.shape[1]
+               for k in dims) or len(set(dims)) != len(dims):
+            raise InputError(f"linear_dims must be distinct context dimensions in "
+                             f"[0, {c.shape[1]}); got {list(dims)}.")
+        nl = len(dims)
+        off = (torch.zeros(nl, dtype=torch.float64) if linear_offset is None else
+               as_float64(linear_offset, "linear_offset", ndim=1, shape=(nl,), allow_empty=True,
+                          hint="Pass one offset per linear dimension."))
+        sc = (torch.ones(nl, dtype=torch.float64) if linear_scale is None else
+              as_float64(linear_scale, "linear_scale", ndim=1, shape=(nl,), allow_empty=True,
+                         hint="Pass one scale per linear dimension."))
+        if bool((sc <= 0).any()):
+            raise InputError(f"linear_scale must all be > 0; got {sc.tolist()}.")
         self._centres = c
         self._bandwidths = h
         self._bias = bool(bias)
         self._rule = bandwidth_rule
         self._scale = check_positive(bandwidth_scale, "bandwidth_scale")
+        self._linear_dims = dims
+        self._linear_offset = off
+        self._linear_scale = sc
 
     # ----------------------------------------------------------------- construction
     @classmethod
@@ -192,6 +227,7 @@ class SquaredExponentialFeatures:
         bandwidth_scale: float = 1.0,
         bias: bool = True,
         generator: torch.Generator | None = None,
+        linear_dims: Sequence[int] = (),
     ) -> SquaredExponentialFeatures:
         """Draws ``min(num_centres, n)`` distinct rows of ``contexts`` as centres.
 
@@ -203,6 +239,9 @@ class SquaredExponentialFeatures:
             bandwidth_scale: multiplies heuristic bandwidths.
             bias: include the constant feature.
             generator: torch generator for the random choice of centres.
+            linear_dims: context dimensions of the trend; each is centred on its mean in
+                ``contexts`` and scaled by its standard deviation there (1 where it is
+                constant).
 
         Returns:
             New features.
@@ -212,13 +251,26 @@ class SquaredExponentialFeatures:
         if isinstance(num_centres, bool) or not isinstance(num_centres, int) or num_centres < 0:
             raise InputError(f"num_centres must be an int >= 0; got {num_centres!r}.")
         centres = s[torch.randperm(s.shape[0], generator=generator)[:num_centres]]
+        dims = [int(k) for k in linear_dims]
+        if any(not 0 <= k < s.shape[1] for k in dims):
+            raise InputError(f"linear_dims must be context dimensions in [0, {s.shape[1]}); "
+                             f"got {dims}.")
+        trend: dict[str, Any] = {}
+        if dims:
+            lin = s[:, dims]
+            sd = (lin.std(dim=0, unbiased=False) if s.shape[0] > 1
+                  else torch.ones(len(dims), dtype=torch.float64))
+            sd = torch.where(sd > 1e-12 * lin.abs().amax(dim=0).clamp_min(1.0), sd,
+                             torch.ones_like(sd))
+            trend = {"linear_dims": dims, "linear_offset": lin.mean(dim=0), "linear_scale": sd}
         if isinstance(bandwidth, str):
             h = bandwidth_heuristic(s, bandwidth, bandwidth_scale, generator)  # type: ignore[arg-type]
             return cls(centres, h, bias, bandwidth_rule=bandwidth,  # type: ignore[arg-type]
-                       bandwidth_scale=bandwidth_scale)
+                       bandwidth_scale=bandwidth_scale, **trend)
         h = as_float64(bandwidth, "bandwidth", ndim=1, shape=(s.shape[1],),
                        hint="Pass 'median', 'std' or one bandwidth per context dimension.")
-        return cls(centres, h, bias, bandwidth_rule=None, bandwidth_scale=bandwidth_scale)
+        return cls(centres, h, bias, bandwidth_rule=None, bandwidth_scale=bandwidth_scale,
+                   **trend)
 
     def refreshed(
         self,
@@ -239,7 +291,8 @@ class SquaredExponentialFeatures:
 
         Returns:
             New features; bandwidths are recomputed by this object's rule, or kept if it has
-            none (explicit bandwidths).
+            none (explicit bandwidths); the trend keeps its dimensions, centred and scaled
+            on ``contexts``.
         """
         m = self.num_centres if num_centres is None else num_centres
         bw: Any = self._bandwidths if self._rule is None else self._rule
@@ -247,7 +300,7 @@ class SquaredExponentialFeatures:
                        hint=f"Contexts are n x {self.context_dim}.")
         return SquaredExponentialFeatures.from_data(
             s, m, bandwidth=bw, bandwidth_scale=self._scale, bias=self._bias,
-            generator=generator)
+            generator=generator, linear_dims=self._linear_dims)
 
     # ----------------------------------------------------------------- properties
     @property
@@ -262,8 +315,19 @@ class SquaredExponentialFeatures:
 
     @property
     def dim(self) -> int:
-        """``F = M + 1`` with a bias, else ``M``."""
-        return self.num_centres + int(self._bias)
+        """``F = M + 1 + L`` with a bias and ``L`` linear dimensions (``M + L`` without)."""
+        return self.num_centres + int(self._bias) + len(self._linear_dims)
+
+    @property
+    def linear_dims(self) -> tuple[int, ...]:
+        """The context dimensions of the trend (empty: none)."""
+        return self._linear_dims
+
+    @property
+    def trend_dim(self) -> int:
+        """Leading columns that form the trend: the bias and the linear columns; 0 when
+        there are no linear dimensions (the features are then fitted in one piece)."""
+        return int(self._bias) + len(self._linear_dims) if self._linear_dims else 0
 
     @property
     def bias(self) -> bool:
@@ -287,7 +351,7 @@ class SquaredExponentialFeatures:
             contexts: ``n x ds``.
 
         Returns:
-            ``n x F`` float64, bias column first.
+            ``n x F`` float64: the bias column, the linear columns, the centres'.
         """
         s = as_float64(contexts, "contexts", ndim=2, shape=(None, self.context_dim),
                        hint=f"Contexts are n x {self.context_dim}; reshape a single "
@@ -299,6 +363,8 @@ class SquaredExponentialFeatures:
         cols = []
         if self._bias:
             cols.append(torch.ones(s.shape[0], 1, dtype=torch.float64))
+        if self._linear_dims:
+            cols.append((s[:, list(self._linear_dims)] - self._linear_offset) / self._linear_scale)
         if self.num_centres:
             z = s / self._bandwidths
             zc = self._centres / self._bandwidths
@@ -317,6 +383,9 @@ class SquaredExponentialFeatures:
             "bias": self._bias,
             "bandwidth_rule": self._rule,
             "bandwidth_scale": self._scale,
+            "linear_dims": list(self._linear_dims),
+            "linear_offset": self._linear_offset.tolist(),
+            "linear_scale": self._linear_scale.tolist(),
         }
 
     @classmethod
@@ -327,7 +396,10 @@ class SquaredExponentialFeatures:
             centres = torch.tensor(data["centres"], dtype=torch.float64).reshape(-1, ds)
             return cls(centres, data["bandwidths"], bool(data["bias"]),
                        bandwidth_rule=data.get("bandwidth_rule"),
-                       bandwidth_scale=float(data.get("bandwidth_scale", 1.0)))
+                       bandwidth_scale=float(data.get("bandwidth_scale", 1.0)),
+                       linear_dims=[int(k) for k in data.get("linear_dims", ())],
+                       linear_offset=data.get("linear_offset"),
+                       linear_scale=data.get("linear_scale"))
         except (KeyError, TypeError, RuntimeError) as err:
             raise InputError(
                 f"not a squared-exponential feature description ({err!r}); expected the "
@@ -341,14 +413,17 @@ class SquaredExponentialFeatures:
                 and math.isclose(self._scale, other._scale)
                 and self._centres.shape == other._centres.shape
                 and bool(torch.equal(self._centres, other._centres))
-                and bool(torch.equal(self._bandwidths, other._bandwidths)))
+                and bool(torch.equal(self._bandwidths, other._bandwidths))
+                and self._linear_dims == other._linear_dims
+                and bool(torch.equal(self._linear_offset, other._linear_offset))
+                and bool(torch.equal(self._linear_scale, other._linear_scale)))
 
     __hash__ = None  # type: ignore[assignment]
 
     def __repr__(self) -> str:
         return (f"SquaredExponentialFeatures(context_dim={self.context_dim}, "
                 f"num_centres={self.num_centres}, bias={self._bias}, "
-                f"bandwidth_rule={self._rule!r})")
+                f"bandwidth_rule={self._rule!r}, linear_dims={list(self._linear_dims)})")
 
 
 def features_from_dict(data: Mapping[str, Any]) -> ContextFeatures:

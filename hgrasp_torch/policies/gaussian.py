@@ -28,6 +28,7 @@ from hgrasp_torch.policies.features import ContextFeatures, features_from_dict
 
 __all__ = [
     "ContextualGaussianPolicy",
+    "fit_mean_weights",
     "floor_covariance",
     "weighted_ridge_regression",
 ]
@@ -110,6 +111,38 @@ def weighted_ridge_regression(
         return torch.cholesky_solve(b, chol)
     # singular normal equations (ridge 0 with collinear features): minimum-norm solution
     return torch.linalg.lstsq(a, b, driver="gelsd").solution
+
+
+def fit_mean_weights(
+    features: ContextFeatures, phi: Tensor, targets: Tensor, weights: Tensor, ridge: float,
+    prior: Tensor | None = None, prior_weight: float = 0.0,
+) -> Tensor:
+    """The mean weights ``w`` of a policy on ``features``, by :func:`weighted_ridge_regression`.
+
+    Features with a trend (``features.trend_dim = T > 0``, see
+    :mod:`hgrasp_torch.policies.features`) are fitted in two stages: the first ``T``
+    columns on ``targets``, then the remaining columns on the residual ``targets - phi_T
+    w_T``, each with its part of ``prior``. Squared-exponential features centred on the
+    data can separate contexts as well as a trend can, and a joint fit would share the
+    trend out among them: far from the centres the mean would then lose it. Features
+    without a trend are fitted jointly.
+
+    Args:
+        features: the features ``phi`` was computed with.
+        phi, targets, weights, ridge, prior, prior_weight: as for
+            :func:`weighted_ridge_regression`.
+
+    Returns:
+        ``F x dtheta`` weights.
+    """
+    t = int(getattr(features, "trend_dim", 0))
+    if t <= 0 or t >= phi.shape[1]:
+        return weighted_ridge_regression(phi, targets, weights, ridge, prior, prior_weight)
+    pt, ps = (None, None) if prior is None else (prior[:t], prior[t:])
+    wt = weighted_ridge_regression(phi[:, :t], targets, weights, ridge, pt, prior_weight)
+    ws = weighted_ridge_regression(phi[:, t:], targets - phi[:, :t] @ wt, weights, ridge, ps,
+                                   prior_weight)
+    return torch.cat([wt, ws])
 
 
 class ContextualGaussianPolicy:
@@ -196,7 +229,8 @@ class ContextualGaussianPolicy:
         """Weighted maximum likelihood on demonstrated ``(s, theta)`` pairs.
 
         ``w`` is the ridge regression of the demonstrations on ``phi(s)`` (weights scaled to
-        mean 1, as in Osa's code); ``Sigma`` is the weighted residual covariance
+        mean 1, as in Osa's code; in two stages for features with a trend,
+        :func:`fit_mean_weights`); ``Sigma`` is the weighted residual covariance
         ``sum_i d_i e_i e_i^T / (sum d - sum d^2 / sum d)`` raised to the floor
         ``diag(min_variance)`` by :func:`floor_covariance`. With 12 demonstrations and a
         dozen features the residuals are nearly zero, so the floor *is* the exploration
@@ -235,7 +269,7 @@ class ContextualGaussianPolicy:
             got = getattr(features, "context_dim", type(features).__name__)
             raise ShapeError(f"features must take contexts of length {ds}; got {got}.")
         phi = features(s)
-        w = weighted_ridge_regression(phi, th, d, ridge)
+        w = fit_mean_weights(features, phi, th, d, ridge)
         resid = th - phi @ w
         z = float(d.sum() - d.square().sum() / d.sum())
         if z > 1e-12 * n:
@@ -286,9 +320,9 @@ class ContextualGaussianPolicy:
                              f"got {got}.")
         s = self._contexts(contexts)
         target = self.mean(s)
-        w = weighted_ridge_regression(features(s), target,
-                                      torch.ones(s.shape[0], dtype=torch.float64),
-                                      check_positive(ridge, "ridge", strict=False))
+        w = fit_mean_weights(features, features(s), target,
+                             torch.ones(s.shape[0], dtype=torch.float64),
+                             check_positive(ridge, "ridge", strict=False))
         return ContextualGaussianPolicy(self._ds, self._dt, features, w, self._cov)
 
     # ------------------------------------------------------------------ properties

@@ -66,8 +66,8 @@ from hgrasp_torch.policies._validation import (
 from hgrasp_torch.policies.features import ContextFeatures
 from hgrasp_torch.policies.gaussian import (
     ContextualGaussianPolicy,
+    fit_mean_weights,
     floor_covariance,
-    weighted_ridge_regression,
 )
 
 __all__ = [
@@ -378,8 +378,8 @@ class EpisodicPolicySearch(abc.ABC):
         n = s.shape[0]
         d = p * n  # mean 1, as in Osa's code (sets the ridge's scale)
         phi = policy.features(s)
-        w = weighted_ridge_regression(phi, th, d, self.ridge, prior=policy.mean_weights,
-                                      prior_weight=self.prior_weight)
+        w = fit_mean_weights(policy.features, phi, th, d, self.ridge,
+                             prior=policy.mean_weights, prior_weight=self.prior_weight)
         old = policy.covariance
         z = float(n - d.square().sum() / n)  # sum d - sum d^2 / sum d
         note = ""

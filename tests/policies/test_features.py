@@ -170,3 +170,37 @@ def test_bad_inputs_raise_typed_errors():
         features_from_dict({"type": "fourier"})
     with pytest.raises(InputError, match="real numbers"):
         phi(np.array([["a", "b", "c"]]))
+
+
+def test_trend_columns_are_the_centred_scaled_dimensions_between_bias_and_centres():
+    rng = np.random.default_rng(3)
+    s = rng.normal(size=(20, 4))
+    phi = SquaredExponentialFeatures.from_data(s, num_centres=5, linear_dims=[1, 3],
+                                               generator=torch.Generator().manual_seed(0))
+    out = phi(s).numpy()
+    assert phi.dim == 1 + 2 + 5 and phi.trend_dim == 3 and phi.linear_dims == (1, 3)
+    lin = (s[:, [1, 3]] - s[:, [1, 3]].mean(0)) / s[:, [1, 3]].std(0)
+    np.testing.assert_allclose(out[:, 0], 1.0)
+    np.testing.assert_allclose(out[:, 1:3], lin, atol=1e-12)
+    se = _numpy_features(s, phi.centres.numpy(), phi.bandwidths.numpy(), bias=False)
+    np.testing.assert_allclose(out[:, 3:], se, atol=1e-12)
+    # the round trip keeps the trend, and features without one have trend_dim 0
+    back = features_from_dict(json.loads(json.dumps(phi.to_dict())))
+    assert back == phi and torch.equal(back(s), phi(s))
+    plain = SquaredExponentialFeatures.from_data(s, num_centres=5)
+    assert plain.trend_dim == 0 and plain.dim == 6
+    refreshed = phi.refreshed(s[:10], generator=torch.Generator().manual_seed(1))
+    assert refreshed.linear_dims == (1, 3)
+    np.testing.assert_allclose(refreshed(s[:10]).numpy()[:, 1:3].mean(0), 0.0, atol=1e-12)
+
+
+def test_a_constant_trend_dimension_gets_scale_one_and_bad_dims_raise():
+    s = np.c_[np.random.default_rng(0).normal(size=(6, 2)), np.full(6, 0.07)]
+    phi = SquaredExponentialFeatures.from_data(s, num_centres=2, linear_dims=[2])
+    np.testing.assert_allclose(phi(s).numpy()[:, 1], 0.0, atol=1e-15)
+    np.testing.assert_allclose(phi(s + np.array([0, 0, 0.5])).numpy()[:, 1], 0.5, atol=1e-12)
+    for dims in ([3], [-1], [0, 0]):
+        with pytest.raises(InputError):
+            SquaredExponentialFeatures(s[:2], np.ones(3), linear_dims=dims)
+    with pytest.raises(InputError):
+        SquaredExponentialFeatures(s[:2], np.ones(3), linear_dims=[0], linear_scale=[0.0])

@@ -12,6 +12,7 @@ from hgrasp_torch.exceptions import InputError, NonFiniteError, NotPSDError, Sha
 from hgrasp_torch.policies import (
     ContextualGaussianPolicy,
     SquaredExponentialFeatures,
+    fit_mean_weights,
     floor_covariance,
 )
 
@@ -238,3 +239,49 @@ def test_bad_inputs_raise_typed_errors():
         ContextualGaussianPolicy.from_dict({"type": "something else"})
     with pytest.raises(ShapeError):
         pi.kl(ContextualGaussianPolicy(2, 2, phi), s)
+
+
+def _ridge(f, y, d, lam, prior=None, pw=0.0):
+    a = f.T @ (f * d[:, None]) + (lam + (pw if prior is not None else 0.0)) * np.eye(f.shape[1])
+    b = f.T @ (y * d[:, None]) + (pw * prior if prior is not None else 0.0)
+    return np.linalg.solve(a, b)
+
+
+def test_trend_features_are_fitted_trend_first_then_corrections_on_the_residual():
+    rng = np.random.default_rng(11)
+    s = rng.normal(size=(40, 3))
+    th = np.stack([np.sin(s[:, 0]) + s[:, 2], s[:, 1] * s[:, 2]], axis=1)
+    d = rng.uniform(0.2, 2.0, size=40)
+    prior = rng.normal(size=(1 + 1 + 6, 2))
+    phi = SquaredExponentialFeatures.from_data(s, 6, linear_dims=[2],
+                                               generator=torch.Generator().manual_seed(0))
+    f = phi(s).numpy()
+    w = fit_mean_weights(phi, phi(s), torch.as_tensor(th), torch.as_tensor(d), 1e-3,
+                         torch.as_tensor(prior), 0.5).numpy()
+    wt = _ridge(f[:, :2], th, d, 1e-3, prior[:2], 0.5)
+    ws = _ridge(f[:, 2:], th - f[:, :2] @ wt, d, 1e-3, prior[2:], 0.5)
+    np.testing.assert_allclose(w, np.vstack([wt, ws]), rtol=1e-9, atol=1e-12)
+    # features without a trend are one joint fit, as before
+    plain = SquaredExponentialFeatures.from_data(s, 6, generator=torch.Generator().manual_seed(0))
+    fp = plain(s).numpy()
+    wp = fit_mean_weights(plain, plain(s), torch.as_tensor(th), torch.as_tensor(d), 1e-3).numpy()
+    np.testing.assert_allclose(wp, _ridge(fp, th, d, 1e-3), rtol=1e-9, atol=1e-12)
+
+
+def test_a_trend_carries_a_linear_rule_to_contexts_far_from_the_demonstrations():
+    # two objects of heights 4 and 5 cm, grasped at a height that follows the rule
+    # z = 0.067 + 0.5 h; the other context dimension is pose noise
+    rng = np.random.default_rng(5)
+    h = np.repeat([0.04, 0.05], 6) + 1e-4 * rng.normal(size=12)
+    s = np.c_[0.01 * rng.normal(size=12), h]
+    z = (0.067 + 0.5 * h)[:, None]
+    new = np.array([[0.0, 0.02], [0.0, 0.09]])  # a flat and a tall object
+    truth = 0.067 + 0.5 * new[:, 1]
+    gen = torch.Generator().manual_seed(0)
+    trend = SquaredExponentialFeatures.from_data(s, 12, linear_dims=[1], generator=gen)
+    pi = ContextualGaussianPolicy.from_demonstrations(s, z, trend, min_variance=1e-8)
+    np.testing.assert_allclose(pi.mean(new).numpy()[:, 0], truth, atol=1e-4)
+    # without it the mean falls back towards the bias away from the centres
+    plain = SquaredExponentialFeatures.from_data(s, 12, generator=torch.Generator().manual_seed(0))
+    off = ContextualGaussianPolicy.from_demonstrations(s, z, plain, min_variance=1e-8)
+    assert np.abs(off.mean(new).numpy()[:, 0] - truth).max() > 5e-3
