@@ -732,16 +732,22 @@ class HierarchicalLearner:
                             and obs.own_grasp_type is not None
                             and int(obs.own_grasp_type) in self.models
                             and g != int(obs.own_grasp_type))]
-        try:  # all grasp types in one search (one batched ICP per stage)
-            found_all = find_candidates_by_type(
-                cloud, self.database, self.config.perception.num_candidates,
-                [GraspType(g) for g in searched], fingers=self.fingers,
-                generator=torch_generator(seed), normals=normals,
-                camera_position=obs.camera_position,
-                screen_keep=self.config.perception.screen_keep)
-        except HGraspError as exc:  # e.g. a cloud too small to search
-            errors.append(_one_line(exc))
-            found_all = {}
+        found_all: dict[GraspType, Any] = {}
+        # all grasp types in one search (one batched ICP per stage); when it keeps no
+        # candidate, once more as a recovery search (find_candidates_by_type's recover)
+        for recover in (False, True):
+            try:
+                found_all = find_candidates_by_type(
+                    cloud, self.database, self.config.perception.num_candidates,
+                    [GraspType(g) for g in searched], fingers=self.fingers,
+                    generator=torch_generator(seed), normals=normals,
+                    camera_position=obs.camera_position,
+                    screen_keep=self.config.perception.screen_keep, recover=recover)
+            except HGraspError as exc:  # e.g. a cloud too small to search
+                errors.append(_one_line(exc))
+                break
+            if any(len(f.contexts) for f in found_all.values()):
+                break
         for g in searched:
             if GraspType(g) not in found_all:
                 continue

@@ -305,6 +305,7 @@ def find_candidates_by_type(
     screen_points: int = 16,
     screen_iterations: int = 6,
     backend: str = "auto",
+    recover: bool = False,
 ) -> dict[GraspType, GraspCandidates]:
     """Algorithm 1 for several grasp types at once: ``N`` candidates per type.
 
@@ -339,6 +340,12 @@ def find_candidates_by_type(
         screen_keep, screen_points, screen_iterations: the screening stage (above).
         backend: of the ICP stages and scores (:func:`~hgrasp_torch.perception.icp.icp`):
             ``"auto"`` (compiled on the CPU), ``"torch"`` or ``"numba"``.
+        recover: a second search for a cloud on which the search as written kept no
+            candidate: each (subset, patch, yaw) hypothesis keeps the pose the final ICP
+            stage started from where that scores better than where the stage ended. The
+            point-to-plane stage can slide every hypothesis off a cloud of a few planar
+            faces (a 2.4 cm box seen corner-on: all 15 ended metres away, so no finger
+            region held a point); the screened poses were on the surface.
 
     Returns:
         ``{grasp type: GraspCandidates}`` in the order of ``grasp_types`` (a type without
@@ -480,11 +487,21 @@ def find_candidates_by_type(
         method="point_to_plane", coarse_points=None, backend=backend,
     )
     score = score_of(src[kk_idx], p_len[kk_idx], res.rotation, res.translation)
+    rot_all, trans_all, fit_all = res.rotation, res.translation, res.fitness
+    if recover:
+        # point-to-plane ICP can slide off a cloud of a few planar faces: keep the pose the
+        # final stage started from where it scores better than where the stage ended
+        start = score_of(src[kk_idx], p_len[kk_idx], r0, t0)
+        back = start < score
+        score = torch.where(back, start, score)
+        rot_all = torch.where(back[:, None, None], r0, rot_all)
+        trans_all = torch.where(back[:, None], t0, trans_all)
+        fit_all = torch.where(back, torch.full_like(fit_all, float("nan")), fit_all)
     pair = best_of(score, group, 1)  # T*N, in group order
     best_score = score[pair]
     kbest = kk_idx[pair]
-    rot, trans = res.rotation[pair], res.translation[pair]
-    fit = res.fitness[pair]
+    rot, trans = rot_all[pair], trans_all[pair]
+    fit = fit_all[pair]
 
     # finger regions: nearest moved patch point of each cloud point, within r_region
     moved = transform_points(src[kbest], rot, trans)  # T*N x P x 3

@@ -433,3 +433,36 @@ def test_a_round_selects_with_the_pending_trials_as_fantasies(demos):
     assert _same(outs[0].record, alone)
     assert lrn._fantasies == {}
     assert sum(m.gp.n_train for m in lrn.models.values()) == sum(n_train.values()) + 3
+
+
+def test_a_cloud_on_which_the_search_keeps_nothing_gets_the_recovery_search(demos):
+    """A 2.4 cm box seen with its top and one face, as the simulator's camera saw it: the
+    search as written slides every fit off the box; the learner's second, recovering
+    search finds candidates on it (tests/perception/data)."""
+    import pathlib
+
+    from hgrasp_torch.environment import Observation
+    from hgrasp_torch.exceptions import HGraspError
+    from hgrasp_torch.perception.database import ContactDatabase
+
+    data = np.load(pathlib.Path(__file__).parents[1] / "perception" / "data"
+                   / "box_two_faces.npz")
+    db = ContactDatabase.from_arrays({k[3:]: data[k] for k in data.files if k.startswith("db_")})
+    lrn, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), CFG, demos)
+    lrn.database = db
+    obs = Observation(points=data["cloud_points"], normals=data["cloud_normals"],
+                      camera_position=data["camera_position"])
+    scores = lrn.score_candidates(obs, seed=5)
+    assert len(scores.grasp_types) >= 3 and set(scores.grasp_types.tolist()) == {0}
+    centres = scores.contexts_world.reshape(len(scores.grasp_types), -1, 6)[..., :3]
+    gap = np.linalg.norm(centres.reshape(-1, 1, 3) - data["cloud_points"][None], axis=-1)
+    assert gap.min(1).max() < 4e-3
+    # and without the recovery the same cloud has no candidate at all
+    from hgrasp_torch.perception import find_candidates_by_type
+
+    plain = find_candidates_by_type(obs.points, db, CFG.perception.num_candidates,
+                                    normals=obs.normals, camera_position=obs.camera_position,
+                                    generator=torch.Generator().manual_seed(0))
+    assert all(len(c.contexts) == 0 for c in plain.values())
+    with pytest.raises(HGraspError):
+        lrn.score_candidates(Observation(points=data["cloud_points"][:5]), seed=5)

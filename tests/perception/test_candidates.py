@@ -3,15 +3,22 @@
 from __future__ import annotations
 
 import math
+import pathlib
 
+import numpy as np
 import pytest
 import torch
 
 from hgrasp_torch.environment import GraspType
 from hgrasp_torch.exceptions import InputError, PointCloudError
-from hgrasp_torch.perception.candidates import context_dim, find_grasp_candidates
+from hgrasp_torch.perception.candidates import (
+    context_dim,
+    find_candidates_by_type,
+    find_grasp_candidates,
+)
 from hgrasp_torch.perception.database import ContactDatabase
 from hgrasp_torch.perception.frames import CandidateFrame
+from hgrasp_torch.perception.icp_fit import transform_points
 
 CENTRE = torch.tensor([0.0, 0.0, 0.03], dtype=torch.float64)
 PSI, SHIFT = 0.9, torch.tensor([0.30, -0.20, 0.0], dtype=torch.float64)
@@ -214,8 +221,6 @@ def test_screened_search_matches_every_patch_where_it_belongs(shapes):
 
 def test_all_types_in_one_call_equal_one_type_at_a_time(shapes):
     """The joint search shares seeds and batches; each type's result is its own search's."""
-    from hgrasp_torch.perception.candidates import find_candidates_by_type
-
     db = _many(shapes, [(GraspType.PRECISION, d) for d in PINCHES[:3]]
                + [(GraspType.POWER, d) for d in PINCHES[3:]])
     pts, nrm = _sample(shapes, 1500, seed=3)
@@ -294,3 +299,49 @@ def test_cached_sources_follow_the_database(shapes):
     assert cand._SOURCE_CACHE[0][2] is not cached
     assert cand._SOURCE_CACHE[0][2][2].shape[0] == 4  # four patches now
     assert same(after, run(True))
+
+
+def _recorded_box():
+    """A 2.4 cm box as the simulator's camera saw it (its top and one side face, 119
+    points) and one precision patch of a learned contact database."""
+    data = np.load(pathlib.Path(__file__).parent / "data" / "box_two_faces.npz")
+    db = ContactDatabase.from_arrays({k[3:]: data[k] for k in data.files if k.startswith("db_")})
+    return (torch.as_tensor(data["cloud_points"]), torch.as_tensor(data["cloud_normals"]),
+            data["camera_position"], db)
+
+
+def test_recovery_search_finds_candidates_where_point_to_plane_icp_slides_off():
+    cloud, normals, camera, db = _recorded_box()
+    kw = dict(normals=normals, camera_position=camera)
+    plain = find_candidates_by_type(cloud, db, 5, ["precision"],
+                                    generator=torch.Generator().manual_seed(7), **kw)
+    # as written, Algorithm 1 keeps nothing on this cloud: every fit ends off the box
+    assert len(plain[GraspType.PRECISION].contexts) == 0
+    rec = find_candidates_by_type(cloud, db, 5, ["precision"], recover=True,
+                                  generator=torch.Generator().manual_seed(7), **kw)
+    c = rec[GraspType.PRECISION]
+    assert len(c.contexts) >= 3
+    # the recovered contacts are on the observed surface, their normals the cloud's
+    centres = c.contexts.reshape(len(c.contexts), -1, 6)[..., :3].reshape(-1, 3)
+    assert float(torch.cdist(centres, cloud).min(1).values.max()) < 4e-3
+    patch = db.patches("precision")[0].points
+    moved = transform_points(patch[None].expand(len(c.rotation), -1, -1).contiguous(),
+                             c.rotation, c.translation)
+    assert float(torch.cdist(moved, cloud[None]).min(-1).values.median()) < 3e-3
+
+
+def test_recovery_never_scores_worse_than_the_search_as_written(shapes):
+    db = _many(shapes, [(GraspType.PRECISION, d) for d in PINCHES[:3]]
+               + [(GraspType.POWER, d) for d in PINCHES[3:]])
+    cloud, normals = _sample(shapes, 1500, seed=3)
+    for seed in range(3):
+        a = find_candidates_by_type(cloud, db, 6, generator=torch.Generator().manual_seed(seed),
+                                    normals=normals)
+        b = find_candidates_by_type(cloud, db, 6, generator=torch.Generator().manual_seed(seed),
+                                    normals=normals, recover=True)
+        for g in a:
+            # the same subsets (the same seeds); each kept one scores at least as well
+            sa = dict(zip(a[g].seeds.tolist(), a[g].residuals.tolist(), strict=True))
+            sb = dict(zip(b[g].seeds.tolist(), b[g].residuals.tolist(), strict=True))
+            assert set(sa) <= set(sb)
+            assert all(sb[k] <= sa[k] + 1e-12 for k in sa)
