@@ -18,6 +18,7 @@ policy:
   init_std_rotation: 0.02
   min_std: 0.001
   prior_weight: 5.0     # pull of each mean update towards the previous policy
+  trend: descriptors    # a linear trend in the shape descriptors (none: eq. 22 alone)
 acquisition:
   name: ucb             # ucb | epsilon_greedy | ei | logei | pi | a BoTorch analytic class
   beta: 0.5

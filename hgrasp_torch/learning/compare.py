@@ -23,10 +23,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import yaml
 
 from hgrasp_torch.exceptions import RunStoreError
-from hgrasp_torch.learning.config import LearnConfig, config_differences, config_from_dict
+from hgrasp_torch.learning.config import (
+    LearnConfig,
+    config_differences,
+    config_from_store,
+)
 from hgrasp_torch.learning.diagnostics import SeedRow, seed_table
 from hgrasp_torch.learning.records import TrialRecord
 from hgrasp_torch.learning.store import RunStore
@@ -135,7 +138,7 @@ def group_runs(runs: Sequence[pathlib.Path]) -> list[RunGroup]:
         for run in members:
             with RunStore.open(run) as store:
                 recs = store.trials()
-                own = config_from_dict(yaml.safe_load(store.config_yaml) or {})
+                own = config_from_store(store.config_yaml)
             config = config or own
             if not recs:
                 raise RunStoreError(f"run {str(run)!r} has no committed trials yet")

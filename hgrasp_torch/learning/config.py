@@ -114,6 +114,13 @@ class PolicyConfig:
             weights have mean 1), so the mean function changes where the window's rollouts
             are and keeps what it knew elsewhere. 0: each update refits the mean from the
             window alone (Osa's code). The default 5 is EXPERIMENTS.md's measured choice.
+        trend: ``"descriptors"`` (default): the mean also has a linear trend in the
+            context's shape descriptors (``perception.descriptors``, e.g. the object's
+            height; no trend when there are none), fitted before the squared-exponential
+            corrections, so that for an object unlike the training ones the policy follows
+            the trend (a grasp height that moves with the object's top) instead of falling
+            back to one theta for every object. ``"none"``: eq. 22's squared-exponential
+            features and a bias alone. EXPERIMENTS.md (Table 1) has the paired measurement.
     """
 
     method: str = field(default="reps", metadata=_choices("reps", "rwr"))
@@ -128,6 +135,7 @@ class PolicyConfig:
     init_std_rotation: float = field(default=0.02, metadata=_range(0.0, None, lo_open=True))
     min_std: float = field(default=0.001, metadata=_range(0.0, None))
     prior_weight: float = field(default=5.0, metadata=_range(0.0, None))
+    trend: str = field(default="descriptors", metadata=_choices("none", "descriptors"))
 
 
 @dataclass(frozen=True)
@@ -611,6 +619,31 @@ def config_from_dict(data: Mapping[str, Any] | None) -> LearnConfig:
     _check_descriptors(cfg)
     _check_collision(cfg)
     return cfg
+
+
+#: Keys whose default changed after runs were stored without them: a stored configuration
+#: that lacks one ran with the value given here, not with today's default.
+_STORED_BEFORE: dict[tuple[str, str], Any] = {("policy", "trend"): "none"}
+
+
+def stored_mapping(yaml_text: str | None) -> dict[str, Any]:
+    """A run store's configuration YAML as a mapping, with every key added since it was
+    written (:data:`_STORED_BEFORE`) set to what the run that wrote it did."""
+    import yaml
+
+    data = yaml.safe_load(yaml_text or "") or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"a stored configuration must be a mapping, got {type(data).__name__}")
+    for (section, key), value in _STORED_BEFORE.items():
+        part = data.setdefault(section, {})
+        if isinstance(part, dict):
+            part.setdefault(key, value)
+    return data
+
+
+def config_from_store(yaml_text: str | None) -> LearnConfig:
+    """The configuration of a stored run (:func:`stored_mapping`, validated)."""
+    return config_from_dict(stored_mapping(yaml_text))
 
 
 def config_to_dict(cfg: LearnConfig) -> dict[str, Any]:

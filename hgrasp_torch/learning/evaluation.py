@@ -58,12 +58,11 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-import yaml
 
 from hgrasp_torch.environment import THETA_DIM, GraspType, Outcome
 from hgrasp_torch.exceptions import InputError, RunStoreError
 from hgrasp_torch.learning.artifacts import TrialArtifacts
-from hgrasp_torch.learning.config import config_from_dict
+from hgrasp_torch.learning.config import config_from_store
 from hgrasp_torch.learning.learner import HierarchicalLearner
 from hgrasp_torch.learning.records import TrialRecord
 from hgrasp_torch.learning.store import RunStore
@@ -735,7 +734,7 @@ def evaluate_run(run: str | os.PathLike[str], *, objects: str | Sequence[str] | 
     if tw < 16 or th < 16:
         raise InputError(f"tile_size: expected at least 16 x 16 pixels, got {tile_size}")
     with RunStore.open(run) as store:
-        config = config_from_dict(yaml.safe_load(store.config_yaml) or {})
+        config = config_from_store(store.config_yaml)
         _, state = store.final_state()
         recording_id = store.get_meta("recording_id") or f"hgrasp-{run.resolve().name}"
     objs = config.eval.objects if objects is None else objects

@@ -394,10 +394,12 @@ class HierarchicalLearner:
             r_all = torch.tensor([r[2] for r in rows], dtype=torch.float64)
             s_ok = torch.stack([r[0] for r in ok])
             th_ok = normalise_theta_quaternion(torch.stack([r[1] for r in ok]), ref)
+            nd = len(config.perception.descriptors) if pc.trend == "descriptors" else 0
             features = SquaredExponentialFeatures.from_data(
                 s_ok, num_centres=min(pc.num_features, len(ok)), bandwidth="median",
                 bandwidth_scale=pc.feature_bandwidth,
-                generator=torch_generator(seeds.update + g))
+                generator=torch_generator(seeds.update + g),
+                linear_dims=range(s_ok.shape[1] - nd, s_ok.shape[1]))
             floor = torch.tensor([pc.init_std**2] * 6 + [pc.init_std_rotation**2] * 4,
                                  dtype=torch.float64)
             policy = ContextualGaussianPolicy.from_demonstrations(

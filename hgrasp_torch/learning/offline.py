@@ -112,9 +112,7 @@ def check_upper_level(run: str | pathlib.Path, overrides: Sequence[str] = (), *,
         ConfigError: an override of another key, or an invalid value.
         RunStoreError: not a run, or a run without its initial checkpoint.
     """
-    import yaml
-
-    from hgrasp_torch.learning.config import apply_overrides, config_from_dict
+    from hgrasp_torch.learning.config import apply_overrides, config_from_dict, stored_mapping
     from hgrasp_torch.learning.learner import gp_input_bounds, normalise_theta_quaternion
     from hgrasp_torch.models import ReturnGP, ReturnGPCheckpoint, theta_block_covariance
     from hgrasp_torch.policies import ContextualGaussianPolicy
@@ -127,7 +125,7 @@ def check_upper_level(run: str | pathlib.Path, overrides: Sequence[str] = (), *,
         raise ConfigError(f"block must be >= 1, got {block}")
     with RunStore.open(run) as store:
         records = store.trials()
-        base = yaml.safe_load(store.config_yaml) or {}
+        base = stored_mapping(store.config_yaml)
         try:
             init = store.load_checkpoint(None)
         except RunStoreError as exc:

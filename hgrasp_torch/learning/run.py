@@ -35,7 +35,13 @@ import torch
 from hgrasp_torch.environment import Environment, GraspType
 from hgrasp_torch.exceptions import ConfigError, RunStoreError
 from hgrasp_torch.learning.artifacts import TrialArtifacts
-from hgrasp_torch.learning.config import LearnConfig, config_from_dict, dump_config
+from hgrasp_torch.learning.config import (
+    LearnConfig,
+    config_from_dict,
+    config_from_store,
+    dump_config,
+    stored_mapping,
+)
 from hgrasp_torch.learning.learner import HierarchicalLearner
 from hgrasp_torch.learning.records import PHASES, TrialRecord
 from hgrasp_torch.learning.seeding import INIT_TRIAL, trial_seeds
@@ -419,10 +425,7 @@ def run_learning(
     given_demos: list[Any] | None = None
     if resume:
         store = RunStore.open(run_dir, write=True)
-        import yaml
-
-        stored = yaml.safe_load(store.config_yaml) or {}
-        config = config_from_dict(stored)
+        config = config_from_store(store.config_yaml)
         custom = store.get_meta("acquisition")
         if custom and options.acquisition is None:
             store.close()
@@ -619,12 +622,10 @@ def refinement_config(run: str | os.PathLike[str], overrides: Sequence[str] = ()
         RunStoreError: ``run`` is not a run.
         ConfigError: an invalid override.
     """
-    import yaml
-
     from hgrasp_torch.learning.config import apply_overrides
 
     with RunStore.open(pathlib.Path(run)) as store:
-        base = yaml.safe_load(store.config_yaml) or {}
+        base = stored_mapping(store.config_yaml)
     base["name"] = f"{base.get('name', 'run')}-refined"
     return config_from_dict(apply_overrides(base, list(overrides)))
 

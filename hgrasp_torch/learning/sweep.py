@@ -33,13 +33,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
-import yaml
-
 from hgrasp_torch.exceptions import ConfigError, RunStoreError
 from hgrasp_torch.learning.config import (
     LearnConfig,
     config_differences,
-    config_from_dict,
+    config_from_store,
     load_config,
 )
 
@@ -183,7 +181,7 @@ def _plan_run(config_file: pathlib.Path, seed: int, run_dir: pathlib.Path, cfg: 
     from hgrasp_torch.learning.store import RunStore
 
     with RunStore.open(run_dir) as store:
-        stored = config_from_dict(yaml.safe_load(store.config_yaml) or {})
+        stored = config_from_store(store.config_yaml)
         done = store.num_committed()
         stored_target = int(store.get_meta("target_trials") or stored.trials)
     diff = config_differences(cfg, stored, ignore=("name", "trials"), effective=True)

@@ -11,9 +11,11 @@ from hgrasp_torch.learning.config import (
     LearnConfig,
     config_differences,
     config_from_dict,
+    config_from_store,
     config_to_dict,
     dump_config,
     load_config,
+    stored_mapping,
 )
 
 
@@ -148,3 +150,16 @@ def test_limit_threads_caps_torch_and_every_blas_pool():
         limit_threads(1)
     assert torch.get_num_threads() == 1
     assert all(p["num_threads"] == 1 for p in threadpool_info())
+
+
+def test_a_stored_configuration_without_a_later_key_keeps_what_its_run_did():
+    # a run stored before policy.trend existed ran without a trend
+    old = "name: old\npolicy:\n  method: reps\n"
+    assert config_from_store(old).policy.trend == "none"
+    assert config_from_store("name: older\n").policy.trend == "none"
+    assert stored_mapping(old)["policy"] == {"method": "reps", "trend": "none"}
+    # a run stored with the key keeps its value; new runs get today's default
+    assert config_from_store(dump_config(LearnConfig())).policy.trend == "descriptors"
+    assert LearnConfig().policy.trend == "descriptors"
+    with pytest.raises(ConfigError):
+        config_from_store("- a list\n")
