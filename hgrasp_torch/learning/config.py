@@ -629,8 +629,6 @@ _STORED_BEFORE: dict[tuple[str, str], Any] = {("policy", "trend"): "none"}
 def stored_mapping(yaml_text: str | None) -> dict[str, Any]:
     """A run store's configuration YAML as a mapping, with every key added since it was
     written (:data:`_STORED_BEFORE`) set to what the run that wrote it did."""
-    import yaml
-
     data = yaml.safe_load(yaml_text or "") or {}
     if not isinstance(data, dict):
         raise ConfigError(f"a stored configuration must be a mapping, got {type(data).__name__}")

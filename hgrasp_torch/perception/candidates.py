@@ -92,7 +92,8 @@ class GraspCandidates:
         normals: ``N x F x 3`` unit region normals per finger.
         region_masks: ``N x F x n`` bool, which cloud points form each finger's region.
         seeds: ``N`` long, the seed point of each subset.
-        fitness: ``N`` ICP inlier fraction of the best pair.
+        fitness: ``N`` ICP inlier fraction of the best pair (NaN where a recovery search
+            kept the pose its final stage started from).
         fingers: the ``F`` configured fingers.
         grasp_type: the grasp type searched.
         num_dropped: candidates dropped because a finger region was empty.
@@ -344,8 +345,8 @@ def find_candidates_by_type(
             candidate: each (subset, patch, yaw) hypothesis keeps the pose the final ICP
             stage started from where that scores better than where the stage ended. The
             point-to-plane stage can slide every hypothesis off a cloud of a few planar
-            faces (a 2.4 cm box seen corner-on: all 15 ended metres away, so no finger
-            region held a point); the screened poses were on the surface.
+            faces (a 2.4 cm box seen with its top and one face: all 15 ended metres away,
+            so no finger region held a point); the screened poses were on the surface.
 
     Returns:
         ``{grasp type: GraspCandidates}`` in the order of ``grasp_types`` (a type without
@@ -488,9 +489,7 @@ def find_candidates_by_type(
     )
     score = score_of(src[kk_idx], p_len[kk_idx], res.rotation, res.translation)
     rot_all, trans_all, fit_all = res.rotation, res.translation, res.fitness
-    if recover:
-        # point-to-plane ICP can slide off a cloud of a few planar faces: keep the pose the
-        # final stage started from where it scores better than where the stage ended
+    if recover:  # keep the stage's starting pose where it scores better (see recover)
         start = score_of(src[kk_idx], p_len[kk_idx], r0, t0)
         back = start < score
         score = torch.where(back, start, score)

@@ -139,6 +139,16 @@ def bandwidth_heuristic(
     return h * scale
 
 
+def _linear_dims(dims: Sequence[int], ds: int) -> tuple[int, ...]:
+    """``dims`` as a tuple, checked to be distinct context dimensions in ``[0, ds)``."""
+    out = tuple(dims)
+    if any(isinstance(k, bool) or not isinstance(k, int) or not 0 <= k < ds for k in out) \
+            or len(set(out)) != len(out):
+        raise InputError(f"linear_dims must be distinct context dimensions in [0, {ds}); "
+                         f"got {list(out)}.")
+    return out
+
+
 class SquaredExponentialFeatures:
     r"""Squared-exponential context features with an optional bias (paper eq. 22).
 
@@ -193,11 +203,7 @@ class SquaredExponentialFeatures:
         if bandwidth_rule is not None and bandwidth_rule not in ("median", "std"):
             raise InputError(f"bandwidth_rule must be 'median', 'std' or None; "
                              f"got {bandwidth_rule!r}.")
-        dims = tuple(linear_dims)
-        if any(isinstance(k, bool) or not isinstance(k, int) or not 0 <= k < c.shape[1]
-               for k in dims) or len(set(dims)) != len(dims):
-            raise InputError(f"linear_dims must be distinct context dimensions in "
-                             f"[0, {c.shape[1]}); got {list(dims)}.")
+        dims = _linear_dims(linear_dims, c.shape[1])
         nl = len(dims)
         off = (torch.zeros(nl, dtype=torch.float64) if linear_offset is None else
                as_float64(linear_offset, "linear_offset", ndim=1, shape=(nl,), allow_empty=True,
@@ -251,18 +257,12 @@ class SquaredExponentialFeatures:
         if isinstance(num_centres, bool) or not isinstance(num_centres, int) or num_centres < 0:
             raise InputError(f"num_centres must be an int >= 0; got {num_centres!r}.")
         centres = s[torch.randperm(s.shape[0], generator=generator)[:num_centres]]
-        dims = [int(k) for k in linear_dims]
-        if any(not 0 <= k < s.shape[1] for k in dims):
-            raise InputError(f"linear_dims must be context dimensions in [0, {s.shape[1]}); "
-                             f"got {dims}.")
+        dims = list(_linear_dims(linear_dims, s.shape[1]))
         trend: dict[str, Any] = {}
         if dims:
-            lin = s[:, dims]
-            sd = (lin.std(dim=0, unbiased=False) if s.shape[0] > 1
-                  else torch.ones(len(dims), dtype=torch.float64))
-            sd = torch.where(sd > 1e-12 * lin.abs().amax(dim=0).clamp_min(1.0), sd,
-                             torch.ones_like(sd))
-            trend = {"linear_dims": dims, "linear_offset": lin.mean(dim=0), "linear_scale": sd}
+            lin = s[:, dims]  # scaled as the "std" bandwidth rule scales (1 where constant)
+            trend = {"linear_dims": dims, "linear_offset": lin.mean(dim=0),
+                     "linear_scale": bandwidth_heuristic(lin, "std")}
         if isinstance(bandwidth, str):
             h = bandwidth_heuristic(s, bandwidth, bandwidth_scale, generator)  # type: ignore[arg-type]
             return cls(centres, h, bias, bandwidth_rule=bandwidth,  # type: ignore[arg-type]
