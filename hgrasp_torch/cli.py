@@ -352,7 +352,13 @@ def _write_report(run_dirs: Sequence[pathlib.Path], out: pathlib.Path, *, window
         write_diagnostics_csv,
     )
     from hgrasp_torch.learning.evaluation import writable_folder
-    from hgrasp_torch.viz.plots import learning_curves, write_report, write_seed_band
+    from hgrasp_torch.viz.plots import (
+        FIG4_PAPER,
+        FIG10_PAPER,
+        learning_curves,
+        write_report,
+        write_seed_band,
+    )
 
     groups = group_runs(run_dirs)
     runs = {label: recs for g in groups for label, recs in g.runs.items()}
@@ -379,8 +385,12 @@ def _write_report(run_dirs: Sequence[pathlib.Path], out: pathlib.Path, *, window
             if coll:
                 print(f"  the collision readings against the outcome, {len(g.runs)} runs pooled:")
                 print("\n".join(format_collision_rows(coll, indent="    ")))
-        curves = [block_curves(g, block=min(block, 20)) for g in groups]
-        written += [write_seed_band(curves, out / "success_over_seeds.png", "success"),
+        # a refinement (tens of trials) is read in blocks of 10, beside the paper's Fig. 10(b)
+        short = all(len(recs) < 100 for recs in runs.values())
+        curves = [block_curves(g, block=10 if short else min(block, 20)) for g in groups]
+        paper = ((FIG10_PAPER, "paper (Fig. 10(b)): 40 -> 80 %") if short
+                 else (FIG4_PAPER, "paper (Fig. 4(b)): 67.5 -> 94.1 %"))
+        written += [write_seed_band(curves, out / "success_over_seeds.png", "success", *paper),
                     write_seed_band(curves, out / "gp_error_over_seeds.png", "gp_error"),
                     write_block_curves_csv(curves, out / "curves_over_seeds.csv")]
         if len(groups) > 1:

@@ -433,12 +433,15 @@ class SeedRow:
     overall: float
     own_type_last_100: float
     collisions_last_100: float = math.nan
+    first_10: float = math.nan
+    last_10: float = math.nan
 
 
 def seed_table(runs: Mapping[str, Sequence[TrialRecord]]) -> tuple[SeedRow, ...]:
     """Per run: success in trials 1-50, in the last 100 (301-400 of a 400-trial run) and
-    overall, how often the object's own grasp type was chosen in the last 100, and the
-    share of the last 100 that ended as ``collision``."""
+    overall, how often the object's own grasp type was chosen in the last 100, the share of
+    the last 100 that ended as ``collision``, and success in the first and the last 10
+    trials (the figures of a short run, such as a 30-trial refinement)."""
     rows = []
     for name, recs in runs.items():
         n = max((r.trial for r in recs), default=-1) + 1
@@ -455,26 +458,38 @@ def seed_table(runs: Mapping[str, Sequence[TrialRecord]]) -> tuple[SeedRow, ...]
             rate(0, n, lambda r: r.success),
             float(np.mean([r.grasp_type == own_type_of(r) for r in last]))
             if last and n >= 100 else math.nan,
-            rate(n - 100, n, lambda r: r.outcome == "collision") if n >= 100 else math.nan))
+            rate(n - 100, n, lambda r: r.outcome == "collision") if n >= 100 else math.nan,
+            rate(0, 10, lambda r: r.success) if n >= 10 else math.nan,
+            rate(n - 10, n, lambda r: r.success) if n >= 10 else math.nan))
     return tuple(rows)
 
 
 def format_seed_table(rows: Sequence[SeedRow]) -> str:
-    """The seed table with the mean, standard deviation and minimum over runs (percent)."""
-    head = f"  {'run':28s} {'trials':>6s} {'1-50':>7s} {'last 100':>9s} {'overall':>8s} " \
-           f"{'own type (last 100)':>20s} {'collision (last 100)':>21s}"
+    """The seed table with the mean, standard deviation and minimum over runs (percent).
+
+    When every run has at least 100 trials: trials 1-50, the last 100, overall, the own
+    grasp type and the collisions in the last 100. When one is shorter (a refinement of
+    tens of trials), where those windows do not exist: the first 10, the last 10 and
+    overall."""
+    short = any(r.trials < 100 for r in rows)
+    if short:
+        head = f"  {'run':28s} {'trials':>6s} {'1-10':>7s} {'last 10':>8s} {'overall':>8s}"
+        cells = [[r.first_10, r.last_10, r.overall] for r in rows]
+        fmt = "{:6.1f}% {:7.1f}% {:7.1f}%"
+    else:
+        head = f"  {'run':28s} {'trials':>6s} {'1-50':>7s} {'last 100':>9s} {'overall':>8s} " \
+               f"{'own type (last 100)':>20s} {'collision (last 100)':>21s}"
+        cells = [[r.first_50, r.last_100, r.overall, r.own_type_last_100,
+                  r.collisions_last_100] for r in rows]
+        fmt = "{:6.1f}% {:8.1f}% {:7.1f}% {:19.1f}% {:20.1f}%"
     lines = [head]
-    for r in rows:
-        lines.append(f"  {r.run:28s} {r.trials:6d} {100 * r.first_50:6.1f}% "
-                     f"{100 * r.last_100:8.1f}% {100 * r.overall:7.1f}% "
-                     f"{100 * r.own_type_last_100:19.1f}% {100 * r.collisions_last_100:20.1f}%")
+    for r, c in zip(rows, cells, strict=True):
+        lines.append(f"  {r.run:28s} {r.trials:6d} " + fmt.format(*(100 * v for v in c)))
     if len(rows) > 1:
-        cols = np.array([[r.first_50, r.last_100, r.overall, r.own_type_last_100,
-                          r.collisions_last_100] for r in rows], dtype=float) * 100
+        cols = np.array(cells, dtype=float) * 100
         for name, f in (("mean", np.nanmean), ("std", np.nanstd), ("min", np.nanmin)):
             with warnings.catch_warnings():  # a column of short runs is all NaN
                 warnings.simplefilter("ignore", RuntimeWarning)
                 v = f(cols, axis=0)
-            lines.append(f"  {name + f' of {len(rows)}':28s} {'':6s} {v[0]:6.1f}% {v[1]:8.1f}% "
-                         f"{v[2]:7.1f}% {v[3]:19.1f}% {v[4]:20.1f}%")
+            lines.append(f"  {name + f' of {len(rows)}':28s} {'':6s} " + fmt.format(*v))
     return "\n".join(lines)

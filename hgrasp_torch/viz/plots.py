@@ -38,6 +38,8 @@ __all__ = [
     "block_success",
     "block_gp_error",
     "write_seed_band",
+    "FIG4_PAPER",
+    "FIG10_PAPER",
 ]
 
 
@@ -227,11 +229,19 @@ def block_gp_error(records: Sequence[TrialRecord], block: int = 20,
                        trials)
 
 
+#: The paper's Fig. 4(b): 67.5 % success at the start, 94.1 % after 400 trials.
+FIG4_PAPER: tuple[tuple[float, float], ...] = ((0.0, 67.5), (400.0, 94.1))
+#: The paper's Fig. 10(b), the refinement on the bag: 40 % in trials 1-10, 80 % in 21-30
+#: (drawn at the blocks' centres).
+FIG10_PAPER: tuple[tuple[float, float], ...] = ((5.0, 40.0), (25.0, 80.0))
+
+
 def write_seed_band(
     curves: Sequence[Any],
     path: str | os.PathLike[str],
     which: str = "success",
-    paper: tuple[float, float] | None = (67.5, 94.1),
+    paper: Sequence[tuple[float, float]] | None = FIG4_PAPER,
+    paper_label: str = "paper: 67.5 -> 94.1 %",
 ) -> pathlib.Path:
     """Fig. 4(b) (``which="success"``) or 4(c) (``"gp_error"``) over seeds: per
     configuration, the mean per block of trials across its runs, a band of one standard
@@ -241,8 +251,11 @@ def write_seed_band(
         curves: one :class:`hgrasp_torch.learning.compare.BlockCurves` per configuration.
         path: PNG to write.
         which: ``"success"`` or ``"gp_error"``.
-        paper: the paper's success at the start and after 400 trials (drawn as markers on
-            the success plot), or None.
+        paper: the paper's figures to draw as markers on the success plot, ``(trial,
+            percent)`` pairs, or None. Default: Fig. 4(b), 67.5 % at the start and 94.1 %
+            after 400 trials; :data:`FIG10_PAPER` is the refinement's 40 % in trials 1-10
+            and 80 % in trials 21-30 (Fig. 10(b)).
+        paper_label: the markers' legend entry.
     """
     if which not in ("success", "gp_error"):
         raise ValueError(f"which must be 'success' or 'gp_error', got {which!r}")
@@ -266,13 +279,13 @@ def write_seed_band(
             ax.plot(x, c.success_max * scale, color=line.get_color(), lw=0.8, ls=":")
     ax.set_xlabel("trial")
     if which == "success":
-        if paper is not None:
-            ax.plot([0, 400], list(paper), "k*", ms=10,
-                    label=f"paper: {paper[0]} -> {paper[1]} %")
+        if paper:
+            ax.plot([t for t, _ in paper], [v for _, v in paper], "k*", ms=10,
+                    label=paper_label)
         ax.set_ylabel(f"success rate per {block} trials (%)")
         ax.set_ylim(0, 102)
         ax.set_title("Grasp success rate over seeds (band: 1 sd; dotted: min / max)")
-        ax.legend(loc="lower right", fontsize=8)
+        ax.legend(loc="best", fontsize=8)
     else:
         ax.set_ylabel(f"GP error |E[R] - R| per {block} trials")
         ax.set_ylim(bottom=0)

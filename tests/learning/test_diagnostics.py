@@ -109,9 +109,22 @@ def test_seed_table_and_text(tmp_path):
     assert rows[0].collisions_last_100 == 0 and rows[1].collisions_last_100 == expect
     text = format_seed_table(rows)
     assert "mean of 2" in text and "37.5%" in text  # mean of 50 % and 25 % in the last 100
+    assert "1-50" in text and "1-10" not in text
     assert "own type" in format_diagnostics(_run(), block=5)
     sel, own, _ = write_diagnostics_csv({"x": _run()}, tmp_path, block=5)
     assert sel.read_text().count("\n") == 3 and own.is_file()
+
+
+def test_seed_table_of_short_runs_shows_the_first_and_last_ten():
+    # a 30-trial refinement: successes 4 of the first 10, 1 of the last 10 (of 7 overall)
+    wins = {0, 2, 5, 9, 12, 15, 27}
+    rows = seed_table({"r": [_rec(i, "P1", P, i in wins) for i in range(30)],
+                       "s": [_rec(i, "P1", P, False) for i in range(30)]})
+    assert rows[0].first_10 == pytest.approx(0.4) and rows[0].last_10 == pytest.approx(0.1)
+    assert rows[0].overall == pytest.approx(7 / 30) and math.isnan(rows[0].first_50)
+    text = format_seed_table(rows)
+    assert "1-10" in text and "last 10" in text and "nan" not in text
+    assert "20.0%" in text  # the mean of 40 % and 0 % in trials 1-10
 
 
 def test_success_by_object_and_type_counts_the_store(tmp_path):

@@ -64,7 +64,7 @@ def test_seed_bands_png(tmp_path):
 
     from hgrasp_torch.learning.compare import RunGroup, block_curves
     from hgrasp_torch.learning.config import LearnConfig
-    from hgrasp_torch.viz.plots import write_seed_band
+    from hgrasp_torch.viz.plots import FIG10_PAPER, write_seed_band
 
     runs = {f"s{k}": [TrialRecord(trial=i, success=bool((i + k) % 3), ret=1.0,
                                   pred_mean=0.5 + 0.01 * k) for i in range(60)]
@@ -76,3 +76,6 @@ def test_seed_bands_png(tmp_path):
         path = write_seed_band(curves, tmp_path / f"{which}.png", which)
         img = mpimg.imread(path)
         assert img.ndim == 3 and img.shape[0] > 100 and img.std() > 0.01
+    # the refinement's figure: the paper's Fig. 10(b) markers instead of Fig. 4(b)'s
+    fig10 = write_seed_band(curves, tmp_path / "fig10.png", "success", FIG10_PAPER, "Fig. 10(b)")
+    assert not np.array_equal(mpimg.imread(fig10), mpimg.imread(tmp_path / "success.png"))
