@@ -152,8 +152,8 @@ def main() -> None:
         w = o["warm_median"]
         tag = "ARD" if ard else "iso"
         print(f"ratio BoTorch cold / warm ({tag}): {t_bt / w:6.1f}x;  scikit-learn cold / warm "
-              f"({tag}): {t_sk / w:6.1f}x;  target warm <= 100 ms: "
-              f"{'met' if w <= 0.1 else 'NOT met'}")
+              f"({tag}): {t_sk / w:6.1f}x;  warm <= 100 ms: "
+              f"{'yes' if w <= 0.1 else 'NO'}")
 
 
 if __name__ == "__main__":

@@ -186,8 +186,8 @@ def main() -> None:
         print(
             f"  joint path, 120 points [{backend}]: {t_path * 1e3:.1f} ms from a solved seed "
             f"(median {m_path * 1e3:.1f}), {t_cold * 1e3:.1f} ms from the rest pose (IK "
-            f"restarts for the first point); target 100 ms: "
-            f"{'MET' if max(t_path, t_cold) <= 0.1 else 'MISSED'}; max error "
+            f"restarts for the first point); within 100 ms: "
+            f"{'yes' if max(t_path, t_cold) <= 0.1 else 'NO'}; max error "
             f"{float(jp.max_position_error[0]):.1e} m, max joint step "
             f"{float(jp.max_joint_step[0]):.3f} rad"
         )

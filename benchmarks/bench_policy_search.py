@@ -199,7 +199,7 @@ def main() -> int:
         ok = ours >= peer
         print(f"   REPS final return: ours {ours:.4g} (blend 1.0: {ours1:.4g}) vs MushroomRL "
               f"{peer:.4g}; ratio of regrets peer/ours {(-peer) / max(-ours, 1e-300):.3g}x -> "
-              f"target 'ours >= MushroomRL' {'MET' if ok else 'NOT MET'}\n")
+              f"ours >= MushroomRL: {'yes' if ok else 'NO'}\n")
 
     # --------------------------------------------------------------- time per update
     rng = np.random.default_rng(0)
@@ -237,8 +237,8 @@ def main() -> int:
               f"{times[ours_name][1] / times[peer_name][1]:.2f}x")
     for name in ("ours REPS", "ours REPS, 30-D context, 12 SE features"):
         med = times[name][0]
-        print(f"   target '{name} <= 20 ms at n = 200': {med:.2f} ms median -> "
-              f"{'MET' if med <= 20.0 else 'NOT MET'}")
+        print(f"   {name} at n = 200: {med:.2f} ms median; within 20 ms: "
+              f"{'yes' if med <= 20.0 else 'NO'}")
     return 0
 
 

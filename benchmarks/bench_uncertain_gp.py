@@ -201,8 +201,8 @@ def main() -> None:
     print(f"ratio BoTorch MC / analytic with per-candidate covariances: {t_mc / t_per:8.1f}x")
     ok_speed = t_mc / t_cold >= 20
     ok_acc = max(a_err[0], a_err[2]) <= 0.01 + 5 * max(ref_rel_se_mean, ref_rel_se_std)
-    print(f"\nspeed target {'met' if ok_speed else 'NOT met'}; analytic within 1% of the "
-          f"reference (+5 reference SE): {'yes' if ok_acc else 'NO'}")
+    print(f"\nanalytic at least 20x faster than BoTorch MC: {'yes' if ok_speed else 'NO'}; "
+          f"analytic within 1% of the reference (+5 reference SE): {'yes' if ok_acc else 'NO'}")
 
 
 if __name__ == "__main__":

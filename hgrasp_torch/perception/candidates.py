@@ -8,9 +8,9 @@ subset from ``yaw_hypotheses`` initial rotations about the world z axis, with th
 centroid moved onto the subset centroid, by :func:`~hgrasp_torch.perception.icp.icp`
 against the whole cloud: the correspondence gate (``database.radius``) keeps the matches in
 the patch's neighbourhood, and there is no subset boundary for a patch to slide against
-(an earlier version fitted against the subset, then polished against the whole cloud;
-fitting against the cloud from the start needs one spatial index per cloud instead of one
-per subset, and one ICP stage less). The residual of a pair is a truncated point-to-plane
+(fitting against the cloud, rather than against the subset and then polishing against the
+cloud, needs one spatial index per cloud instead of one per subset, and one ICP stage
+less). The residual of a pair is a truncated point-to-plane
 RMSE: each moved patch point contributes its squared distance to the tangent plane of its
 nearest cloud point, or ``gate^2`` when that point is farther than the gate (so a patch
 that only half overlaps the surface does not look good). Point-to-plane distances make the

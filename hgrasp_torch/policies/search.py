@@ -436,8 +436,8 @@ class REPS(EpisodicPolicySearch):
     where ``KL <= epsilon``; if the bound is inactive down to ``min_eta``, ``eta = min_eta``.
     The KKT conditions of :func:`reps_dual` (analytic gradient) are checked at the result.
     Any failure (Newton or Brent not converged, KKT residual above 1e-6) keeps the old policy
-    with ``converged=False`` and says why. (A joint L-BFGS-B solve was tried first: it took
-    hundreds of iterations on collinear SE features and stalled in ``v`` near ``min_eta``.)
+    with ``converged=False`` and says why. (A joint L-BFGS-B solve over ``(eta, v)`` takes
+    hundreds of iterations on collinear SE features and stalls in ``v`` near ``min_eta``.)
 
     Few rollouts: the optimum matches the value features' means under ``p`` and under the
     data; with ``n <= rank(phi_V) + 1`` rollouts only uniform weights do (REPS could only

@@ -54,8 +54,8 @@ power:
   wrist: {rh_WRJ2: 0.0, rh_WRJ1: -0.6}
   efforts: {default: 9.0, WR: 30.0}  # 4.5x the URDF's finger efforts: the 650 g spheres
   preshape: {}
-  # Thumb and proximal stages 0.15 s each (were 0.25 s: same matrix cells within 1 of 20,
-  # W1/W2 20/20 of 20 in the probe), the distal wrap keeps its 0.3 s.
+  # Thumb and proximal stages 0.15 s each (0.25 s gives the same exclusivity matrix within
+  # 1 of 20 per cell, W1/W2 20 of 20), the distal wrap keeps its 0.3 s.
   stages:
     - duration: 0.15
       ramp: 0.7

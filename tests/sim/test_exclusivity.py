@@ -3,7 +3,7 @@
 
 Demonstrations of type g must succeed on the type's own training objects (>= 4 of 6 here)
 and mostly fail on the other types' objects (<= 1 of 4 here). The own-type bound is looser
-than the issue's 90% (measured: 18-20 of 20 on every own cell, foreign cells at most 5 of
+than the clean matrix's 90% (measured: 18-20 of 20 on every own cell, foreign cells at most 5 of
 20, see the report of experiments/exclusivity_matrix.py) so that a sample of 6 at a true 90%
 fails it with probability 0.016 only; a type at the 30% of a broken recipe, object or physics
 setting passes it with probability 0.07, and a type that holds foreign objects at 50% passes
