@@ -47,12 +47,12 @@ def seed_for_yaw(target_deg: float, tol: float = 1.5) -> int:
     import numpy as np
 
     from hgrasp_torch.sim.config import SceneConfig
+    from hgrasp_torch.sim.simulator import draw_placement
 
     sc = SceneConfig()
     for s in range(1, 100_000):
-        rng = np.random.default_rng(s)
-        rng.uniform(-sc.position_jitter, sc.position_jitter, 2)
-        if abs(_folded(float(rng.uniform(-sc.yaw_range, sc.yaw_range))) - target_deg) < tol:
+        _, yaw = draw_placement(np.random.default_rng(s), sc)
+        if abs(_folded(yaw) - target_deg) < tol:
             return s
     raise RuntimeError(f"no seed places the bag at {target_deg} deg")
 

@@ -349,6 +349,7 @@ def _write_report(run_dirs: Sequence[pathlib.Path], out: pathlib.Path, *, window
         format_collision_rows,
         format_diagnostics,
         format_seed_table,
+        has_short_run,
         write_diagnostics_csv,
     )
     from hgrasp_torch.learning.evaluation import writable_folder
@@ -386,10 +387,10 @@ def _write_report(run_dirs: Sequence[pathlib.Path], out: pathlib.Path, *, window
                 print(f"  the collision readings against the outcome, {len(g.runs)} runs pooled:")
                 print("\n".join(format_collision_rows(coll, indent="    ")))
         # a refinement (tens of trials) is read in blocks of 10, beside the paper's Fig. 10(b)
-        short = all(len(recs) < 100 for recs in runs.values())
+        short = has_short_run(len(recs) for recs in runs.values())
         curves = [block_curves(g, block=10 if short else min(block, 20)) for g in groups]
-        paper = ((FIG10_PAPER, "paper (Fig. 10(b)): 40 -> 80 %") if short
-                 else (FIG4_PAPER, "paper (Fig. 4(b)): 67.5 -> 94.1 %"))
+        paper = ((FIG10_PAPER, "paper (Fig. 10(b))") if short
+                 else (FIG4_PAPER, "paper (Fig. 4(b))"))
         written += [write_seed_band(curves, out / "success_over_seeds.png", "success", *paper),
                     write_seed_band(curves, out / "gp_error_over_seeds.png", "gp_error"),
                     write_block_curves_csv(curves, out / "curves_over_seeds.csv")]

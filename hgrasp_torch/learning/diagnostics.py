@@ -25,7 +25,7 @@ import csv
 import math
 import pathlib
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +52,8 @@ __all__ = [
     "SeedRow",
     "seed_table",
     "format_seed_table",
+    "has_short_run",
+    "SHORT_RUN",
 ]
 
 
@@ -437,6 +439,16 @@ class SeedRow:
     last_10: float = math.nan
 
 
+#: Runs shorter than this (a refinement of tens of trials) have no trials 1-50 and last 100:
+#: they are summarised by their first and last 10 trials.
+SHORT_RUN = 100
+
+
+def has_short_run(trial_counts: Iterable[int]) -> bool:
+    """Whether any of the runs of these lengths is shorter than :data:`SHORT_RUN`."""
+    return any(n < SHORT_RUN for n in trial_counts)
+
+
 def seed_table(runs: Mapping[str, Sequence[TrialRecord]]) -> tuple[SeedRow, ...]:
     """Per run: success in trials 1-50, in the last 100 (301-400 of a 400-trial run) and
     overall, how often the object's own grasp type was chosen in the last 100, the share of
@@ -467,12 +479,11 @@ def seed_table(runs: Mapping[str, Sequence[TrialRecord]]) -> tuple[SeedRow, ...]
 def format_seed_table(rows: Sequence[SeedRow]) -> str:
     """The seed table with the mean, standard deviation and minimum over runs (percent).
 
-    When every run has at least 100 trials: trials 1-50, the last 100, overall, the own
-    grasp type and the collisions in the last 100. When one is shorter (a refinement of
-    tens of trials), where those windows do not exist: the first 10, the last 10 and
-    overall."""
-    short = any(r.trials < 100 for r in rows)
-    if short:
+    When every run has at least :data:`SHORT_RUN` trials: trials 1-50, the last 100,
+    overall, the own grasp type and the collisions in the last 100. When one is shorter (a
+    refinement of tens of trials), where those windows do not exist: the first 10, the last
+    10 and overall."""
+    if has_short_run(r.trials for r in rows):
         head = f"  {'run':28s} {'trials':>6s} {'1-10':>7s} {'last 10':>8s} {'overall':>8s}"
         cells = [[r.first_10, r.last_10, r.overall] for r in rows]
         fmt = "{:6.1f}% {:7.1f}% {:7.1f}%"

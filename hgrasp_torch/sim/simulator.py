@@ -39,13 +39,23 @@ from hgrasp_torch.environment import CameraImage, GraspType, Observation, Rollou
 from hgrasp_torch.exceptions import ConfigError, PointCloudError
 from hgrasp_torch.kinematics import RobotDescription, RobotModel
 from hgrasp_torch.sim.camera import DepthCamera
-from hgrasp_torch.sim.config import SimConfig
+from hgrasp_torch.sim.config import SceneConfig, SimConfig
 from hgrasp_torch.sim.grasps import GraspRecipe, load_recipes, scripted_theta
 from hgrasp_torch.sim.objects import TRAINING_OBJECTS, ObjectSpec, get_object
 from hgrasp_torch.sim.rollout import RolloutEngine
 from hgrasp_torch.sim.scene import Scene
 
-__all__ = ["GraspSimulator"]
+__all__ = ["GraspSimulator", "draw_placement"]
+
+
+def draw_placement(rng: np.random.Generator, scene: SceneConfig) -> tuple[np.ndarray, float]:
+    """The object's table position and yaw that ``reset`` draws first from its scene
+    generator: uniform within ``scene.position_jitter`` of ``scene.object_xy`` and within
+    ``+-scene.yaw_range``. ``reset(name, seed)`` places the object where this gives for
+    ``np.random.default_rng(seed)``."""
+    xy = np.asarray(scene.object_xy) + rng.uniform(-scene.position_jitter,
+                                                    scene.position_jitter, 2)
+    return xy, float(rng.uniform(-scene.yaw_range, scene.yaw_range))
 
 
 class GraspSimulator:
@@ -149,8 +159,7 @@ class GraspSimulator:
         sc = self.config.scene
         self.scene.clear()
         self.scene.set_robot(self.model.home.detach().cpu().numpy())
-        xy = np.asarray(sc.object_xy) + rng.uniform(-sc.position_jitter, sc.position_jitter, 2)
-        yaw = float(rng.uniform(-sc.yaw_range, sc.yaw_range))
+        xy, yaw = draw_placement(rng, sc)
         self.scene.place_object(spec, xy, yaw)
         # boxes never hide the object from the camera (the scene would have nothing to see)
         self.scene.place_obstacles(rng, sc.num_obstacles, keep_visible_from=self.camera.position)

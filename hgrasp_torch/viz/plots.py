@@ -241,7 +241,7 @@ def write_seed_band(
     path: str | os.PathLike[str],
     which: str = "success",
     paper: Sequence[tuple[float, float]] | None = FIG4_PAPER,
-    paper_label: str = "paper: 67.5 -> 94.1 %",
+    paper_label: str = "paper",
 ) -> pathlib.Path:
     """Fig. 4(b) (``which="success"``) or 4(c) (``"gp_error"``) over seeds: per
     configuration, the mean per block of trials across its runs, a band of one standard
@@ -255,7 +255,7 @@ def write_seed_band(
             percent)`` pairs, or None. Default: Fig. 4(b), 67.5 % at the start and 94.1 %
             after 400 trials; :data:`FIG10_PAPER` is the refinement's 40 % in trials 1-10
             and 80 % in trials 21-30 (Fig. 10(b)).
-        paper_label: the markers' legend entry.
+        paper_label: the markers' legend entry, followed by their percentages.
     """
     if which not in ("success", "gp_error"):
         raise ValueError(f"which must be 'success' or 'gp_error', got {which!r}")
@@ -281,7 +281,7 @@ def write_seed_band(
     if which == "success":
         if paper:
             ax.plot([t for t, _ in paper], [v for _, v in paper], "k*", ms=10,
-                    label=paper_label)
+                    label=f"{paper_label}: " + " -> ".join(f"{v:g}" for _, v in paper) + " %")
         ax.set_ylabel(f"success rate per {block} trials (%)")
         ax.set_ylim(0, 102)
         ax.set_title("Grasp success rate over seeds (band: 1 sd; dotted: min / max)")

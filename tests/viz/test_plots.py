@@ -76,6 +76,9 @@ def test_seed_bands_png(tmp_path):
         path = write_seed_band(curves, tmp_path / f"{which}.png", which)
         img = mpimg.imread(path)
         assert img.ndim == 3 and img.shape[0] > 100 and img.std() > 0.01
-    # the refinement's figure: the paper's Fig. 10(b) markers instead of Fig. 4(b)'s
-    fig10 = write_seed_band(curves, tmp_path / "fig10.png", "success", FIG10_PAPER, "Fig. 10(b)")
-    assert not np.array_equal(mpimg.imread(fig10), mpimg.imread(tmp_path / "success.png"))
+    # the paper's markers are drawn where their trials are: the same figures (so the same
+    # legend) at another trial give another picture
+    fig10 = write_seed_band(curves, tmp_path / "fig10.png", "success", FIG10_PAPER)
+    moved = ((15.0, FIG10_PAPER[0][1]), FIG10_PAPER[1])
+    other = write_seed_band(curves, tmp_path / "moved.png", "success", moved)
+    assert not np.array_equal(mpimg.imread(fig10), mpimg.imread(other))
