@@ -21,8 +21,13 @@ is shared; OMP_NUM_THREADS is set before Open3D is imported and torch.set_num_th
 called). Timings are noisy on a shared machine: each side is timed ``--repeats`` times,
 interleaved; the best (lowest) time of each is compared, and the medians are printed too.
 
+``--independent``: the same number of pairs, each with a target of its own (a fresh subset
+of the object's second sampling per pair), passed as raw clouds, as a user aligning
+independent scans calls ``icp(sources, targets)``; ours builds its index inside the timed
+call, as Open3D builds its KD-tree inside ``registration_icp``.
+
 Usage: python benchmarks/bench_icp.py [--subsets 20] [--patches 60] [--threads 1]
-       [--matching exact|fast]
+       [--matching exact|fast] [--independent]
 """
 
 from __future__ import annotations
@@ -48,6 +53,8 @@ def main() -> int:
     ap.add_argument("--matching", default="exact", choices=("exact", "fast"))
     ap.add_argument("--coarse", type=int, default=-1,
                     help="icp's coarse_points (-1: its default; 0: every iteration on all points)")
+    ap.add_argument("--independent", action="store_true",
+                    help="one target per pair, raw clouds (no shared index)")
     args = ap.parse_args()
 
     os.environ["OMP_NUM_THREADS"] = str(args.threads)
@@ -99,12 +106,16 @@ def main() -> int:
     scene = surface(3000) @ rot_true.T + t_true
     subsets = []
     pr = max(float((p - p.mean(0)).norm(dim=1).max()) for p in patches)
-    while len(subsets) < args.subsets:
+    n_subsets = args.subsets * args.patches if args.independent else args.subsets
+    while len(subsets) < n_subsets:
         s = scene[int(torch.randint(scene.shape[0], (1,), generator=g))]
         sub = scene[(scene - s).norm(dim=1) <= 1.2 * pr]
         if sub.shape[0] >= 200:
             subsets.append(sub[torch.randperm(sub.shape[0], generator=g)[:300]])
-    pairs = [(i, j) for i in range(len(subsets)) for j in range(len(patches))]
+    if args.independent:  # pair k: its own subset, the patches in turn
+        pairs = [(k, k % len(patches)) for k in range(len(subsets))]
+    else:
+        pairs = [(i, j) for i in range(len(subsets)) for j in range(len(patches))]
     b = len(pairs)
     r0 = torch.empty(b, 3, 3, dtype=torch.float64)
     t0 = torch.empty(b, 3, dtype=torch.float64)
@@ -137,6 +148,12 @@ def main() -> int:
     coarse_kw = {} if args.coarse < 0 else {"coarse_points": args.coarse}
 
     def run_ours():
+        if args.independent:  # raw targets, one a pair: icp builds what it needs
+            return icp(
+                src32, tgt32, args.iterations, args.tolerance, args.gate,
+                source_lengths=src_len, target_lengths=tgt_len, init_rotation=r032,
+                init_translation=t032, matching=args.matching, **coarse_kw,
+            )
         index = build_target_index(tgt32, tgt_len)  # built once per call, timed
         return icp(
             src32, index, args.iterations, args.tolerance, args.gate,
@@ -235,6 +252,10 @@ def main() -> int:
     better = int((ours_tr < peer_tr - 1e-4).sum())
     print(f"pairs where ours is worse by > 0.1 mm (truncated RMSE): {worse} of {b}; better: "
           f"{better}")
+    if args.independent:
+        print(f"converged: ours {res.converged.float().mean():.3f}, mean iterations "
+              f"{res.iterations.float().mean():.1f}")
+        return 0
     # Algorithm 1 picks the best patch per subset: compare that choice
     o_best = ours_tr.reshape(len(subsets), len(patches)).min(1).values
     p_best = peer_tr.reshape(len(subsets), len(patches)).min(1).values

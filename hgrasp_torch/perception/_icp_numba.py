@@ -308,6 +308,155 @@ def _match_all(flat, nbr, k_full, coarse_lo, coarse_inv, coarse_table, t, y, ln,
 
 
 @njit(**_OPTS)
+def _grid_kbest(flat, order, gstart, g, lo0, lo1, lo2, h, q0, q1, q2, skip, k, bd, bi):
+    """The ``k`` nearest points to ``q`` in one target's uniform grid (exact): cells in
+    rings of growing Chebyshev radius around ``q``'s cell until the ``k``-th best distance
+    lies within the searched block (faces on the grid's border do not count: nothing lies
+    beyond them). ``order[gstart[c]:gstart[c + 1]]`` are cell ``c``'s flat rows; row
+    ``skip`` is left out. Writes the sorted squared distances and rows into ``bd``, ``bi``;
+    returns how many were found."""
+    a0 = min(max(int(math.floor((q0 - lo0) / h)), 0), g - 1)
+    b0 = min(max(int(math.floor((q1 - lo1) / h)), 0), g - 1)
+    c0 = min(max(int(math.floor((q2 - lo2) / h)), 0), g - 1)
+    filled = 0
+    r = 0
+    while True:
+        for a in range(max(a0 - r, 0), min(a0 + r, g - 1) + 1):
+            for b in range(max(b0 - r, 0), min(b0 + r, g - 1) + 1):
+                for c in range(max(c0 - r, 0), min(c0 + r, g - 1) + 1):
+                    if max(abs(a - a0), abs(b - b0), abs(c - c0)) != r:
+                        continue
+                    cell = (a * g + b) * g + c
+                    for p in range(gstart[cell], gstart[cell + 1]):
+                        i = order[p]
+                        if i == skip:
+                            continue
+                        d = _d2(flat, i, q0, q1, q2)
+                        if filled == k and d >= bd[k - 1]:
+                            continue
+                        pos = filled if filled < k else k - 1
+                        while pos > 0 and bd[pos - 1] > d:  # insertion into the k best
+                            bd[pos] = bd[pos - 1]
+                            bi[pos] = bi[pos - 1]
+                            pos -= 1
+                        bd[pos] = d
+                        bi[pos] = i
+                        if filled < k:
+                            filled += 1
+        gap = np.inf  # distance from q to the nearest inner face of the searched block
+        if a0 - r > 0:
+            gap = min(gap, q0 - (lo0 + (a0 - r) * h))
+        if a0 + r + 1 < g:
+            gap = min(gap, lo0 + (a0 + r + 1) * h - q0)
+        if b0 - r > 0:
+            gap = min(gap, q1 - (lo1 + (b0 - r) * h))
+        if b0 + r + 1 < g:
+            gap = min(gap, lo1 + (b0 + r + 1) * h - q1)
+        if c0 - r > 0:
+            gap = min(gap, q2 - (lo2 + (c0 - r) * h))
+        if c0 + r + 1 < g:
+            gap = min(gap, lo2 + (c0 + r + 1) * h - q2)
+        if gap == np.inf or (filled == k and bd[k - 1] <= gap * gap):
+            return filled
+        r += 1
+
+
+@njit(**_OPTS)
+def pair_index_kernel(pts, lens, k, goff, gdim, flat, nbr, inv_sep, spacing, centroid,
+                      order, gstart, glo, gh):
+    """The graph part of a target index (``icp_index.build_target_index``'s ``centroid``,
+    ``flat``, ``neighbors``, ``inv_sep`` and ``spacing``), target by target, for targets that
+    serve one or a few pairs each: the local and coarse grids cost more to build than such
+    a target's pairs save with them. In their place each target gets a uniform grid
+    (``gdim[t]`` cells an axis over its bounding box, ``glo``/``gh`` its corner and cell
+    edge, cell ``c``'s rows ``order[gstart[goff[t] + c] : gstart[goff[t] + c + 1]]``), which
+    finds the graph's neighbours here and ICP's first matches exactly.
+
+    ``pts``: ``T x m x 3`` padded targets with ``lens`` valid points. Each valid point's
+    ``k`` nearest other points (ties to the first found), self first, padded with self;
+    ``spacing`` is the lower median of the nearest-neighbour distances (``nanmedian``'s),
+    1 where that is not positive.
+    """
+    t_count, m, _ = pts.shape
+    best_d = np.empty(k)
+    best_i = np.empty(k, dtype=np.int64)
+    nn1 = np.empty(m)
+    cell_of = np.empty(m, dtype=np.int64)
+    for t in range(t_count):
+        ln = lens[t]
+        base = t * m
+        g = gdim[t]
+        gs = goff[t]
+        c0 = c1 = c2 = 0.0
+        for j in range(ln):
+            c0 += pts[t, j, 0]
+            c1 += pts[t, j, 1]
+            c2 += pts[t, j, 2]
+        c0, c1, c2 = c0 / ln, c1 / ln, c2 / ln
+        centroid[t, 0], centroid[t, 1], centroid[t, 2] = c0, c1, c2
+        lo0 = lo1 = lo2 = np.inf
+        hi0 = hi1 = hi2 = -np.inf
+        for j in range(m):
+            if j < ln:
+                flat[base + j, 0] = pts[t, j, 0] - c0
+                flat[base + j, 1] = pts[t, j, 1] - c1
+                flat[base + j, 2] = pts[t, j, 2] - c2
+                lo0, hi0 = min(lo0, flat[base + j, 0]), max(hi0, flat[base + j, 0])
+                lo1, hi1 = min(lo1, flat[base + j, 1]), max(hi1, flat[base + j, 1])
+                lo2, hi2 = min(lo2, flat[base + j, 2]), max(hi2, flat[base + j, 2])
+            else:
+                flat[base + j, 0] = flat[base + j, 1] = flat[base + j, 2] = 0.0
+            order[base + j] = base + j
+            for c in range(k + 1):
+                nbr[base + j, c] = base + j
+                inv_sep[base + j, c] = 0.0
+        h = max(hi0 - lo0, hi1 - lo1, hi2 - lo2, 1e-12) * (1.0 + 1e-9) / g
+        glo[t, 0], glo[t, 1], glo[t, 2] = lo0, lo1, lo2
+        gh[t] = h
+        # counting sort of the points into the cells
+        for c in range(g * g * g + 1):
+            gstart[gs + c] = 0
+        for j in range(ln):
+            a = min(int((flat[base + j, 0] - lo0) / h), g - 1)
+            b = min(int((flat[base + j, 1] - lo1) / h), g - 1)
+            c = min(int((flat[base + j, 2] - lo2) / h), g - 1)
+            cell_of[j] = (a * g + b) * g + c
+            gstart[gs + cell_of[j] + 1] += 1
+        for c in range(g * g * g):
+            gstart[gs + c + 1] += gstart[gs + c]
+        for c in range(g * g * g + 1):
+            gstart[gs + c] += base  # rows of order are flat rows from the target's base
+        for j in range(ln):
+            cell = gs + cell_of[j]
+            order[gstart[cell]] = base + j
+            gstart[cell] += 1
+        for c in range(g * g * g, 0, -1):  # (the fill moved each start to the next cell's)
+            gstart[gs + c] = gstart[gs + c - 1]
+        gstart[gs] = base
+        for j in range(ln):
+            filled = _grid_kbest(flat, order, gstart[gs:], g, lo0, lo1, lo2, h,
+                                 flat[base + j, 0], flat[base + j, 1], flat[base + j, 2],
+                                 base + j, k, best_d, best_i)
+            for c in range(filled):
+                nbr[base + j, 1 + c] = best_i[c]
+                sep = math.sqrt(best_d[c])
+                inv_sep[base + j, 1 + c] = 0.5 / sep if sep > 0.0 else 0.0
+            nn1[j] = math.sqrt(best_d[0]) if filled > 0 else np.inf
+        srt = np.sort(nn1[:ln])
+        med = srt[(ln - 1) // 2]
+        spacing[t] = med if (med > 0.0 and math.isfinite(med)) else 1.0
+
+
+@njit(**_OPTS)
+def _match_grid(flat, order, gstart, g, glo, h, y, ln, cur, bd, bi):
+    """Exact nearest neighbours of ``y[:ln]`` in one target's grid (``pair_index_kernel``)."""
+    for i in range(ln):
+        _grid_kbest(flat, order, gstart, g, glo[0], glo[1], glo[2], h, y[i, 0], y[i, 1],
+                    y[i, 2], -1, 1, bd, bi)
+        cur[i] = bi[0]
+
+
+@njit(**_OPTS)
 def _metrics(flat, y, cur, ln, gate2, w):
     cnt = 0
     sse = 0.0
@@ -482,13 +631,20 @@ def _rematch_settled(y, y_prev, cur, slack, ln, flat, nbr, inv_sep, k_step, eps)
 @njit(**_OPTS)
 def icp_kernel(xc, lens, tid, r0, t0, caps, flat, normals, nbr, k_near, inv_sep, local_table,
                local_inv_cell, coarse_lo, coarse_inv, coarse_table, spacing, max_iter, tol,
-               gate2, accel, plane, near, out_r, out_t, out_rmse, out_fit, out_conv, out_it):
+               gate2, accel, plane, near, out_r, out_t, out_rmse, out_fit, out_conv, out_it,
+               light, goff, gdim, order, gstart, glo, gh):
     """The torch core's loop, one pair at a time (see the module docstring).
 
     ``xc``: ``B x n x 3`` centred sources (``lens``), ``r0``/``t0``: the internal initial
     transform (centred source -> centred target), ``flat`` etc.: the index's arrays in
     float64 / int64. Writes the internal transform, rmse, fitness, converged and iterations
     of every pair.
+
+    ``light``: the index is a :func:`pair_index_kernel` one (graph, spacing and a uniform
+    grid per target; ``goff`` .. ``gh`` its grid arrays): the first matches are exact (by
+    the grid) and unsettled pairs re-match by greedy descent on the graph from the previous
+    match (at most ``_REFINE_STEPS`` steps); settled pairs are checked as with the full
+    index.
     """
     b, n, _ = xc.shape
     k_full = nbr.shape[1]
@@ -504,6 +660,7 @@ def icp_kernel(xc, lens, tid, r0, t0, caps, flat, normals, nbr, k_near, inv_sep,
     xk, cof, nxt = np.empty(9), np.empty(9), np.empty(9)
     am, a_keep = np.empty((6, 6)), np.empty((6, 6))
     a4, v4 = np.empty((4, 4)), np.empty((4, 4))
+    bd1, bi1 = np.empty(1), np.empty(1, dtype=np.int64)
     for p in range(b):
         ln = lens[p]
         x = xc[p]
@@ -513,8 +670,12 @@ def icp_kernel(xc, lens, tid, r0, t0, caps, flat, normals, nbr, k_near, inv_sep,
             for j in range(3):
                 r[i, j] = r0[p, i, j]
         _transform(x, r, t, ln, y)
-        _match_all(flat, nbr, k_full, coarse_lo, coarse_inv, coarse_table, tt, y, ln, cur,
-                   _REFINE_STEPS)
+        if light:
+            _match_grid(flat, order, gstart[goff[tt]:], gdim[tt], glo[tt], gh[tt], y, ln, cur,
+                        bd1, bi1)
+        else:
+            _match_all(flat, nbr, k_full, coarse_lo, coarse_inv, coarse_table, tt, y, ln, cur,
+                       _REFINE_STEPS)
         cnt, rmse, fit = _metrics(flat, y, cur, ln, gate2, w)
         settled = False
         accel_ok = True
@@ -542,7 +703,11 @@ def icp_kernel(xc, lens, tid, r0, t0, caps, flat, normals, nbr, k_near, inv_sep,
                 it += 1
             y_prev[:ln] = y[:ln]
             _transform(x, r, t, ln, y)
-            if not settled:
+            if not settled and light:
+                for i in range(ln):
+                    cur[i] = _greedy_until(flat, nbr, k_full, cur[i], y[i, 0], y[i, 1], y[i, 2],
+                                           _REFINE_STEPS)
+            elif not settled:
                 _rematch_local(y, cur, ln, flat, nbr, k_near, local_table, local_inv_cell[tt])
             else:
                 _rematch_settled(y, y_prev, cur, slack, ln, flat, nbr, inv_sep, k_step,

@@ -10,9 +10,13 @@ of ``T`` targets shared by ``B`` pairs through ``target_ids``.
 
 The nearest neighbours come from a spatial index built once per target
 (:mod:`hgrasp_torch.perception.icp_index`: a k-NN graph, local lookup grids around every
-target point and a coarse grid); the rigid fits (Kabsch, point-to-plane, the rotation
-updates) are :mod:`hgrasp_torch.perception.icp_fit`; this module is the driver that
-iterates them, coarse to fine.
+target point and a coarse grid). Its grids pay for themselves when many pairs share a
+target; raw targets of at most a few pairs each (independent scans, one target per pair)
+get, on the compiled backend, a lighter per-pair index instead
+(:func:`hgrasp_torch.perception.icp_backend.pair_index`: the graph, found with a uniform
+grid, which also gives exact first matches), about 20x cheaper to build. The rigid fits
+(Kabsch, point-to-plane, the rotation updates) are :mod:`hgrasp_torch.perception.icp_fit`;
+this module is the driver that iterates them, coarse to fine.
 
 Each iteration starts every correspondence from the previous one (warm start): one cell
 lookup in the local grid of the current match; queries that moved beyond that grid take
@@ -72,7 +76,10 @@ from torch import Tensor
 from hgrasp_torch.exceptions import InputError, PointCloudError, ShapeError
 from hgrasp_torch.perception.cloud import pad_clouds
 from hgrasp_torch.perception.icp_backend import (
+    PAIRS_PER_TARGET,
+    PairIndex,
     numba_loop,
+    pair_index,
     use_numba,
 )
 from hgrasp_torch.perception.icp_fit import (
@@ -260,8 +267,8 @@ def icp(
             source, target, max_iterations, tolerance, max_correspondence_distance,
             init_rotation=init_rotation, init_translation=init_translation, **kw,
         )
-    if not isinstance(target, TargetIndex):
-        target = build_target_index(target, target_lengths)  # shared by both stages
+    target = _index_for(target, target_lengths, bsz, backend, x_pad.device, method, exact)
+    # (built once, shared by both stages)
     t_count = target.num_targets
     if (target_ids is None and t_count != bsz) or bool(((tid < 0) | (tid >= t_count)).any()):
         return _icp_core(  # raises the core's typed error
@@ -303,6 +310,26 @@ def icp(
     return ICPResult(*merged)
 
 
+def _index_for(
+    target: Tensor | Sequence[Any] | TargetIndex | PairIndex,
+    target_lengths: Tensor | Sequence[int] | None,
+    pairs: int, backend: str, device: torch.device, method: str, exact: bool,
+) -> TargetIndex | PairIndex:
+    """The index of raw targets: the full :class:`TargetIndex` (shared by many pairs, as in
+    Algorithm 1), or on the compiled backend, for targets of at most ``PAIRS_PER_TARGET``
+    pairs each, the lighter :class:`~hgrasp_torch.perception.icp_backend.PairIndex` (its
+    grids would cost more to build than those pairs save: independent pairs, as a user
+    aligning one scan onto one model passes them)."""
+    if isinstance(target, (TargetIndex, PairIndex)):
+        return target
+    count = (target.shape[0] if isinstance(target, Tensor) and target.dim() == 3
+             else len(target))
+    if (method == "point_to_point" and not exact and count > 0
+            and pairs <= PAIRS_PER_TARGET * count and use_numba(backend, device)):
+        return pair_index(target, target_lengths)
+    return build_target_index(target, target_lengths)
+
+
 def subsample(x: Tensor, lens: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """At most ``k`` valid points of each padded cloud ``b x n x 3``, chosen by an integer
     hash of their coordinates (quantised to 1e-5), so independent of point order and the
@@ -322,7 +349,7 @@ def subsample(x: Tensor, lens: Tensor, k: int) -> tuple[Tensor, Tensor]:
 
 def _icp_core(
     source: Tensor | Sequence[Any],
-    target: Tensor | Sequence[Any] | TargetIndex,
+    target: Tensor | Sequence[Any] | TargetIndex | PairIndex,
     max_iterations: int = 30,
     tolerance: float = 1e-6,
     max_correspondence_distance: float | None = None,
@@ -362,9 +389,8 @@ def _icp_core(
         )
     x_pad, xl = pad_clouds(source, source_lengths, name="source", min_points=3)
     compiled = use_numba(backend, x_pad.device)
-    index = (
-        target if isinstance(target, TargetIndex) else build_target_index(target, target_lengths)
-    )
+    index = _index_for(target, target_lengths, x_pad.shape[0], backend, x_pad.device, method,
+                       exact)
     plane = method == "point_to_plane"
     if plane and index.normals is None:
         raise InputError(

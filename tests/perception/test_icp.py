@@ -157,9 +157,38 @@ def test_shared_targets_equal_repeated_targets(shapes):
     s6 = torch.cat([src, src.flip(1)])
     shared = icp(s6, build_target_index(tgt), target_ids=ids, max_correspondence_distance=0.02,
                  dtype=torch.float64)
-    repeated = icp(s6, tgt[ids], max_correspondence_distance=0.02, dtype=torch.float64)
+    repeated = icp(s6, build_target_index(tgt[ids]), max_correspondence_distance=0.02,
+                   dtype=torch.float64)
     assert torch.allclose(shared.rotation, repeated.rotation, atol=1e-9)
     assert torch.allclose(shared.rmse, repeated.rmse, atol=1e-9)
+
+
+def test_independent_targets_converge_as_a_shared_index_does(shapes, backend):
+    """Raw targets of one pair each take the compiled backend's per-pair index (graph and a
+    uniform grid, no lookup grids): other iterates, the same minima. Against the full index
+    and the dense oracle, on 60 pairs of which a few start outside the basin."""
+    src, tgt, r_true, _ = shapes.pairs(60, seed=12, max_angle=25.0)
+    full = icp(src, build_target_index(tgt), max_correspondence_distance=0.02,
+               dtype=torch.float64)
+    raw = icp(src, tgt, max_correspondence_distance=0.02, dtype=torch.float64)
+    ok_full = _angle_deg(full.rotation, r_true) < 0.05
+    ok_raw = _angle_deg(raw.rotation, r_true) < 0.05
+    assert float(ok_raw.float().mean()) >= 0.9
+    assert int((ok_full ^ ok_raw).sum()) <= 3  # the same basins, but for near-ties
+    both = ok_full & ok_raw
+    assert torch.allclose(full.rmse[both], raw.rmse[both], atol=1e-7)
+    assert bool(raw.converged[ok_raw].all())
+    # the reported residuals are the exact ones at the returned transforms (converged pairs:
+    # the stopping rule counts only on checked matches); the torch core's graph descent
+    # may keep a match beside the nearest one (a few micrometres of residual)
+    moved = transform_points(src, raw.rotation, raw.translation)
+    d2 = (moved[:, :, None, :] - tgt[:, None, :, :]).square().sum(-1).min(2).values
+    inl = d2 <= 0.02**2
+    exact = ((d2 * inl).sum(1) / inl.sum(1)).sqrt()
+    conv = raw.converged
+    assert float(conv.float().mean()) >= 0.9
+    tol = 1e-12 if backend == "numba" else 5e-5
+    assert float((raw.rmse[conv] - exact[conv]).abs().max()) < tol
 
 
 def test_result_does_not_depend_on_point_order(shapes):

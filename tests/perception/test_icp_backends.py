@@ -234,3 +234,55 @@ def test_warm_up_compiles_what_a_search_needs():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=600)
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-2000:]
+
+
+@pytest.mark.parametrize("case", ["blob", "planar", "duplicates", "few", "ragged"])
+def test_pair_index_graph_is_the_exact_knn_graph(shapes, case):
+    """The per-pair index's graph (a uniform grid searched in rings) against brute force,
+    and its spacing and bisector terms against the full index's, on clouds that stress a
+    grid: flat (one empty axis), repeated points, fewer points than neighbours, padding."""
+    from hgrasp_torch.perception.icp_backend import pair_index
+
+    g = torch.Generator().manual_seed(5)
+    pts, _ = shapes.blob(300)
+    tgt = torch.stack([pts, pts.flip(0) * 1.3])  # 2 x 300 x 3
+    lens = torch.tensor([300, 300])
+    if case == "planar":
+        tgt[..., 2] = 0.0
+    elif case == "duplicates":
+        tgt[:, 150:] = tgt[:, :150]
+    elif case == "few":
+        tgt, lens = tgt[:, :12], torch.tensor([12, 12])
+    elif case == "ragged":
+        lens = torch.tensor([300, 37])
+        tgt[1, 37:] = 0.0
+    tgt = tgt + 1e-3 * torch.randn(tgt.shape, generator=g, dtype=tgt.dtype) * (case != "duplicates")
+    pi = pair_index(tgt, lens)
+    full = build_target_index(tgt, lens)
+    a = pi.arrays
+    m = tgt.shape[1]
+    k = a["nbr"].shape[1] - 1
+    assert k == min(16, m - 1)
+    for t in range(2):
+        n = int(lens[t])
+        x = tgt[t, :n] - tgt[t, :n].mean(0)
+        d = (x[:, None] - x[None]).square().sum(-1)
+        d.fill_diagonal_(float("inf"))
+        kk = min(k, n - 1)
+        kth = d.sort(1).values[:, kk - 1]  # the k-th nearest distance of each point
+        got = torch.from_numpy(a["nbr"][t * m : t * m + n]) - t * m
+        assert bool((got[:, 0] == torch.arange(n)).all())  # self first
+        gd = d.gather(1, got[:, 1 : 1 + kk])
+        # the k found are k nearest ones (ties may pick either), sorted, distinct
+        assert bool((gd <= kth[:, None] * (1 + 1e-12)).all())
+        assert bool((gd[:, 1:] >= gd[:, :-1]).all())
+        assert all(len(set(r.tolist())) == kk for r in got[:, 1 : 1 + kk])
+        assert bool((got[:, 1 + kk :] == torch.arange(n)[:, None]).all())  # padded with self
+    assert torch.allclose(pi.spacing, full.spacing.double(), rtol=1e-9)
+    assert torch.allclose(pi.centroid, full.centroid.double(), atol=1e-15)
+    # ICP through both indexes: the same minima on this target's own points
+    src = tgt[:, : int(lens.min())] + 2e-3
+    r_pi = icp(src, tgt, target_lengths=lens, max_correspondence_distance=0.02,
+               backend="numba")
+    r_full = icp(src, full, max_correspondence_distance=0.02, backend="numba")
+    assert torch.allclose(r_pi.rmse, r_full.rmse, atol=1e-9)
