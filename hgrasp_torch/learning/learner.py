@@ -58,7 +58,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Generator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 import torch
@@ -91,10 +91,13 @@ from hgrasp_torch.perception.frames import CandidateFrame, make_frames
 if TYPE_CHECKING:
     from botorch.acquisition import AcquisitionFunction
     from botorch.models.model import Model
+    from numpy.typing import ArrayLike
 
     from hgrasp_torch.kinematics import RobotModel
     from hgrasp_torch.kinematics.collision import SceneCost
+    from hgrasp_torch.models import ReturnGP
     from hgrasp_torch.perception import ContactDatabase
+    from hgrasp_torch.perception.candidates import GraspCandidates
     from hgrasp_torch.policies import REPS, RWR
 
 __all__ = [
@@ -277,7 +280,7 @@ class HierarchicalLearner:
         self._collision_cost = collision_cost
         self._search = _make_policy_search(config)
         # type -> its GP conditioned on the pending selections of a round (run_round)
-        self._fantasies: dict[int, Any] = {}
+        self._fantasies: dict[int, ReturnGP] = {}
         #: compute the planned path and body points of each trial for observers (review)
         self.review_geometry = bool(config.record.rerun)
         #: ask the environment for link traces (robot animation in review), when it can
@@ -567,13 +570,13 @@ class HierarchicalLearner:
         self._fantasies[g] = gp.condition_on_observations(
             z, torch.tensor([[float(value)]], dtype=torch.float64))
 
-    def _gp(self, g: int) -> Any:
+    def _gp(self, g: int) -> ReturnGP:
         """Type ``g``'s GP as the selection sees it: with this round's fantasies, if any."""
         return self._fantasies.get(g, self.models[g].gp)
 
     def _trial_steps(self, trial: int, *, learn: bool = True, greedy: bool = False,
                      object_name: str | None = None, env_seed: int | None = None
-                     ) -> Generator[_Request, Any, TrialOutcome]:
+                     ) -> Generator[_Request, object, TrialOutcome]:
         """One trial as a generator: it yields what it asks of the simulator (the scene's
         reset, then the rollout) and is sent the answer (or the exception it raised); it
         returns the trial's outcome. :meth:`run_trial` drives it with ``self.env``,
@@ -734,7 +737,7 @@ class HierarchicalLearner:
                             and obs.own_grasp_type is not None
                             and int(obs.own_grasp_type) in self.models
                             and g != int(obs.own_grasp_type))]
-        found_all: dict[GraspType, Any] = {}
+        found_all: dict[GraspType, GraspCandidates] = {}
         # all grasp types in one search (one batched ICP per stage); when it keeps no
         # candidate, once more as a recovery search (find_candidates_by_type's recover)
         for recover in (False, True):
@@ -938,22 +941,28 @@ class _Request(NamedTuple):
     fantasy)."""
 
     method: str
-    args: tuple[Any, ...]
-    kwargs: dict[str, Any]
+    args: tuple[object, ...]
+    kwargs: dict[str, object]
     fantasy: tuple[int, torch.Tensor, torch.Tensor, float] | None = None
+
+
+class _Future(Protocol):
+    """A simulator's answer to come (``concurrent.futures.Future``, a Ray object, ...)."""
+
+    def result(self) -> object: ...
 
 
 class _Done:
     """An answer already computed (a simulator without ``submit``)."""
 
-    def __init__(self, value: Any) -> None:
+    def __init__(self, value: object) -> None:
         self.value = value
 
-    def result(self) -> Any:
+    def result(self) -> object:
         return self.value
 
 
-def _submit(env: Environment, request: _Request) -> Any:
+def _submit(env: Environment, request: _Request) -> _Future:
     """Starts ``request`` on ``env``: without waiting where the simulator can (``submit``),
     else at once."""
     submit = getattr(env, "submit", None)
@@ -968,7 +977,7 @@ def _submit(env: Environment, request: _Request) -> Any:
         return _Done(exc)
 
 
-def _gather(futures: Sequence[Any]) -> list[Any]:
+def _gather(futures: Sequence[_Future]) -> list[object]:
     """Each future's value, or the exception it raised."""
     out = []
     for f in futures:
@@ -1141,11 +1150,11 @@ def _interleave(lists: Sequence[Sequence[Example]]) -> list[Example]:
     return [x[i] for i in range(rounds) for x in lists if i < len(x)]
 
 
-def _t(x: Any) -> torch.Tensor:
+def _t(x: ArrayLike | torch.Tensor) -> torch.Tensor:
     return torch.as_tensor(np.asarray(_np(x), dtype=float), dtype=torch.float64).reshape(-1)
 
 
-def _np(x: Any) -> np.ndarray:
+def _np(x: ArrayLike | torch.Tensor) -> np.ndarray:
     if isinstance(x, torch.Tensor):
         return x.detach().cpu().numpy()
     return np.asarray(x)
