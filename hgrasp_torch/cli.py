@@ -138,7 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
     rev.add_argument("run", metavar="RUN")
     rev.add_argument("--trial", type=int, metavar="N", help="open the viewer at trial N")
     rev.add_argument("--object", dest="object_name", metavar="NAME", help="the trials of "
-                     "this object (listed; the viewer opens at the first)")
+                     "this object (listed; the viewer opens at the first, on the object's "
+                     "timeline, so that stepping goes to its next trial)")
     rev.add_argument("--outcome", metavar="LABEL", help="the trials with this outcome "
                      "(success, slipped, no_contact, collision, ...)")
     rev.add_argument("--type", dest="grasp_type", metavar="TYPE", help="the trials of this "
@@ -495,7 +496,7 @@ def _cmd_review(args: argparse.Namespace) -> int:
     except subprocess.TimeoutExpired:
         print(f"opened {shown} in the Rerun viewer")
         if trials:
-            _viewer_to_trial(trials[0])
+            _viewer_to_trial(trials[0], _review_timeline(args))
         return 0
     err = (proc.stderr.read().decode(errors="replace").strip().splitlines() or [""])[-1]
     if code == 0:  # the recording went to a viewer that was already running
@@ -536,8 +537,25 @@ def _review_selection(store, args: argparse.Namespace) -> list[int]:  # noqa: AN
     return picked
 
 
-def _viewer_to_trial(trial: int) -> None:
-    """Moves the running viewer's time cursor to ``trial`` (paused)."""
+def _review_timeline(args: argparse.Namespace) -> str:
+    """The timeline whose steps walk through the selection: the object's, the outcome's or
+    the grasp type's when just one of them selects (see ``viz.rerun_logger``), else
+    ``trial``."""
+    from hgrasp_torch.environment import GraspType
+    from hgrasp_torch.viz.rerun_logger import selection_timelines
+
+    given = [k for k in ("object_name", "outcome", "grasp_type") if getattr(args, k) is not None]
+    if args.trial is not None or len(given) != 1:
+        return "trial"
+    if given == ["object_name"]:
+        return selection_timelines(args.object_name, -1, "")[0]
+    if given == ["outcome"]:
+        return selection_timelines("", -1, args.outcome)[-1]
+    return selection_timelines("", int(GraspType.parse(args.grasp_type)), "")[1]
+
+
+def _viewer_to_trial(trial: int, timeline: str = "trial") -> None:
+    """Moves the running viewer's time cursor to ``trial`` on ``timeline`` (paused)."""
     import time
 
     from rerun.experimental import ViewerClient
@@ -545,8 +563,10 @@ def _viewer_to_trial(trial: int) -> None:
     t0 = time.monotonic()
     while True:
         try:
-            ViewerClient().set_time("trial", sequence=int(trial), play_state="paused")
-            print(f"the viewer is at trial {trial} (step with the time panel's arrows)")
+            ViewerClient().set_time(timeline, sequence=int(trial), play_state="paused")
+            steps = "its trials" if timeline != "trial" else "the trials"
+            print(f"the viewer is at trial {trial} on the timeline {timeline!r} (the time "
+                  f"panel's arrows step through {steps})")
             return
         except Exception as exc:  # noqa: BLE001 - the viewer is still loading the recording
             if time.monotonic() - t0 > REVIEW_CONNECT_WAIT:

@@ -191,6 +191,26 @@ def test_review_says_whether_the_viewer_it_started_is_running(capsys, tmp_path, 
     assert (cap.out if stream == "err" else cap.err) == ""
 
 
+@pytest.mark.parametrize(("flags", "timeline"), [
+    (["--object", "M1"], "object M1"),
+    (["--type", "medium_wrap"], "type medium_wrap"),
+    (["--outcome", "slipped"], "outcome slipped"),
+    (["--object", "M1", "--outcome", "slipped"], "trial"),
+    (["--trial", "3", "--object", "M1"], "trial"),
+    ([], "trial"),
+])
+def test_review_steps_on_the_timeline_of_its_selection(flags, timeline):
+    """One filter: the viewer goes to that selection's timeline, the one the recording
+    writes for its trials (so its arrows step to the next trial of the object)."""
+    from hgrasp_torch.cli import _review_timeline, build_parser
+    from hgrasp_torch.viz.rerun_logger import selection_timelines
+
+    args = build_parser().parse_args(["review", "RUN", *flags])
+    assert _review_timeline(args) == timeline
+    if timeline != "trial":
+        assert timeline in selection_timelines("M1", 2, "slipped")
+
+
 def test_salvage_of_a_healthy_run_and_of_a_missing_one(capsys, tmp_path):
     run = _fake_run(tmp_path / "r", 5)
     assert main(["salvage", str(run), "--out", str(tmp_path / "copy")]) == 0

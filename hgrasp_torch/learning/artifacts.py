@@ -36,6 +36,13 @@ class TrialArtifacts:
         result: the rollout result, ``None`` when the trial failed before execution.
         success_rate: running success rate over the committed trials so far.
         gp_error: running mean ``|pred_mean - R|`` over the committed trials so far.
+        type_success_rate: the running success rate of the chosen grasp type's trials,
+            this one included (NaN when no type was chosen).
+        object_success_rate: the running success rate of this object's trials, this one
+            included.
+
+    The running rates are over the last ``run.METRIC_WINDOW`` trials that count (all of
+    them until there are that many).
     """
 
     record: TrialRecord
@@ -50,3 +57,5 @@ class TrialArtifacts:
     result: RolloutResult | None = None
     success_rate: float = float("nan")
     gp_error: float = float("nan")
+    type_success_rate: float = float("nan")
+    object_success_rate: float = float("nan")

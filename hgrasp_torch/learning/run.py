@@ -518,6 +518,14 @@ def run_learning(
         recent_e = collections.deque(
             (abs(r.pred_mean - r.ret) for r in records[-METRIC_WINDOW:]
              if math.isfinite(r.pred_mean)), maxlen=METRIC_WINDOW)
+        by_type: dict[int, collections.deque[bool]] = collections.defaultdict(
+            lambda: collections.deque(maxlen=METRIC_WINDOW))
+        by_object: dict[str, collections.deque[bool]] = collections.defaultdict(
+            lambda: collections.deque(maxlen=METRIC_WINDOW))
+        for r in records:
+            if r.grasp_type >= 0:
+                by_type[r.grasp_type].append(r.success)
+            by_object[r.object].append(r.success)
         successes = sum(r.success for r in records)
         bar = _progress(options.progress, target, n_done)
         this: list[TrialRecord] = []
@@ -535,9 +543,16 @@ def run_learning(
                 recent_s.append(rec.success)
                 if math.isfinite(rec.pred_mean):
                     recent_e.append(abs(rec.pred_mean - rec.ret))
+                type_rate = math.nan
+                if rec.grasp_type >= 0:
+                    by_type[rec.grasp_type].append(rec.success)
+                    type_rate = float(np.mean(by_type[rec.grasp_type]))
+                by_object[rec.object].append(rec.success)
                 art = replace(outcome.artifacts,
                               success_rate=float(np.mean(recent_s)) if recent_s else math.nan,
-                              gp_error=float(np.mean(recent_e)) if recent_e else math.nan)
+                              gp_error=float(np.mean(recent_e)) if recent_e else math.nan,
+                              type_success_rate=type_rate,
+                              object_success_rate=float(np.mean(by_object[rec.object])))
                 # observers (the Rerun recording) see the trial before it is committed: a kill
                 # in between re-runs it on resume (the same trial, logged again), where the
                 # other order could leave a committed trial that no recording ever holds

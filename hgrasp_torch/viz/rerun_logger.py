@@ -45,9 +45,16 @@ entity                          what
 ``metrics/R``, ``metrics/Q``    scalars per trial
 ``metrics/success_rate``        running success rate
 ``metrics/gp_error``            running mean absolute GP error
+``metrics/by_type/<label>``     running success rate of the chosen grasp type's trials
+``metrics/by_object/<name>``    running success rate of the object's trials
 ==============================  =========================================================
 
-Timelines: ``trial`` (sequence) for everything; the rollout animation also sits on
+Timelines: ``trial`` (sequence) for everything; besides it, each trial is on the timelines
+of its object, chosen grasp type and outcome (``object M1``, ``type power``, ``outcome
+slipped``: :func:`selection_timelines`), whose sequence is the trial number too, so
+choosing ``object M1`` in the time panel and stepping walks through that object's trials
+only (``hgrasp review RUN --object M1`` opens the viewer there). The rollout animation also
+sits on
 ``sim_time`` (duration), with trial ``i``'s rollout starting at ``i * slot`` seconds
 (``slot`` = 2.5 s by default: the default rollout settings make rollouts of at most
 1.8 s, so the timeline has little dead time and rollouts never overlap; a longer rollout
@@ -55,7 +62,8 @@ is warned about once).
 
 Layout: :meth:`RerunTrialLogger.log_setup` sends :func:`review_blueprint` with the
 recording: a large 3D view framed on the table's work area, beside it the trial's summary,
-the learning curves and the text log, the time panel on ``trial``. The plan and the body
+three tabs of curves (success overall with each grasp type's, with each object's, on a 0-1
+axis; R, Q and the GP's error), and the text log, the time panel on ``trial``. The plan and the body
 points are hidden in that view (not deleted: tick them on in the viewer's entity tree).
 Per-rollout link poses are sent as columns (one ``send_columns`` per link) so a trial costs a
 few dozen calls, not thousands.
@@ -86,8 +94,8 @@ from hgrasp_torch.environment import GraspType
 from hgrasp_torch.geometry import quat_to_matrix_array
 from hgrasp_torch.learning.artifacts import TrialArtifacts
 
-__all__ = ["RerunTrialLogger", "open_run_recording", "review_blueprint", "TYPE_COLORS",
-           "FINGER_COLORS", "RobotMeshWarning"]
+__all__ = ["RerunTrialLogger", "open_run_recording", "review_blueprint", "selection_timelines",
+           "TYPE_COLORS", "FINGER_COLORS", "RobotMeshWarning"]
 
 #: Where the review's 3D view looks from and at (world frame, m): the table's work area,
 #: where the objects are placed (about 0.6 m in front of the arm's base), seen from the
@@ -110,16 +118,38 @@ def review_blueprint(eye_position: Sequence[float] = EYE_POSITION,
                                        look_target=list(look_target), eye_up=[0, 0, 1]))
     camera = rrb.Horizontal(rrb.Spatial2DView(origin="camera/rgb", name="camera"),
                             rrb.Spatial2DView(origin="camera/depth", name="depth"))
+    def success(name: str, group: str) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(
+            origin="metrics", name=name,
+            contents=["+ $origin/success_rate", f"+ $origin/{group}/**"],
+            axis_y=rrb.ScalarAxis(range=(0.0, 1.05), zoom_lock=True),
+            plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightBottom))
+
+    returns = rrb.TimeSeriesView(
+        origin="metrics", name="R, Q and GP error",
+        contents=["+ $origin/R", "+ $origin/Q", "+ $origin/gp_error"],
+        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop))
     side = rrb.Vertical(
         rrb.TextDocumentView(origin="trial/summary", name="trial"),
         camera,
-        rrb.TimeSeriesView(origin="metrics", name="learning curves"),
+        rrb.Tabs(success("success per grasp type", "by_type"),
+                 success("success per object", "by_object"), returns, active_tab=0),
         rrb.TextLogView(origin="trial/outcome", name="trials"),
         row_shares=[1.1, 0.7, 1.0, 0.7])
     return rrb.Blueprint(rrb.Horizontal(scene, side, column_shares=[2.6, 1.0]),
                          rrb.TimePanel(timeline="trial", play_state="paused",
                                        state="collapsed"),
                          collapse_panels=True)
+
+
+def selection_timelines(object_name: str, grasp_type: int, outcome: str) -> list[str]:
+    """The timelines a trial sits on besides ``trial``: its object's, its chosen grasp
+    type's (none when no type was chosen) and its outcome's."""
+    names = [f"object {object_name}"]
+    if grasp_type >= 0:
+        names.append(f"type {_type_label(grasp_type)}")
+    names.append(f"outcome {outcome}")
+    return names
 
 
 #: Pixels of margin around the object in the logged camera images.
@@ -223,6 +253,7 @@ class RerunTrialLogger:
         self._visuals: Any = None  # RobotVisuals once read; False when unreadable
         self._links_logged: dict[str, bool] = {}  # link entity -> draws anything
         self._warned_slot = False
+        self._selection: list[str] = []  # the trial being logged's selection timelines
         #: flush the sink after every trial, so a killed run's recording holds every trial
         #: the database committed (up to the one being logged)
         self.flush_each_trial = True
@@ -244,6 +275,12 @@ class RerunTrialLogger:
                                     color=TYPE_COLORS.get(int(g), (200, 200, 200)))
                   for g in grasp_types]
         rec.log("world/candidates", rr.AnnotationContext(labels), static=True)
+        for g in grasp_types:  # a type's success curve in its colour
+            rec.log(f"metrics/by_type/{_safe(GraspType(int(g)).label)}", rr.SeriesLines(
+                colors=[TYPE_COLORS.get(int(g), (200, 200, 200))],
+                names=[GraspType(int(g)).label]), static=True)
+        rec.log("metrics/success_rate", rr.SeriesLines(colors=[(235, 235, 235)], names=["all"],
+                                                       widths=[2.5]), static=True)
         rec.send_blueprint(review_blueprint(), make_active=True, make_default=True)
 
     # ------------------------------------------------------------------ per trial
@@ -258,6 +295,18 @@ class RerunTrialLogger:
         i = int(art.record.trial)
         rec.set_time("trial", sequence=i)
         rec.set_time("sim_time", duration=i * self.slot)
+        self._selection = selection_timelines(art.record.object, int(art.record.grasp_type),
+                                              art.record.outcome)
+        for name in self._selection:
+            rec.set_time(name, sequence=i)
+        try:
+            self._log_trial_entities(art)
+        finally:
+            for name in self._selection:
+                rec.disable_timeline(name)
+
+    def _log_trial_entities(self, art: TrialArtifacts) -> None:
+        rec = self.rec
         obs = art.observation
         if obs is not None and obs.points is not None and len(obs.points):
             rec.log("world/object/cloud", rr.Points3D(np.asarray(obs.points, float),
@@ -450,7 +499,9 @@ class RerunTrialLogger:
                           stacklevel=2)
         t_abs = i * self.slot + (times - times[0])
         index = [rr.TimeColumn("trial", sequence=np.full(len(times), i)),
-                 rr.TimeColumn("sim_time", duration=t_abs)]
+                 rr.TimeColumn("sim_time", duration=t_abs),
+                 *(rr.TimeColumn(name, sequence=np.full(len(times), i))
+                   for name in self._selection)]
         pos = np.asarray(tr.positions, float)[k]
         quat = np.asarray(tr.quaternions, float)[k]
         xyzw = _xyzw(quat).reshape(quat.shape)  # every link at once
@@ -555,6 +606,13 @@ class RerunTrialLogger:
             rec.log("metrics/success_rate", rr.Scalars(float(art.success_rate)))
         if math.isfinite(art.gp_error):
             rec.log("metrics/gp_error", rr.Scalars(float(art.gp_error)))
+        g = int(r.grasp_type)
+        if g >= 0 and math.isfinite(art.type_success_rate):
+            rec.log(f"metrics/by_type/{_safe(_type_label(g))}",
+                    rr.Scalars(float(art.type_success_rate)))
+        if math.isfinite(art.object_success_rate):
+            rec.log(f"metrics/by_object/{_safe(r.object or 'unknown')}",
+                    rr.Scalars(float(art.object_success_rate)))
 
 
 def _type_label(g: int, other: str = "none") -> str:

@@ -252,6 +252,28 @@ def test_recording_holds_the_trials(base_run):
     for doc, r in zip(docs, recs, strict=True):
         assert doc.startswith(f"## trial {r.trial}: {r.object}")
         assert (r.outcome if not r.success else "success") in doc
+    # each object's and grasp type's success curve: the running rate of its own trials in
+    # the store (the last 20 of them, all until there are 20)
+    from hgrasp_torch.learning.run import METRIC_WINDOW
+    from hgrasp_torch.viz.rerun_logger import _safe, _type_label, selection_timelines
+
+    for key, path in ((lambda r: r.object, lambda r: f"/metrics/by_object/{_safe(r.object)}"),
+                      (lambda r: r.grasp_type,
+                       lambda r: f"/metrics/by_type/{_safe(_type_label(r.grasp_type))}")):
+        for r0 in {key(r): r for r in recs if r.grasp_type >= 0}.values():
+            own = [r for r in recs if key(r) == key(r0)]
+            want = [(r.trial, np.mean([q.success for q in own[: k + 1]][-METRIC_WINDOW:]))
+                    for k, r in enumerate(own)]
+            got = [(t, v[0]) for t, v in rec.values(path(r0), "Scalars:scalars")]
+            assert [t for t, _ in got] == [t for t, _ in want], path(r0)
+            assert np.allclose([v for _, v in got], [v for _, v in want])
+    # every trial sits on its object's, type's and outcome's timeline, and only there
+    for r in recs:
+        names = selection_timelines(r.object, r.grasp_type, r.outcome)
+        for name in names:
+            on = [t for t, _ in rec.values("/trial/summary", "TextDocument:text", index=name)]
+            assert on == [q.trial for q in recs
+                          if name in selection_timelines(q.object, q.grasp_type, q.outcome)]
 
 
 def test_report_and_review_of_the_base_run(base_run, capsys, tmp_path):

@@ -121,26 +121,99 @@ def test_contacts_move_with_the_object(tmp_path):
 
 
 def test_recording_opens_with_the_review_layout(tmp_path):
-    """The blueprint travels in the recording file (a store of its own kind)."""
-    import subprocess
-
-    from hgrasp_torch.viz.session import _rerun_cli
+    """The blueprint travels in the recording file (a store of its own kind), read back
+    with the project's reader."""
+    from hgrasp_torch.viz.readback import read_blueprint
 
     path = tmp_path / "run.rrd"
     rec = open_run_recording(str(path), "rec-bp")
     RerunTrialLogger(rec).log_setup()
     rec.flush()
     rec.disconnect()
-    out = subprocess.run([*_rerun_cli(), "rrd", "print", str(path)], capture_output=True,
-                         text=True, env={**__import__("os").environ, "RERUN_ANALYTICS": "off"})
-    assert out.returncode == 0, out.stderr
-    text = out.stdout
-    assert "BlueprintActivationCommand(StoreId(Blueprint" in text and "make_active: true" in text
-    # 3D, summary, camera and depth, curves, log
-    assert text.count("ViewBlueprint:class_identifier") == 6
-    assert "/time_panel" in text and "EyeControls3D:position" in text
-    # the plan is hidden in the 3D view, not left out of the recording
-    assert "overrides/world/plan/visualizers - data columns: [EntityBehavior:visible]" in text
+    bp = read_blueprint(path)
+    assert bp.timeline == "trial"
+    kinds = {v.name: v.kind for v in bp.views}
+    assert kinds == {"scene": "3D", "trial": "TextDocument", "camera": "2D", "depth": "2D",
+                     "success per grasp type": "TimeSeries", "success per object": "TimeSeries",
+                     "R, Q and GP error": "TimeSeries", "trials": "TextLog"}
+    assert bp.view("scene").origin == "world"
+    assert bp.view("camera").origin == "camera/rgb" and bp.view("depth").origin == "camera/depth"
+    assert bp.view("trial").origin == "trial/summary"
+    # the plan (and the body points under it) hidden in the 3D view, not left out
+    assert bp.view("scene").hidden == ("/world/plan",)
+    # success curves on their own 0-1 axis, apart from the returns
+    for name, group in (("success per grasp type", "by_type"),
+                        ("success per object", "by_object")):
+        view = bp.view(name)
+        assert view.y_range == (0.0, 1.05)
+        assert set(view.contents) == {"+ $origin/success_rate", f"+ $origin/{group}/**"}
+    assert set(bp.view("R, Q and GP error").contents) == {"+ $origin/R", "+ $origin/Q",
+                                                          "+ $origin/gp_error"}
+
+
+def test_a_recording_without_a_layout_is_reported(tmp_path):
+    from hgrasp_torch.viz.readback import read_blueprint
+
+    path = tmp_path / "bare.rrd"
+    rec = open_run_recording(str(path), "rec-bare")
+    rec.log("world/x", __import__("rerun").Points3D([[0.0, 0, 0]]))
+    rec.flush()
+    rec.disconnect()
+    with pytest.raises(ValueError, match="no blueprint"):
+        read_blueprint(path)
+
+
+def test_trials_sit_on_their_object_type_and_outcome_timelines(tmp_path):
+    """Stepping on ``object P1`` (``type power``, ``outcome slipped``) visits that
+    selection's trials only, the rollout's link poses included."""
+    from hgrasp_torch.viz.rerun_logger import selection_timelines
+
+    path = tmp_path / "run.rrd"
+    rec = open_run_recording(str(path), "rec-sel")
+    logger = RerunTrialLogger(rec, trace_stride=4)
+    logger.log_setup()
+    rng = np.random.default_rng(1)
+    arts = [_artifacts(i, rng) for i in range(6)]
+    arts[4] = dataclasses.replace(arts[4], record=dataclasses.replace(arts[4].record,
+                                                                      object="W2"))
+    for a in arts:
+        logger(a)
+    rec.flush()
+    rec.disconnect()
+    c = read_recording(path)
+    assert selection_timelines("P1", 1, "slipped") == ["object P1", "type power",
+                                                        "outcome slipped"]
+    assert selection_timelines("P1", -1, "no_candidate") == ["object P1",
+                                                              "outcome no_candidate"]
+    for name, want in (("object P1", [0, 1, 2, 3, 5]), ("object W2", [4]),
+                       ("type precision", [0, 3]), ("type power", [1, 4]),
+                       ("type medium_wrap", [2, 5]), ("outcome slipped", [0, 2, 4]),
+                       ("outcome success", [1, 3, 5])):
+        assert [t for t, _ in c.values("/metrics/R", "Scalars:scalars", index=name)] == want
+        links = sorted({t for t, _ in c.values("/world/robot/link_0", "Transform3D:translation",
+                                               index=name)})
+        assert links == want, name
+    # nothing logged after a trial carries that trial's selection timelines
+    assert "object P1" not in c.timelines["/world/table"]
+
+
+def test_success_curves_per_type_and_object(tmp_path):
+    path = tmp_path / "run.rrd"
+    rec = open_run_recording(str(path), "rec-curves")
+    logger = RerunTrialLogger(rec)
+    logger.log_setup()
+    rng = np.random.default_rng(2)
+    for i in range(3):
+        logger(dataclasses.replace(_artifacts(i, rng), type_success_rate=0.1 * i,
+                                   object_success_rate=0.2 * i))
+    rec.flush()
+    rec.disconnect()
+    c = read_recording(path)
+    assert [(t, v[0]) for t, v in c.values("/metrics/by_object/P1", "Scalars:scalars")] == [
+        (0, 0.0), (1, 0.2), (2, 0.4)]
+    assert [(t, round(v[0], 6)) for t, v in c.values("/metrics/by_type/power",
+                                                     "Scalars:scalars")] == [(1, 0.1)]
+    assert "/metrics/by_type/medium_wrap" in c.static  # its colour and name, set at setup
 
 
 def test_chosen_and_candidate_colours():
