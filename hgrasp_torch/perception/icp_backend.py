@@ -22,6 +22,7 @@ from torch import Tensor
 
 from hgrasp_torch.exceptions import InputError
 from hgrasp_torch.perception.cloud import pad_clouds
+from hgrasp_torch.perception.icp_index import IndexedTargets
 
 if TYPE_CHECKING:
     from hgrasp_torch.perception.icp_index import TargetIndex
@@ -108,7 +109,7 @@ def as_i64(t: Tensor) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
-class PairIndex:
+class PairIndex(IndexedTargets):
     """The compiled kernel's index of targets that serve one or a few pairs each.
 
     Only the parts of a :class:`~hgrasp_torch.perception.icp_index.TargetIndex` that pay
@@ -127,18 +128,6 @@ class PairIndex:
     arrays: dict[str, Any]
 
     normals = None
-
-    @property
-    def num_targets(self) -> int:
-        return int(self.points.shape[0])
-
-    @property
-    def device(self) -> torch.device:
-        return self.points.device
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.points.dtype
 
 
 def pair_index(target: Tensor | Sequence[Any],

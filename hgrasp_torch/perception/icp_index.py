@@ -32,6 +32,7 @@ from hgrasp_torch.exceptions import ShapeError
 from hgrasp_torch.perception.cloud import pad_clouds
 
 __all__ = [
+    "IndexedTargets",
     "REFINE_STEPS",
     "TargetIndex",
     "brute_force_neighbors",
@@ -54,8 +55,27 @@ REFINE_STEPS = 8
 _CHUNK = 1024
 
 
+class IndexedTargets:
+    """What every index of ICP targets exposes: its ``T x m x 3`` padded ``points`` and,
+    from them, the number of targets, the device and the dtype."""
+
+    points: Tensor
+
+    @property
+    def num_targets(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def device(self) -> torch.device:
+        return self.points.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.points.dtype
+
+
 @dataclass(frozen=True, eq=False)
-class TargetIndex:
+class TargetIndex(IndexedTargets):
     """Spatial index over ``T`` padded target clouds, built by :func:`build_target_index`.
 
     Coordinates are stored relative to each target's centroid (better float32 precision).
@@ -102,18 +122,6 @@ class TargetIndex:
     spacing: Tensor
     normals: Tensor | None = None
     inv_sep: Tensor | None = None
-
-    @property
-    def num_targets(self) -> int:
-        return int(self.points.shape[0])
-
-    @property
-    def device(self) -> torch.device:
-        return self.points.device
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.points.dtype
 
 
 def _rows(flat: Tensor, nbr: Tensor) -> Tensor:
