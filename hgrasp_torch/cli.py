@@ -128,8 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     chk.add_argument("--set", dest="overrides", action="append", default=[],
                      metavar="KEY=VALUE", help="a modelling choice to check (repeatable): "
                      "gp.mean, gp.ard, gp.input_scale, gp.position_scale, "
-                     "gp.direction_scale, gp.descriptor_scale, acquisition.variance, "
-                     "acquisition.beta")
+                     "gp.direction_scale, gp.descriptor_scale, gp.inducing_points, "
+                     "acquisition.variance, acquisition.beta")
     chk.add_argument("--start", type=int, default=0, help="first trial scored (default 0)")
     chk.add_argument("--block", type=int, default=10,
                      help="trials per refit of the models (default 10)")

@@ -269,6 +269,9 @@ class GPConfig:
         descriptor_scale: metres per unit of a cloud descriptor at the end of s
             (``perception.descriptors``, ``"physical"``). Coarser than ``position_scale``:
             objects of one grasp type differ in size by a few centimetres (EXPERIMENTS.md).
+        inducing_points: above this many points in a grasp type's GP, its decisions use
+            the sparse predictive on this many inducing inputs (``ReturnGPConfig``); 0:
+            always the exact GP.
     """
 
     ard: bool = False
@@ -277,6 +280,7 @@ class GPConfig:
     position_scale: float = field(default=0.01, metadata=_range(0.0, None, lo_open=True))
     direction_scale: float = field(default=0.1, metadata=_range(0.0, None, lo_open=True))
     descriptor_scale: float = field(default=0.02, metadata=_range(0.0, None, lo_open=True))
+    inducing_points: int = field(default=0, metadata=_range(0, None))
 
 
 @dataclass(frozen=True)

@@ -412,6 +412,7 @@ class HierarchicalLearner:
             gp = ReturnGP(z, torch.tensor([r[2] for r in gp_rows], dtype=torch.float64),
                           ard=config.gp.ard, mean=config.gp.mean,
                           input_bounds=gp_input_bounds(config, z.shape[1]),
+                          inducing_points=config.gp.inducing_points or None,
                           seed=int(seeds.update % 2**31) + g)
             gp.fit()
             window = RolloutWindow(s_ok.shape[1], THETA_DIM, maxlen=pc.window)

@@ -51,7 +51,7 @@ __all__ = ["UpperLevelScore", "check_upper_level", "CHECKED_KEYS"]
 #: The configuration keys the check lets you change (the rest is the run's own).
 CHECKED_KEYS: tuple[str, ...] = ("gp.mean", "gp.ard", "gp.input_scale", "gp.position_scale",
                                  "gp.direction_scale", "gp.descriptor_scale",
-                                 "acquisition.variance",
+                                 "gp.inducing_points", "acquisition.variance",
                                  "acquisition.beta")
 
 _LOG2PI = math.log(2.0 * math.pi)
@@ -138,6 +138,7 @@ def check_upper_level(run: str | pathlib.Path, overrides: Sequence[str] = (), *,
         ck = ReturnGPCheckpoint.from_dict(entry["gp"])
         gp = ReturnGP(ck.train_Z, ck.train_R, ard=cfg.gp.ard, mean=cfg.gp.mean,
                       input_bounds=gp_input_bounds(cfg, ck.train_Z.shape[1]),
+                      inducing_points=cfg.gp.inducing_points or None,
                       seed=int(ck.config.seed))
         gp.fit()
         gps[int(g)] = gp

@@ -106,6 +106,7 @@ from hgrasp_torch.models.moment_matching import (
     moment_match,
     moment_parts,
 )
+from hgrasp_torch.models.sparse import SparseFactors
 
 __all__ = [
     "ReturnGP",
@@ -142,6 +143,11 @@ class ReturnGPConfig:
             data has grown by this fraction since the last fit; the points in between
             condition the GP under the hyperparameters it has (exact conditioning, factors
             extended in O(n^2)).
+        inducing_points: above this many training points, moment matching (``gp_stats``)
+            uses the sparse variational predictive on this many inducing inputs chosen
+            among the training inputs (:mod:`hgrasp_torch.models.sparse`), ``O(m^2)`` a
+            decision instead of ``O(n^2)``; ``None``: always exact. The hyperparameters and
+            BoTorch's ``posterior`` stay the exact GP's.
     """
 
     ard: bool = False
@@ -157,6 +163,7 @@ class ReturnGPConfig:
     seed: int = 0
     full_refit_until: int = 500
     refit_growth: float = 0.1
+    inducing_points: int | None = None
 
     def __post_init__(self) -> None:
         if self.mean not in ("constant", "zero"):
@@ -171,6 +178,9 @@ class ReturnGPConfig:
         if not (self.refit_growth > 0 and math.isfinite(self.refit_growth)):
             raise ConfigError(f"refit_growth must be a finite number > 0; got "
                               f"{self.refit_growth}.")
+        if self.inducing_points is not None and int(self.inducing_points) < 2:
+            raise ConfigError(f"inducing_points must be None or >= 2; got "
+                              f"{self.inducing_points}.")
         if self.restarts < 0:
             raise ConfigError(f"restarts must be >= 0; got {self.restarts}.")
         if not (self.noise_floor > 0 and math.isfinite(self.noise_floor)):
@@ -397,6 +407,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
         self._stats_key: Tensor | None = None
         self._stats_cache: SEGPStats | None = None
         self._factors: _Factors | None = None
+        self._sparse: SparseFactors | None = None
         self._n_at_fit = int(z.shape[0])
         self._ls0: float | None = None
         self._restart_gen = torch.Generator().manual_seed(int(config.seed))
@@ -773,6 +784,11 @@ class ReturnGP(ExactGP, GPyTorchModel):
         if self._stats_cache is not None and self._stats_key is not None and torch.equal(
                 key, self._stats_key):
             return self._stats_cache
+        m_ind = self.config.inducing_points
+        if m_ind is not None and self.n_train > int(m_ind):
+            stats = self._sparse_stats(key[:-1], int(m_ind))
+            self._stats_key, self._stats_cache = key, stats
+            return stats
         with torch.no_grad():
             factors = self._extended_factors(key[:-1])
             if factors is None:
@@ -801,6 +817,38 @@ class ReturnGP(ExactGP, GPyTorchModel):
             )
         self._stats_key, self._stats_cache = key, stats
         return stats
+
+    def _sparse_stats(self, vec: Tensor, m: int) -> SEGPStats:
+        """The moment-matching statistics of the sparse predictive on ``m`` inducing
+        inputs (:mod:`hgrasp_torch.models.sparse`): its data sums are extended by the
+        points added since, under the same hyperparameters and normalisation, else
+        rebuilt (inducing inputs chosen again)."""
+        with torch.no_grad():
+            ls = self.covar_module.base_kernel.lengthscale.reshape(-1).to(_DTYPE).expand(
+                self.dim)
+            c = self.normalised_constant().to(_DTYPE).detach().reshape(())
+            outputscale = self.covar_module.outputscale.detach().to(_DTYPE).reshape(())
+            noise = self.likelihood.noise.detach().to(_DTYPE).reshape(())
+            w = self.train_inputs[0].to(_DTYPE) / ls  # whitened (normalised units)
+            resid = self.train_targets.to(_DTYPE) - c
+            key = torch.cat([vec, self.x_offset.reshape(-1), self.x_scale.reshape(-1),
+                             self.y_mean.reshape(-1), self.y_std.reshape(-1), c.reshape(-1),
+                             torch.tensor([float(m)], dtype=_DTYPE)])
+            f = self._sparse
+            if (f is None or f.key.shape != key.shape or not torch.equal(f.key, key)
+                    or f.n > w.shape[0]):
+                f = SparseFactors.build(key, w, resid, outputscale, noise, m)
+            else:
+                f.extend(w, resid)
+            self._sparse = f
+            beta, kinv = f.predictive()
+            a = self.x_scale * ls
+            center = self.train_Z_raw.mean(0)
+            return SEGPStats(
+                train_w=(self.train_Z_raw[f.z_index] - center) / a, center=center, a=a,
+                beta=beta, kinv=kinv, outputscale=outputscale, constant=c, noise=noise,
+                y_mean=self.y_mean.detach().clone(), y_std=self.y_std.detach().clone(),
+            )
 
     def _extended_factors(self, vec: Tensor) -> _Factors | None:
         """The factors of the previous (smaller) training set extended by the rows appended
