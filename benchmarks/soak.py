@@ -14,7 +14,8 @@ block of 100 trials, the resident size at the block's end, the mean wall time pe
 and the mean time of the upper level's selection and update (the parts that grow with the
 GPs), as the run store recorded them.
 
-    python benchmarks/soak.py --out /tmp/soak --trials 2000 --interrupt-at 1000
+    python benchmarks/soak.py --out /tmp/soak --trials 2000 --interrupt-at 1000 \
+        [--set gp.inducing_points=400]
 """
 
 from __future__ import annotations
@@ -134,6 +135,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sample", type=float, default=5.0, help="seconds between samples")
     ap.add_argument("--demos-from", default=None)
+    ap.add_argument("--set", dest="overrides", action="append", default=[],
+                    metavar="KEY=VALUE", help="a configuration override of the run "
+                    "(as hgrasp learn --set; repeatable)")
     args = ap.parse_args(argv)
 
     out = pathlib.Path(args.out)
@@ -144,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
              "--seed", str(args.seed), "--no-progress"]
     if args.demos_from:
         first += ["--demos-from", args.demos_from]
+    for kv in args.overrides:
+        first += ["--set", kv]
     rows: list = []
     t0 = time.perf_counter()
     os.environ["RERUN_ANALYTICS"] = "off"  # the child processes inherit it
