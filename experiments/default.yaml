@@ -49,7 +49,7 @@ gp:
   position_scale: 0.01  # m per unit (physical)
   direction_scale: 0.1  # unit-vector change per unit (physical)
   descriptor_scale: 0.02 # m per unit of a descriptor (physical)
-  inducing_points: 0    # above this many points a type's decisions go sparse (0: exact)
+  inducing_points: 0    # m: above 2 m points a type's decisions go sparse (0: exact)
 env:
   objects: training     # training | unseen | [list of URDF or mesh paths]
   obstacles: false

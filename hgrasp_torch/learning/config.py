@@ -269,8 +269,8 @@ class GPConfig:
         descriptor_scale: metres per unit of a cloud descriptor at the end of s
             (``perception.descriptors``, ``"physical"``). Coarser than ``position_scale``:
             objects of one grasp type differ in size by a few centimetres (EXPERIMENTS.md).
-        inducing_points: above this many points in a grasp type's GP, its decisions use
-            the sparse predictive on this many inducing inputs (``ReturnGPConfig``); 0:
+        inducing_points: above twice this many points in a grasp type's GP, its decisions
+            use the sparse predictive on this many inducing inputs (``ReturnGPConfig``); 0:
             always the exact GP.
     """
 

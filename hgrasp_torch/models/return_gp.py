@@ -143,11 +143,13 @@ class ReturnGPConfig:
             data has grown by this fraction since the last fit; the points in between
             condition the GP under the hyperparameters it has (exact conditioning, factors
             extended in O(n^2)).
-        inducing_points: above this many training points, moment matching (``gp_stats``)
-            uses the sparse variational predictive on this many inducing inputs chosen
-            among the training inputs (:mod:`hgrasp_torch.models.sparse`), ``O(m^2)`` a
-            decision instead of ``O(n^2)``; ``None``: always exact. The hyperparameters and
-            BoTorch's ``posterior`` stay the exact GP's.
+        inducing_points: above twice this many training points, moment matching
+            (``gp_stats``) uses the sparse variational predictive on this many inducing
+            inputs chosen among the training inputs (:mod:`hgrasp_torch.models.sparse`),
+            ``O(m^2)`` a decision instead of ``O(n^2)``; ``None``: always exact. Below
+            ``2 m`` the exact decision costs less than the sparse one's rebuilds at the
+            refits (``benchmarks/RESULTS.md``). The hyperparameters and BoTorch's
+            ``posterior`` stay the exact GP's.
     """
 
     ard: bool = False
@@ -785,7 +787,7 @@ class ReturnGP(ExactGP, GPyTorchModel):
                 key, self._stats_key):
             return self._stats_cache
         m_ind = self.config.inducing_points
-        if m_ind is not None and self.n_train > int(m_ind):
+        if m_ind is not None and self.n_train > 2 * int(m_ind):
             stats = self._sparse_stats(key[:-1], int(m_ind))
             self._stats_key, self._stats_cache = key, stats
             return stats

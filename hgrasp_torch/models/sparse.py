@@ -1,8 +1,8 @@
 r"""A sparse (inducing-point) predictive for the moment matching of a large return GP.
 
 With ``n`` training points the exact moment matching of eq. 14-19 costs ``O(n^2)`` per
-grasp type and decision (``SEGPStats.kinv`` is ``n x n``). Above
-``ReturnGPConfig.inducing_points`` points, :meth:`hgrasp_torch.models.ReturnGP.gp_stats`
+grasp type and decision (``SEGPStats.kinv`` is ``n x n``). Above twice
+``ReturnGPConfig.inducing_points`` (``m``) points, :meth:`hgrasp_torch.models.ReturnGP.gp_stats`
 hands moment matching the variational sparse predictive of Titsias (2009) instead, on
 ``m`` inducing inputs ``Z`` chosen among the training inputs, under the exact model's
 hyperparameters:

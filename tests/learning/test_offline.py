@@ -89,7 +89,7 @@ def test_the_check_finds_each_objects_own_type(tmp_path, mean):
 
 def test_the_check_on_the_sparse_predictive_finds_the_own_types_too(tmp_path):
     """With 8 inducing inputs the GPs (6 + up to 30 points each) decide on the sparse
-    predictive from the start; the two objects' clusters are what it must keep apart."""
+    predictive from 17 points on; the two objects' clusters are what it must keep apart."""
     _make_run(tmp_path / "run")
     score = check_upper_level(tmp_path / "run", ["gp.inducing_points=8"], start=20)
     assert score.scored == 40 and score.own_type_rate >= 0.9

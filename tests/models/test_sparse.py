@@ -160,6 +160,15 @@ def test_new_points_extend_the_sparse_factors_until_a_refit(gp_factory):
     assert torch.allclose(sf2 - ((k @ st.kinv) * k).sum(-1), v_ref, atol=1e-8)
 
 
+def test_the_sparse_predictive_starts_past_twice_the_inducing_points(gp_factory):
+    gp = gp_factory(30, 2, ard=False, lengthscale=0.5)
+    for m, rows in ((12, 12), (15, 30), (40, 30)):  # 30 > 24: sparse; 30 <= 30: exact
+        sp = ReturnGP(gp.train_Z, gp.train_R,
+                      config=dataclasses.replace(gp.config, inducing_points=m))
+        sp.load_state_dict(gp.state_dict())
+        assert sp.gp_stats().train_w.shape[0] == rows, m
+
+
 def test_inducing_points_is_validated_and_kept_in_checkpoints(gp_factory):
     with pytest.raises(ConfigError, match="inducing_points"):
         ReturnGPConfig(inducing_points=1)
