@@ -17,6 +17,9 @@ structure, the hardest case for inducing inputs), n = ``--sizes``; and with ``--
 each grasp type's final GP data of those runs pooled (their last checkpoints), the inputs a
 learner meets, with that type's policy covariance.
 
+Only the ``m`` below ``n / 2`` are measured: the model decides on the sparse predictive
+past ``2 m`` points only.
+
 Run: ``python benchmarks/bench_gp_sparse.py [--sizes 1000 2000] [--inducing 200 400]
 [--runs runs/fig4/default_s0 ...]``.
 """
@@ -96,7 +99,7 @@ def bench(z, r, cov, test, cand, inducing, repeats, cfg=None) -> list[dict[str, 
     ref = exact.predict_uncertain(test, cov)
     rows = [{"m": 0, "fit": t_fit, "first": ref_first, "decision": ref_dec}]
     for m in inducing:
-        if m >= n:
+        if n <= 2 * m:  # the model stays exact there (ReturnGPConfig.inducing_points)
             continue
         sp = ReturnGP(z[:n], r[:n], config=dataclasses.replace(cfg, inducing_points=m))
         sp.load_state_dict(state)

@@ -66,7 +66,10 @@ def _committed(db: pathlib.Path) -> int:
 
 def _watch(cmd: list[str], run: pathlib.Path, phase: str, t0: float, rows: list,
            sample: float, interrupt_at: int | None, log) -> int:
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+    # a soak started in the background of a non-interactive shell inherits SIGINT ignored,
+    # and Python then installs no KeyboardInterrupt handler: restore the default for the run
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     db = run / "trials.db"
     sent = False
     while proc.poll() is None:
