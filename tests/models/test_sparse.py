@@ -42,6 +42,16 @@ def _dense_vfe(w, r, z_index, outputscale, noise, wq):
     return mean, var
 
 
+def _assert_dense_vfe(beta, kinv, z_w, z_index, w, r, sf2, s2, seed, atol):
+    """``(beta, kinv)`` on the inducing inputs ``z_w`` give the dense predictive at 30
+    random whitened inputs."""
+    wq = torch.randn(30, w.shape[1], generator=torch.Generator().manual_seed(seed), dtype=D64)
+    k = se_kernel(wq, z_w, sf2)
+    m_ref, v_ref = _dense_vfe(w, r, z_index, sf2, s2, wq)
+    assert torch.allclose(k @ beta, m_ref, atol=atol)
+    assert torch.allclose(sf2 - ((k @ kinv) * k).sum(-1), v_ref, atol=atol)
+
+
 def test_all_training_inputs_as_inducing_give_the_exact_posterior(gp_factory, certain):
     gp = gp_factory(60, 3, ard=True, lengthscale=[0.4, 0.7, 0.5])
     w, r, sf2, s2 = _whitened(gp)
@@ -64,12 +74,7 @@ def test_fewer_inducing_inputs_match_the_dense_variational_predictive(gp_factory
     w, r, sf2, s2 = _whitened(gp)
     f = SparseFactors.build(torch.zeros(1), w, r, sf2, s2, m=30)
     assert len(f.z_index) == 30
-    beta, kinv = f.predictive()
-    wq = torch.randn(40, 4, generator=torch.Generator().manual_seed(5), dtype=D64)
-    k = se_kernel(wq, f.z_w, sf2)
-    m_ref, v_ref = _dense_vfe(w, r, f.z_index, sf2, s2, wq)
-    assert torch.allclose(k @ beta, m_ref, atol=1e-7)
-    assert torch.allclose(sf2 - ((k @ kinv) * k).sum(-1), v_ref, atol=1e-7)
+    _assert_dense_vfe(*f.predictive(), f.z_w, f.z_index, w, r, sf2, s2, seed=5, atol=1e-7)
 
 
 def test_extending_by_rank_one_updates_equals_the_dense_predictive(gp_factory):
@@ -82,12 +87,7 @@ def test_extending_by_rank_one_updates_equals_the_dense_predictive(gp_factory):
     for n in range(121, 151):  # then one at a time
         f.extend(w[:n], r[:n])
     assert f.n == 150
-    beta, kinv = f.predictive()
-    wq = torch.randn(30, 4, generator=torch.Generator().manual_seed(6), dtype=D64)
-    k = se_kernel(wq, f.z_w, sf2)
-    m_ref, v_ref = _dense_vfe(w, r, f.z_index, sf2, s2, wq)
-    assert torch.allclose(k @ beta, m_ref, atol=1e-8)
-    assert torch.allclose(sf2 - ((k @ kinv) * k).sum(-1), v_ref, atol=1e-8)
+    _assert_dense_vfe(*f.predictive(), f.z_w, f.z_index, w, r, sf2, s2, seed=6, atol=1e-8)
 
 
 def test_greedy_inducing_takes_the_largest_unexplained_variance_and_no_duplicate():
@@ -153,11 +153,8 @@ def test_new_points_extend_the_sparse_factors_until_a_refit(gp_factory):
     st = sp.gp_stats()
     assert sp._sparse is first and first.n == 90  # extended, not rebuilt
     w, res, sf2, s2 = _whitened(sp)
-    wq = torch.randn(20, 3, generator=torch.Generator().manual_seed(9), dtype=D64)
-    m_ref, v_ref = _dense_vfe(w, res, first.z_index, sf2, s2, wq)
-    k = se_kernel(wq, first.z_w, sf2)
-    assert torch.allclose(k @ st.beta, m_ref, atol=1e-8)
-    assert torch.allclose(sf2 - ((k @ st.kinv) * k).sum(-1), v_ref, atol=1e-8)
+    _assert_dense_vfe(st.beta, st.kinv, first.z_w, first.z_index, w, res, sf2, s2, seed=9,
+                      atol=1e-8)
 
 
 def test_the_sparse_predictive_starts_past_twice_the_inducing_points(gp_factory):
