@@ -542,16 +542,16 @@ def _review_timeline(args: argparse.Namespace) -> str:
     the grasp type's when just one of them selects (see ``viz.rerun_logger``), else
     ``trial``."""
     from hgrasp_torch.environment import GraspType
-    from hgrasp_torch.viz.rerun_logger import selection_timelines
+    from hgrasp_torch.viz.rerun_logger import object_timeline, outcome_timeline, type_timeline
 
     given = [k for k in ("object_name", "outcome", "grasp_type") if getattr(args, k) is not None]
     if args.trial is not None or len(given) != 1:
         return "trial"
     if given == ["object_name"]:
-        return selection_timelines(args.object_name, -1, "")[0]
+        return object_timeline(args.object_name)
     if given == ["outcome"]:
-        return selection_timelines("", -1, args.outcome)[-1]
-    return selection_timelines("", int(GraspType.parse(args.grasp_type)), "")[1]
+        return outcome_timeline(args.outcome)
+    return type_timeline(int(GraspType.parse(args.grasp_type)))
 
 
 def _viewer_to_trial(trial: int, timeline: str = "trial") -> None:

@@ -802,21 +802,8 @@ class ReturnGP(ExactGP, GPyTorchModel):
             c = self.normalised_constant().to(_DTYPE)
             beta = kinv @ (self.train_targets - c) if factors.extended else torch.cholesky_solve(
                 (self.train_targets - c).unsqueeze(-1), chol).squeeze(-1)
-            ls = self.covar_module.base_kernel.lengthscale.reshape(-1).to(_DTYPE)
-            a = self.x_scale * ls.expand(self.dim)
-            center = self.train_Z_raw.mean(0)
-            stats = SEGPStats(
-                train_w=(self.train_Z_raw - center) / a,
-                center=center,
-                a=a,
-                beta=beta,
-                kinv=kinv,
-                outputscale=self.covar_module.outputscale.detach().to(_DTYPE).reshape(()),
-                constant=c.detach().reshape(()),
-                noise=(self.likelihood.noise.detach().reshape(()) + jit).to(_DTYPE),
-                y_mean=self.y_mean.detach().clone(),
-                y_std=self.y_std.detach().clone(),
-            )
+            stats = self._stats_on(self.train_Z_raw, beta, kinv, c,
+                                   self.likelihood.noise.detach().reshape(()) + jit)
         self._stats_key, self._stats_cache = key, stats
         return stats
 
@@ -843,14 +830,22 @@ class ReturnGP(ExactGP, GPyTorchModel):
             else:
                 f.extend(w, resid)
             self._sparse = f
-            beta, kinv = f.predictive()
-            a = self.x_scale * ls
-            center = self.train_Z_raw.mean(0)
-            return SEGPStats(
-                train_w=(self.train_Z_raw[f.z_index] - center) / a, center=center, a=a,
-                beta=beta, kinv=kinv, outputscale=outputscale, constant=c, noise=noise,
-                y_mean=self.y_mean.detach().clone(), y_std=self.y_std.detach().clone(),
-            )
+            return self._stats_on(self.train_Z_raw[f.z_index], *f.predictive(), c, noise)
+
+    def _stats_on(self, z_raw: Tensor, beta: Tensor, kinv: Tensor, c: Tensor,
+                  noise: Tensor) -> SEGPStats:
+        """Moment-matching statistics of a predictive ``c + k(z, Z) beta``, variance
+        ``sigma_f^2 - k(z, Z) kinv k(Z, z)``, on the raw inputs ``Z = z_raw`` (the training
+        inputs, or the sparse predictive's inducing inputs), whitened by the lengthscales."""
+        ls = self.covar_module.base_kernel.lengthscale.detach().reshape(-1).to(_DTYPE)
+        a = self.x_scale * ls.expand(self.dim)
+        center = self.train_Z_raw.mean(0)
+        return SEGPStats(
+            train_w=(z_raw - center) / a, center=center, a=a, beta=beta, kinv=kinv,
+            outputscale=self.covar_module.outputscale.detach().to(_DTYPE).reshape(()),
+            constant=c.detach().reshape(()), noise=noise.to(_DTYPE),
+            y_mean=self.y_mean.detach().clone(), y_std=self.y_std.detach().clone(),
+        )
 
     def _extended_factors(self, vec: Tensor) -> _Factors | None:
         """The factors of the previous (smaller) training set extended by the rows appended

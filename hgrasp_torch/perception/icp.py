@@ -14,7 +14,7 @@ target point and a coarse grid). Its grids pay for themselves when many pairs sh
 target; raw targets of at most a few pairs each (independent scans, one target per pair)
 get, on the compiled backend, a lighter per-pair index instead
 (:func:`hgrasp_torch.perception.icp_backend.pair_index`: the graph, found with a uniform
-grid, which also gives exact first matches), about 20x cheaper to build. The rigid fits
+grid, which also gives exact first matches), about 35x cheaper to build. The rigid fits
 (Kabsch, point-to-plane, the rotation updates) are :mod:`hgrasp_torch.perception.icp_fit`;
 this module is the driver that iterates them, coarse to fine.
 
@@ -267,8 +267,8 @@ def icp(
             source, target, max_iterations, tolerance, max_correspondence_distance,
             init_rotation=init_rotation, init_translation=init_translation, **kw,
         )
+    # built once, shared by both stages
     target = _index_for(target, target_lengths, bsz, backend, x_pad.device, method, exact)
-    # (built once, shared by both stages)
     t_count = target.num_targets
     if (target_ids is None and t_count != bsz) or bool(((tid < 0) | (tid >= t_count)).any()):
         return _icp_core(  # raises the core's typed error

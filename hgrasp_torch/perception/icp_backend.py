@@ -114,10 +114,12 @@ class PairIndex(IndexedTargets):
 
     Only the parts of a :class:`~hgrasp_torch.perception.icp_index.TargetIndex` that pay
     for themselves on such targets: each target's centred points, its 16-nearest-neighbour
-    graph with the bisector-plane terms, and its point spacing, built by brute force in
-    compiled code (about 0.1 ms a 300-point target). The kernel then finds the first
-    matches by brute force and follows them by greedy descent on the graph (see
-    ``_icp_numba.icp_kernel``). Point-to-point only (no normals); CPU, float64.
+    graph with the bisector-plane terms and its point spacing, and in place of the lookup
+    and coarse grids one uniform grid, which finds the graph exactly at build time and the
+    first matches exactly (``_icp_numba.pair_index_kernel``; about 0.5 ms a 300-point
+    target, against about 20 ms for the full index). The kernel follows the matches by
+    greedy descent on the graph (``_icp_numba.icp_kernel``). Point-to-point only (no
+    normals); CPU, float64.
     """
 
     points: Tensor
@@ -211,7 +213,7 @@ def numba_loop(
     kern = numba_kernels()
     light = isinstance(index, PairIndex)
     if light:
-        a = {**_NO_GRIDS, **index.arrays, "normals": _NO_GRIDS["normals"]}
+        a = {**_NO_GRIDS, **index.arrays}
     else:
         a = {**index_arrays(index), **_NO_PAIR_GRID}
     b = xc.shape[0]

@@ -95,7 +95,8 @@ from hgrasp_torch.geometry import quat_to_matrix_array
 from hgrasp_torch.learning.artifacts import TrialArtifacts
 
 __all__ = ["RerunTrialLogger", "open_run_recording", "review_blueprint", "selection_timelines",
-           "TYPE_COLORS", "FINGER_COLORS", "RobotMeshWarning"]
+           "object_timeline", "type_timeline", "outcome_timeline", "TYPE_COLORS",
+           "FINGER_COLORS", "RobotMeshWarning"]
 
 #: Where the review's 3D view looks from and at (world frame, m): the table's work area,
 #: where the objects are placed (about 0.6 m in front of the arm's base), seen from the
@@ -142,13 +143,28 @@ def review_blueprint(eye_position: Sequence[float] = EYE_POSITION,
                          collapse_panels=True)
 
 
+def object_timeline(object_name: str) -> str:
+    """The timeline of one object's trials."""
+    return f"object {object_name}"
+
+
+def type_timeline(grasp_type: int) -> str:
+    """The timeline of the trials that chose one grasp type."""
+    return f"type {_type_label(grasp_type)}"
+
+
+def outcome_timeline(outcome: str) -> str:
+    """The timeline of the trials with one outcome."""
+    return f"outcome {outcome}"
+
+
 def selection_timelines(object_name: str, grasp_type: int, outcome: str) -> list[str]:
     """The timelines a trial sits on besides ``trial``: its object's, its chosen grasp
     type's (none when no type was chosen) and its outcome's."""
-    names = [f"object {object_name}"]
+    names = [object_timeline(object_name)]
     if grasp_type >= 0:
-        names.append(f"type {_type_label(grasp_type)}")
-    names.append(f"outcome {outcome}")
+        names.append(type_timeline(grasp_type))
+    names.append(outcome_timeline(outcome))
     return names
 
 

@@ -107,6 +107,15 @@ def test_greedy_inducing_takes_the_largest_unexplained_variance_and_no_duplicate
         kxs = se_kernel(w, w[s], sf2)
         resid = sf2 - ((kxs @ torch.linalg.inv(kss)) * kxs).sum(-1)
         assert int(idx[k]) == int(torch.argmax(resid))
+    # and they are linear_operator's pivoted Cholesky pivots on GPyTorch's kernel matrix
+    from gpytorch.kernels import RBFKernel
+    from linear_operator.functions import pivoted_cholesky
+
+    kern = RBFKernel().to(D64)
+    kern.lengthscale = 1.0
+    with torch.no_grad():
+        _, piv = pivoted_cholesky(kern(w[:40]) * sf2, 25, return_pivots=True)
+    assert torch.equal(piv[:25], greedy_inducing(w[:40], sf2, 25))
 
 
 def test_moment_matching_on_the_sparse_predictive_matches_monte_carlo(gp_factory):

@@ -119,6 +119,9 @@ def test_kernel_constants_equal_the_torch_cores():
     for name, (mod, torch_name) in homes.items():
         assert getattr(kern, name) == getattr(mod, torch_name), name
     assert kern._NN_STEPS == 4 * index_mod.REFINE_STEPS  # as nearest_neighbors
+    # the per-pair index's graph has the full index's neighbour counts
+    backend_mod = importlib.import_module("hgrasp_torch.perception.icp_backend")
+    assert (backend_mod._K, backend_mod._K_NEAR) == (index_mod._K_GRAPH, index_mod._K_NEAR)
 
 
 def _two_type_db(shapes):
