@@ -100,7 +100,8 @@ def test_report_writes_png_and_csv(capsys, tmp_path):
     assert all(abs(float(r["abs_error"]) - 0.5) < 1e-12 for r in rows)
     # several runs: the seed table and the curve over seeds, plus the selection tables
     assert "mean of 2" in text
-    for name in ("success_over_seeds.png", "selection.csv", "own_type.csv"):
+    for name in ("success_over_seeds.png", "selection.csv", "own_type.csv",
+                 "own_type_by_object.csv"):
         assert (out / name).stat().st_size > 0
 
 

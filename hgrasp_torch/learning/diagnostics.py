@@ -41,6 +41,7 @@ __all__ = [
     "type_by_object",
     "OwnTypeBlock",
     "own_type_success",
+    "own_type_success_by_object",
     "CollisionRow",
     "collision_readback",
     "format_collision_rows",
@@ -259,6 +260,7 @@ class OwnTypeBlock:
     stop: int
     tries: int
     successes: int
+    object: str = ""  # one object's trials (own_type_success_by_object); "" pools them
 
     @property
     def rate(self) -> float:
@@ -275,6 +277,25 @@ def own_type_success(records: Sequence[TrialRecord], block: int = 50
             mine = [r for r in rs if r.grasp_type == g and own_type_of(r) == g]
             out.append(OwnTypeBlock(_label(g), lo, hi, len(mine),
                                     sum(int(r.success) for r in mine)))
+    return tuple(out)
+
+
+def own_type_success_by_object(records: Sequence[TrialRecord], block: int = 100
+                               ) -> tuple[OwnTypeBlock, ...]:
+    """Per object and block, success of the trials that chose the object's own type.
+
+    :func:`own_type_success` pools a type's objects; this keeps them apart, so a policy
+    that improves on one of its objects while it gets worse on the other shows as such.
+    ``OwnTypeBlock.object`` names the object (objects without an own type are left out).
+    """
+    out = []
+    objects = sorted({r.object for r in records if own_type_of(r) >= 0})
+    for lo, hi, rs in _blocks(records, block):
+        for name in objects:
+            mine = [r for r in rs if r.object == name and r.grasp_type == own_type_of(r)]
+            g = next((own_type_of(r) for r in records if r.object == name), -1)
+            out.append(OwnTypeBlock(_label(g), lo, hi, len(mine),
+                                    sum(int(r.success) for r in mine), object=name))
     return tuple(out)
 
 
@@ -354,6 +375,13 @@ def format_diagnostics(records: Sequence[TrialRecord], block: int = 50) -> str:
     for g in sorted({o.grasp_type for o in own}):
         cells = [o for o in own if o.grasp_type == g]
         lines.append(f"  {g:11s} " + "  ".join(f"{o.successes:3d}/{o.tries:<3d}" for o in cells))
+    by_object = own_type_success_by_object(records, 2 * block)
+    lines.append("each object with its own grasp type (successes / tries), "
+                 f"per {2 * block} trials:")
+    for name in sorted({o.object for o in by_object}):
+        cells = [o for o in by_object if o.object == name]
+        lines.append(f"  {name:6s} {cells[0].grasp_type:11s} " + "  ".join(
+            f"{o.successes:3d}/{o.tries:<3d}" for o in cells))
     for key, title in (("object", "object"), ("grasp_type", "chosen grasp type")):
         lines.append(f"success per {title} (all trials):")
         for gs in success_by(records, key):
@@ -384,15 +412,18 @@ def format_diagnostics(records: Sequence[TrialRecord], block: int = 50) -> str:
 
 
 def write_diagnostics_csv(runs: Mapping[str, Sequence[TrialRecord]], out: pathlib.Path,
-                          block: int = 50) -> tuple[pathlib.Path, pathlib.Path, pathlib.Path]:
+                          block: int = 50
+                          ) -> tuple[pathlib.Path, pathlib.Path, pathlib.Path, pathlib.Path]:
     """``selection.csv`` (per run and block: success, own type chosen, each type's count),
     ``own_type.csv`` (per run, grasp type and block: successes and tries on its own
-    objects), ``success_by.csv`` (per run, per object and per chosen grasp type:
-    trials, successes, outcomes) and ``collision.csv`` (per run, :func:`collision_readback`)
-    in ``out``; returns the first three's paths."""
+    objects), ``own_type_by_object.csv`` (the same per object, in blocks of ``2 * block``),
+    ``success_by.csv`` (per run, per object and per chosen grasp type: trials, successes,
+    outcomes) and ``collision.csv`` (per run, :func:`collision_readback`) in ``out``;
+    returns the paths of ``selection.csv``, ``own_type.csv``, ``success_by.csv`` and
+    ``own_type_by_object.csv``."""
     out.mkdir(parents=True, exist_ok=True)
     sel_path, own_path = out / "selection.csv", out / "own_type.csv"
-    by_path = out / "success_by.csv"
+    by_path, by_object_path = out / "success_by.csv", out / "own_type_by_object.csv"
     with open(by_path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["run", "by", "name", "trials", "successes", "outcomes"])
@@ -421,7 +452,15 @@ def write_diagnostics_csv(runs: Mapping[str, Sequence[TrialRecord]], out: pathli
         for run, recs in runs.items():
             for o in own_type_success(recs, block):
                 w.writerow([run, o.grasp_type, o.start + 1, o.stop, o.successes, o.tries])
-    return sel_path, own_path, by_path
+    with open(by_object_path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["run", "object", "grasp_type", "first_trial", "last_trial", "successes",
+                    "tries"])
+        for run, recs in runs.items():
+            for o in own_type_success_by_object(recs, 2 * block):
+                w.writerow([run, o.object, o.grasp_type, o.start + 1, o.stop, o.successes,
+                            o.tries])
+    return sel_path, own_path, by_path, by_object_path
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ from hgrasp_torch.learning.diagnostics import (
     format_seed_table,
     own_type_of,
     own_type_success,
+    own_type_success_by_object,
     seed_table,
     selection_by_block,
     type_by_object,
@@ -70,6 +71,22 @@ def test_type_by_object_and_own_type_success():
     assert math.isnan(own["precision", 0].rate)
 
 
+def test_own_type_success_by_object_splits_the_pooled_counts():
+    by_obj = {(o.object, o.start): o for o in own_type_success_by_object(_run(), block=5)}
+    assert set(by_obj) == {("P1", 0), ("W1", 0), ("P1", 5), ("W1", 5)}
+    assert by_obj["P1", 0].tries == 0 and math.isnan(by_obj["P1", 0].rate)  # chose power
+    assert (by_obj["W1", 0].successes, by_obj["W1", 0].tries) == (2, 2)
+    assert (by_obj["P1", 5].successes, by_obj["P1", 5].tries) == (2, 2)
+    assert (by_obj["W1", 5].successes, by_obj["W1", 5].tries) == (1, 2)  # 7 unselected, 9 failed
+    assert by_obj["P1", 5].grasp_type == "precision" and by_obj["W1", 0].grasp_type == "power"
+    # summed over a type's objects they are the pooled table
+    pooled = {(o.grasp_type, o.start): o for o in own_type_success(_run(), block=5)}
+    for (g, lo), o in pooled.items():
+        parts = [b for b in by_obj.values() if b.grasp_type == g and b.start == lo]
+        assert sum(b.tries for b in parts) == o.tries
+        assert sum(b.successes for b in parts) == o.successes
+
+
 def test_own_type_falls_back_to_the_object_table_for_old_stores():
     assert own_type_of(TrialRecord(trial=0, object="M2")) == M
     assert own_type_of(TrialRecord(trial=0, object="duck")) == -1
@@ -111,8 +128,14 @@ def test_seed_table_and_text(tmp_path):
     assert "mean of 2" in text and "37.5%" in text  # mean of 50 % and 25 % in the last 100
     assert "1-50" in text and "1-10" not in text
     assert "own type" in format_diagnostics(_run(), block=5)
-    sel, own, _ = write_diagnostics_csv({"x": _run()}, tmp_path, block=5)
+    sel, own, _, by_object = write_diagnostics_csv({"x": _run()}, tmp_path, block=5)
     assert sel.read_text().count("\n") == 3 and own.is_file()
+    import csv
+    with open(by_object) as f:
+        rows_obj = list(csv.DictReader(f))
+    # one 10-trial block (twice the pooled block) per object
+    assert {(r["object"], r["successes"], r["tries"]) for r in rows_obj} == {
+        ("P1", "2", "2"), ("W1", "3", "4")}
 
 
 def test_seed_table_of_short_runs_shows_the_first_and_last_ten():
