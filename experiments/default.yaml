@@ -33,7 +33,7 @@ collision:
   body: auto            # auto (= hand) | hand (rigid hand, no IK) | full (arm + hand, IK)
   reduction: sum        # sum | mean over body points (eq. 24)
   record: true          # store every candidate's cost and clearance, used or not
-  reject_samples: false # redraw a sampled theta whose approach would enter the table or a box
+  reject_samples: true  # redraw a sampled theta whose approach would enter the table or a box
   max_draws: 8
 perception:
   num_candidates: 5     # per grasp type

@@ -192,7 +192,9 @@ class CollisionConfig:
         reject_samples: redraw the lower-level policy's sampled theta (up to
             ``max_draws`` draws in all) while its planned approach would enter the table
             or a box (clearance < 0); the last draw is executed if none clears. Beyond the
-            paper, which executes every sample.
+            paper, which executes every sample (``false``); on by default because a lower
+            level that drives the hand into the table on purpose is not one to run on a
+            robot, and because it learns as well or better (EXPERIMENTS.md).
         max_draws: draws per trial when ``reject_samples`` is on.
     """
 
@@ -204,7 +206,7 @@ class CollisionConfig:
     body: str = field(default="auto", metadata=_choices("auto", "full", "hand"))
     reduction: str = field(default="sum", metadata=_choices("mean", "sum"))
     record: bool = True
-    reject_samples: bool = False
+    reject_samples: bool = True
     max_draws: int = field(default=8, metadata=_range(1, None))
 
 

@@ -79,11 +79,13 @@ def test_effective_differences_leave_out_settings_that_change_no_trial():
     defaults, compares with a run with the cost on that one setting; settings that act
     (both runs use the cost, or the samples are checked) still count."""
     old = load_config(None, ["collision.weight=1.0", "collision.margin=0.02",
-                             "collision.reduction=mean", "collision.record=false"])
-    coll = load_config(None, ["collision.enabled=true"])
+                             "collision.reduction=mean", "collision.record=false",
+                             "collision.reject_samples=false"])
+    coll = load_config(None, ["collision.enabled=true", "collision.reject_samples=false"])
     assert len(config_differences(coll, old)) == 5
     assert config_differences(coll, old, effective=True) == {"collision.enabled": (True, False)}
-    heavier = load_config(None, ["collision.enabled=true", "collision.weight=1.0"])
+    heavier = load_config(None, ["collision.enabled=true", "collision.weight=1.0",
+                                 "collision.reject_samples=false"])
     assert config_differences(coll, heavier, effective=True) == {
         "collision.weight": (10000.0, 1.0)}
     # checking samples uses the clearance (the table and the body), not the cost's margin

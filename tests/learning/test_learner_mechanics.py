@@ -256,11 +256,13 @@ def _fake_cost(thetas_world, grasp_types, obs):
 
 
 def test_the_collision_cost_is_subtracted_in_selection_and_stored(demos):
+    # every sample runs (no redraws), so the three learners execute the same thetas
     off, _ = HierarchicalLearner.from_demonstrations(
-        ToyEnvironment(), _with_collision(enabled=False), demos, collision_cost=_fake_cost)
-    on, _ = HierarchicalLearner.from_demonstrations(
-        ToyEnvironment(), _with_collision(enabled=True, weight=3.0), demos,
+        ToyEnvironment(), _with_collision(enabled=False, reject_samples=False), demos,
         collision_cost=_fake_cost)
+    on, _ = HierarchicalLearner.from_demonstrations(
+        ToyEnvironment(), _with_collision(enabled=True, weight=3.0, reject_samples=False),
+        demos, collision_cost=_fake_cost)
     a, b = off.run_trial(0).record, on.run_trial(0).record
     assert len(a.candidates) == len(b.candidates) > 1
     for ca, cb in zip(a.candidates, b.candidates, strict=True):
@@ -272,7 +274,8 @@ def test_the_collision_cost_is_subtracted_in_selection_and_stored(demos):
     # the executed theta's clearance is the factory's, from the theta that was run
     assert a.clearance == pytest.approx(a.theta[2] - 0.05, abs=1e-12)
     nothing, _ = HierarchicalLearner.from_demonstrations(
-        ToyEnvironment(), _with_collision(record=False), demos, collision_cost=_fake_cost)
+        ToyEnvironment(), _with_collision(record=False, reject_samples=False), demos,
+        collision_cost=_fake_cost)
     c = nothing.run_trial(0).record
     assert math.isnan(c.collision_cost) and math.isnan(c.clearance)
     assert all(math.isnan(x.cost) for x in c.candidates)
