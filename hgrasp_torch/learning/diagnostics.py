@@ -25,7 +25,7 @@ import csv
 import math
 import pathlib
 import warnings
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -267,17 +267,27 @@ class OwnTypeBlock:
         return self.successes / self.tries if self.tries else math.nan
 
 
+def _own_type_blocks(records: Sequence[TrialRecord], block: int, by_object: bool
+                     ) -> tuple[OwnTypeBlock, ...]:
+    """Per block, success of the trials that chose the object's own type, grouped by that
+    type (``by_object=False``) or by object (each with its own type)."""
+    own = {id(r): own_type_of(r) for r in records}
+    groups = sorted({(r.object if by_object else "", own[id(r)]) for r in records
+                     if own[id(r)] >= 0})
+    out = []
+    for lo, hi, rs in _blocks(records, block):
+        for name, g in groups:
+            mine = [r for r in rs if own[id(r)] == g and r.grasp_type == g
+                    and (not by_object or r.object == name)]
+            out.append(OwnTypeBlock(_label(g), lo, hi, len(mine),
+                                    sum(int(r.success) for r in mine), object=name))
+    return tuple(out)
+
+
 def own_type_success(records: Sequence[TrialRecord], block: int = 50
                      ) -> tuple[OwnTypeBlock, ...]:
     """Per grasp type and block, success of trials that chose the object's own type."""
-    out = []
-    types = sorted({own_type_of(r) for r in records if own_type_of(r) >= 0})
-    for lo, hi, rs in _blocks(records, block):
-        for g in types:
-            mine = [r for r in rs if r.grasp_type == g and own_type_of(r) == g]
-            out.append(OwnTypeBlock(_label(g), lo, hi, len(mine),
-                                    sum(int(r.success) for r in mine)))
-    return tuple(out)
+    return _own_type_blocks(records, block, by_object=False)
 
 
 def own_type_success_by_object(records: Sequence[TrialRecord], block: int = 100
@@ -288,15 +298,7 @@ def own_type_success_by_object(records: Sequence[TrialRecord], block: int = 100
     that improves on one of its objects while it gets worse on the other shows as such.
     ``OwnTypeBlock.object`` names the object (objects without an own type are left out).
     """
-    out = []
-    objects = sorted({r.object for r in records if own_type_of(r) >= 0})
-    for lo, hi, rs in _blocks(records, block):
-        for name in objects:
-            mine = [r for r in rs if r.object == name and r.grasp_type == own_type_of(r)]
-            g = next((own_type_of(r) for r in records if r.object == name), -1)
-            out.append(OwnTypeBlock(_label(g), lo, hi, len(mine),
-                                    sum(int(r.success) for r in mine), object=name))
-    return tuple(out)
+    return _own_type_blocks(records, block, by_object=True)
 
 
 @dataclass(frozen=True)
@@ -360,6 +362,16 @@ def calibration(records: Sequence[TrialRecord], start: int = 0, stop: int | None
         float(z.mean()) if ok.any() else math.nan)
 
 
+def _own_type_rows(blocks: Sequence[OwnTypeBlock], head: Callable[[OwnTypeBlock], str]
+                   ) -> list[str]:
+    """One text row per group of :func:`_own_type_blocks` (its blocks in order)."""
+    groups: dict[str, list[OwnTypeBlock]] = {}
+    for o in blocks:
+        groups.setdefault(head(o), []).append(o)
+    return [f"  {h} " + "  ".join(f"{o.successes:3d}/{o.tries:<3d}" for o in cells)
+            for h, cells in sorted(groups.items())]
+
+
 def format_diagnostics(records: Sequence[TrialRecord], block: int = 50) -> str:
     """The tables of this module as text, for ``hgrasp report``."""
     lines = [f"chosen grasp type against the object's own type, per {block} trials:"]
@@ -372,16 +384,11 @@ def format_diagnostics(records: Sequence[TrialRecord], block: int = 50) -> str:
                          f"{b.chosen.get(g.label, 0):11d}" for g in GraspType))
     lines.append(f"each grasp type on its own objects (successes / tries), per {block} trials:")
     own = own_type_success(records, block)
-    for g in sorted({o.grasp_type for o in own}):
-        cells = [o for o in own if o.grasp_type == g]
-        lines.append(f"  {g:11s} " + "  ".join(f"{o.successes:3d}/{o.tries:<3d}" for o in cells))
-    by_object = own_type_success_by_object(records, 2 * block)
+    lines += _own_type_rows(own, lambda o: f"{o.grasp_type:11s}")
     lines.append("each object with its own grasp type (successes / tries), "
                  f"per {2 * block} trials:")
-    for name in sorted({o.object for o in by_object}):
-        cells = [o for o in by_object if o.object == name]
-        lines.append(f"  {name:6s} {cells[0].grasp_type:11s} " + "  ".join(
-            f"{o.successes:3d}/{o.tries:<3d}" for o in cells))
+    lines += _own_type_rows(own_type_success_by_object(records, 2 * block),
+                            lambda o: f"{o.object:6s} {o.grasp_type:11s}")
     for key, title in (("object", "object"), ("grasp_type", "chosen grasp type")):
         lines.append(f"success per {title} (all trials):")
         for gs in success_by(records, key):
