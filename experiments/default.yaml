@@ -19,6 +19,7 @@ policy:
   min_std: 0.001
   prior_weight: 5.0     # pull of each mean update towards the previous policy
   trend: descriptors    # a linear trend in the shape descriptors (none: eq. 22 alone)
+  model_samples: 0      # draws per window rollout scored by the return GP for the mean (0: the window alone)
 acquisition:
   name: ucb             # ucb | epsilon_greedy | ei | logei | pi | a BoTorch analytic class
   beta: 0.5

@@ -121,6 +121,17 @@ class PolicyConfig:
             the trend (a grasp height that moves with the object's top) instead of falling
             back to one theta for every object. ``"none"``: eq. 22's squared-exponential
             features and a bias alone. EXPERIMENTS.md (Table 1) has the paired measurement.
+        model_samples: draws per window rollout with which each update refits the policy's
+            mean on the grasp type's return GP (model-based REPS / RWR): ``model_samples x
+            window`` draws from the current policy at the window's contexts, scored by the
+            GP's posterior mean at ``[theta, s]`` and weighted by the same search, with
+            weights summing to the window's size (``prior_weight`` keeps its strength). The
+            GP holds every rollout of the type, so the mean follows a smooth estimate of how
+            the return changes with theta, where the window's successes and failures are a
+            few noisy outcomes. The covariance is the window's update, as in the paper (the
+            draws come from the policy itself and would keep its spread). 0: the window
+            alone (the paper's update), the default: on the training objects 10 draws did
+            worse (EXPERIMENTS.md, "Tried and not kept").
     """
 
     method: str = field(default="reps", metadata=_choices("reps", "rwr"))
@@ -136,6 +147,7 @@ class PolicyConfig:
     min_std: float = field(default=0.001, metadata=_range(0.0, None))
     prior_weight: float = field(default=5.0, metadata=_range(0.0, None))
     trend: str = field(default="descriptors", metadata=_choices("none", "descriptors"))
+    model_samples: int = field(default=0, metadata=_range(0, None))
 
 
 @dataclass(frozen=True)

@@ -98,7 +98,7 @@ if TYPE_CHECKING:
     from hgrasp_torch.models import ReturnGP
     from hgrasp_torch.perception import ContactDatabase
     from hgrasp_torch.perception.candidates import GraspCandidates
-    from hgrasp_torch.policies import REPS, RWR
+    from hgrasp_torch.policies import REPS, RWR, PolicyUpdate, RolloutBatch
 
 __all__ = [
     "HierarchicalLearner",
@@ -713,7 +713,7 @@ class HierarchicalLearner:
         if learn:
             t0 = time.perf_counter()
             try:
-                self._update(g, s_local, theta_local, result, obs)
+                self._update(g, s_local, theta_local, result, obs, seeds.update)
             except Exception as exc:  # noqa: BLE001 - the rollout stays a committed trial
                 times["update"] = time.perf_counter() - t0
                 fields["failed_phase"] = "update"
@@ -892,8 +892,32 @@ class HierarchicalLearner:
                 break
         return theta_local, theta_world, clearance
 
+    def _model_mean_update(self, m: TypeModel, batch: RolloutBatch, upd: PolicyUpdate,
+                           k: int, seed: int) -> PolicyUpdate:
+        """The window's update with its mean refitted on the return GP's draws.
+
+        ``k`` draws per window context from the current policy, scored by the GP's posterior
+        mean, weighted by the same search (weights summing to the window's size) give the
+        mean; the covariance stays the window's, so exploration shrinks as in the paper's
+        update (draws from the policy itself would keep its spread).
+        """
+        from hgrasp_torch.policies import model_batch
+
+        ref = batch.thetas[-1, _Q]
+        draws = model_batch(m.policy, batch.contexts, k, _gp_mean(m.gp), torch_generator(seed),
+                            transform=lambda th: normalise_theta_quaternion(th, ref))
+        mu = self._search.update(m.policy, draws.contexts, draws.thetas, draws.returns,
+                                 mass=float(batch.returns.shape[0]))
+        if not mu.converged:
+            return upd._replace(message=f"{upd.message}; model draws: {mu.message}")
+        policy = upd.policy.with_parameters(mu.policy.mean_weights, upd.policy.covariance)
+        return upd._replace(
+            policy=policy, gaussian_kl=policy.expected_kl(m.policy, batch.contexts),
+            message=(f"{upd.message}; mean from {k} model draws per rollout "
+                     f"(ESS {mu.effective_sample_size:.0f})"))
+
     def _update(self, g: int, s_local: torch.Tensor, theta_local: torch.Tensor,
-                result: RolloutResult, obs: Observation) -> None:
+                result: RolloutResult, obs: Observation, seed: int) -> None:
         m = self.models[g]
         self._checkpoints.type_changed(g)
         r = float(result.ret)
@@ -903,6 +927,9 @@ class HierarchicalLearner:
         if len(m.window) >= 2:
             batch = m.window.batch()
             upd = self._search.update(m.policy, batch.contexts, batch.thetas, batch.returns)
+            k = self.config.policy.model_samples
+            if k > 0 and upd.converged:
+                upd = self._model_mean_update(m, batch, upd, k, seed + g)
             m.last_update = upd
             if upd.converged:
                 m.policy = upd.policy
@@ -1036,6 +1063,15 @@ def _build_acquisition(name: AcquisitionSpec, model: Model, config: LearnConfig,
         except ConfigError as exc:
             last = exc
     raise last
+
+
+def _gp_mean(gp: ReturnGP) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """``(thetas, contexts) -> `` the return GP's posterior mean at ``[theta, s]``."""
+    def predict(thetas: torch.Tensor, contexts: torch.Tensor) -> torch.Tensor:
+        z = torch.cat([thetas, contexts], dim=1)
+        return gp.posterior(z.unsqueeze(0)).mean.reshape(-1)
+
+    return predict
 
 
 def _make_policy_search(config: LearnConfig) -> REPS | RWR:

@@ -6,6 +6,7 @@
 - :class:`REPS` (eq. 20-21) and :class:`RWR`, both :class:`EpisodicPolicySearch`, whose
   ``update(policy, contexts, thetas, returns)`` returns a :class:`PolicyUpdate`.
 - :class:`RolloutWindow`: the last K rollouts of one grasp type, fed to each update.
+- :func:`model_batch`: draws scored by a return model, for a model-based update.
 
 Paper-faithful defaults (Osa's code): KL bound 0.3, ridge 1e-3, eta >= 1e-8, covariance
 blended half old, half new; see :mod:`hgrasp_torch.policies.search`.
@@ -29,6 +30,7 @@ from hgrasp_torch.policies.search import (
     EpisodicPolicySearch,
     PolicyUpdate,
     SampleWeights,
+    model_batch,
     normalise_returns,
     reps_dual,
     sample_kl,
@@ -49,6 +51,7 @@ __all__ = [
     "RWR",
     "PolicyUpdate",
     "SampleWeights",
+    "model_batch",
     "normalise_returns",
     "reps_dual",
     "sample_kl",

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import abc
 import math
+from collections.abc import Callable
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
@@ -56,7 +57,7 @@ import torch
 from scipy.optimize import brentq
 from torch import Tensor
 
-from hgrasp_torch.exceptions import InputError, NotPSDError
+from hgrasp_torch.exceptions import InputError, NonFiniteError, NotPSDError
 from hgrasp_torch.policies._validation import (
     as_float64,
     check_fraction,
@@ -69,8 +70,10 @@ from hgrasp_torch.policies.gaussian import (
     fit_mean_weights,
     floor_covariance,
 )
+from hgrasp_torch.policies.window import RolloutBatch
 
 __all__ = [
+    "model_batch",
     "PolicyUpdate",
     "SampleWeights",
     "EpisodicPolicySearch",
@@ -281,6 +284,7 @@ class EpisodicPolicySearch(abc.ABC):
         contexts: Tensor | Any,
         thetas: Tensor | Any,
         returns: Tensor | Any,
+        mass: float | None = None,
     ) -> PolicyUpdate:
         """One policy update from ``n`` rollouts ``(s_i, theta_i, R_i)``.
 
@@ -290,6 +294,11 @@ class EpisodicPolicySearch(abc.ABC):
                 episodic search).
             thetas: ``n x dtheta`` executed parameters.
             returns: ``n`` returns.
+            mass: how many rollouts the ``n`` samples stand for in the mean's fit (default
+                ``n``): the sample weights sum to ``mass`` against ``ridge`` and
+                ``prior_weight``. Samples drawn from a return model (:func:`model_batch`)
+                pass the number of real rollouts behind the model, so that many of them
+                do not outweigh the pull to the old policy.
 
         Returns:
             A :class:`PolicyUpdate`; on a failed weight computation the old policy with
@@ -311,6 +320,8 @@ class EpisodicPolicySearch(abc.ABC):
                          hint="returns are a length-n vector; use .reshape(-1) on n x 1.")
         if n < 2:
             raise InputError(f"an update needs at least 2 rollouts; got {n}.")
+        if mass is not None and not (math.isfinite(mass) and mass > 0):
+            raise InputError(f"mass must be a positive number of rollouts; got {mass!r}.")
         r, spread = normalise_returns(ret.numpy())
         if spread == 0.0:
             sw = SampleWeights(np.zeros(n), math.inf, True,
@@ -325,7 +336,7 @@ class EpisodicPolicySearch(abc.ABC):
         if not sw.converged:
             return PolicyUpdate(policy, kl, eta, False, ess, weights,
                                 sw.message + "; the old policy is kept", 0.0)
-        new, note = self._weighted_ml(policy, s, th, weights)
+        new, note = self._weighted_ml(policy, s, th, weights, mass)
         if new is None:
             return PolicyUpdate(policy, kl, eta, False, ess, weights,
                                 f"{sw.message}; {note}; the old policy is kept", 0.0)
@@ -373,12 +384,14 @@ class EpisodicPolicySearch(abc.ABC):
 
     # ------------------------------------------------------------------ weighted ML
     def _weighted_ml(
-        self, policy: ContextualGaussianPolicy, s: Tensor, th: Tensor, p: Tensor
+        self, policy: ContextualGaussianPolicy, s: Tensor, th: Tensor, p: Tensor,
+        mass: float | None = None,
     ) -> tuple[ContextualGaussianPolicy | None, str]:
         n = s.shape[0]
         d = p * n  # mean 1, as in Osa's code (sets the ridge's scale)
         phi = policy.features(s)
-        w = fit_mean_weights(policy.features, phi, th, d, self.ridge,
+        dm = d if mass is None else p * float(mass)
+        w = fit_mean_weights(policy.features, phi, th, dm, self.ridge,
                              prior=policy.mean_weights, prior_weight=self.prior_weight)
         old = policy.covariance
         z = float(n - d.square().sum() / n)  # sum d - sum d^2 / sum d
@@ -420,6 +433,56 @@ def _v_tolerance(c: np.ndarray) -> float:
 
 class _InnerFailure(Exception):
     """Internal: the Newton solve on v failed (turned into converged=False)."""
+
+
+def model_batch(
+    policy: ContextualGaussianPolicy,
+    contexts: Tensor | Any,
+    per_context: int,
+    predict: Callable[[Tensor, Tensor], Tensor],
+    generator: torch.Generator | None = None,
+    transform: Callable[[Tensor], Tensor] | None = None,
+) -> RolloutBatch:
+    r"""Rollouts of a return model instead of the world, for one policy update.
+
+    At each of the ``n`` contexts, ``per_context`` parameters are drawn from the policy and
+    their returns are the model's prediction ``predict(thetas, contexts)``: the update then
+    weighs many draws on a smooth estimate of the return instead of a few rollouts' noisy
+    outcomes (model-based contextual REPS, Kupcsik et al. 2013, with a model of the return
+    itself). The model only moves the policy where it has data to say so; a Gaussian
+    process with a zero prior mean predicts nothing better than failure away from its data.
+
+    Args:
+        policy: the policy to draw from.
+        contexts: ``n x ds`` contexts (e.g. a rollout window's).
+        per_context: draws per context (>= 1).
+        predict: ``(m x dtheta thetas, m x ds contexts) -> m`` predicted returns.
+        generator: torch generator for the draws (reproducible).
+        transform: applied to the ``m x dtheta`` draws before they are scored (e.g. a
+            quaternion normalisation), so the batch holds what a rollout would execute.
+
+    Returns:
+        A :class:`~hgrasp_torch.policies.RolloutBatch` of ``m = n * per_context`` rows,
+        each context's draws together.
+
+    Raises:
+        InputError: ``per_context < 1`` or bad contexts; NonFiniteError: the model
+        predicted a non-finite return.
+    """
+    if isinstance(per_context, bool) or not isinstance(per_context, int) or per_context < 1:
+        raise InputError(f"per_context must be an integer >= 1; got {per_context!r}.")
+    s = as_float64(contexts, "contexts", ndim=2, shape=(None, policy.context_dim))
+    s = s.repeat_interleave(per_context, dim=0)
+    th = policy.sample(s, generator=generator)
+    if transform is not None:
+        th = transform(th)
+    with torch.no_grad():
+        r = torch.as_tensor(predict(th, s), dtype=torch.float64).reshape(-1)
+    if r.shape[0] != s.shape[0]:
+        raise InputError(f"predict returned {r.shape[0]} returns for {s.shape[0]} draws.")
+    if not bool(torch.isfinite(r).all()):
+        raise NonFiniteError("the return model predicted a non-finite return.")
+    return RolloutBatch(s, th, r)
 
 
 class REPS(EpisodicPolicySearch):

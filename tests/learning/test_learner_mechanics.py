@@ -91,9 +91,13 @@ def test_failed_phases_are_failed_trials_and_change_nothing(demos):
                                   "update", "total"}
 
 
-def test_checkpoint_restores_the_learner_exactly(demos):
+MODEL_CFG = dataclasses.replace(CFG, policy=dataclasses.replace(CFG.policy, model_samples=3))
+
+
+@pytest.mark.parametrize("cfg", [CFG, MODEL_CFG], ids=["window", "model_draws"])
+def test_checkpoint_restores_the_learner_exactly(demos, cfg):
     env_a = ToyEnvironment()
-    a, _ = HierarchicalLearner.from_demonstrations(env_a, CFG, demos)
+    a, _ = HierarchicalLearner.from_demonstrations(env_a, cfg, demos)
     a.checkpoint()
     recs_a = []
     for i in range(6):  # as the run driver does: every trial continues from its checkpoint
@@ -101,13 +105,42 @@ def test_checkpoint_restores_the_learner_exactly(demos):
         state_i = a.checkpoint()
         if i == 2:
             state = copy.deepcopy(state_i)  # as written to disk at that commit
-    b = HierarchicalLearner.from_state_dict(ToyEnvironment(), CFG, state)
+    b = HierarchicalLearner.from_state_dict(ToyEnvironment(), cfg, state)
     recs_b = []
     for i in range(3, 6):
         recs_b.append(b.run_trial(i).record)
         b.checkpoint()
     for x, y in zip(recs_a[3:], recs_b, strict=True):
         assert _same(x, y), (x, y)
+
+
+def test_model_draws_refit_the_mean_and_keep_the_windows_covariance(demos):
+    from hgrasp_torch.policies import model_batch
+
+    lrn, _ = HierarchicalLearner.from_demonstrations(ToyEnvironment(), MODEL_CFG, demos)
+    for g, m in lrn.models.items():
+        batch = m.window.batch()
+        upd = lrn._search.update(m.policy, batch.contexts, batch.thetas, batch.returns)
+        out = lrn._model_mean_update(m, batch, upd, 6, seed=40 + g)
+        # independently: the policy's draws at the window's contexts, scored by the GP
+        ref = batch.thetas[-1, 6:10]
+
+        def gp_mean(th, s, gp=m.gp):
+            return gp.posterior(torch.cat([th, s], 1).unsqueeze(0)).mean.reshape(-1)
+
+        draws = model_batch(m.policy, batch.contexts, 6, gp_mean,
+                            torch.Generator().manual_seed(40 + g),
+                            transform=lambda th, ref=ref: normalise_theta_quaternion(th, ref))
+        assert draws.returns.shape[0] == 6 * len(m.window)
+        fit = lrn._search.update(m.policy, draws.contexts, draws.thetas, draws.returns,
+                                 mass=float(len(m.window)))
+        np.testing.assert_allclose(out.policy.mean_weights.numpy(),
+                                   fit.policy.mean_weights.numpy(), rtol=1e-10, atol=1e-14)
+        np.testing.assert_array_equal(out.policy.covariance.numpy(),
+                                      upd.policy.covariance.numpy())
+        assert not np.allclose(out.policy.mean_weights.numpy(),
+                               upd.policy.mean_weights.numpy())
+        assert out.converged and "model draws" in out.message
 
 
 def test_same_seed_same_trials_other_seed_other_trials(demos):

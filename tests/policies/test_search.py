@@ -23,6 +23,7 @@ from hgrasp_torch.policies import (
     ContextualGaussianPolicy,
     PolicyUpdate,
     SquaredExponentialFeatures,
+    model_batch,
     reps_dual,
     sample_kl,
 )
@@ -503,3 +504,103 @@ def test_max_policy_kl_bounds_the_realised_gaussian_kl(algorithm):
         else:
             torch.testing.assert_close(out.policy.covariance, free.policy.covariance)
     assert shortened > 3
+
+
+# ------------------------------------------------------------ model draws and their mass
+@pytest.mark.parametrize("algorithm", [REPS, RWR])
+def test_mass_sets_how_much_the_samples_weigh_against_the_ridge_and_the_pull(algorithm):
+    pi, s, th, ret = _problem(6, n=80, ds=2, dt=2)
+    lam, mass = 5.0, 12.0
+    search = algorithm(ridge=1e-3, prior_weight=lam)
+    out = search.update(pi, s, th, ret, mass=mass)
+    f = pi.features(s).numpy()
+    d = out.weights.numpy() * mass  # the weights sum to the mass, not to n
+    w0 = pi.mean_weights.numpy()
+    w = np.linalg.solve(f.T @ (d[:, None] * f) + (1e-3 + lam) * np.eye(f.shape[1]),
+                        f.T @ (d[:, None] * th) + lam * w0)
+    np.testing.assert_allclose(out.policy.mean_weights.numpy(), w, rtol=1e-8, atol=1e-10)
+    # the mass changes the mean's fit only: the same weights, and the covariance is the
+    # weighted residual covariance about that mean with weights of mean 1, blended half
+    plain = search.update(pi, s, th, ret)
+    np.testing.assert_array_equal(out.weights.numpy(), plain.weights.numpy())
+    p = out.weights.numpy()
+    e = th - f @ w
+    ml = (p[:, None] * e).T @ e / (1.0 - np.sum(p**2))
+    np.testing.assert_allclose(out.policy.covariance.numpy(),
+                               0.5 * pi.covariance.numpy() + 0.5 * ml, rtol=1e-9)
+    same = search.update(pi, s, th, ret, mass=float(len(ret)))
+    np.testing.assert_allclose(same.policy.mean_weights.numpy(),
+                               plain.policy.mean_weights.numpy(), rtol=1e-12, atol=1e-15)
+    for bad in (0.0, -3.0, math.inf, math.nan):
+        with pytest.raises(InputError, match="mass"):
+            search.update(pi, s, th, ret, mass=bad)
+
+
+def test_model_batch_scores_the_policys_draws_with_the_model():
+    pi, s, _, _ = _problem(3, n=7, ds=2, dt=3)
+    calls = []
+
+    def predict(th, ctx):
+        calls.append((th.clone(), ctx.clone()))
+        return -(th**2).sum(1) + ctx[:, 0]
+
+    clip = lambda th: th.clamp(-0.5, 0.5)  # noqa: E731
+    out = model_batch(pi, s, 4, predict, torch.Generator().manual_seed(11), transform=clip)
+    s_rep = np.repeat(s, 4, axis=0)  # each context's draws together
+    np.testing.assert_array_equal(out.contexts.numpy(), s_rep)
+    draws = pi.sample(s_rep, torch.Generator().manual_seed(11)).clamp(-0.5, 0.5)
+    np.testing.assert_array_equal(out.thetas.numpy(), draws.numpy())
+    # the model scored what is returned (the transformed draws), once
+    assert len(calls) == 1
+    expected = -(out.thetas.numpy() ** 2).sum(1) + s_rep[:, 0]
+    np.testing.assert_allclose(out.returns.numpy(), expected, rtol=1e-12)
+
+
+def test_model_batch_draws_follow_the_policy():
+    # Monte Carlo: the draws at one context have the policy's mean and covariance
+    rng = np.random.default_rng(4)
+    s = rng.normal(size=(1, 2))
+    phi = SquaredExponentialFeatures.from_data(rng.normal(size=(30, 2)), 5,
+                                               generator=torch.Generator().manual_seed(0))
+    cov = np.array([[0.5, 0.2], [0.2, 0.3]])
+    pi = ContextualGaussianPolicy(2, 2, phi, rng.normal(size=(phi.dim, 2)), cov)
+    out = model_batch(pi, s, 20000, lambda th, c: th[:, 0], torch.Generator().manual_seed(2))
+    th = out.thetas.numpy()
+    mu = pi.mean(s).numpy()[0]
+    np.testing.assert_allclose(th.mean(0), mu, atol=4 * np.sqrt(0.5 / 20000))
+    np.testing.assert_allclose(np.cov(th.T), cov, atol=0.02)
+
+
+def test_model_batch_rejects_bad_draw_counts_and_bad_predictions():
+    pi, s, _, _ = _problem(2, n=5, ds=1, dt=2)
+    ok = lambda th, c: th[:, 0]  # noqa: E731
+    for bad in (0, -1, True, 2.5):
+        with pytest.raises(InputError, match="per_context"):
+            model_batch(pi, s, bad, ok)
+    with pytest.raises(NonFiniteError):
+        model_batch(pi, s, 2, lambda th, c: th[:, 0] * math.nan)
+    with pytest.raises(InputError, match="returns for"):
+        model_batch(pi, s, 2, lambda th, c: th[:3, 0])
+
+
+@pytest.mark.parametrize("algorithm", [REPS(epsilon=0.3), RWR()], ids=["REPS", "RWR"])
+def test_updates_on_an_exact_return_model_converge_near_the_nonlinear_optimum(algorithm):
+    # the contextual problem below, with the expected return itself as the model: few
+    # contexts a window, many draws each, weighing as many rollouts as contexts
+    g = torch.Generator().manual_seed(0)
+    rng = np.random.default_rng(1)
+    grid = np.linspace(-1, 1, 101)[:, None]
+    phi = SquaredExponentialFeatures.from_data(rng.uniform(-1, 1, size=(200, 1)), 12,
+                                               generator=g)
+    pi = ContextualGaussianPolicy(1, 2, phi, covariance=0.5 * np.eye(2))
+    star = lambda c: torch.as_tensor(_theta_star(c.numpy()))  # noqa: E731
+    model = lambda th, c: -((th - star(c)) ** 2).sum(1)  # noqa: E731
+    start = _expected_return(pi, grid)
+    for _ in range(40):
+        s = rng.uniform(-1, 1, size=(20, 1))
+        batch = model_batch(pi, s, 25, model, g)
+        out = algorithm.update(pi, batch.contexts, batch.thetas, batch.returns, mass=20.0)
+        assert out.converged, out.message
+        pi = out.policy
+    assert start < -1.0
+    assert _expected_return(pi, grid) > -0.1
