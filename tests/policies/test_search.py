@@ -391,14 +391,20 @@ def _expected_return(pi, grid):
     return float(-np.mean(np.sum(err**2, axis=1)) - np.trace(pi.covariance.numpy()))
 
 
-@pytest.mark.parametrize("algorithm", [REPS(epsilon=0.3), RWR()], ids=["REPS", "RWR"])
-def test_contextual_learning_converges_near_the_nonlinear_optimum(algorithm):
+def _nonlinear_start(seed):
+    """A generator, a numpy rng, the context grid and a broad initial policy (12 SE
+    features on [-1, 1]) for the problem of theta*(s)."""
     g = torch.Generator().manual_seed(0)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     grid = np.linspace(-1, 1, 101)[:, None]
     phi = SquaredExponentialFeatures.from_data(rng.uniform(-1, 1, size=(200, 1)), 12,
                                                generator=g)
-    pi = ContextualGaussianPolicy(1, 2, phi, covariance=0.5 * np.eye(2))
+    return g, rng, grid, ContextualGaussianPolicy(1, 2, phi, covariance=0.5 * np.eye(2))
+
+
+@pytest.mark.parametrize("algorithm", [REPS(epsilon=0.3), RWR()], ids=["REPS", "RWR"])
+def test_contextual_learning_converges_near_the_nonlinear_optimum(algorithm):
+    g, rng, grid, pi = _nonlinear_start(0)
     curve = [_expected_return(pi, grid)]
     for _ in range(40):
         s = rng.uniform(-1, 1, size=(100, 1))
@@ -585,14 +591,9 @@ def test_model_batch_rejects_bad_draw_counts_and_bad_predictions():
 
 @pytest.mark.parametrize("algorithm", [REPS(epsilon=0.3), RWR()], ids=["REPS", "RWR"])
 def test_updates_on_an_exact_return_model_converge_near_the_nonlinear_optimum(algorithm):
-    # the contextual problem below, with the expected return itself as the model: few
+    # the problem of theta*(s) above, with the expected return itself as the model: few
     # contexts a window, many draws each, weighing as many rollouts as contexts
-    g = torch.Generator().manual_seed(0)
-    rng = np.random.default_rng(1)
-    grid = np.linspace(-1, 1, 101)[:, None]
-    phi = SquaredExponentialFeatures.from_data(rng.uniform(-1, 1, size=(200, 1)), 12,
-                                               generator=g)
-    pi = ContextualGaussianPolicy(1, 2, phi, covariance=0.5 * np.eye(2))
+    g, rng, grid, pi = _nonlinear_start(1)
     star = lambda c: torch.as_tensor(_theta_star(c.numpy()))  # noqa: E731
     model = lambda th, c: -((th - star(c)) ** 2).sum(1)  # noqa: E731
     start = _expected_return(pi, grid)
