@@ -903,8 +903,12 @@ class HierarchicalLearner:
         """
         from hgrasp_torch.policies import model_batch
 
+        def gp_mean(thetas: torch.Tensor, contexts: torch.Tensor) -> torch.Tensor:
+            z = torch.cat([thetas, contexts], dim=1)
+            return m.gp.posterior(z.unsqueeze(0)).mean.reshape(-1)
+
         ref = batch.thetas[-1, _Q]
-        draws = model_batch(m.policy, batch.contexts, k, _gp_mean(m.gp), torch_generator(seed),
+        draws = model_batch(m.policy, batch.contexts, k, gp_mean, torch_generator(seed),
                             transform=lambda th: normalise_theta_quaternion(th, ref))
         mu = self._search.update(m.policy, draws.contexts, draws.thetas, draws.returns,
                                  mass=float(batch.returns.shape[0]))
@@ -929,7 +933,7 @@ class HierarchicalLearner:
             upd = self._search.update(m.policy, batch.contexts, batch.thetas, batch.returns)
             k = self.config.policy.model_samples
             if k > 0 and upd.converged:
-                upd = self._model_mean_update(m, batch, upd, k, seed + g)
+                upd = self._model_mean_update(m, batch, upd, k, seed)
             m.last_update = upd
             if upd.converged:
                 m.policy = upd.policy
@@ -1063,15 +1067,6 @@ def _build_acquisition(name: AcquisitionSpec, model: Model, config: LearnConfig,
         except ConfigError as exc:
             last = exc
     raise last
-
-
-def _gp_mean(gp: ReturnGP) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
-    """``(thetas, contexts) -> `` the return GP's posterior mean at ``[theta, s]``."""
-    def predict(thetas: torch.Tensor, contexts: torch.Tensor) -> torch.Tensor:
-        z = torch.cat([thetas, contexts], dim=1)
-        return gp.posterior(z.unsqueeze(0)).mean.reshape(-1)
-
-    return predict
 
 
 def _make_policy_search(config: LearnConfig) -> REPS | RWR:

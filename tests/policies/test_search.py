@@ -547,7 +547,7 @@ def test_model_batch_scores_the_policys_draws_with_the_model():
     calls = []
 
     def predict(th, ctx):
-        calls.append((th.clone(), ctx.clone()))
+        calls.append(th.shape[0])
         return -(th**2).sum(1) + ctx[:, 0]
 
     clip = lambda th: th.clamp(-0.5, 0.5)  # noqa: E731
@@ -556,8 +556,8 @@ def test_model_batch_scores_the_policys_draws_with_the_model():
     np.testing.assert_array_equal(out.contexts.numpy(), s_rep)
     draws = pi.sample(s_rep, torch.Generator().manual_seed(11)).clamp(-0.5, 0.5)
     np.testing.assert_array_equal(out.thetas.numpy(), draws.numpy())
-    # the model scored what is returned (the transformed draws), once
-    assert len(calls) == 1
+    # the model scored what is returned (the transformed draws), all at once
+    assert calls == [28]
     expected = -(out.thetas.numpy() ** 2).sum(1) + s_rep[:, 0]
     np.testing.assert_allclose(out.returns.numpy(), expected, rtol=1e-12)
 
