@@ -1,7 +1,9 @@
 # Beyond the paper: REPS+UCB+COLL among boxes placed near the object (env.obstacles), with
 # the collision cost against the boxes, the table and the observed object. Compare with
-# clutter_reps_ucb.yaml (the same scenes, no cost). The boxes' placement is not calibrated
-# yet: the scripted demonstrations, recorded among them, often fail (see EXPERIMENTS.md).
+# clutter_reps_ucb.yaml (the same scenes, no cost). Every approach of a grasp type comes
+# from one side, so a box blocks all of a type's candidates or none and the cost has no free
+# candidate of the right type to move to (EXPERIMENTS.md, Fig. 5, "Among boxes";
+# experiments/clutter_check.py measures it on a trained run).
 name: REPS+UCB+COLL (clutter)
 trials: 400
 policy:

@@ -4,11 +4,13 @@ Each cell: ``--trials`` scripted grasps (the demonstrations' rule with its natur
 variation) of one grasp type on one training object, each on a fresh random placement
 (+-1 cm, random yaw). A clean matrix has >= 90% on the diagonal blocks (a type on its own
 objects) and <= 30% elsewhere (paper Fig. 3: each object is grasped by one type only).
+``--finger-direction`` replaces every recipe's approach direction (the world direction of
+the palm's +z, ``[0, -1, 0]`` in the grasp file): the same rules from another side.
 
 Usage::
 
     python experiments/exclusivity_matrix.py --trials 20 [--seed 0] [--workers 2]
-        [--robot iiwa_shadow | shadow_hand_free]
+        [--robot iiwa_shadow | shadow_hand_free] [--finger-direction 0 1 0]
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def run_cell(args: tuple) -> tuple[str, str, list[str], float, float]:
+    import dataclasses
+
     import numpy as np
     import torch
 
@@ -30,9 +34,13 @@ def run_cell(args: tuple) -> tuple[str, str, list[str], float, float]:
     from hgrasp_torch.environment import GraspType
     from hgrasp_torch.sim import GraspSimulator
 
-    gname, obj, trials, seed, robot = args
+    gname, obj, trials, seed, robot, direction = args
     g = GraspType.parse(gname)
     sim = GraspSimulator(robot=robot, seed=seed)
+    if direction is not None:
+        r = sim.recipes[g]
+        sim.recipes[g] = dataclasses.replace(
+            r, approach={**r.approach, "finger_direction": list(direction)})
     rng = np.random.default_rng([seed, int(g), sum(map(ord, obj))])
     outcomes, wall, phys = [], 0.0, 0.0
     for _ in range(trials):
@@ -54,10 +62,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--types", default="precision,medium_wrap,power")
     ap.add_argument("--objects", default="P1,P2,M1,M2,W1,W2")
     ap.add_argument("--robot", default="iiwa_shadow", help="robot description name or path")
+    ap.add_argument("--finger-direction", type=float, nargs=3, default=None,
+                    metavar=("X", "Y", "Z"), help="every recipe's approach direction (world "
+                    "direction of the palm's +z) instead of the grasp file's")
     a = ap.parse_args(argv)
     types = a.types.split(",")
     objects = a.objects.split(",")
-    jobs = [(g, o, a.trials, a.seed, a.robot) for g in types for o in objects]
+    direction = None if a.finger_direction is None else tuple(a.finger_direction)
+    jobs = [(g, o, a.trials, a.seed, a.robot, direction) for g in types for o in objects]
     t0 = time.perf_counter()
     if a.workers > 1:
         import multiprocessing as mp
@@ -75,8 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     wall = sum(r[3] for r in results)
     phys = sum(r[4] for r in results)
     n = sum(len(r[2]) for r in results)
-    print(f"Exclusivity matrix ({a.robot}): successes out of {a.trials} trials per cell "
-          f"(seed {a.seed})\n")
+    side = "" if direction is None else f", fingers along {list(direction)}"
+    print(f"Exclusivity matrix ({a.robot}{side}): successes out of {a.trials} trials per "
+          f"cell (seed {a.seed})\n")
     print("| grasp \\ object | " + " | ".join(objects) + " |")
     print("|---|" + "---|" * len(objects))
     for g in types:
