@@ -35,9 +35,9 @@ def evaluate(run: str, cost: bool, boxes: int, distance: tuple[float, float], po
     from hgrasp_torch.learning.config import config_from_store
     from hgrasp_torch.learning.evaluation import evaluate_learner
     from hgrasp_torch.learning.learner import HierarchicalLearner
-    from hgrasp_torch.learning.run import limit_threads
+    from hgrasp_torch.learning.run import limit_threads, make_environment
     from hgrasp_torch.learning.store import RunStore
-    from hgrasp_torch.sim import GraspSimulator, PhysicsConfig, SceneConfig, SimConfig
+    from hgrasp_torch.sim import SceneConfig
 
     with RunStore.open(run) as store:
         config = config_from_store(store.config_yaml)
@@ -47,13 +47,8 @@ def evaluate(run: str, cost: bool, boxes: int, distance: tuple[float, float], po
                      collision=replace(config.collision, enabled=cost),
                      record=replace(config.record, rerun=False))
     limit_threads(1)
-    ec = config.env
-    physics = PhysicsConfig() if ec.time_step <= 0 else PhysicsConfig(time_step=ec.time_step)
-    scene = SceneConfig(num_obstacles=boxes, obstacle_distance=distance)
-    kwargs = {"config": SimConfig(physics=physics, scene=scene), "seed": seed}
-    if ec.robot:
-        kwargs["robot"] = ec.robot
-    env = GraspSimulator(**kwargs)
+    env = make_environment(config, seed=seed, scene=SceneConfig(num_obstacles=boxes,
+                                                                obstacle_distance=distance))
     try:
         learner = HierarchicalLearner.from_state_dict(env, config, state)
         _, records = evaluate_learner(learner, sorted(env.objects), poses, seed)
@@ -61,14 +56,11 @@ def evaluate(run: str, cost: bool, boxes: int, distance: tuple[float, float], po
         env.close()
     split = collections.Counter()
     for r in records:
-        own = [c.clearance for c in r.candidates if c.grasp_type == r.own_grasp_type]
-        if not own:
-            split["no own-type candidate"] += 1
-            continue
-        blocked = np.asarray(own) < 0.0
-        split["all blocked" if blocked.all() else "some blocked" if blocked.any()
-              else "all clear"] += 1
         split["executed approach blocked"] += int(r.clearance < 0.0)
+        own = np.asarray([c.clearance for c in r.candidates
+                          if c.grasp_type == r.own_grasp_type]) < 0.0
+        split["no own-type candidate" if own.size == 0 else "all blocked" if own.all()
+              else "some blocked" if own.any() else "all clear"] += 1
     return list(records), dict(split)
 
 

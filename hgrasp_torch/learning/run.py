@@ -135,13 +135,16 @@ def limit_threads(n: int) -> None:
 
 
 def make_environment(config: LearnConfig, *, seed: int | None = None,
-                     objects: str | Sequence[str] | None = None) -> Environment:
-    """The PyBullet simulator configured by ``config.env`` (objects overridable)."""
+                     objects: str | Sequence[str] | None = None,
+                     scene: Any = None) -> Environment:
+    """The PyBullet simulator configured by ``config.env`` (objects overridable; ``scene``, a
+    :class:`~hgrasp_torch.sim.SceneConfig`, replaces the placement ``config.env`` gives)."""
     from hgrasp_torch.sim import GraspSimulator, PhysicsConfig, SceneConfig, SimConfig
 
     ec = config.env
     physics = PhysicsConfig() if ec.time_step <= 0 else PhysicsConfig(time_step=ec.time_step)
-    scene = SceneConfig(num_obstacles=ec.num_obstacles if ec.obstacles else 0)
+    if scene is None:
+        scene = SceneConfig(num_obstacles=ec.num_obstacles if ec.obstacles else 0)
     kwargs: dict[str, Any] = {
         "objects": resolve_objects(ec.objects if objects is None else objects),
         "config": SimConfig(physics=physics, scene=scene),
